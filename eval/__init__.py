@@ -1,0 +1,1 @@
+"""Simulator side: LIBERO env factory and observation adapter, rollouts, metrics and reports."""

@@ -1,0 +1,1 @@
+"""Top layer: the `pipeline` command, demonstration sources, the encode job and `run`."""

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# One-shot set-up on a fresh Debian/Ubuntu machine: headless-rendering system libraries,
+# a virtual environment in .venv, and the project installed (editable) with its dev tools.
+set -euo pipefail
+cd "$(dirname "$0")"
+if command -v apt-get >/dev/null 2>&1; then
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  if ! dpkg -s libegl-mesa0 libosmesa6 libgl1 libegl1 >/dev/null 2>&1; then
+    $SUDO apt-get update -q
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q libegl1 libegl-mesa0 libgl1 libosmesa6
+  fi
+fi
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/pip install -q --upgrade pip
+.venv/bin/pip install -q torch==2.13.0
+.venv/bin/pip install -q -e ".[dev]"
+.venv/bin/python -c "import torch, zarr, libero.libero; print('set-up ok: torch', torch.__version__, 'zarr', zarr.__version__)"
