@@ -1,0 +1,114 @@
+"""Lifelong protocols: which tasks are pretrained on (base) and which arrive stage by stage.
+
+Tasks are named ``(suite, index)`` against the installed LIBERO package's default task order and resolved to
+names there, so a reordered package is caught by name checks rather than silently trained on the wrong tasks.
+LIBERO-OBJECT / LIBERO-GOAL (LOTUS, the paper): tasks 0-5 are base, 6, 7, 8, 9 arrive one per stage.
+LIBERO-50 (LOTUS's kitchen protocol): indices into LIBERO-100 = libero_90 ++ libero_10 (index 90 + i is
+libero_10 task i); all 50 are the KITCHEN scenes; 25 base tasks then 5 stages of 5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from featurestore.errors import InputError
+
+
+@dataclass(frozen=True)
+class TaskRef:
+    """One LIBERO task: its suite and index in that suite's default order."""
+
+    suite: str
+    index: int
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Base tasks for pretraining and the lifelong stages, in order."""
+
+    name: str
+    base: tuple[TaskRef, ...]
+    stages: tuple[tuple[TaskRef, ...], ...]
+
+    @property
+    def lifelong(self) -> tuple[TaskRef, ...]:
+        """All lifelong tasks in the order they arrive (the columns of the success matrix)."""
+        return tuple(t for stage in self.stages for t in stage)
+
+    @property
+    def suites(self) -> tuple[str, ...]:
+        return tuple(sorted({t.suite for t in self.base + self.lifelong}))
+
+
+def _libero100(index: int) -> TaskRef:
+    return TaskRef("libero_90", index) if index < 90 else TaskRef("libero_10", index - 90)
+
+
+def _ten_task_protocol(suite: str) -> Protocol:
+    return Protocol(
+        name=suite,
+        base=tuple(TaskRef(suite, i) for i in range(6)),
+        stages=tuple((TaskRef(suite, i),) for i in range(6, 10)),
+    )
+
+
+_LIBERO50_BASE = [
+    0,
+    1,
+    2,
+    6,
+    7,
+    11,
+    12,
+    13,
+    18,
+    19,
+    20,
+    22,
+    23,
+    24,
+    28,
+    29,
+    30,
+    33,
+    35,
+    36,
+    38,
+    40,
+    41,
+    92,
+    93,
+]
+_LIBERO50_STAGES = [
+    [3, 4, 5, 8, 9],
+    [10, 14, 15, 16, 17],
+    [21, 25, 26, 27, 31],
+    [32, 34, 37, 39, 42],
+    [43, 44, 45, 98, 99],
+]
+
+PROTOCOLS: dict[str, Protocol] = {
+    "libero_object": _ten_task_protocol("libero_object"),
+    "libero_goal": _ten_task_protocol("libero_goal"),
+    "libero_50": Protocol(
+        name="libero_50",
+        base=tuple(_libero100(i) for i in _LIBERO50_BASE),
+        stages=tuple(tuple(_libero100(i) for i in stage) for stage in _LIBERO50_STAGES),
+    ),
+}
+
+
+def get_protocol(name: str) -> Protocol:
+    """The protocol for ``--suite NAME``; an unknown name is an InputError listing the choices."""
+    try:
+        return PROTOCOLS[name]
+    except KeyError:
+        raise InputError(f"--suite: unknown protocol {name!r}; choose one of {sorted(PROTOCOLS)}") from None
+
+
+def task_name(ref: TaskRef) -> str:
+    """The installed LIBERO package's name for ``ref`` (imports LIBERO lazily)."""
+    from libero.libero import benchmark
+
+    suite = benchmark.get_benchmark_dict()[ref.suite]()
+    return suite.get_task(ref.index).name
