@@ -1,0 +1,1 @@
+"""Lifelong stage trainers: Sequential, ER (raw replay), MLR (latent replay), MLR+IFA, Multitask."""
