@@ -1,0 +1,51 @@
+"""Typed configuration of a lifelong run; saved into run.json and every stage checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+# Paper, supplementary "Influence of the Angular Scaling Parameter": best alpha per suite.
+DEFAULT_ALPHA = {"libero_object": 0.3, "libero_goal": 0.7, "libero_50": 0.1}
+
+
+@dataclass
+class IFAConfig:
+    """Incremental Feature Adjustment settings (paper defaults)."""
+
+    alpha: float | None = None  # None: the suite's default from DEFAULT_ALPHA
+    lam: float = 0.1
+    distance: Literal["angle", "cosine"] = "angle"
+    reference: Literal["language", "mean-global"] = "language"
+    pair_proportion: float = 0.5
+    modalities: tuple[str, ...] = ("agentview", "language")
+
+    def resolved_alpha(self, suite: str) -> float:
+        return self.alpha if self.alpha is not None else DEFAULT_ALPHA.get(suite, 0.3)
+
+
+@dataclass
+class LifelongConfig:
+    """Optimisation and replay settings of the lifelong stages (the decoder and head are trained)."""
+
+    suite: str = "libero_object"
+    algo: str = "mlr_ifa"
+    seed: int = 0
+    epochs: int = 20
+    batch_size: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 0.1
+    warmup_steps: int = 50
+    grad_clip: float = 100.0
+    replay_probability: float = 0.5
+    ifa: IFAConfig = field(default_factory=IFAConfig)
+
+
+# `paper`: batch 10, 100 epochs, AdamW 1e-4 with a linear schedule (paper Sec. 4 "Setup"); the authors' release
+# adds weight decay 0.1, 500 warm-up steps and gradient clipping at 100. `cpu`: fewer epochs and a larger batch so
+# a LIBERO-OBJECT stage trains in minutes on 2 cores.
+LIFELONG_PRESETS: dict[str, LifelongConfig] = {
+    "paper": LifelongConfig(epochs=100, batch_size=10, warmup_steps=500),
+    "cpu": LifelongConfig(),
+    "tiny": LifelongConfig(epochs=2, batch_size=8, warmup_steps=2),
+}

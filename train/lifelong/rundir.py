@@ -1,0 +1,121 @@
+"""The on-disk layout of a lifelong run, read by the trainer (to resume) and by `pipeline eval`.
+
+    RUN/run.json               settings, protocol task names, pretrain checkpoint and store it was trained from
+    RUN/stages/stage_KK.pt     that stage's decoder + head weights, replay index set, metadata (written atomically)
+    RUN/stages/stage_KK.json   human-readable stage summary (losses, IFA pairs, buffer size, wall time)
+
+Stage indices are 0-based in code (stage k learned ``stages[k]``); reports print them 1-based.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from featurestore.errors import InputError
+
+RUN_FILE = "run.json"
+
+
+@dataclass(frozen=True)
+class StageInfo:
+    """A finished stage."""
+
+    index: int
+    new_tasks: list[str]
+    checkpoint: Path
+
+
+def stage_checkpoint_path(run: Path, index: int) -> Path:
+    return Path(run) / "stages" / f"stage_{index:02d}.pt"
+
+
+def stage_summary_path(run: Path, index: int) -> Path:
+    return Path(run) / "stages" / f"stage_{index:02d}.json"
+
+
+class LifelongRunDir:
+    """Read access to a lifelong run directory."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        run_file = self.path / RUN_FILE
+        if not run_file.is_file():
+            raise InputError(f"{self.path}: not a lifelong run directory (no {RUN_FILE})")
+        try:
+            self.meta: dict[str, Any] = json.loads(run_file.read_text())
+        except json.JSONDecodeError as err:
+            raise InputError(f"{run_file}: not valid JSON ({err})") from None
+        for key in (
+            "suite",
+            "algo",
+            "config",
+            "stages",
+            "lifelong_tasks",
+            "base_tasks",
+            "pretrain_checkpoint",
+        ):
+            if key not in self.meta:
+                raise InputError(f"{run_file}: missing key {key!r}")
+
+    @property
+    def suite(self) -> str:
+        return self.meta["suite"]
+
+    @property
+    def algo(self) -> str:
+        return self.meta["algo"]
+
+    @property
+    def seed(self) -> int:
+        return int(self.meta["config"]["seed"])
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.meta["config"]
+
+    @property
+    def lifelong_tasks(self) -> list[str]:
+        return list(self.meta["lifelong_tasks"])
+
+    @property
+    def base_tasks(self) -> list[str]:
+        return list(self.meta["base_tasks"])
+
+    @property
+    def planned_stages(self) -> list[list[str]]:
+        return [list(s) for s in self.meta["stages"]]
+
+    @property
+    def stages(self) -> list[StageInfo]:
+        """Finished stages, in order (a stage is finished once its checkpoint exists)."""
+        done = []
+        for index, new_tasks in enumerate(self.planned_stages):
+            ckpt = stage_checkpoint_path(self.path, index)
+            if not ckpt.is_file():
+                break
+            done.append(StageInfo(index=index, new_tasks=new_tasks, checkpoint=ckpt))
+        return done
+
+    def tasks_learned_by(self, stage: int) -> list[str]:
+        """Lifelong tasks learned up to and including ``stage``."""
+        return [t for s in self.planned_stages[: stage + 1] for t in s]
+
+    def stage_state(self, stage: int) -> dict[str, Any]:
+        ckpt = stage_checkpoint_path(self.path, stage)
+        if not ckpt.is_file():
+            raise InputError(f"{self.path}: stage {stage + 1} has no checkpoint ({ckpt.name})")
+        return torch.load(ckpt, map_location="cpu", weights_only=False)
+
+    def load_policy(self, stage: int):
+        """The full policy after ``stage``: the pretrained front and this stage's decoder + head."""
+        from train.checkpoint import load_checkpoint
+
+        policy, _config, _meta = load_checkpoint(self.meta["pretrain_checkpoint"])
+        policy.back.load_state_dict(self.stage_state(stage)["back"])
+        policy.eval()
+        return policy
