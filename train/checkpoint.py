@@ -1,0 +1,89 @@
+"""Policy checkpoints: config, trained weights, seed and training state, written atomically.
+
+The pretrained encoder weights (EfficientNet-Lite0, MiniLM, CLIP towers) are not stored: they are rebuilt
+from their packages/directories and checked against the digest recorded at save time. LoRA adapters are stored.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from featurestore.errors import InputError
+from featurestore.persist import atomic_path, to_dict
+from train.config import PolicyConfig, policy_config_from_dict
+from train.policy import Policy
+from train.policy.front import is_pretrained_key
+
+log = logging.getLogger(__name__)
+
+FORMAT = "mlr-ifa-policy"
+VERSION = 1
+
+
+def save_checkpoint(
+    path: str | os.PathLike, policy: Policy, config: PolicyConfig, meta: dict[str, Any] | None = None
+) -> Path:
+    """Write ``policy`` (trained weights only), ``config`` and ``meta`` to ``path`` atomically.
+
+    ``meta`` is free-form (torch-serialisable: numbers, strings, lists, dicts, tensors), e.g. seed, epoch,
+    step, ``optimizer``/``scheduler`` state dicts for ``--resume``, data provenance.
+    """
+    state = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": to_dict(config),
+        "state_dict": {
+            f"front.{k}": v for k, v in policy.front.state_dict().items() if not is_pretrained_key(k)
+        }
+        | {f"back.{k}": v for k, v in policy.back.state_dict().items()},
+        "pretrained_digest": policy.front.pretrained_digest,
+        "front_fingerprint": policy.front.fingerprint(),
+        "meta": dict(meta or {}),
+    }
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    log.info("saved checkpoint %s", path)
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """The raw checkpoint dict, checked for format; ``InputError`` naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"checkpoint {path} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise InputError(f"checkpoint {path} cannot be read: {err}") from err
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise InputError(f"{path} is not a {FORMAT} checkpoint")
+    if state.get("version") != VERSION:
+        raise InputError(f"checkpoint {path}: version {state.get('version')} (expected {VERSION})")
+    return state
+
+
+def load_checkpoint(path: str | os.PathLike) -> tuple[Policy, PolicyConfig, dict[str, Any]]:
+    """Rebuild the policy saved at ``path`` (eval mode) -> (policy, config, meta)."""
+    state = read_checkpoint(path)
+    config = policy_config_from_dict(state["config"])
+    policy = Policy(config)
+    if policy.front.pretrained_digest != state["pretrained_digest"]:
+        raise InputError(
+            f"checkpoint {path}: the pretrained encoders loaded now differ from those it was trained with"
+        )
+    result = policy.load_state_dict(state["state_dict"], strict=False)
+    missing = [k for k in result.missing_keys if not (k.startswith("front.") and is_pretrained_key(k[6:]))]
+    if missing or result.unexpected_keys:
+        raise InputError(
+            f"checkpoint {path}: weights do not fit the config (missing {missing[:5]}, "
+            f"unexpected {result.unexpected_keys[:5]})"
+        )
+    if policy.front.fingerprint() != state["front_fingerprint"]:
+        raise InputError(f"checkpoint {path}: front fingerprint mismatch after loading")
+    return policy.eval(), config, state["meta"]

@@ -1,0 +1,201 @@
+"""Policy configuration: nested dataclasses and the named presets (`cpu`, `paper`, `tiny`).
+
+Every checkpoint and store records the full config via ``featurestore.persist.to_dict``; rebuild it with
+``policy_config_from_dict``. ``PRESETS[name]`` returns a shared object: copy it (``dataclasses.replace`` or
+``copy.deepcopy``) before changing fields.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Any
+
+from featurestore.errors import InputError
+from featurestore.persist import from_dict
+
+BACKBONES = ("efficientnet_lite0", "clip")
+LANGUAGE_ENCODERS = ("minilm", "clip")
+ORIENTATIONS = ("flip_vertical", "rotate_180", "none")
+SCHEDULES = ("linear", "cosine", "constant")
+
+
+@dataclass
+class VisionConfig:
+    """Image backbone (frozen, cacheable) and the trainable pooling head of the front."""
+
+    backbone: str = "efficientnet_lite0"
+    # CLIP only: local directory or hub id (resolved offline) holding a CLIPModel/CLIPVisionModel.
+    clip_model: str | None = None
+    # EfficientNet only: square input side the 128x128 frames are resized to.
+    image_size: int = 128
+    # How a stored frame is turned upright before the backbone (LIBERO files store frames upside down).
+    orientation: str = "flip_vertical"
+    # EfficientNet only: index of the last MBConv block kept (0..15); 16 keeps the 1280-channel conv head.
+    feature_block: int = 10
+    # Spatial-softmax keypoints learned over the backbone feature map (EfficientNet path).
+    keypoints: int = 32
+    # CLIP only: LoRA on the vision tower (rank 0 = none, tower frozen).
+    lora_rank: int = 8
+    lora_alpha: int = 16
+    lora_dropout: float = 0.0
+    lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
+
+
+@dataclass
+class LanguageConfig:
+    """Frozen sentence encoder; its output is projected to E by the front head."""
+
+    encoder: str = "minilm"
+    # Local directory of the model; None = the packaged all-MiniLM-L6-v2 (minilm) / ``clip_model`` (clip).
+    model_path: str | None = None
+    max_length: int = 77
+    # A tokenizer with fewer entries is refused (offline hub loads can silently give a 2-token vocab).
+    min_vocab_size: int = 1000
+
+
+@dataclass
+class StateConfig:
+    """2-layer MLP over joint_states ++ gripper_states."""
+
+    input_dim: int = 9
+    hidden: int = 128
+
+
+@dataclass
+class FilmConfig:
+    """FiLM (1 + gamma) * x + beta; gamma and beta from 2-layer GELU MLPs of the language feature."""
+
+    hidden: int = 128
+
+
+@dataclass
+class DecoderConfig:
+    """GPT-2 temporal decoder over the L*M flattened tokens."""
+
+    layers: int = 4
+    heads: int = 4
+    dropout: float = 0.15
+
+
+@dataclass
+class HeadConfig:
+    """Gaussian-mixture action head read from the global latent g."""
+
+    modes: int = 5
+    hidden: tuple[int, ...] = (1024, 1024)
+    min_std: float = 1e-4
+    action_dim: int = 7
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings of multi-task pretraining."""
+
+    batch_size: int = 64
+    epochs: int = 30
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 200
+    schedule: str = "cosine"
+    grad_clip: float = 100.0
+    seed: int = 0
+    # At most this many windows per epoch (0 = every window once).
+    max_windows_per_epoch: int = 0
+
+
+@dataclass
+class PolicyConfig:
+    """The whole policy: front (backbone, language, state, FiLM) and back (decoder, head)."""
+
+    name: str = "cpu"
+    embed_dim: int = 128
+    window: int = 8
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    language: LanguageConfig = field(default_factory=LanguageConfig)
+    state: StateConfig = field(default_factory=StateConfig)
+    film: FilmConfig = field(default_factory=FilmConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+def validate(config: PolicyConfig) -> None:
+    """Raise ``InputError`` naming the first inconsistent option."""
+    checks = [
+        (config.vision.backbone in BACKBONES, f"vision.backbone must be one of {BACKBONES}"),
+        (
+            config.language.encoder in LANGUAGE_ENCODERS,
+            f"language.encoder must be one of {LANGUAGE_ENCODERS}",
+        ),
+        (config.vision.orientation in ORIENTATIONS, f"vision.orientation must be one of {ORIENTATIONS}"),
+        (config.train.schedule in SCHEDULES, f"train.schedule must be one of {SCHEDULES}"),
+        (0 <= config.vision.feature_block <= 16, "vision.feature_block must be in 0..16"),
+        (config.embed_dim % config.decoder.heads == 0, "embed_dim must be divisible by decoder.heads"),
+        (config.window >= 1, "window must be >= 1"),
+        (config.head.modes >= 1, "head.modes must be >= 1"),
+        (config.head.min_std > 0, "head.min_std must be > 0"),
+        (
+            config.vision.backbone != "clip" or config.vision.clip_model,
+            "vision.clip_model is required for the clip backbone",
+        ),
+        (
+            config.language.encoder != "clip" or config.language.model_path or config.vision.clip_model,
+            "language.model_path (or vision.clip_model) is required for the clip text encoder",
+        ),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise InputError(f"policy config {config.name!r}: {message}")
+
+
+def policy_config_from_dict(data: dict[str, Any]) -> PolicyConfig:
+    """Rebuild a ``PolicyConfig`` saved with ``featurestore.persist.to_dict``."""
+    return from_dict(PolicyConfig, data, where="policy config")
+
+
+def _paper() -> PolicyConfig:
+    return PolicyConfig(
+        name="paper",
+        embed_dim=512,
+        vision=VisionConfig(backbone="clip", clip_model="openai/clip-vit-base-patch16", lora_rank=8),
+        language=LanguageConfig(encoder="clip"),
+        state=StateConfig(hidden=512),
+        film=FilmConfig(hidden=512),
+        decoder=DecoderConfig(layers=6, heads=8, dropout=0.15),
+        head=HeadConfig(modes=5, hidden=(1024, 1024), min_std=1e-4),
+        train=TrainConfig(
+            batch_size=10, epochs=100, lr=1e-4, weight_decay=1e-4, warmup_steps=0, schedule="linear"
+        ),
+    )
+
+
+def _cpu() -> PolicyConfig:
+    return PolicyConfig(name="cpu")
+
+
+def _tiny() -> PolicyConfig:
+    return PolicyConfig(
+        name="tiny",
+        embed_dim=32,
+        window=4,
+        vision=VisionConfig(keypoints=8),
+        state=StateConfig(hidden=32),
+        film=FilmConfig(hidden=32),
+        decoder=DecoderConfig(layers=2, heads=2, dropout=0.0),
+        head=HeadConfig(hidden=(64, 64)),
+        train=TrainConfig(batch_size=8, epochs=2, lr=1e-3, warmup_steps=0, schedule="constant"),
+    )
+
+
+PRESETS: dict[str, PolicyConfig] = {"cpu": _cpu(), "paper": _paper(), "tiny": _tiny()}
+
+
+def preset(name: str) -> PolicyConfig:
+    """A fresh copy of the named preset; ``InputError`` for an unknown name."""
+    if name not in PRESETS:
+        raise InputError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    return copy.deepcopy(PRESETS[name])

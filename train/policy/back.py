@@ -1,0 +1,99 @@
+"""The trainable back: GPT-2 temporal decoder over a window of tokens + the GMM action head.
+
+H [B, L, M, E] is flattened to L*M tokens in time-major order and fed to ``transformers.GPT2Model`` through
+``inputs_embeds``; GPT-2's learned absolute position embedding (one per flattened position) tells the decoder
+both the step and the modality of each token. The global latent g is the decoder output at the language token
+of the last step, position (L-1)*M + 3: with the causal mask it has seen the whole window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from featurestore.errors import InputError
+from train.config import PolicyConfig
+from train.policy.front import LANGUAGE_TOKEN, NUM_TOKENS
+from train.policy.gmm import GMMHead, GMMParams
+
+
+@dataclass
+class BackOutput:
+    """GMM parameters of the next action and the global latent g [B, E]."""
+
+    gmm: GMMParams
+    g: torch.Tensor
+
+    @property
+    def means(self) -> torch.Tensor:
+        return self.gmm.means
+
+    @property
+    def stds(self) -> torch.Tensor:
+        return self.gmm.stds
+
+    @property
+    def logits(self) -> torch.Tensor:
+        return self.gmm.logits
+
+
+class Back(nn.Module):
+    """GPT-2 decoder + GMM head; see the module docstring."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        from transformers import GPT2Config, GPT2Model
+
+        self.window = config.window
+        self.embed_dim = config.embed_dim
+        d = config.decoder
+        gpt2_config = GPT2Config(
+            vocab_size=1,
+            bos_token_id=0,
+            eos_token_id=0,
+            n_positions=config.window * NUM_TOKENS,
+            n_embd=config.embed_dim,
+            n_layer=d.layers,
+            n_head=d.heads,
+            resid_pdrop=d.dropout,
+            embd_pdrop=d.dropout,
+            attn_pdrop=d.dropout,
+            use_cache=False,
+        )
+        self.decoder = GPT2Model(gpt2_config)
+        self.decoder.wte.requires_grad_(False)  # unused: tokens come in as inputs_embeds
+        self.head = GMMHead(config.embed_dim, config.head)
+
+    def forward(self, H: torch.Tensor) -> BackOutput:
+        """H [B, L, M, E] (L <= window) -> GMM over the action at the last step, and g."""
+        if (
+            H.ndim != 4
+            or H.shape[2] != NUM_TOKENS
+            or H.shape[3] != self.embed_dim
+            or H.shape[1] > self.window
+        ):
+            raise InputError(
+                f"back expects H [B, L<={self.window}, {NUM_TOKENS}, {self.embed_dim}], got {tuple(H.shape)}"
+            )
+        b, length = H.shape[:2]
+        hidden = self.decoder(inputs_embeds=H.float().reshape(b, length * NUM_TOKENS, self.embed_dim))
+        g = hidden.last_hidden_state[:, (length - 1) * NUM_TOKENS + LANGUAGE_TOKEN]
+        return BackOutput(gmm=self.head(g), g=g)
+
+    def nll(self, H: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Mean negative log-likelihood of the last step's actions [B, 7]."""
+        return -self(H).gmm.log_prob(actions.float()).mean()
+
+    @torch.no_grad()
+    def act(
+        self, H: torch.Tensor, mode: str = "mean", generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Action [B, 7]: the most likely mode's mean (``mean``) or a draw from the mixture (``sample``)."""
+        gmm = self(H).gmm
+        if mode == "mean":
+            return gmm.mode_mean()
+        if mode == "sample":
+            return gmm.sample(generator)
+        raise InputError(f"act mode must be 'mean' or 'sample', got {mode!r}")

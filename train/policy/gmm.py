@@ -1,0 +1,69 @@
+"""Gaussian-mixture action head: g [B, E] -> K modes with tanh means, softplus std + floor, mixture logits."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from train.config import HeadConfig
+
+
+@dataclass
+class GMMParams:
+    """Mixture of K diagonal Gaussians over A-D actions."""
+
+    means: torch.Tensor  # [B, K, A]
+    stds: torch.Tensor  # [B, K, A]
+    logits: torch.Tensor  # [B, K]
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        """log p(actions) [B] (log-sum-exp over modes of diagonal Gaussian densities)."""
+        z = (actions.unsqueeze(1) - self.means) / self.stds
+        component = -0.5 * z.pow(2) - self.stds.log() - 0.5 * math.log(2 * math.pi)
+        return torch.logsumexp(component.sum(-1) + F.log_softmax(self.logits, dim=-1), dim=-1)
+
+    def distribution(self) -> torch.distributions.MixtureSameFamily:
+        """The same mixture as a ``torch.distributions`` object."""
+        d = torch.distributions
+        components = d.Independent(d.Normal(self.means, self.stds), 1)
+        return d.MixtureSameFamily(d.Categorical(logits=self.logits), components)
+
+    def mode_mean(self) -> torch.Tensor:
+        """Mean of the most likely mode [B, A]."""
+        best = self.logits.argmax(dim=-1)
+        return self.means[torch.arange(len(best), device=best.device), best]
+
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One draw per row [B, A]."""
+        mode = torch.multinomial(F.softmax(self.logits, dim=-1), 1, generator=generator).squeeze(1)
+        rows = torch.arange(len(mode), device=mode.device)
+        noise = torch.randn(self.means[rows, mode].shape, generator=generator, device=self.means.device)
+        return self.means[rows, mode] + self.stds[rows, mode] * noise
+
+
+class GMMHead(nn.Module):
+    """MLP trunk (ReLU) then three linear outputs: means, scales, logits."""
+
+    def __init__(self, embed_dim: int, config: HeadConfig) -> None:
+        super().__init__()
+        self.modes, self.action_dim, self.min_std = config.modes, config.action_dim, config.min_std
+        layers: list[nn.Module] = []
+        width = embed_dim
+        for hidden in config.hidden:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.trunk = nn.Sequential(*layers)
+        self.mean = nn.Linear(width, config.modes * config.action_dim)
+        self.scale = nn.Linear(width, config.modes * config.action_dim)
+        self.logits = nn.Linear(width, config.modes)
+
+    def forward(self, g: torch.Tensor) -> GMMParams:
+        x = self.trunk(g)
+        shape = (g.shape[0], self.modes, self.action_dim)
+        means = torch.tanh(self.mean(x)).view(shape)
+        stds = F.softplus(self.scale(x)).view(shape) + self.min_std
+        return GMMParams(means=means, stds=stds, logits=self.logits(x))
