@@ -100,6 +100,21 @@ class Front(nn.Module):
         """Hash of the pretrained encoder weights as loaded at construction."""
         return self._pretrained_digest
 
+    def backbone_fingerprint(self) -> str:
+        """Hash of what a backbone store depends on: vision/language config and the pretrained weights.
+
+        Equal for fronts whose cached backbone features and language features are interchangeable, whatever
+        their (trainable) head; LoRA adapters count, since they change the backbone's output.
+        """
+        vision = to_dict(self.config.vision)
+        vision.pop("keypoints")  # a head setting: does not change the backbone's output
+        config = {"vision": vision, "language": to_dict(self.config.language)}
+        lora = {k: v for k, v in self.state_dict().items() if "lora_" in k}
+        digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
+        digest.update(self._pretrained_digest.encode())
+        digest.update(self._digest(lora).encode())
+        return digest.hexdigest()
+
     def fingerprint(self) -> str:
         """Hash of the front config and all front weights: equal fronts give equal fingerprints."""
         config = {
