@@ -1,0 +1,293 @@
+"""What an eval runs and what it writes: the eval config, the episode plan for a pretrain checkpoint or a
+lifelong run, and the results derived from the episode records.
+
+Layout of an eval directory (``RUN/eval`` for a run, ``--out`` for a checkpoint):
+
+    eval_config.json     the settings that affect results; a resumed eval must match them
+    episodes.jsonl       one record per finished episode (eval.records), append-only
+    success_matrix.json  (runs) {"r": [[...]], "tasks": [...], "stages": [[...]], "metrics": {...}, ...}
+    summary.json         success per (stage, task), base and lifelong, with episode counts
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eval.metrics import compute_metrics
+from eval.records import (
+    CHECKPOINT_STAGE,
+    EpisodeLog,
+    EpisodeRecord,
+    EpisodeSpec,
+    success_matrix,
+    success_rates,
+)
+from eval.workers import ActorSource, EpisodeJob
+from featurestore.errors import InputError
+from featurestore.persist import to_dict, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+#: Max env steps per episode: ``eval.envs.DEFAULT_MAX_STEPS`` (280 OBJECT, 300 GOAL, 220 SPATIAL, 520 LIBERO-10,
+#: 400 LIBERO-90). LIBERO's own eval allows 600; later work (OpenVLA's LIBERO eval and followers) uses these,
+#: each a margin above the suite's longest human demonstration, which stops a stuck policy from burning render
+#: time. Our scripted OBJECT demos take 140-232 steps (< 280).
+TASK_CHOICES = ("base", "lifelong", "all")
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """Eval settings. ``max_steps`` None = the per-suite default above."""
+
+    episodes: int = 20
+    max_steps: int | None = None
+    seed: int = 0
+    mode: str = "mean"  # action from the GMM: "mean" of the most likely mode, or "sample"
+    tasks: str = "lifelong"
+    workers: int = 1
+    env_cache: int = 4
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise InputError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise InputError(f"--max-steps must be >= 1, got {self.max_steps}")
+        if self.tasks not in TASK_CHOICES:
+            raise InputError(f"--tasks must be one of {TASK_CHOICES}, got {self.tasks!r}")
+        if self.mode not in ("mean", "sample"):
+            raise InputError(f"--mode must be 'mean' or 'sample', got {self.mode!r}")
+
+    def steps_for(self, suite: str) -> int:
+        if self.max_steps is not None:
+            return self.max_steps
+        from eval.envs import DEFAULT_MAX_STEPS
+
+        if suite not in DEFAULT_MAX_STEPS:
+            raise InputError(f"no default max steps for suite {suite!r}: pass --max-steps")
+        return DEFAULT_MAX_STEPS[suite]
+
+
+def episode_seed(seed: int, stage: int, task: str, episode: int) -> int:
+    """A reproducible per-episode seed from the eval seed, stage, task name and episode number."""
+    entropy = [seed, stage + 1, zlib.crc32(task.encode()), episode]
+    return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint32)[0])
+
+
+def episode_specs(
+    stage: int,
+    tasks: list[tuple[str, str]],
+    split: str,
+    config: EvalConfig,
+    init_states: Callable[[str, str], int] | None = None,
+) -> list[EpisodeSpec]:
+    """``config.episodes`` specs for each (suite, task) under ``stage``: episode k starts from fixed init state
+    k mod (the task's number of init states, ``init_states(suite, task)``; LIBERO ships 50)."""
+    init_states = init_states or init_state_count
+    return [
+        EpisodeSpec(
+            stage=stage,
+            suite=suite,
+            task=task,
+            split=split,
+            episode=k,
+            init_index=k % init_states(suite, task),
+            seed=episode_seed(config.seed, stage, task, k),
+        )
+        for suite, task in tasks
+        for k in range(config.episodes)
+    ]
+
+
+@functools.cache
+def init_state_count(suite: str, task: str) -> int:
+    """How many fixed init states the installed LIBERO package has for ``task``."""
+    from eval.envs import resolve_task
+
+    return len(resolve_task(suite, task).init_states())
+
+
+def task_suites(protocol_name: str) -> dict[str, str]:
+    """Task name -> LIBERO suite holding it, for every base and lifelong task of a protocol."""
+    from train.protocols import get_protocol, task_name
+
+    protocol = get_protocol(protocol_name)
+    return {task_name(ref): ref.suite for ref in protocol.base + protocol.lifelong}
+
+
+def _with_suites(names: list[str], suites: dict[str, str], where: str) -> list[tuple[str, str]]:
+    missing = [n for n in names if n not in suites]
+    if missing:
+        raise InputError(f"{where}: tasks {missing} are not in the protocol's task list")
+    return [(suites[n], n) for n in names]
+
+
+# ---- plans ---------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class EvalPlan:
+    """The jobs of one eval and where its files go."""
+
+    out: Path
+    jobs: list[EpisodeJob]
+    settings: dict[str, Any]  # the result-affecting settings, saved as eval_config.json
+
+    @property
+    def episode_log(self) -> EpisodeLog:
+        return EpisodeLog(self.out / "episodes.jsonl")
+
+
+def make_plan(
+    out: str | Path, specs: list[EpisodeSpec], source: ActorSource, env_config: Any, config: EvalConfig
+) -> EvalPlan:
+    """Jobs for ``specs`` (ordered by stage, lifelong before base, task, episode) and the settings to record."""
+    specs = sorted(specs, key=lambda s: (s.stage, s.split != "lifelong", s.task, s.episode))
+    jobs = [
+        EpisodeJob(spec, source, env_config, config.steps_for(spec.suite), config.env_cache) for spec in specs
+    ]
+    settings = {
+        "source": dataclasses.asdict(source),
+        "seed": config.seed,
+        "mode": config.mode,
+        "max_steps": config.max_steps,
+        "max_steps_per_suite": {s: config.steps_for(s) for s in sorted({j.spec.suite for j in jobs})},
+        "env": to_dict(env_config) if dataclasses.is_dataclass(env_config) else repr(env_config),
+    }
+    return EvalPlan(Path(out), jobs, settings)
+
+
+def checkpoint_plan(
+    checkpoint: str | Path, protocol_name: str, config: EvalConfig, env_config: Any, out: str | Path
+) -> EvalPlan:
+    """Roll out a policy checkpoint (stage label -1) on the protocol's base / lifelong / all tasks."""
+    from train.protocols import get_protocol, task_name
+
+    if not Path(checkpoint).is_file():
+        raise InputError(f"--checkpoint: no such file {checkpoint}")
+    protocol = get_protocol(protocol_name)
+    groups = {"base": protocol.base, "lifelong": protocol.lifelong}
+    chosen = ["base", "lifelong"] if config.tasks == "all" else [config.tasks]
+    specs = []
+    for split in chosen:
+        tasks = [(ref.suite, task_name(ref)) for ref in groups[split]]
+        specs += episode_specs(CHECKPOINT_STAGE, tasks, split, config)
+    source = ActorSource("checkpoint", str(Path(checkpoint).resolve()), config.mode)
+    return make_plan(out, specs, source, env_config, config)
+
+
+def run_plan(
+    run_dir: str | Path, config: EvalConfig, env_config: Any, out: str | Path | None = None
+) -> EvalPlan:
+    """Roll out every finished stage of a lifelong run on the lifelong tasks learned so far (and the base
+    tasks with ``tasks="all"``)."""
+    from train.lifelong.rundir import LifelongRunDir
+
+    run = LifelongRunDir(run_dir)
+    if config.tasks == "base":
+        raise InputError("--tasks base is for --checkpoint; a run is evaluated on 'lifelong' or 'all' tasks")
+    stages = run.stages
+    if not stages:
+        raise InputError(f"{run.path}: no finished stage to evaluate")
+    suites = task_suites(run.suite)
+    specs = []
+    for stage in stages:
+        learned = _with_suites(run.tasks_learned_by(stage.index), suites, str(run.path))
+        specs += episode_specs(stage.index, learned, "lifelong", config)
+        if config.tasks == "all":
+            base = _with_suites(run.base_tasks, suites, str(run.path))
+            specs += episode_specs(stage.index, base, "base", config)
+    source = ActorSource("run", str(run.path.resolve()), config.mode)
+    return make_plan(out if out is not None else run.path / "eval", specs, source, env_config, config)
+
+
+def check_settings(plan: EvalPlan) -> None:
+    """Write ``eval_config.json`` on first use; refuse to resume records made with other settings."""
+    path = plan.out / "eval_config.json"
+    current = json.loads(json.dumps(plan.settings))
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved != current:
+            diff = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+            raise InputError(
+                f"{path}: the recorded episodes were made with other settings (differ in {diff}); "
+                f"use another --out or remove {plan.out}"
+            )
+        return
+    write_json_atomic(path, current)
+
+
+# ---- results -------------------------------------------------------------------------------------------------
+
+
+def write_summary(out: Path, records: list[EpisodeRecord]) -> dict[str, Any]:
+    """``summary.json``: success, episodes and mean steps per (stage, split, task)."""
+    rows = []
+    splits = {(r.stage, r.task): r.split for r in records}
+    steps: dict[tuple[int, str], list[int]] = {}
+    for r in records:
+        steps.setdefault((r.stage, r.task), []).append(r.steps)
+    for (stage, task), (s, n) in sorted(success_rates(records).items()):
+        rows.append(
+            {
+                "stage": stage,
+                "task": task,
+                "split": splits[(stage, task)],
+                "successes": s,
+                "episodes": n,
+                "success_rate": s / n,
+                "mean_steps": float(np.mean(steps[(stage, task)])),
+            }
+        )
+    summary = {
+        "cells": rows,
+        "episodes": len(records),
+        "success_rate": float(np.mean([r.success for r in records])) if records else None,
+        "episode_wall_s_mean": float(np.mean([r.wall_s for r in records])) if records else None,
+    }
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+def write_success_matrix(run_dir: str | Path, out: Path, records: list[EpisodeRecord]) -> dict[str, Any]:
+    """``success_matrix.json`` over the run's finished stages and the lifelong tasks they learned."""
+    from train.lifelong.rundir import LifelongRunDir
+
+    run = LifelongRunDir(run_dir)
+    stages = run.stages
+    tasks = run.tasks_learned_by(stages[-1].index)
+    lifelong = [r for r in records if r.split == "lifelong"]
+    r = success_matrix(lifelong, [s.index for s in stages], tasks)
+    column = {t: j for j, t in enumerate(tasks)}
+    stage_columns = [[column[t] for t in s.new_tasks] for s in stages]
+    doc: dict[str, Any] = {
+        "r": r,
+        "tasks": tasks,
+        "stages": stage_columns,
+        "suite": run.suite,
+        "algo": run.algo,
+        "seed": run.seed,
+        "episodes": {f"{i}/{t}": n for (i, t), (_, n) in sorted(success_rates(lifelong).items())},
+    }
+    stage_of_task = [0] * len(tasks)
+    for s, cols in enumerate(stage_columns):
+        for j in cols:
+            stage_of_task[j] = s
+    missing = [
+        (i, tasks[j]) for j, s in enumerate(stage_of_task) for i in range(s, len(stages)) if r[i][j] is None
+    ]
+    if missing:
+        log.warning("success matrix incomplete: %d needed (stage, task) cells not evaluated", len(missing))
+        doc["metrics"] = None
+    else:
+        doc["metrics"] = compute_metrics(r, stage_of_task, where=str(out / "success_matrix.json")).summary()
+    write_json_atomic(out / "success_matrix.json", doc)
+    return doc

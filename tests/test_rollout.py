@@ -1,0 +1,300 @@
+"""Episode records and resume, the ring-buffer window, the policy runner and real LIBERO rollouts."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from eval.plan import EvalConfig, check_settings, episode_seed, episode_specs, make_plan
+from eval.records import EpisodeLog, EpisodeRecord, EpisodeSpec, success_matrix
+from eval.rollout import PolicyRunner, RingWindow, ZeroActor, run_episode
+from eval.workers import ActorSource, pending, run_episodes
+from featurestore.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+TASK0 = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+
+
+def _record(stage=0, task="a", episode=0, success=True, steps=10) -> EpisodeRecord:
+    spec = EpisodeSpec(stage, "libero_object", task, "lifelong", episode, episode, 7)
+    return EpisodeRecord.of(spec, steps=steps, success=success, wall_s=1.0, worker="w")
+
+
+# ---- records ---------------------------------------------------------------------------------------------------
+
+
+def test_log_round_trip_and_torn_tail(tmp_path):
+    log = EpisodeLog(tmp_path / "eval" / "episodes.jsonl")
+    assert log.read() == []
+    a, b = _record(episode=0), _record(episode=1, success=False)
+    log.append(a)
+    log.append(b)
+    assert log.read() == [a, b]
+    # a crash mid-write leaves a torn last line: it is ignored, then cut before the next append
+    with open(log.path, "a") as f:
+        f.write('{"stage": 0, "task": "a", "epi')
+    assert log.read() == [a, b]
+    c = _record(episode=2)
+    log.append(c)
+    assert log.read() == [a, b, c]
+    assert len(log.path.read_text().splitlines()) == 3
+
+
+def test_log_duplicates_keep_first_and_bad_lines_fail(tmp_path):
+    log = EpisodeLog(tmp_path / "episodes.jsonl")
+    log.append(_record(episode=0, success=True))
+    log.append(_record(episode=0, success=False))
+    assert [r.success for r in log.read()] == [True]
+    log.path.write_text(log.path.read_text() + '{"stage": 1}\n')
+    with pytest.raises(InputError, match=r"episodes.jsonl:3: record keys"):
+        log.read()
+    log.path.write_text("not json\n")
+    with pytest.raises(InputError, match=r"episodes.jsonl:1: not a JSON record"):
+        log.read()
+
+
+def test_success_matrix_from_records():
+    records = [
+        _record(0, "a", 0, True),
+        _record(0, "a", 1, False),
+        _record(1, "a", 0, False),
+        _record(1, "b", 0, True),
+        _record(1, "b", 1, True),
+    ]
+    assert success_matrix(records, [0, 1], ["a", "b"]) == [[0.5, None], [0.0, 1.0]]
+
+
+def test_specs_cycle_init_states_and_seeds_are_stable():
+    config = EvalConfig(episodes=5, seed=3)
+    specs = episode_specs(
+        0, [("libero_object", "a"), ("libero_object", "b")], "lifelong", config, lambda s, t: 3
+    )
+    assert [s.init_index for s in specs[:5]] == [0, 1, 2, 0, 1]
+    assert len({s.seed for s in specs}) == 10
+    assert specs[0].seed == episode_seed(3, 0, "a", 0)
+    assert episode_seed(4, 0, "a", 0) != episode_seed(3, 0, "a", 0)
+
+
+def test_eval_config_checks():
+    with pytest.raises(InputError, match="--episodes"):
+        EvalConfig(episodes=0)
+    with pytest.raises(InputError, match="--tasks"):
+        EvalConfig(tasks="some")
+    with pytest.raises(InputError, match="--max-steps"):
+        EvalConfig(max_steps=0)
+    assert EvalConfig(max_steps=7).steps_for("libero_object") == 7
+    assert EvalConfig().steps_for("libero_object") == 280
+    assert EvalConfig().steps_for("libero_goal") == 300
+
+
+def test_pending_and_settings_guard(tmp_path):
+    config = EvalConfig(episodes=3, max_steps=5)
+    specs = episode_specs(0, [("libero_object", TASK0)], "lifelong", config, lambda s, t: 50)
+    plan = make_plan(tmp_path, specs, ActorSource("zero"), {"cameras": False}, config)
+    check_settings(plan)
+    plan.episode_log.append(EpisodeRecord.of(plan.jobs[1].spec, 5, False, 0.1, "w"))
+    assert [j.spec.episode for j in pending(plan.jobs, plan.episode_log)] == [0, 2]
+    other = make_plan(
+        tmp_path, specs, ActorSource("zero"), {"cameras": False}, EvalConfig(episodes=3, max_steps=9)
+    )
+    with pytest.raises(InputError, match="max_steps"):
+        check_settings(other)
+
+
+# ---- ring buffer and policy runner ---------------------------------------------------------------------------
+
+
+def _clamped_windows(tokens: torch.Tensor, length: int) -> list[torch.Tensor]:
+    """The store's padding rule, written independently: steps t-L+1..t clamped to the first step."""
+    return [tokens[[max(0, s) for s in range(t - length + 1, t + 1)]] for t in range(len(tokens))]
+
+
+@pytest.mark.parametrize("length", [1, 3, 8])
+def test_ring_window_matches_padding_rule(length):
+    tokens = torch.randn(11, 4, 5)
+    ring = RingWindow(length)
+    for t, expected in enumerate(_clamped_windows(tokens, length)):
+        ring.push(tokens[t])
+        assert torch.equal(ring.window(), expected), t
+
+
+@pytest.fixture(scope="module")
+def tiny_policy():
+    from train.config import preset
+    from train.policy import Policy
+
+    torch.manual_seed(0)
+    return Policy(preset("tiny")).eval()
+
+
+def _fake_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {
+        "agentview_rgb": rng.integers(0, 255, (128, 128, 3), dtype=np.uint8),
+        "eye_in_hand_rgb": rng.integers(0, 255, (128, 128, 3), dtype=np.uint8),
+        "joint_states": rng.normal(size=7),
+        "gripper_states": rng.normal(size=2),
+    }
+
+
+def test_policy_runner_encodes_each_frame_once_and_matches_full_reencoding(tiny_policy):
+    rng = np.random.default_rng(0)
+    trajectory = [_fake_obs(rng) for _ in range(7)]
+    windows: list[torch.Tensor] = []
+    L = tiny_policy.config.window
+    runner = PolicyRunner(tiny_policy, L, on_window=windows.append)
+    runner.start("pick up the butter and place it in the basket")
+    actions = [runner.act(obs) for obs in trajectory]
+    assert runner.encode_calls == len(trajectory)
+    assert len(runner._language) == 1
+    # the authors' way: re-encode the whole window every step -> same decoder input and action
+    from eval.rollout import obs_batch
+
+    with torch.inference_mode():
+        lang = tiny_policy.front.language_features(["pick up the butter and place it in the basket"])
+        steps = torch.cat([tiny_policy.front.encode_step(obs_batch(o), lang) for o in trajectory])
+        for t, expected in enumerate(_clamped_windows(steps, L)):
+            torch.testing.assert_close(windows[t], expected)
+            action = tiny_policy.back.act(expected.unsqueeze(0))[0].numpy()
+            np.testing.assert_allclose(actions[t], np.clip(action, -1, 1), rtol=1e-5, atol=1e-6)
+    assert all(a.shape == (7,) and np.all(np.abs(a) <= 1) for a in actions)
+
+
+# ---- real LIBERO rollouts ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def blind_env():
+    """A LIBERO-OBJECT task-0 env without cameras (fast), for expert / zero-action episodes."""
+    from eval.envs import EnvConfig, make_env
+
+    env = make_env("libero_object", 0, EnvConfig(cameras=False))
+    yield env
+    env.close()
+
+
+def _spec(episode: int = 0) -> EpisodeSpec:
+    return EpisodeSpec(0, "libero_object", TASK0, "lifelong", episode, episode, 1234 + episode)
+
+
+@pytest.mark.sim
+def test_zero_actions_fail(blind_env):
+    record = run_episode(blind_env, ZeroActor(), _spec(), max_steps=30)
+    assert not record.success and record.steps == 30
+    assert record.task == TASK0 and record.wall_s > 0
+
+
+@pytest.mark.sim
+def test_scripted_expert_succeeds(blind_env):
+    experts = pytest.importorskip("pipeline.experts", reason="SIM engineer's scripted experts not landed")
+    from eval.workers import ExpertActor
+
+    record = run_episode(blind_env, ExpertActor(experts.make_expert), _spec(), max_steps=280)
+    assert record.success, record
+    assert record.steps < 280
+
+
+@pytest.mark.sim
+def test_rollout_window_equals_store_window(tmp_path, tiny_policy):
+    """Train/eval parity: the decoder input at rollout step t equals the store reader's window for the same
+    recorded trajectory (latents encoded per step and written to a real FeatureStore)."""
+    from eval.envs import EnvConfig, make_env
+    from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+
+    windows: list[torch.Tensor] = []
+    observations: list[dict[str, np.ndarray]] = []
+    runner = PolicyRunner(tiny_policy, tiny_policy.config.window, on_window=windows.append)
+
+    class Recording:
+        def begin(self, env, obs):
+            runner.begin(env, obs)
+
+        def act(self, obs):
+            observations.append(obs)
+            return runner.act(obs)
+
+    with make_env("libero_object", 0, EnvConfig()) as env:
+        record = run_episode(env, Recording(), _spec(), max_steps=10)
+        instruction = env.instruction
+    assert record.steps == 10 and runner.encode_calls == 10
+
+    L, E = tiny_policy.config.window, tiny_policy.config.embed_dim
+    with torch.inference_mode():
+        lang = tiny_policy.front.language_features([instruction])
+        from eval.rollout import obs_batch
+
+        latents = torch.cat([tiny_policy.front.encode_step(obs_batch(o), lang) for o in observations])
+    store = FeatureStore.create(
+        tmp_path / "latents.zarr",
+        {"latents": ArraySpec((4, E), "float16"), "actions": ArraySpec((7,), "float32")},
+        attrs={"E": E, "M": 4},
+        fingerprint=tiny_policy.front.fingerprint(),
+        language_dim=lang.shape[1],
+    )
+    task_id = store.add_task(TaskInfo(TASK0, "libero_object", instruction, split="lifelong"), lang[0].numpy())
+    store.append_episode(
+        EpisodeMeta(task_id, 10, "rollout", "episode_0"),
+        {"latents": latents.numpy().astype(np.float16), "actions": np.zeros((10, 7), np.float32)},
+    )
+    stored = store.read_windows("latents", store.steps_of(task_ids=[task_id]), L)
+    assert stored.shape == (10, L, 4, E)
+    for t in range(10):
+        np.testing.assert_allclose(stored[t].astype(np.float32), windows[t].numpy(), rtol=2e-3, atol=2e-3)
+
+
+_INTERRUPTED = textwrap.dedent(
+    """
+    import sys
+    from eval.envs import EnvConfig
+    from eval.plan import EvalConfig, episode_specs, make_plan
+    from eval.workers import ActorSource, run_episodes
+
+    config = EvalConfig(episodes=int(sys.argv[2]), max_steps=3)
+    specs = episode_specs(0, [("libero_object", sys.argv[3])], "lifelong", config)
+    plan = make_plan(sys.argv[1], specs, ActorSource("zero"), EnvConfig(cameras=False), config)
+    run_episodes(plan.jobs, plan.episode_log, workers=int(sys.argv[4]), progress=False)
+    """
+)
+
+
+@pytest.mark.sim
+def test_interrupted_eval_resumes_without_rerunning(tmp_path):
+    """SIGKILL a 2-worker eval after its first records, re-run: only the missing episodes run."""
+    out, total = tmp_path / "eval", 6
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _INTERRUPTED, str(out), str(total), TASK0, "2"],
+        env=env,
+        cwd=REPO,
+        start_new_session=True,
+    )
+    log = EpisodeLog(out / "episodes.jsonl")
+    deadline = time.monotonic() + 150
+    while time.monotonic() < deadline and proc.poll() is None and len(log.read()) < 2:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = log.read()
+    assert 2 <= len(before) < total, "the eval finished before it could be interrupted"
+
+    from eval.envs import EnvConfig
+
+    config = EvalConfig(episodes=total, max_steps=3)
+    specs = episode_specs(0, [("libero_object", TASK0)], "lifelong", config)
+    plan = make_plan(out, specs, ActorSource("zero"), EnvConfig(cameras=False), config)
+    written = run_episodes(plan.jobs, plan.episode_log, workers=1, progress=False)
+    assert {r.key for r in written}.isdisjoint({r.key for r in before})
+    after = log.read()
+    assert sorted(r.episode for r in after) == list(range(total))
+    assert after[: len(before)] == before
+    assert json.loads(log.path.read_text().splitlines()[0]) == dataclasses.asdict(before[0])
