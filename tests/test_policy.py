@@ -1,0 +1,227 @@
+"""Policy: pretrained encoders are real, shapes and token layout, GMM likelihood, overfitting, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from featurestore.errors import InputError
+from train.checkpoint import load_checkpoint, save_checkpoint
+from train.config import PRESETS, policy_config_from_dict, preset
+from train.policy import LANGUAGE_TOKEN, NUM_TOKENS, TOKEN_LAYOUT, GMMParams, Policy
+from train.policy.efficientnet_lite import INPUT_MEAN, INPUT_STD, load_pretrained_lite0
+from train.policy.images import to_upright_float
+
+torch.set_num_threads(1)
+
+MILITARY_UNIFORM = 652  # ImageNet class of matplotlib's Grace Hopper portrait
+GRACE_HOPPER = Path(__import__("matplotlib").get_data_path()) / "sample_data" / "grace_hopper.jpg"
+
+
+@pytest.fixture(scope="module")
+def tiny() -> Policy:
+    torch.manual_seed(0)
+    return Policy(preset("tiny"))
+
+
+def _obs(batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "agentview_rgb": torch.randint(0, 256, (batch, 128, 128, 3), dtype=torch.uint8, generator=g),
+        "eye_in_hand_rgb": torch.randint(0, 256, (batch, 128, 128, 3), dtype=torch.uint8, generator=g),
+        "joint_states": torch.randn(batch, 7, generator=g),
+        "gripper_states": torch.randn(batch, 2, generator=g),
+    }
+
+
+def test_efficientnet_lite0_loads_strictly_and_recognises_a_photo():
+    from PIL import Image
+
+    net = load_pretrained_lite0()  # load_state_dict(strict=True) inside
+    image = np.asarray(Image.open(GRACE_HOPPER).convert("RGB").resize((224, 224), Image.BILINEAR))
+    x = (torch.from_numpy(image.copy()).permute(2, 0, 1)[None].float() - INPUT_MEAN) / INPUT_STD
+    with torch.no_grad():
+        probs = net(x).softmax(-1)[0]
+        flipped = net(x.flip(2)).softmax(-1)[0]
+    assert int(probs.argmax()) == MILITARY_UNIFORM
+    assert probs[MILITARY_UNIFORM] > 0.2  # chance is 0.001
+    assert probs[MILITARY_UNIFORM] > 2 * flipped[MILITARY_UNIFORM]  # upside down it is much less sure
+
+
+def test_backbone_features_shape_orientation_and_frozen(tiny):
+    front = tiny.front
+    assert front.backbone_feature_shape == (112, 8, 8)
+    images = _obs(2)["agentview_rgb"]
+    feats = front.backbone_features(images)
+    assert feats.shape == (2, *front.backbone_feature_shape)
+    assert not feats.requires_grad
+    assert not any(p.requires_grad for p in front.backbone.parameters())
+    # flip_vertical: the stored frame's bottom row is the upright image's top row
+    upright = to_upright_float(images, "flip_vertical", 128)
+    assert torch.equal(upright[0, :, 0], images[0, -1].permute(1, 0).float())
+    front.train()
+    assert not front.backbone.net.training  # batch-norm statistics stay frozen
+    front.eval()
+    with pytest.raises(InputError, match="uint8"):
+        front.backbone_features(images.float())
+
+
+def test_minilm_matches_sentence_transformers_and_is_sensible(tiny):
+    from sentence_transformers import SentenceTransformer
+
+    from train.policy.language import _packaged_minilm
+
+    sentences = [
+        "pick up the ketchup and place it in the basket",
+        "put the ketchup in the basket",
+        "turn on the stove",
+    ]
+    ours = tiny.front.language_features(sentences)
+    reference = SentenceTransformer(str(_packaged_minilm()), device="cpu").encode(
+        sentences, convert_to_tensor=True
+    )
+    assert ours.shape == (3, 384)
+    assert torch.allclose(ours, reference.cpu(), atol=1e-4)
+    sim = ours @ ours.T
+    assert sim[0, 1] > sim[0, 2] + 0.2
+    with pytest.raises(InputError):
+        tiny.front.language_features("not a list")
+
+
+def test_tokens_follow_the_layout(tiny):
+    e = tiny.config.embed_dim
+    lang = tiny.front.language_features(["open the drawer", "close the drawer"])
+    tokens = tiny.front.encode_step(_obs(2), lang)
+    assert TOKEN_LAYOUT == ("agentview", "eye_in_hand", "state", "language")
+    assert tokens.shape == (2, NUM_TOKENS, e)
+    assert torch.allclose(tokens[:, LANGUAGE_TOKEN], tiny.front.language_proj(lang))
+    with pytest.raises(InputError, match="joint_states"):
+        tiny.front.encode_step({k: v for k, v in _obs(2).items() if k != "joint_states"}, lang)
+
+
+def test_g_is_the_last_steps_language_token_output(tiny):
+    tiny.eval()
+    torch.manual_seed(1)
+    L, e = tiny.config.window, tiny.config.embed_dim
+    H = torch.randn(3, L, NUM_TOKENS, e)
+    out = tiny.back(H)
+    hidden = tiny.back.decoder(inputs_embeds=H.reshape(3, L * NUM_TOKENS, e)).last_hidden_state
+    assert torch.allclose(out.g, hidden[:, (L - 1) * NUM_TOKENS + LANGUAGE_TOKEN])
+    H2 = H.clone()
+    H2[:, 0, 0] += torch.randn(e)  # the first step's image token is seen through the causal mask
+    assert not torch.allclose(tiny.back(H2).g, out.g)
+    assert out.means.shape == (3, 5, 7) and out.means.abs().max() <= 1
+    assert (out.stds >= tiny.config.head.min_std).all()
+    with pytest.raises(InputError, match="back expects"):
+        tiny.back(torch.randn(3, L + 1, NUM_TOKENS, e))
+    with pytest.raises(InputError, match="act mode"):
+        tiny.back.act(H, mode="median")
+
+
+def test_gmm_log_prob_matches_torch_distributions():
+    g = torch.Generator().manual_seed(0)
+    b, k, a = 16, 5, 7
+    params = GMMParams(
+        means=torch.tanh(torch.randn(b, k, a, generator=g)),
+        stds=torch.rand(b, k, a, generator=g) + 0.05,
+        logits=torch.randn(b, k, generator=g),
+    )
+    actions = torch.rand(b, a, generator=g) * 2 - 1
+    expected = params.distribution().log_prob(actions)
+    assert torch.allclose(params.log_prob(actions), expected, atol=1e-5)
+    best = params.logits.argmax(-1)
+    assert torch.equal(params.mode_mean(), params.means[torch.arange(b), best])
+    assert params.sample(torch.Generator().manual_seed(1)).shape == (b, a)
+
+
+def test_tiny_policy_overfits_a_small_batch():
+    torch.manual_seed(0)
+    policy = Policy(preset("tiny")).train()
+    L = policy.config.window
+    shape = policy.front.backbone_feature_shape
+    g = torch.Generator().manual_seed(0)
+    b = 8
+    av = torch.randn(b * L, *shape, generator=g).relu()
+    eih = torch.randn(b * L, *shape, generator=g).relu()
+    proprio = torch.randn(b * L, 9, generator=g)
+    lang = policy.front.language_features(["pick up the bowl", "open the drawer"]).repeat(b * L // 2, 1)
+    actions = torch.rand(b, 7, generator=g) * 1.6 - 0.8
+    optimizer = torch.optim.AdamW(policy.trainable_parameters(), lr=1e-3)
+
+    def step() -> float:
+        H = policy.front.tokens(av, eih, proprio, lang).reshape(b, L, NUM_TOKENS, -1)
+        loss = policy.back.nll(H, actions)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        return float(loss.detach())
+
+    first = step()
+    losses = [step() for _ in range(150)]
+    # NLL per 7-D action falls from ~5 nats to well below zero (stds shrink onto the targets) ...
+    assert min(losses[-20:]) < first - 10.0
+    # ... and it is conditioned on the input: each window's own action is far likelier than another's
+    with torch.no_grad():
+        gmm = policy.back(policy.front.tokens(av, eih, proprio, lang).reshape(b, L, NUM_TOKENS, -1)).gmm
+        margin = gmm.log_prob(actions) - gmm.log_prob(actions.roll(1, dims=0))
+    assert margin.mean() > 5.0
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tiny, tmp_path):
+    tiny.eval()
+    with torch.no_grad():  # move the trained part away from its initialisation
+        for p in tiny.front.film_state.parameters():
+            p.add_(0.01)
+    config = tiny.config
+    lang = tiny.front.language_features(["open the drawer"]).expand(2, -1)
+    H = tiny.front.encode_step(_obs(2), lang).unsqueeze(1).expand(-1, config.window, -1, -1)
+    path = save_checkpoint(tmp_path / "ck.pt", tiny, config, {"seed": 7, "epoch": 3})
+    assert [p.name for p in tmp_path.iterdir()] == ["ck.pt"]  # nothing temporary left behind
+    policy, loaded_config, meta = load_checkpoint(path)
+    assert loaded_config == config and meta == {"seed": 7, "epoch": 3}
+    assert policy.front.fingerprint() == tiny.front.fingerprint()
+    H2 = policy.front.encode_step(_obs(2), lang).unsqueeze(1).expand(-1, config.window, -1, -1)
+    assert torch.equal(H, H2)
+    assert torch.equal(policy.back.act(H), tiny.back.act(H))
+    # pretrained encoder weights are rebuilt from their packages, not stored
+    stored = torch.load(path, weights_only=True)["state_dict"]
+    assert not any(k.startswith("front.backbone.net.") for k in stored)
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="bad.pt"):
+        load_checkpoint(tmp_path / "bad.pt")
+    with pytest.raises(InputError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_fingerprints(tiny):
+    torch.manual_seed(0)
+    other = Policy(preset("tiny"))
+    assert other.front.backbone_fingerprint() == tiny.front.backbone_fingerprint()
+    before = other.front.fingerprint()
+    assert before == other.front.fingerprint()
+    with torch.no_grad():
+        other.front.language_proj.bias.add_(1.0)
+    assert other.front.fingerprint() != before
+    assert other.front.backbone_fingerprint() == tiny.front.backbone_fingerprint()
+
+
+def test_presets_round_trip_and_validation():
+    from featurestore.persist import to_dict
+
+    assert {"cpu", "paper", "tiny"} <= set(PRESETS)
+    for config in PRESETS.values():
+        assert policy_config_from_dict(to_dict(config)) == config
+    paper = PRESETS["paper"]
+    assert (paper.embed_dim, paper.decoder.layers, paper.decoder.heads) == (512, 6, 8)
+    assert (paper.train.batch_size, paper.train.epochs, paper.train.lr) == (10, 100, 1e-4)
+    assert paper.vision.lora_rank == 8 and paper.vision.lora_targets == ("q_proj", "v_proj")
+    with pytest.raises(InputError, match="embed_dim"):
+        dataclasses.replace(preset("cpu"), embed_dim=130)
+    with pytest.raises(InputError, match="unknown key"):
+        policy_config_from_dict({"embed_dim": 64, "typo": 1})
+    with pytest.raises(InputError, match="unknown preset"):
+        preset("gpu")
