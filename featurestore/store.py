@@ -148,6 +148,11 @@ class FeatureStore:
         self.refresh()
 
     # ---------------------------------------------------------------- creation and opening
+    @staticmethod
+    def exists(url: str | os.PathLike) -> bool:
+        """True when a zarr group is at ``url`` (it may still fail ``open``'s checks)."""
+        return _exists(url)
+
     @classmethod
     def create(
         cls,

@@ -1,0 +1,52 @@
+"""Encode demonstrations into a feature store with the frozen front (dask job, resumable).
+
+--kind latents: the M tokens of a pretrained policy's front per step (--checkpoint), for lifelong training.
+--kind backbone: cached backbone features + proprio + actions for pretraining (--preset or --checkpoint).
+Each frame is encoded once; episodes are committed to the index after their data, so a re-run resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--kind", choices=("latents", "backbone"), default="latents")
+    parser.add_argument("--checkpoint", help="pretrained policy checkpoint (required for --kind latents)")
+    parser.add_argument("--preset", help="policy preset for --kind backbone without a checkpoint (e.g. cpu)")
+    parser.add_argument("--data", required=True, help="demo directory (DIR/<suite>/<task>_demo.hdf5)")
+    parser.add_argument("--store", required=True, help="output store path or URL")
+    parser.add_argument(
+        "--suite", default="libero_object", help="protocol: libero_object, libero_goal, libero_50"
+    )
+    parser.add_argument(
+        "--tasks", default="", help="comma list of task names or protocol positions (default all)"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default: cores; 0 = inline)"
+    )
+    parser.add_argument("--scheduler", help="dask scheduler address (default: a LocalCluster)")
+    parser.add_argument("--batch", type=int, default=32, help="frames per encoder call")
+    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per worker")
+
+
+def main(args: argparse.Namespace) -> int:
+    from featurestore.verify import summary
+    from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
+
+    config = EncodeConfig(
+        encoder=EncoderSpec(args.kind, args.checkpoint, args.preset, args.batch, args.torch_threads),
+        data=args.data,
+        store=args.store,
+        suite=args.suite,
+        tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
+        workers=default_workers() if args.workers is None else args.workers,
+        scheduler=args.scheduler,
+    )
+    store = run_encode(config)
+    info = summary(store)
+    print(
+        f"{args.store}: {info['episodes']} episodes, {info['steps']} steps, "
+        f"{info['stored_bytes_per_step']:.0f} stored bytes/step, {info['total_stored_bytes'] / 2**20:.1f} MiB"
+    )
+    return 0

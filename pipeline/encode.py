@@ -1,0 +1,422 @@
+"""The encode job: demonstrations -> a feature store, each frame through the frozen encoder exactly once.
+
+Plan, then compute, then write:
+1. the driver lists the episodes (tasks in protocol order, demos in file order), hashes the source files,
+   creates or opens the store (refusing another encoder's fingerprint) and *plans* the layout: same inputs,
+   same offsets, so a re-run finds its episodes where it left them and skips the committed ones;
+2. dask workers (a ``LocalCluster`` of single-threaded processes by default, or the scheduler at
+   ``--scheduler``) each read one episode from its HDF5 file and encode it in fixed batches of frames;
+3. the driver alone writes each returned episode, then commits it in the index (no two writers on a chunk).
+
+An episode's encoding depends only on that episode (fixed batch boundaries, a fixed thread count), so a job
+killed at any point and re-run yields the same bytes as an uninterrupted run.
+
+Kinds: ``latents`` (tokens of a pretrained front: ``latents`` [N, M, E] float16, ``actions`` [N, 7] float32;
+task language = the language token, the IFA reference) and ``backbone`` (pretraining cache:
+``backbone/agentview``, ``backbone/eye_in_hand`` float16, ``proprio`` [N, 9] float32, ``actions``; task language
+= the frozen language encoder's output).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from featurestore.errors import InputError
+from featurestore.persist import file_sha256, to_dict
+from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+
+log = logging.getLogger(__name__)
+
+KINDS = ("latents", "backbone")
+IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
+PROPRIO_KEYS = ("joint_states", "gripper_states")
+
+
+@dataclass(frozen=True)
+class EncoderSpec:
+    """Everything a worker needs to rebuild the encoder (picklable, hashable: the worker-side cache key)."""
+
+    kind: str
+    checkpoint: str | None = None
+    preset: str | None = None
+    batch: int = 32
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise InputError(f"--kind must be one of {KINDS}, got {self.kind!r}")
+        if self.kind == "latents" and not self.checkpoint:
+            raise InputError("--kind latents needs --checkpoint (a pretrained policy)")
+        if not self.checkpoint and not self.preset:
+            raise InputError("--kind backbone needs --preset or --checkpoint")
+        if self.batch < 1:
+            raise InputError(f"--batch must be >= 1, got {self.batch}")
+
+
+@dataclass(frozen=True)
+class EncodeConfig:
+    """The whole job, recorded in the store's ``encode`` attribute."""
+
+    encoder: EncoderSpec
+    data: str
+    store: str
+    suite: str
+    tasks: tuple[str, ...] = ()
+    workers: int = 1
+    scheduler: str | None = None
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode to encode: where it is and what the store calls it."""
+
+    episode_id: int
+    source_file: str
+    demo_key: str
+    length: int
+    language: np.ndarray  # [D_lang] frozen language feature of its task
+
+
+# ------------------------------------------------------------------------------------------- encoders
+class StepEncoder:
+    """The frozen front of a policy, used to encode whole episodes of frames."""
+
+    def __init__(self, spec: EncoderSpec) -> None:
+        import torch
+
+        torch.set_num_threads(spec.torch_threads)
+        self.spec = spec
+        if spec.checkpoint:
+            from train.checkpoint import load_checkpoint
+
+            policy, self.policy_config, _ = load_checkpoint(spec.checkpoint)
+        else:
+            from train.config import preset
+            from train.policy import Policy
+
+            self.policy_config = preset(spec.preset)
+            torch.manual_seed(self.policy_config.train.seed)
+            policy = Policy(self.policy_config)
+        self.front = policy.front.eval()
+        for p in self.front.parameters():
+            p.requires_grad_(False)
+
+    @property
+    def fingerprint(self) -> str:
+        return self.front.fingerprint() if self.spec.kind == "latents" else self.front.backbone_fingerprint()
+
+    def arrays(self) -> dict[str, ArraySpec]:
+        if self.spec.kind == "latents":
+            from train.policy.front import NUM_TOKENS
+
+            return {
+                "latents": ArraySpec((NUM_TOKENS, self.policy_config.embed_dim), "float16"),
+                "actions": ArraySpec((7,), "float32"),
+            }
+        shape = tuple(self.front.backbone_feature_shape)
+        return {
+            "backbone/agentview": ArraySpec(shape, "float16"),
+            "backbone/eye_in_hand": ArraySpec(shape, "float16"),
+            "proprio": ArraySpec((9,), "float32"),
+            "actions": ArraySpec((7,), "float32"),
+        }
+
+    def attrs(self) -> dict[str, Any]:
+        from train.policy.front import TOKEN_LAYOUT
+
+        attrs: dict[str, Any] = {
+            "kind": self.spec.kind,
+            "policy_config": to_dict(self.policy_config),
+            "backbone_feature_shape": list(self.front.backbone_feature_shape),
+            "language_encoder_dim": int(self.front.language_dim),
+            "window": int(self.policy_config.window),
+        }
+        if self.spec.checkpoint:
+            attrs["checkpoint"] = {
+                "path": str(self.spec.checkpoint),
+                "sha256": file_sha256(self.spec.checkpoint),
+            }
+        if self.spec.kind == "latents":
+            attrs.update(
+                E=int(self.policy_config.embed_dim), M=len(TOKEN_LAYOUT), token_layout=list(TOKEN_LAYOUT)
+            )
+        return attrs
+
+    @property
+    def reference_dim(self) -> int:
+        """Width of the task table's language embedding."""
+        return (
+            int(self.policy_config.embed_dim) if self.spec.kind == "latents" else int(self.front.language_dim)
+        )
+
+    def language(self, instructions: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(frozen language features [T, D_lang], task-table references [T, reference_dim]) float32."""
+        import torch
+
+        with torch.no_grad():
+            feats = self.front.language_features(instructions).float()
+            refs = self.front.language_proj(feats) if self.spec.kind == "latents" else feats
+        return feats.numpy(), refs.numpy()
+
+    def encode(
+        self, obs: dict[str, np.ndarray], actions: np.ndarray, language: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """One episode's observations -> the store's arrays for it, in batches of ``spec.batch`` frames."""
+        import torch
+
+        n = len(actions)
+        out: dict[str, list[np.ndarray]] = {}
+        proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=1)
+        with torch.no_grad():
+            for lo in range(0, n, self.spec.batch):
+                hi = min(n, lo + self.spec.batch)
+                av = self.front.backbone_features(
+                    torch.from_numpy(np.ascontiguousarray(obs["agentview_rgb"][lo:hi]))
+                )
+                eih = self.front.backbone_features(
+                    torch.from_numpy(np.ascontiguousarray(obs["eye_in_hand_rgb"][lo:hi]))
+                )
+                if self.spec.kind == "latents":
+                    lang = torch.from_numpy(language).float().expand(hi - lo, -1)
+                    tokens = self.front.tokens(av, eih, torch.from_numpy(proprio[lo:hi]), lang)
+                    parts = {"latents": tokens.half().numpy()}
+                else:
+                    parts = {
+                        "backbone/agentview": av.half().numpy(),
+                        "backbone/eye_in_hand": eih.half().numpy(),
+                    }
+                for name, value in parts.items():
+                    out.setdefault(name, []).append(value)
+        result = {name: np.concatenate(values) for name, values in out.items()}
+        result["actions"] = np.asarray(actions, dtype=np.float32)
+        if self.spec.kind == "backbone":
+            result["proprio"] = proprio
+        return result
+
+
+_WORKER_ENCODERS: dict[EncoderSpec, StepEncoder] = {}
+
+
+def encode_episode(spec: EncoderSpec, job: EpisodeJob) -> tuple[int, dict[str, np.ndarray]]:
+    """Worker task: read one episode and encode it (the encoder is built once per process)."""
+    if spec not in _WORKER_ENCODERS:
+        _WORKER_ENCODERS[spec] = StepEncoder(spec)
+    encoder = _WORKER_ENCODERS[spec]
+    obs, actions = read_episode(job.source_file, job.demo_key)
+    if len(actions) != job.length:
+        raise InputError(f"{job.source_file}:{job.demo_key}: {len(actions)} steps, planned {job.length}")
+    return job.episode_id, encoder.encode(obs, actions, job.language)
+
+
+# ------------------------------------------------------------------------------------------- demo files
+def read_episode(path: str, demo_key: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The observation arrays the encoder needs and the actions of one demo (via ``pipeline.demos``)."""
+    from pipeline.demos import open_demo_file
+
+    demo = open_demo_file(path).demo(demo_key)
+    obs = {k: np.asarray(demo.obs[k]) for k in (*IMAGE_KEYS, *PROPRIO_KEYS)}
+    return obs, np.asarray(demo.actions)
+
+
+def _natural_key(key: str) -> tuple:
+    return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", key))
+
+
+@dataclass(frozen=True)
+class SourceTask:
+    """A task of the job: its table row and demo file."""
+
+    info: TaskInfo
+    path: Path
+
+
+def resolve_tasks(data_dir: str, suite: str, wanted: Sequence[str]) -> list[SourceTask]:
+    """Tasks of protocol ``suite`` that have demo files under ``data_dir``, in protocol order (base first).
+
+    ``wanted`` narrows them by task name or by position in the protocol (``0``.. base, then lifelong).
+    """
+    from pipeline.demos import find_demo_files, open_demo_file
+    from train.protocols import get_protocol, task_name
+
+    protocol = get_protocol(suite)
+    refs = [(ref, "base") for ref in protocol.base] + [(ref, "lifelong") for ref in protocol.lifelong]
+    files: dict[str, dict[str, Path]] = {}
+    for s in protocol.suites:
+        with contextlib.suppress(FileNotFoundError, InputError):
+            files[s] = {name: Path(p) for name, p in find_demo_files(data_dir, s).items()}
+    if not any(files.values()):
+        raise InputError(f"--data {data_dir}: no demo files for suite(s) {list(protocol.suites)}")
+    named = [(task_name(ref), ref, split) for ref, split in refs]
+    if wanted:
+        names = {n for n, _, _ in named}
+        picked = set()
+        for w in wanted:
+            if w.isdigit() and int(w) < len(named):
+                picked.add(named[int(w)][0])
+            elif w in names:
+                picked.add(w)
+            else:
+                raise InputError(
+                    f"--tasks: {w!r} is neither a task of {suite} nor a position 0..{len(named) - 1}"
+                )
+        named = [t for t in named if t[0] in picked]
+    tasks = []
+    for name, ref, split in named:
+        path = files.get(ref.suite, {}).get(name)
+        if path is None:
+            if wanted:
+                raise InputError(f"--data {data_dir}: no demo file for task {name!r} ({ref.suite})")
+            log.warning("no demo file for %s task %s; skipped", ref.suite, name)
+            continue
+        instruction = open_demo_file(path).instruction
+        tasks.append(SourceTask(TaskInfo(name, ref.suite, instruction, split), path))
+    return tasks
+
+
+def demo_lengths(path: Path) -> list[tuple[str, int]]:
+    """(demo key, length) of each demo of a file, in natural key order."""
+    from pipeline.demos import open_demo_file
+
+    demo_file = open_demo_file(path)
+    lengths = dict(zip(demo_file.demo_keys, demo_file.lengths, strict=True))
+    return [(k, int(lengths[k])) for k in sorted(lengths, key=_natural_key)]
+
+
+# ------------------------------------------------------------------------------------------- the job
+def prepare_store(
+    config: EncodeConfig, encoder: StepEncoder, tasks: Sequence[SourceTask]
+) -> tuple[FeatureStore, list[EpisodeJob]]:
+    """Create/open the store, record sources and tasks, plan every episode; returns the pending jobs."""
+    fingerprint = encoder.fingerprint
+    if FeatureStore.exists(config.store):
+        store = FeatureStore.open(config.store, mode="a", fingerprint=fingerprint)
+        if store.specs != encoder.arrays():
+            raise InputError(
+                f"--store {config.store}: holds arrays {store.specs}, this job writes {encoder.arrays()}"
+            )
+    else:
+        store = FeatureStore.create(
+            config.store,
+            encoder.arrays(),
+            {**encoder.attrs(), "encode": _encode_attrs(config)},
+            fingerprint=fingerprint,
+            language_dim=encoder.reference_dim,
+        )
+    store.add_sources({str(t.path): file_sha256(t.path) for t in tasks})
+    feats, refs = encoder.language([t.info.instruction for t in tasks])
+    metas, languages = [], []
+    for task, feat, ref in zip(tasks, feats, refs, strict=True):
+        task_id = store.add_task(task.info, ref)
+        for key, length in demo_lengths(task.path):
+            metas.append(EpisodeMeta(task_id, length, str(task.path), key, success=True))
+            languages.append(feat)
+    ids = store.plan(metas)
+    committed = store.committed
+    jobs = [
+        EpisodeJob(int(i), m.source_file, m.demo_key, m.length, lang)
+        for i, m, lang in zip(ids, metas, languages, strict=True)
+        if not committed[i]
+    ]
+    log.info("store %s: %d episodes planned, %d to encode", config.store, len(metas), len(jobs))
+    return store, jobs
+
+
+def _encode_attrs(config: EncodeConfig) -> dict[str, Any]:
+    d = to_dict(config)
+    d.pop("workers")  # execution detail: does not change the bytes
+    d.pop("scheduler")
+    return d
+
+
+def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) -> FeatureStore:
+    """Run the whole job (resumable); returns the finished store."""
+    from tqdm import tqdm
+
+    if config.workers < 0:
+        raise InputError(f"--workers must be >= 0, got {config.workers}")
+    tasks = list(tasks) if tasks is not None else resolve_tasks(config.data, config.suite, config.tasks)
+    if not tasks:
+        raise InputError(f"--data {config.data}: no tasks to encode")
+    driver_encoder = StepEncoder(config.encoder)
+    _WORKER_ENCODERS[config.encoder] = driver_encoder
+    store, jobs = prepare_store(config, driver_encoder, tasks)
+    frames = sum(j.length for j in jobs)
+    with tqdm(total=frames, unit="step", desc="encode", disable=not jobs) as bar:
+        for episode_id, data in _results(config, jobs):
+            store.write_episode(episode_id, data)
+            bar.update(len(data["actions"]))
+    if not store.complete:
+        raise RuntimeError(f"{config.store}: encode finished with uncommitted episodes")
+    log.info("store %s complete: %d episodes, %d steps", config.store, len(store.episodes()), store.n_steps)
+    return store
+
+
+def _results(config: EncodeConfig, jobs: list[EpisodeJob]) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """Encoded episodes as they finish: in the driver (``workers == 0``) or on a dask cluster."""
+    if not jobs:
+        return
+    if config.workers == 0 and config.scheduler is None:
+        for job in jobs:
+            yield encode_episode(config.encoder, job)
+        return
+    with _client(config) as client:
+        yield from _dask_results(client, config.encoder, jobs, in_flight=2 * max(1, config.workers) + 1)
+
+
+@contextlib.contextmanager
+def _client(config: EncodeConfig) -> Iterator[Any]:
+    from distributed import Client, LocalCluster
+
+    if config.scheduler:
+        with Client(config.scheduler) as client:
+            yield client
+        return
+    cluster_kwargs = dict(
+        n_workers=config.workers,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=logging.WARNING,
+    )
+    with LocalCluster(**cluster_kwargs) as cluster, Client(cluster) as client:
+        yield client
+
+
+def _dask_results(
+    client: Any, spec: EncoderSpec, jobs: list[EpisodeJob], in_flight: int
+) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """Submit jobs with at most ``in_flight`` results pending, yield each as it completes."""
+    from distributed import as_completed
+
+    pending = iter(jobs)
+    first = [client.submit(encode_episode, spec, job, pure=False) for job in _take(pending, in_flight)]
+    queue = as_completed(first)
+    for future in queue:
+        yield future.result()
+        future.release()
+        for job in _take(pending, 1):
+            queue.add(client.submit(encode_episode, spec, job, pure=False))
+
+
+def _take(it: Iterator[EpisodeJob], n: int) -> list[EpisodeJob]:
+    out = []
+    for _ in range(n):
+        try:
+            out.append(next(it))
+        except StopIteration:
+            break
+    return out
+
+
+def default_workers() -> int:
+    """One single-threaded worker process per core."""
+    return max(1, len(os.sched_getaffinity(0)))
