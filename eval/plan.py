@@ -140,10 +140,31 @@ class EvalPlan:
     out: Path
     jobs: list[EpisodeJob]
     settings: dict[str, Any]  # the result-affecting settings, saved as eval_config.json
+    run_dir: Path | None = None  # the lifelong run, when evaluating one
 
     @property
     def episode_log(self) -> EpisodeLog:
         return EpisodeLog(self.out / "episodes.jsonl")
+
+    def restricted(self, tasks: list[str]) -> EvalPlan:
+        """The same plan limited to ``tasks`` (names); an unknown name is an InputError."""
+        planned = {j.spec.task for j in self.jobs}
+        unknown = sorted(set(tasks) - planned)
+        if unknown:
+            raise InputError(f"--only: {unknown} not among the planned tasks {sorted(planned)}")
+        return dataclasses.replace(self, jobs=[j for j in self.jobs if j.spec.task in tasks])
+
+    def records(self) -> list[EpisodeRecord]:
+        """The recorded episodes of this plan's jobs (other records in the log are left out)."""
+        keys = {j.spec.key for j in self.jobs}
+        return [r for r in self.episode_log.read() if r.key in keys]
+
+    def write_results(self, records: list[EpisodeRecord]) -> dict[str, Any]:
+        """Write ``summary.json`` (and, for a run, ``success_matrix.json``); returns the summary."""
+        summary = write_summary(self.out, records)
+        if self.run_dir is not None:
+            summary["matrix"] = write_success_matrix(self.run_dir, self.out, records)
+        return summary
 
 
 def make_plan(
@@ -206,7 +227,8 @@ def run_plan(
             base = _with_suites(run.base_tasks, suites, str(run.path))
             specs += episode_specs(stage.index, base, "base", config)
     source = ActorSource("run", str(run.path.resolve()), config.mode)
-    return make_plan(out if out is not None else run.path / "eval", specs, source, env_config, config)
+    plan = make_plan(out if out is not None else run.path / "eval", specs, source, env_config, config)
+    return dataclasses.replace(plan, run_dir=run.path)
 
 
 def check_settings(plan: EvalPlan) -> None:

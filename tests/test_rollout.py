@@ -298,3 +298,90 @@ def test_interrupted_eval_resumes_without_rerunning(tmp_path):
     assert sorted(r.episode for r in after) == list(range(total))
     assert after[: len(before)] == before
     assert json.loads(log.path.read_text().splitlines()[0]) == dataclasses.asdict(before[0])
+
+
+# ---- pipeline eval ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, tiny_policy):
+    """A pretrain checkpoint of the tiny policy and a two-stage lifelong run directory in the trainer's layout."""
+    from train.checkpoint import save_checkpoint
+    from train.lifelong.rundir import RUN_FILE, stage_checkpoint_path
+    from train.protocols import get_protocol, task_name
+
+    root = tmp_path_factory.mktemp("tiny_run")
+    ckpt = save_checkpoint(root / "pretrain.pt", tiny_policy, tiny_policy.config, {"seed": 0})
+    protocol = get_protocol("libero_object")
+    lifelong = [task_name(r) for r in protocol.lifelong]
+    run = root / "run"
+    meta = {
+        "suite": "libero_object",
+        "algo": "sequential",
+        "config": {"seed": 0},
+        "stages": [[t] for t in lifelong],
+        "lifelong_tasks": lifelong,
+        "base_tasks": [task_name(r) for r in protocol.base],
+        "pretrain_checkpoint": str(ckpt),
+    }
+    (run / "stages").mkdir(parents=True)
+    (run / RUN_FILE).write_text(json.dumps(meta))
+    for stage in range(2):  # stages 3 and 4 not finished
+        back = {k: v + 0.01 * stage for k, v in tiny_policy.back.state_dict().items()}
+        torch.save({"back": back}, stage_checkpoint_path(run, stage))
+    return ckpt, run, lifelong
+
+
+@pytest.mark.sim
+def test_pipeline_eval_run_and_resume(tiny_run, capsys):
+    from pipeline.cli import main as cli_main
+
+    _, run, lifelong = tiny_run
+    argv = ["eval", "--run", str(run), "--episodes", "1", "--max-steps", "3"]
+    assert cli_main(argv) == 0
+    doc = json.loads((run / "eval" / "success_matrix.json").read_text())
+    assert doc["tasks"] == lifelong[:2] and doc["stages"] == [[0], [1]]
+    assert doc["r"] == [[0.0, None], [0.0, 0.0]]
+    assert doc["metrics"] == {"fwt": 0.0, "nbt": 0.0, "auc": 0.0}
+    records = EpisodeLog(run / "eval" / "episodes.jsonl").read()
+    assert sorted((r.stage, r.task) for r in records) == [
+        (0, lifelong[0]),
+        (1, lifelong[0]),
+        (1, lifelong[1]),
+    ]
+    assert all(r.steps == 3 and not r.success for r in records)
+    assert "stage 2" in capsys.readouterr().out
+    # a re-run finds every episode recorded and runs nothing
+    assert cli_main(argv) == 0
+    assert EpisodeLog(run / "eval" / "episodes.jsonl").read() == records
+    # other settings on the same records are refused
+    assert cli_main([*argv[:-1], "4"]) == 2
+    assert "other settings" in capsys.readouterr().err
+
+
+@pytest.mark.sim
+def test_pipeline_eval_checkpoint(tiny_run, tmp_path):
+    from pipeline.cli import main as cli_main
+
+    ckpt, _, _ = tiny_run
+    out = tmp_path / "ckpt_eval"
+    argv = ["eval", "--checkpoint", str(ckpt), "--suite", "libero_object", "--only", TASK0]
+    assert cli_main([*argv, "--episodes", "2", "--max-steps", "2", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert [(c["stage"], c["task"], c["split"], c["episodes"]) for c in summary["cells"]] == [
+        (-1, TASK0, "base", 2)
+    ]
+    assert [r.init_index for r in EpisodeLog(out / "episodes.jsonl").read()] == [0, 1]
+
+
+def test_pipeline_eval_bad_options(tiny_run, tmp_path, capsys):
+    from pipeline.cli import main as cli_main
+
+    ckpt, run, _ = tiny_run
+    assert cli_main(["eval", "--checkpoint", str(ckpt)]) == 2
+    assert "--suite" in capsys.readouterr().err
+    assert cli_main(["eval", "--run", str(tmp_path)]) == 2
+    assert "not a lifelong run directory" in capsys.readouterr().err
+    assert cli_main(["eval", "--run", str(run), "--tasks", "base"]) == 2
+    assert cli_main(["eval", "--checkpoint", str(ckpt), "--suite", "libero_object", "--only", "nope"]) == 2
+    assert "--only" in capsys.readouterr().err

@@ -1,0 +1,102 @@
+"""Roll out policies in LIBERO: every stage of a lifelong run, or one checkpoint, and record each episode.
+
+`--run RUN`: for each finished stage, the full policy (frozen front + that stage's decoder and head) on every
+lifelong task learned so far (`--tasks all` adds the base tasks); writes RUN/eval/{episodes.jsonl,
+success_matrix.json, summary.json, eval_config.json}. `--checkpoint CKPT --suite S`: one policy on the
+protocol's base (default), lifelong or all tasks; writes --out (default CKPT_DIR/eval_<ckpt name>).
+Episode k starts from the task's fixed init state k mod 50; an interrupted eval resumes from its records.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--run", help="lifelong run directory (train.lifelong.rundir layout)")
+    what.add_argument("--checkpoint", help="a policy checkpoint (e.g. the pretrain checkpoint)")
+    parser.add_argument("--suite", help="protocol for --checkpoint: libero_object, libero_goal, libero_50")
+    parser.add_argument(
+        "--tasks",
+        choices=("base", "lifelong", "all"),
+        help="which tasks (default: lifelong for --run, base for --checkpoint)",
+    )
+    parser.add_argument("--only", help="comma-separated task names: evaluate only these of the chosen tasks")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes per task and stage (default 20)")
+    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    parser.add_argument("--scheduler", help="dask scheduler address: run the episodes on that cluster")
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        help="max env steps per episode (default per suite: 280 OBJECT, 300 GOAL, 400 LIBERO-90, 520 LIBERO-10)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="eval seed (per-episode seeds derive from it)")
+    parser.add_argument(
+        "--mode", choices=("mean", "sample"), default="mean", help="GMM action: mode mean or sample"
+    )
+    parser.add_argument("--env-cache", type=int, default=4, help="envs kept per worker (one per task)")
+    parser.add_argument("--out", help="output directory (default RUN/eval, or CKPT_DIR/eval_<ckpt name>)")
+
+
+def main(args: argparse.Namespace) -> int:
+    from eval.envs import EnvConfig
+    from eval.plan import EvalConfig, check_settings, checkpoint_plan, run_plan
+    from eval.workers import run_episodes
+    from featurestore.errors import InputError
+
+    if args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
+    config = EvalConfig(
+        episodes=args.episodes,
+        max_steps=args.max_steps,
+        seed=args.seed,
+        mode=args.mode,
+        tasks=args.tasks or ("lifelong" if args.run else "base"),
+        workers=args.workers,
+        env_cache=args.env_cache,
+    )
+    env_config = EnvConfig()
+    if args.run:
+        if args.suite:
+            raise InputError("--suite is for --checkpoint; a run directory records its own suite")
+        plan = run_plan(args.run, config, env_config, args.out)
+    else:
+        if not args.suite:
+            raise InputError("--checkpoint needs --suite (libero_object, libero_goal or libero_50)")
+        ckpt = Path(args.checkpoint)
+        out = args.out or ckpt.parent / f"eval_{ckpt.stem}"
+        plan = checkpoint_plan(ckpt, args.suite, config, env_config, out)
+    if args.only:
+        plan = plan.restricted([t.strip() for t in args.only.split(",") if t.strip()])
+    check_settings(plan)
+    log.info("%d episodes planned (%s), writing %s", len(plan.jobs), config.tasks, plan.out)
+    run_episodes(plan.jobs, plan.episode_log, workers=args.workers, scheduler=args.scheduler)
+    records = plan.records()
+    summary = plan.write_results(records)
+    _print(summary)
+    return 0
+
+
+def _print(summary: dict) -> None:
+    for cell in summary["cells"]:
+        stage = "ckpt" if cell["stage"] < 0 else f"stage {cell['stage'] + 1}"
+        print(
+            f"{stage:>8}  {cell['split']:<8}  {cell['successes']:>3}/{cell['episodes']:<3} "
+            f"{100 * cell['success_rate']:5.1f}%  {cell['task']}"
+        )
+    if summary.get("success_rate") is not None:
+        print(f"overall success {100 * summary['success_rate']:.1f}% over {summary['episodes']} episodes")
+    matrix = summary.get("matrix")
+    if matrix:
+        print("success matrix r[stage][task] (%):")
+        for i, row in enumerate(matrix["r"]):
+            print(f"  stage {i + 1}: " + " ".join("   -  " if x is None else f"{100 * x:5.1f}" for x in row))
+        if matrix.get("metrics"):
+            m = matrix["metrics"]
+            nbt = "n/a" if m["nbt"] is None else f"{100 * m['nbt']:.1f}"
+            print(f"FWT {100 * m['fwt']:.1f}  NBT {nbt}  AUC {100 * m['auc']:.1f}")
