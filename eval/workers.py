@@ -120,26 +120,29 @@ def _actor_for(job: EpisodeJob) -> Any:
     if kind == "zero":
         return ZeroActor()
     if kind == "expert":
-        from pipeline.experts import make_expert
-
-        return ExpertActor(make_expert)
+        return ExpertActor(job.spec.seed)
     policy, window = _policy_for(job.source, job.spec.stage)
     return PolicyRunner(policy, window, mode=job.source.mode)
 
 
 class ExpertActor:
-    """Adapter from the scripted experts (``pipeline.experts``) to the ``Actor`` protocol."""
+    """Adapter from a scripted expert (``pipeline.experts``) to the ``Actor`` protocol: a fresh expert per
+    episode, its perturbations drawn from ``seed``; it reads privileged state from the env."""
 
-    def __init__(self, factory: Any) -> None:
-        self.factory = factory
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self.env: Any = None
         self.expert: Any = None
 
     def begin(self, env: Any, obs: Any) -> None:
-        self.expert = self.factory(env)
+        from pipeline.experts import make_expert
+
+        self.env = env
+        self.expert = make_expert(env.task, self.seed)
         self.expert.reset(env)
 
     def act(self, obs: Any) -> Any:
-        return self.expert.act(obs)
+        return self.expert.act(self.env)
 
 
 def run_job(job: EpisodeJob) -> EpisodeRecord:

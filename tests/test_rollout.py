@@ -196,10 +196,9 @@ def test_zero_actions_fail(blind_env):
 
 @pytest.mark.sim
 def test_scripted_expert_succeeds(blind_env):
-    experts = pytest.importorskip("pipeline.experts", reason="SIM engineer's scripted experts not landed")
     from eval.workers import ExpertActor
 
-    record = run_episode(blind_env, ExpertActor(experts.make_expert), _spec(), max_steps=280)
+    record = run_episode(blind_env, ExpertActor(seed=0), _spec(), max_steps=280)
     assert record.success, record
     assert record.steps < 280
 
