@@ -1,0 +1,65 @@
+"""Scripted experts for LIBERO tasks, driven by privileged simulator state.
+
+``make_expert(task, seed)`` returns an :class:`Expert` for a supported task (``supported_tasks(suite)``)
+and raises :class:`UnsupportedTaskError` for the others. Usage::
+
+    env = eval.envs.make_env(suite, task)
+    expert = make_expert(env.task, seed)
+    env.reset(init_index); expert.reset(env)
+    while not done: obs, done = env.step(expert.act(env))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from pipeline.experts.base import Expert, UnsupportedTaskError
+from pipeline.experts.pick_place import PickPlaceExpert, PlaceTarget
+
+__all__ = ["Expert", "UnsupportedTaskError", "make_expert", "supported_tasks", "is_supported"]
+
+_OBJECT_TASKS = {
+    "pick_up_the_alphabet_soup_and_place_it_in_the_basket": "alphabet_soup_1",
+    "pick_up_the_cream_cheese_and_place_it_in_the_basket": "cream_cheese_1",
+    "pick_up_the_salad_dressing_and_place_it_in_the_basket": "salad_dressing_1",
+    "pick_up_the_bbq_sauce_and_place_it_in_the_basket": "bbq_sauce_1",
+    "pick_up_the_ketchup_and_place_it_in_the_basket": "ketchup_1",
+    "pick_up_the_tomato_sauce_and_place_it_in_the_basket": "tomato_sauce_1",
+    "pick_up_the_butter_and_place_it_in_the_basket": "butter_1",
+    "pick_up_the_milk_and_place_it_in_the_basket": "milk_1",
+    "pick_up_the_chocolate_pudding_and_place_it_in_the_basket": "chocolate_pudding_1",
+    "pick_up_the_orange_juice_and_place_it_in_the_basket": "orange_juice_1",
+}
+_BASKET = PlaceTarget("site", "basket_1_contain_region", top_object="basket_1", release_gap=0.02)
+
+
+def _object_suite(obj: str) -> Callable[[int], Expert]:
+    return lambda seed: PickPlaceExpert(obj, _BASKET, seed)
+
+
+_REGISTRY: dict[tuple[str, str], Callable[[int], Expert]] = {
+    ("libero_object", name): _object_suite(obj) for name, obj in _OBJECT_TASKS.items()
+}
+
+
+def is_supported(task: Any) -> bool:
+    return (task.problem_folder, task.name) in _REGISTRY
+
+
+def supported_tasks(suite: str) -> list[int]:
+    """Indices of the tasks of ``suite`` with a reliable scripted expert."""
+    from eval.envs import suite_tasks
+
+    return [t.index for t in suite_tasks(suite) if is_supported(t)]
+
+
+def make_expert(task: Any, seed: int) -> Expert:
+    """The scripted expert of ``task`` (an ``eval.envs.TaskSpec``), its perturbations drawn from ``seed``."""
+    factory = _REGISTRY.get((task.problem_folder, task.name))
+    if factory is None:
+        raise UnsupportedTaskError(
+            f"no reliable scripted expert for {task.problem_folder} task {task.name!r}; "
+            f"supported in {task.suite}: {supported_tasks(task.suite)}"
+        )
+    return factory(seed)

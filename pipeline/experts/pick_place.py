@@ -1,0 +1,215 @@
+"""Pick an object and place it in/on a target (a region site or another object), from privileged state."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.experts import motion
+from pipeline.experts.base import Expert, Waypoint, WaypointFollower
+from pipeline.experts.scene import (
+    Footprint,
+    body_pos,
+    eef_pose,
+    object_footprint,
+    scene_objects,
+    site_box,
+)
+
+FINGER_REACH = 0.055  # half distance between the open fingers' outer faces, metres
+MAX_GRASP_WIDTH = 0.075  # widest object section the open Panda gripper fits around
+
+
+@dataclass(frozen=True)
+class PlaceTarget:
+    """Where the held object goes: a MuJoCo site (``site``) or the top of an object/fixture (``object``).
+
+    ``top_object`` names the object whose highest point the held object must clear on the way down
+    (e.g. the basket for ``basket_1_contain_region``); ``release_gap`` is how far above that top the
+    object's bottom is when the gripper opens; ``xy_offset`` shifts the drop point in world xy.
+    """
+
+    kind: str
+    name: str
+    top_object: str | None = None
+    release_gap: float = 0.02
+    xy_offset: tuple[float, float] = (0.0, 0.0)
+    top_z: float | None = None
+
+
+@dataclass(frozen=True)
+class PickPlaceParams:
+    """Seeded perturbations of one episode (recorded with the demo)."""
+
+    speed: float
+    grasp_offset: tuple[float, float]
+    grasp_depth: float
+    hover: float
+    carry_margin: float
+    place_offset: tuple[float, float]
+    yaw_jitter: float
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> PickPlaceParams:
+        return PickPlaceParams(
+            speed=float(rng.uniform(0.6, 1.0)),
+            grasp_offset=tuple(float(v) for v in rng.uniform(-0.004, 0.004, size=2)),
+            grasp_depth=float(rng.uniform(0.028, 0.04)),
+            hover=float(rng.uniform(0.07, 0.11)),
+            carry_margin=float(rng.uniform(0.04, 0.08)),
+            place_offset=tuple(float(v) for v in rng.uniform(-0.012, 0.012, size=2)),
+            yaw_jitter=float(rng.uniform(-0.15, 0.15)),
+        )
+
+
+def choose_yaw(target: Footprint, neighbours: list[Footprint], jitter: float = 0.0) -> float:
+    """Gripper yaw whose open fingers stay clearest of neighbouring objects.
+
+    A long object is grasped across its short axis; a round one at whichever angle leaves most room.
+    Ties go to the smallest wrist turn.
+    """
+    if target.is_round:
+        candidates = np.deg2rad(np.arange(-90, 90, 10))
+    else:
+        base = motion.yaw_for_axis(target.axes[1])
+        candidates = base + np.deg2rad([-10, 0, 10])
+    best, best_score = 0.0, -math.inf
+    for yaw in candidates + jitter:
+        axis = motion.closing_axis(float(yaw))
+        fingers = [target.center + s * FINGER_REACH * axis for s in (-1.0, 1.0)]
+        clearance = min(
+            (
+                np.linalg.norm(f - n.center) - n.radius
+                for f in fingers
+                for n in neighbours
+                if np.linalg.norm(n.center - target.center) < 0.3
+            ),
+            default=1.0,
+        )
+        wrapped = (yaw + math.pi / 2) % math.pi - math.pi / 2
+        score = min(clearance, 0.05) - 0.01 * abs(wrapped)
+        if score > best_score:
+            best, best_score = float(wrapped), score
+    return best
+
+
+class PickPlaceExpert(Expert):
+    """Approach from above, grasp, lift clear of every object, carry, lower, release, retreat.
+
+    A failed grasp (object not lifted) is retried from the approach up to ``max_retries`` times.
+    """
+
+    def __init__(self, obj: str, target: PlaceTarget, seed: int, max_retries: int = 2) -> None:
+        super().__init__(seed)
+        self.obj = obj
+        self.target = target
+        self.p = PickPlaceParams.sample(self.rng)
+        self.max_retries = max_retries
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {"expert": "pick_place", "object": self.obj, "target": asdict(self.target), **asdict(self.p)}
+
+    def reset(self, env: Any) -> None:
+        self.failed = False
+        self.retries = 0
+        self.stage = "grasp"
+        self.follower = WaypointFollower(self._grasp_plan(env))
+
+    # -- planning ---------------------------------------------------------------------------------------
+    def _others(self, env: Any) -> list[Footprint]:
+        return [object_footprint(env, n) for n in scene_objects(env) if n != self.obj]
+
+    def _grasp_plan(self, env: Any) -> list[Waypoint]:
+        fp = object_footprint(env, self.obj)
+        yaw = choose_yaw(fp, self._others(env), self.p.yaw_jitter)
+        quat = motion.down_quat(yaw)
+        xy = fp.center + np.asarray(self.p.grasp_offset)
+        z = max(fp.z_max - min(self.p.grasp_depth, 0.5 * fp.height), fp.z_min + 0.01)
+        hover = np.array([*xy, fp.z_max + self.p.hover])
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        self._obj_z0 = float(body_pos(env, self.obj)[2])
+        plan = []
+        if pos[2] < hover[2] - 0.02:
+            plan.append(Waypoint("rise", np.array([*pos[:2], hover[2]]), quat, motion.GRIP_OPEN, s, tol=0.03))
+        plan += [
+            Waypoint("approach", hover, quat, motion.GRIP_OPEN, s, tol=0.01, timeout=100),
+            Waypoint("descend", np.array([*xy, z]), quat, motion.GRIP_OPEN, 0.5 * s, tol=0.006, timeout=60),
+            Waypoint(
+                "close", np.array([*xy, z]), quat, motion.GRIP_CLOSE, 0.5, tol=0.02, hold=12, timeout=20
+            ),
+        ]
+        return plan
+
+    def _target_xy_top(self, env: Any) -> tuple[np.ndarray, float]:
+        t = self.target
+        if t.kind == "site":
+            centre, half = site_box(env, t.name)
+            xy = centre[:2]
+            top = centre[2] + half[2]
+        else:
+            fp = object_footprint(env, t.name)
+            xy, top = fp.center, fp.z_max
+        if t.top_object is not None:
+            top = object_footprint(env, t.top_object).z_max
+        if t.top_z is not None:
+            top = t.top_z
+        return xy + np.asarray(t.xy_offset) + np.asarray(self.p.place_offset), float(top)
+
+    def _place_plan(self, env: Any) -> list[Waypoint]:
+        pos, quat = eef_pose(env)
+        held = object_footprint(env, self.obj)
+        below = pos[2] - held.z_min  # eef height above the held object's bottom
+        xy, top = self._target_xy_top(env)
+        others = [f for f in self._others(env)]
+        obstacle_top = max([top] + [f.z_max for f in others])
+        carry_z = min(max(obstacle_top + self.p.carry_margin + below, pos[2]), 0.6)
+        release_z = top + self.target.release_gap + below
+        quat_carry = motion.down_quat(_yaw_of(quat))
+        s = self.p.speed
+        return [
+            Waypoint("lift", np.array([*pos[:2], carry_z]), quat_carry, motion.GRIP_CLOSE, s, tol=0.02),
+            Waypoint(
+                "carry", np.array([*xy, carry_z]), quat_carry, motion.GRIP_CLOSE, s, tol=0.015, timeout=120
+            ),
+            Waypoint("lower", np.array([*xy, release_z]), quat_carry, motion.GRIP_CLOSE, 0.5 * s, tol=0.01),
+            Waypoint(
+                "release", np.array([*xy, release_z]), quat_carry, motion.GRIP_OPEN, 0.5, tol=0.02, hold=10
+            ),
+            Waypoint(
+                "retreat", np.array([*xy, carry_z]), quat_carry, motion.GRIP_OPEN, s, tol=0.02, timeout=200
+            ),
+        ]
+
+    # -- acting -----------------------------------------------------------------------------------------
+    def act(self, env: Any) -> np.ndarray:
+        if self.follower.done and self.stage == "grasp":
+            self.stage = "place"
+            self.follower = WaypointFollower(self._place_plan(env))
+        wp = self.follower.current
+        if self.stage == "place" and wp is not None and wp.name == "carry" and not self._holding(env):
+            self._retry(env)
+        return self.follower.step(env)
+
+    def _holding(self, env: Any) -> bool:
+        lifted = float(body_pos(env, self.obj)[2]) - self._obj_z0 > 0.02
+        gripper = np.abs(np.asarray(env.raw_obs["robot0_gripper_qpos"])).sum()
+        return lifted and gripper > 0.002
+
+    def _retry(self, env: Any) -> None:
+        self.retries += 1
+        if self.retries > self.max_retries:
+            self.failed = True
+            return
+        self.stage = "grasp"
+        self.follower = WaypointFollower(self._grasp_plan(env))
+
+
+def _yaw_of(quat: np.ndarray) -> float:
+    """Yaw of a downward-pointing gripper orientation (inverse of ``motion.down_quat``)."""
+    rel = motion.quat_mul(quat, motion.quat_conj(motion.DOWN_QUAT))
+    return 2.0 * math.atan2(rel[2], rel[3])
