@@ -1,0 +1,147 @@
+"""Lifelong trainer on a tiny store: every algorithm runs two stages, the front stays frozen, MLR touches no
+raw data, replay fractions and stage resume behave."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from train.checkpoint import save_checkpoint
+from train.config import preset
+from train.lifelong.algorithms import ALGORITHMS
+from train.lifelong.config import LIFELONG_PRESETS
+from train.lifelong.rundir import LifelongRunDir
+from train.lifelong.trainer import train_lifelong
+from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
+
+TASKS = ["task_a", "task_b", "task_c"]
+EPISODES_PER_TASK, LENGTH = 3, 12
+
+
+@pytest.fixture(scope="module")
+def tiny_policy_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    config = preset("tiny")
+    policy = Policy(config)
+    path = tmp_path_factory.mktemp("pre") / "pretrain.pt"
+    save_checkpoint(path, policy, config, {"seed": 0})
+    return policy, config, path
+
+
+def _make_store(url, policy, config) -> FeatureStore:
+    E = config.embed_dim
+    store = FeatureStore.create(
+        url,
+        {"latents": ArraySpec((NUM_TOKENS, E), "float16"), "actions": ArraySpec((7,), "float32")},
+        {"E": E, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
+        fingerprint=policy.front.fingerprint(),
+        language_dim=E,
+    )
+    rng = np.random.default_rng(0)
+    for k, name in enumerate(TASKS):
+        language = rng.normal(size=E).astype(np.float32)
+        tid = store.add_task(TaskInfo(name, "libero_object", f"do {name}", "lifelong"), language)
+        for e in range(EPISODES_PER_TASK):
+            latents = rng.normal(size=(LENGTH, NUM_TOKENS, E)).astype(np.float16)
+            latents[:, 0] += k  # task-specific agent-view direction
+            latents[:, 3] = language
+            actions = np.tanh(rng.normal(size=(LENGTH, 7))).astype(np.float32)
+            meta = EpisodeMeta(tid, LENGTH, f"/nowhere/{name}_demo.hdf5", f"demo_{e}", success=True)
+            store.append_episode(meta, {"latents": latents, "actions": actions})
+    return store
+
+
+def _raw_frames(source_file: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(len(t))
+    return {
+        "agentview_rgb": rng.integers(0, 255, (len(t), 128, 128, 3), dtype=np.uint8),
+        "eye_in_hand_rgb": rng.integers(0, 255, (len(t), 128, 128, 3), dtype=np.uint8),
+        "joint_states": rng.normal(size=(len(t), 7)),
+        "gripper_states": rng.normal(size=(len(t), 2)),
+    }
+
+
+def _config(algo: str, **kw):
+    return dataclasses.replace(LIFELONG_PRESETS["tiny"], algo=algo, **kw)
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(algo, tmp_path, tiny_policy_ckpt, monkeypatch):
+    policy, config, ckpt = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    front_before = {k: v.clone() for k, v in policy.front.state_dict().items()}
+    if algo != "er":  # latent replay must never open an HDF5 file or decode an image
+        import h5py
+
+        monkeypatch.setattr(h5py, "File", lambda *a, **k: pytest.fail("opened an HDF5 file"))
+    loader = _raw_frames if algo == "er" else (lambda *a: pytest.fail("read raw frames"))
+    summaries = train_lifelong(
+        store, policy, ckpt, _config(algo), tmp_path / "run", [["task_a"], ["task_b"]], [], frame_loader=loader
+    )
+    assert [s.new_tasks for s in summaries] == [["task_a"], ["task_b"]]
+    for key, value in policy.front.state_dict().items():
+        assert torch.equal(value, front_before[key]), f"front weight {key} changed"
+    run = LifelongRunDir(tmp_path / "run")
+    assert [s.index for s in run.stages] == [0, 1] and run.tasks_learned_by(1) == ["task_a", "task_b"]
+    assert run.load_policy(1).back.state_dict().keys() == policy.back.state_dict().keys()
+    stage2 = summaries[1]
+    if algo in ("er", "mlr", "mlr_ifa"):
+        assert 0 < stage2.replay_steps < EPISODES_PER_TASK * LENGTH
+        assert stage2.buffer_bytes > 0
+    else:
+        assert stage2.replay_steps == 0
+    if algo == "er":
+        assert stage2.frames_encoded > 0
+    if algo == "mlr_ifa":
+        assert stage2.ifa_pairs == [["task_a", "task_b"]]  # the only old-new pair is in the top 50%
+        assert stage2.epoch_ifa_loss[-1] is not None
+        assert summaries[0].ifa_pairs == []  # no old task yet: trained without IFA
+    if algo == "multitask":
+        assert stage2.current_steps == 2 * EPISODES_PER_TASK * LENGTH
+
+
+def test_replay_keeps_about_p_of_each_finished_task(tmp_path, tiny_policy_ckpt):
+    policy, config, ckpt = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    train_lifelong(
+        store, policy, ckpt, _config("mlr", epochs=1), tmp_path / "run", [["task_a"], ["task_b"], ["task_c"]], []
+    )
+    summary = json.loads((tmp_path / "run" / "stages" / "stage_02.json").read_text())
+    per_task = EPISODES_PER_TASK * LENGTH
+    assert summary["replay_steps"] == pytest.approx(2 * 0.5 * per_task, abs=0.25 * per_task)
+
+
+def test_killed_run_resumes_at_last_finished_stage_with_identical_weights(tmp_path, tiny_policy_ckpt):
+    policy, config, ckpt = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    stages = [["task_a"], ["task_b"]]
+    pretrained = {k: v.clone() for k, v in policy.back.state_dict().items()}
+    train_lifelong(store, policy, ckpt, _config("mlr_ifa"), tmp_path / "full", stages, [])
+    full = {k: v.clone() for k, v in policy.back.state_dict().items()}
+
+    policy.back.load_state_dict(pretrained)
+    train_lifelong(store, policy, ckpt, _config("mlr_ifa"), tmp_path / "part", stages[:1], [])
+    # simulate a run killed after stage 1: same run dir, now asked for both stages
+    meta = json.loads((tmp_path / "part" / "run.json").read_text())
+    meta["stages"], meta["lifelong_tasks"] = stages, ["task_a", "task_b"]
+    (tmp_path / "part" / "run.json").write_text(json.dumps(meta))
+    policy.back.load_state_dict(pretrained)
+    summaries = train_lifelong(store, policy, ckpt, _config("mlr_ifa"), tmp_path / "part", stages, [])
+    assert len(summaries) == 2
+    for key, value in policy.back.state_dict().items():
+        assert torch.allclose(value, full[key]), key
+
+
+def test_changed_settings_in_existing_run_dir_are_refused(tmp_path, tiny_policy_ckpt):
+    from featurestore.errors import InputError
+
+    policy, config, ckpt = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    train_lifelong(store, policy, ckpt, _config("mlr", epochs=1), tmp_path / "run", [["task_a"]], [])
+    with pytest.raises(InputError, match="different settings"):
+        train_lifelong(store, policy, ckpt, _config("mlr", epochs=2), tmp_path / "run", [["task_a"]], [])

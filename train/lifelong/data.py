@@ -1,0 +1,81 @@
+"""Where a lifelong batch's windows come from: the latent store, or raw frames through the frozen front (ER).
+
+Both give the same thing for a set of global step indices of the latent store: H [B, L, M, E] float32 and the
+actions [B, 7] of the last step of each window, with windows padded at episode starts as the store defines it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from featurestore.store import FeatureStore
+
+# (source demo file, demo key, time indices within the demo) -> observation arrays with dataset keys.
+FrameLoader = Callable[[str, str, np.ndarray], dict[str, np.ndarray]]
+
+
+class LatentWindows:
+    """Windows sliced from the store's ``latents`` (held in RAM: CPU-scale stores are a few hundred MB)."""
+
+    def __init__(self, store: FeatureStore, window: int) -> None:
+        self.store = store
+        self.window = window
+        store.load("latents")
+        store.load("actions")
+
+    def actions(self, steps: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(self.store.read("actions", steps).astype(np.float32))
+
+    def windows(self, steps: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(self.store.read_windows("latents", steps, self.window).astype(np.float32))
+
+
+class RawFrameWindows:
+    """ER's replay: re-read each window's raw frames and run them through the frozen front, every time.
+
+    Frames shared by overlapping windows of one batch are encoded once (a batch-level de-duplication, as any
+    sensible raw-replay implementation would do); nothing is cached across batches.
+    """
+
+    def __init__(
+        self,
+        store: FeatureStore,
+        window: int,
+        front: torch.nn.Module,
+        frame_loader: FrameLoader,
+        language_features: torch.Tensor,
+    ) -> None:
+        self.store = store
+        self.window = window
+        self.front = front
+        self.frame_loader = frame_loader
+        self.language_features = language_features  # [T, D_lang] frozen-encoder output per store task id
+        episodes = store.episodes()
+        self._by_id = {int(e): i for i, e in enumerate(episodes.id)}
+        self._episodes = episodes
+        self.frames_encoded = 0
+
+    @torch.no_grad()
+    def windows(self, steps: np.ndarray) -> torch.Tensor:
+        index = self.store.window_index(steps, self.window)  # [B, L] global steps
+        unique, inverse = np.unique(index, return_inverse=True)
+        episode_ids = self.store.episode_of(unique)
+        tokens = torch.empty(0)
+        for episode in np.unique(episode_ids):
+            row = self._by_id[int(episode)]
+            mask = episode_ids == episode
+            local_t = unique[mask] - int(self._episodes.start[row])
+            obs = self.frame_loader(
+                str(self._episodes.source_file[row]), str(self._episodes.demo_key[row]), local_t
+            )
+            task = int(self._episodes.task_id[row])
+            language = self.language_features[task].expand(len(local_t), -1)
+            encoded = self.front.encode_step({k: torch.from_numpy(v) for k, v in obs.items()}, language)
+            if tokens.numel() == 0:
+                tokens = torch.empty((len(unique), *encoded.shape[1:]), dtype=torch.float32)
+            tokens[torch.from_numpy(np.flatnonzero(mask))] = encoded.float()
+            self.frames_encoded += len(local_t)
+        return tokens[torch.from_numpy(inverse.reshape(index.shape))]

@@ -1,0 +1,420 @@
+"""Walk a protocol's lifelong stages, training only the temporal decoder and GMM head on store latents.
+
+Per stage: the algorithm plans the steps (new task data + replay), IFA pairs are chosen from the store's
+similarity matrices, the back is trained with BC (+ lambda * IFA), the replay buffer takes the finished tasks'
+steps with probability P, and the stage checkpoint is written atomically (it is the stage's commit point, so a
+killed run resumes after the last finished stage and, with per-stage seeds, ends where an uninterrupted run ends).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from featurestore.errors import InputError
+from featurestore.persist import atomic_path, to_dict, write_json_atomic
+from featurestore.replay import ReplayBuffer, ReplayConfig
+from featurestore.similarity import ifa_pairs
+from featurestore.store import FeatureStore
+from train.lifelong.algorithms import LifelongAlgorithm, StagePlan, get_algorithm
+from train.lifelong.config import LifelongConfig
+from train.lifelong.data import FrameLoader, LatentWindows, RawFrameWindows
+from train.lifelong.ifa import ifa_loss
+from train.lifelong.rundir import RUN_FILE, stage_checkpoint_path, stage_summary_path
+from train.policy import TOKEN_LAYOUT, Policy
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StageSummary:
+    """What a stage did, saved as stages/stage_KK.json."""
+
+    stage: int
+    new_tasks: list[str]
+    current_steps: int
+    replay_steps: int
+    replay_source: str
+    ifa_pairs: list[list[str]] = field(default_factory=list)
+    epoch_bc_loss: list[float] = field(default_factory=list)
+    epoch_ifa_loss: list[float | None] = field(default_factory=list)
+    buffer_steps: int = 0
+    buffer_bytes: int = 0
+    frames_encoded: int = 0
+    optimizer_steps: int = 0
+    data_seconds: float = 0.0
+    wall_seconds: float = 0.0
+
+
+@dataclass
+class LifelongContext:
+    """Everything a stage needs, resolved once."""
+
+    store: FeatureStore
+    policy: Policy
+    config: LifelongConfig
+    out: Path
+    stage_tasks: list[list[int]]  # store task ids per stage
+    task_names: list[str]  # store task id -> name
+    pretrained_back: dict[str, torch.Tensor]
+    frame_loader: FrameLoader | None = None
+
+
+def train_lifelong(
+    store: FeatureStore,
+    policy: Policy,
+    pretrain_checkpoint: str | Path,
+    config: LifelongConfig,
+    out: str | Path,
+    stages: list[list[str]],
+    base_tasks: list[str],
+    frame_loader: FrameLoader | None = None,
+) -> list[StageSummary]:
+    """Run (or resume) every stage of ``stages`` (task names) and return the stage summaries."""
+    algorithm = get_algorithm(config.algo)
+    if algorithm.replay_source == "raw" and frame_loader is None:
+        raise InputError("--algo er replays raw frames: it needs the demonstration files (--data DIR)")
+    if store.fingerprint != policy.front.fingerprint():
+        raise InputError(
+            f"{store.url}: store was encoded by another front (fingerprint {store.fingerprint[:12]} != "
+            f"checkpoint {policy.front.fingerprint()[:12]}); re-run `pipeline encode` with this checkpoint"
+        )
+    out = Path(out)
+    _write_run_file(out, config, pretrain_checkpoint, store, stages, base_tasks)
+    names = [t.name for t in store.tasks]
+    stage_tasks = [[_task_id(store, n) for n in stage] for stage in stages]
+    policy.freeze_front()
+    ctx = LifelongContext(
+        store=store,
+        policy=policy,
+        config=config,
+        out=out,
+        stage_tasks=stage_tasks,
+        task_names=names,
+        pretrained_back=copy.deepcopy(policy.back.state_dict()),
+        frame_loader=frame_loader,
+    )
+    buffer = ReplayBuffer(ReplayConfig(p=config.replay_probability, seed=config.seed), store.fingerprint)
+    summaries = []
+    latent = LatentWindows(store, policy.config.window)
+    for stage in range(len(stages)):
+        ckpt = stage_checkpoint_path(out, stage)
+        if ckpt.is_file():
+            state = torch.load(ckpt, map_location="cpu", weights_only=False)
+            policy.back.load_state_dict(state["back"])
+            buffer = ReplayBuffer.load(_buffer_path(out, stage), store=store)
+            summaries.append(StageSummary(**state["summary"]))
+            log.info("stage %d/%d already finished: resumed from %s", stage + 1, len(stages), ckpt)
+            continue
+        summary = _train_stage(ctx, algorithm, stage, buffer, latent)
+        for task in stage_tasks[stage]:
+            buffer.add_task(store, task)
+        nbytes = buffer.nbytes(store, window=policy.config.window)
+        summary.buffer_steps, summary.buffer_bytes = int(nbytes["steps"]), int(nbytes["bytes"])
+        buffer.save(_buffer_path(out, stage))
+        _save_stage(out, stage, policy, config, summary)
+        summaries.append(summary)
+    return summaries
+
+
+def _task_id(store: FeatureStore, name: str) -> int:
+    try:
+        return store.task_id(name)
+    except (KeyError, InputError):
+        raise InputError(
+            f"{store.url}: task {name!r} is not in the store; encode its demonstrations first"
+        ) from None
+
+
+def _buffer_path(out: Path, stage: int) -> Path:
+    return out / "stages" / f"buffer_{stage:02d}.npz"
+
+
+def _write_run_file(
+    out: Path,
+    config: LifelongConfig,
+    pretrain_checkpoint: str | Path,
+    store: FeatureStore,
+    stages: list[list[str]],
+    base_tasks: list[str],
+) -> None:
+    meta: dict[str, Any] = {
+        "suite": config.suite,
+        "algo": config.algo,
+        "config": to_dict(config),
+        "pretrain_checkpoint": str(Path(pretrain_checkpoint).resolve()),
+        "store": str(store.url),
+        "store_fingerprint": store.fingerprint,
+        "stages": stages,
+        "lifelong_tasks": [t for s in stages for t in s],
+        "base_tasks": base_tasks,
+    }
+    run_file = out / RUN_FILE
+    if run_file.is_file():
+        import json
+
+        old = json.loads(run_file.read_text())
+        if {k: old.get(k) for k in meta} != meta:
+            changed = sorted(k for k in meta if old.get(k) != meta[k])
+            raise InputError(
+                f"{run_file}: this run was made with different settings ({changed}); use a new --out"
+            )
+        return
+    write_json_atomic(run_file, meta)
+
+
+def _seed_stage(config: LifelongConfig, stage: int) -> np.random.Generator:
+    torch.manual_seed(config.seed * 1_000 + stage)
+    return np.random.default_rng([config.seed, stage])
+
+
+def _train_stage(
+    ctx: LifelongContext,
+    algorithm: LifelongAlgorithm,
+    stage: int,
+    buffer: ReplayBuffer,
+    latent: LatentWindows,
+) -> StageSummary:
+    started = time.perf_counter()
+    store, policy, config = ctx.store, ctx.policy, ctx.config
+    rng = _seed_stage(config, stage)
+    new_tasks = ctx.stage_tasks[stage]
+    seen = [t for s in ctx.stage_tasks[:stage] for t in s]
+    plan = algorithm.plan(
+        new_steps=store.steps_of(task_ids=new_tasks),
+        buffer_steps=buffer.steps(),
+        seen_steps=store.steps_of(task_ids=seen) if seen else np.zeros(0, dtype=np.int64),
+    )
+    if plan.restart_from_pretrained:
+        policy.back.load_state_dict(ctx.pretrained_back)
+    pairs = _select_pairs(ctx, plan, stage, buffer) if plan.use_ifa else []
+    summary = StageSummary(
+        stage=stage,
+        new_tasks=[ctx.task_names[t] for t in new_tasks],
+        current_steps=len(plan.current_steps),
+        replay_steps=len(plan.replay_steps),
+        replay_source=plan.replay_source,
+        ifa_pairs=[[ctx.task_names[old], ctx.task_names[new]] for new, old in pairs],
+    )
+    replay_windows = latent
+    if plan.replay_source == "raw" and len(plan.replay_steps):
+        with torch.no_grad():
+            language = policy.front.language_features([t.instruction for t in store.tasks])
+        replay_windows = RawFrameWindows(
+            store, policy.config.window, policy.front, ctx.frame_loader, language
+        )
+    references = _references(ctx, plan, buffer)
+    _fit(ctx, plan, pairs, references, latent, replay_windows, rng, summary)
+    if isinstance(replay_windows, RawFrameWindows):
+        summary.frames_encoded = replay_windows.frames_encoded
+    summary.wall_seconds = time.perf_counter() - started
+    return summary
+
+
+def _select_pairs(
+    ctx: LifelongContext, plan: StagePlan, stage: int, buffer: ReplayBuffer
+) -> list[tuple[int, int]]:
+    """IFA pairs as (new task id, old task id); old tasks are those in the replay buffer."""
+    new_tasks = ctx.stage_tasks[stage]
+    old_tasks = buffer.task_ids
+    if not old_tasks:
+        log.info(
+            "stage %d: no previously learned task in the buffer, so no IFA pair: training without IFA",
+            stage + 1,
+        )
+        return []
+    steps_by_task = buffer.steps_by_task()
+    steps_by_task.update({t: ctx.store.steps_of(task_ids=[t]) for t in new_tasks})
+    selected = ifa_pairs(
+        ctx.store,
+        old_tasks,
+        new_tasks,
+        modalities=ctx.config.ifa.modalities,
+        proportion=ctx.config.ifa.pair_proportion,
+        steps_by_task=steps_by_task,
+    )
+    if not selected:
+        log.info(
+            "stage %d: no task pair is in the top %.0f%% of %s: training without IFA",
+            stage + 1,
+            100 * ctx.config.ifa.pair_proportion,
+            "+".join(ctx.config.ifa.modalities),
+        )
+        return []
+    log.info(
+        "stage %d: IFA pairs %s",
+        stage + 1,
+        ", ".join(f"({ctx.task_names[o]}, {ctx.task_names[n]})" for o, n in selected),
+    )
+    return [(new, old) for old, new in selected]
+
+
+def _references(ctx: LifelongContext, plan: StagePlan, buffer: ReplayBuffer) -> torch.Tensor:
+    """[T, E] IFA references per store task id.
+
+    ``language``: the task's language token h^(l) exactly as the decoder sees it (read from one stored step;
+    it is the same on every step of a task). ``mean-global``: old tasks use the centroid of their replayed
+    global latents under the stage's starting weights; new tasks' references are updated during training.
+    """
+    store, window = ctx.store, ctx.policy.config.window
+    language_token = TOKEN_LAYOUT.index("language")
+    refs = torch.zeros(len(ctx.task_names), ctx.policy.config.embed_dim)
+    for task in range(len(ctx.task_names)):
+        steps = store.steps_of(task_ids=[task])
+        if len(steps):
+            refs[task] = torch.from_numpy(
+                store.read("latents", steps[:1])[0, language_token].astype(np.float32)
+            )
+    if ctx.config.ifa.reference == "language" or not plan.use_ifa:
+        return refs
+    ctx.policy.back.eval()
+    with torch.no_grad():
+        for task, steps in buffer.steps_by_task().items():
+            g = []
+            for lo in range(0, len(steps), 256):
+                H = store.read_windows("latents", steps[lo : lo + 256], window)
+                g.append(ctx.policy.back(torch.from_numpy(H.astype(np.float32))).g)
+            refs[task] = torch.cat(g).mean(0)
+    return refs
+
+
+def _fit(
+    ctx: LifelongContext,
+    plan: StagePlan,
+    pairs: list[tuple[int, int]],
+    references: torch.Tensor,
+    latent: LatentWindows,
+    replay_windows: LatentWindows | RawFrameWindows,
+    rng: np.random.Generator,
+    summary: StageSummary,
+) -> None:
+    config, back, store = ctx.config, ctx.policy.back, ctx.store
+    steps = np.concatenate([plan.current_steps, plan.replay_steps]).astype(np.int64)
+    is_replay = np.concatenate(
+        [np.zeros(len(plan.current_steps), bool), np.ones(len(plan.replay_steps), bool)]
+    )
+    if not len(steps):
+        raise InputError(
+            f"stage {summary.stage + 1}: no steps to train on (are its tasks encoded in the store?)"
+        )
+    task_of_step = _task_of_steps(store, steps)
+    batches_per_epoch = int(np.ceil(len(steps) / config.batch_size))
+    total = max(1, batches_per_epoch * config.epochs)
+    optimizer = torch.optim.AdamW(back.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    warmup = max(0, min(config.warmup_steps, total // 2))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer,
+        lambda s: (s + 1) / (warmup + 1) if s < warmup else max(0.0, (total - s) / max(1, total - warmup)),
+    )
+    alpha = config.ifa.resolved_alpha(config.suite)
+    mean_global = config.ifa.reference == "mean-global"
+    new_ids = sorted({n for n, _ in pairs})
+    back.train()
+    progress = tqdm(total=total, desc=f"stage {summary.stage + 1} ({config.algo})", unit="step", leave=False)
+    for _epoch in range(config.epochs):
+        order = rng.permutation(len(steps))
+        bc_sum, ifa_sum, ifa_n = 0.0, 0.0, 0
+        running = {t: [torch.zeros(references.shape[1]), 0] for t in new_ids}
+        for b in range(batches_per_epoch):
+            pick = order[b * config.batch_size : (b + 1) * config.batch_size]
+            loaded = time.perf_counter()
+            H = _gather(steps[pick], is_replay[pick], latent, replay_windows)
+            actions = latent.actions(steps[pick])
+            tasks = torch.from_numpy(task_of_step[pick])
+            summary.data_seconds += time.perf_counter() - loaded
+            out = back(H)
+            loss = -out.gmm.log_prob(actions).mean()
+            bc_sum += float(loss.detach())
+            if pairs:
+                refs = references
+                if mean_global:
+                    refs = _running_references(references, running, out.g, tasks)
+                term = ifa_loss(out.g, tasks, refs, pairs, alpha=alpha, distance=config.ifa.distance)
+                if term is not None:
+                    loss = loss + config.ifa.lam * term
+                    ifa_sum, ifa_n = ifa_sum + float(term.detach()), ifa_n + 1
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(back.parameters(), config.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            summary.optimizer_steps += 1
+            progress.update()
+        summary.epoch_bc_loss.append(bc_sum / batches_per_epoch)
+        summary.epoch_ifa_loss.append(ifa_sum / ifa_n if ifa_n else None)
+        progress.set_postfix(bc=f"{summary.epoch_bc_loss[-1]:.3f}")
+    progress.close()
+    back.eval()
+    log.info(
+        "stage %d: %d steps (%d replayed, %s), final BC %.4f%s",
+        summary.stage + 1,
+        len(steps),
+        len(plan.replay_steps),
+        plan.replay_source,
+        summary.epoch_bc_loss[-1],
+        f", IFA {summary.epoch_ifa_loss[-1]:.4f}" if summary.epoch_ifa_loss[-1] is not None else "",
+    )
+
+
+def _running_references(
+    references: torch.Tensor, running: dict[int, list], g: torch.Tensor, tasks: torch.Tensor
+) -> torch.Tensor:
+    """Mean-global variant: a new task's reference is the mean of its g since the start of the epoch."""
+    refs = references.clone()
+    for task, acc in running.items():
+        mask = tasks == task
+        if bool(mask.any()):
+            acc[0] = acc[0] + g[mask].detach().sum(0)
+            acc[1] += int(mask.sum())
+        if acc[1]:
+            refs[task] = acc[0] / acc[1]
+    return refs
+
+
+def _gather(
+    steps: np.ndarray,
+    replay: np.ndarray,
+    latent: LatentWindows,
+    replay_windows: LatentWindows | RawFrameWindows,
+) -> torch.Tensor:
+    if replay_windows is latent or not replay.any():
+        return latent.windows(steps)
+    H = torch.empty(
+        (len(steps), latent.window, *latent.store.specs["latents"].shape_tail), dtype=torch.float32
+    )
+    if (~replay).any():
+        H[torch.from_numpy(~replay)] = latent.windows(steps[~replay])
+    H[torch.from_numpy(replay)] = replay_windows.windows(steps[replay])
+    return H
+
+
+def _task_of_steps(store: FeatureStore, steps: np.ndarray) -> np.ndarray:
+    episodes = store.episodes()
+    row_of = {int(e): i for i, e in enumerate(episodes.id)}
+    rows = np.array([row_of[int(e)] for e in store.episode_of(steps)], dtype=np.int64)
+    return episodes.task_id[rows].astype(np.int64)
+
+
+def _save_stage(out: Path, stage: int, policy: Policy, config: LifelongConfig, summary: StageSummary) -> None:
+    from dataclasses import asdict
+
+    write_json_atomic(stage_summary_path(out, stage), asdict(summary))
+    with atomic_path(stage_checkpoint_path(out, stage)) as tmp:
+        torch.save(
+            {
+                "back": policy.back.state_dict(),
+                "stage": stage,
+                "config": to_dict(config),
+                "summary": asdict(summary),
+            },
+            tmp,
+        )
+    log.info("stage %d checkpoint: %s", stage + 1, stage_checkpoint_path(out, stage))
