@@ -1,0 +1,147 @@
+"""Multi-task BC pretraining of the policy on a protocol's base tasks (resumable).
+
+With a frozen backbone (the `cpu` preset) the demos are first encoded once into a backbone store
+(``pipeline encode --kind backbone``, resumable) and training reads cached features; with LoRA on the backbone
+(the `paper` preset) raw frames are copied into a frames store and the backbone runs in the training loop.
+Writes RUN/policy.pt (atomic, every epoch; config, weights, seed, optimizer/scheduler state) and RUN/loss.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--suite", default="libero_object", help="protocol: libero_object, libero_goal, libero_50"
+    )
+    parser.add_argument("--data", required=True, help="demo directory (DIR/<suite>/<task>_demo.hdf5)")
+    parser.add_argument("--preset", default="cpu", help="policy preset: cpu (default), paper, tiny")
+    parser.add_argument("--out", required=True, help="run directory (checkpoint, loss curve, stores)")
+    parser.add_argument(
+        "--store", help="step store to train from (default RUN/backbone.zarr or RUN/frames.zarr)"
+    )
+    parser.add_argument("--epochs", type=int, help="override the preset's epochs")
+    parser.add_argument("--seed", type=int, help="override the preset's seed")
+    parser.add_argument("--batch-size", type=int, help="override the preset's batch size")
+    parser.add_argument("--max-windows", type=int, help="at most this many windows per epoch")
+    parser.add_argument("--workers", type=int, default=None, help="encode worker processes (default: cores)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
+    parser.add_argument("--resume", action="store_true", help="continue RUN/policy.pt where it stopped")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def main(args: argparse.Namespace) -> int:
+    import dataclasses
+    import logging
+
+    import torch
+
+    from featurestore.errors import InputError
+    from featurestore.store import FeatureStore
+    from train.config import preset
+    from train.pretrain import pretrain
+    from train.protocols import get_protocol, task_name
+
+    log = logging.getLogger(__name__)
+    config = preset(args.preset)
+    overrides = {
+        "epochs": args.epochs,
+        "seed": args.seed,
+        "batch_size": args.batch_size,
+        "max_windows_per_epoch": args.max_windows,
+    }
+    for key, value in overrides.items():
+        if value is not None and value < (0 if key in ("seed", "max_windows_per_epoch") else 1):
+            raise InputError(f"--{key.replace('_', '-')} must be positive, got {value}")
+    train = dataclasses.replace(config.train, **{k: v for k, v in overrides.items() if v is not None})
+    config = dataclasses.replace(config, train=train)
+    torch.set_num_threads(max(1, args.threads))
+    out = Path(args.out)
+    base = [task_name(ref) for ref in get_protocol(args.suite).base]
+    frozen = config.vision.backbone == "efficientnet_lite0" or config.vision.lora_rank == 0
+    store_path = args.store or str(out / ("backbone.zarr" if frozen else "frames.zarr"))
+    if frozen:
+        from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
+
+        workers = default_workers() if args.workers is None else args.workers
+        run_encode(
+            EncodeConfig(
+                EncoderSpec("backbone", preset=args.preset),
+                data=args.data,
+                store=store_path,
+                suite=args.suite,
+                tasks=tuple(base),
+                workers=workers,
+            )
+        )
+    else:
+        build_frames_store(args.data, args.suite, base, store_path)
+    store = FeatureStore.open(store_path)
+    task_ids = [store.task_id(name) for name in base]
+    log.info("training on %d base tasks of %s from %s", len(task_ids), args.suite, store_path)
+    result = pretrain(
+        config,
+        store,
+        task_ids,
+        out,
+        resume=args.resume,
+        progress=not args.no_progress,
+        meta={"suite": args.suite, "data": str(args.data), "preset": args.preset},
+    )
+    print(
+        f"{result.checkpoint}: {len(result.epoch_losses)} epochs, final mean NLL {result.epoch_losses[-1]:.4f}, "
+        f"training wall time {result.wall_s:.0f} s; loss curve {out / 'loss.png'}"
+    )
+    return 0
+
+
+def build_frames_store(data: str, suite: str, tasks: list[str], path: str) -> None:
+    """Raw frames + proprio + actions of the tasks' demos in a step store (resumable, like ``pipeline encode``)."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from featurestore.persist import file_sha256
+    from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore
+    from pipeline.encode import IMAGE_KEYS, PROPRIO_KEYS, demo_lengths, read_episode, resolve_tasks
+
+    sources = resolve_tasks(data, suite, tasks)
+    first_obs, _ = read_episode(str(sources[0].path), demo_lengths(sources[0].path)[0][0])
+    frame = tuple(first_obs[IMAGE_KEYS[0]].shape[1:])
+    arrays = {
+        "frames/agentview": ArraySpec(frame, "uint8"),
+        "frames/eye_in_hand": ArraySpec(frame, "uint8"),
+        "proprio": ArraySpec((9,), "float32"),
+        "actions": ArraySpec((7,), "float32"),
+    }
+    if FeatureStore.exists(path):
+        store = FeatureStore.open(path, mode="a", fingerprint="raw-frames")
+    else:
+        store = FeatureStore.create(
+            path, arrays, {"kind": "frames"}, fingerprint="raw-frames", language_dim=1
+        )
+    store.add_sources({str(t.path): file_sha256(t.path) for t in sources})
+    metas = []
+    for task in sources:
+        task_id = store.add_task(task.info, np.zeros(1, dtype=np.float32))
+        metas += [
+            EpisodeMeta(task_id, n, str(task.path), key, success=True) for key, n in demo_lengths(task.path)
+        ]
+    ids = store.plan(metas)
+    committed = store.committed
+    for episode_id, meta in tqdm(list(zip(ids, metas, strict=True)), desc="frames store"):
+        if committed[episode_id]:
+            continue
+        obs, actions = read_episode(meta.source_file, meta.demo_key)
+        store.write_episode(
+            int(episode_id),
+            {
+                "frames/agentview": obs[IMAGE_KEYS[0]],
+                "frames/eye_in_hand": obs[IMAGE_KEYS[1]],
+                "proprio": np.concatenate(
+                    [np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=1
+                ),
+                "actions": np.asarray(actions, dtype=np.float32),
+            },
+        )

@@ -1,0 +1,119 @@
+"""Pretraining from a step store: window assembly, loss falls, checkpoints, resume, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from featurestore.errors import InputError
+from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from train.checkpoint import load_checkpoint
+from train.config import preset
+from train.policy import NUM_TOKENS, Policy
+from train.pretrain import StepData, pretrain, window_tokens
+
+torch.set_num_threads(1)
+FEATURE = (112, 8, 8)  # EfficientNet-Lite0 after block 10 at 128x128
+
+
+def _config(epochs: int = 2):
+    config = preset("tiny")
+    return dataclasses.replace(config, train=dataclasses.replace(config.train, epochs=epochs, batch_size=16))
+
+
+def _backbone_store(path, episodes_per_task: int = 2, length: int = 12) -> FeatureStore:
+    """A real zarr backbone store with 3 tasks whose actions depend on the features (learnable)."""
+    rng = np.random.default_rng(0)
+    store = FeatureStore.create(
+        path,
+        {
+            "backbone/agentview": ArraySpec(FEATURE, "float16"),
+            "backbone/eye_in_hand": ArraySpec(FEATURE, "float16"),
+            "proprio": ArraySpec((9,), "float32"),
+            "actions": ArraySpec((7,), "float32"),
+        },
+        {"kind": "backbone"},
+        fingerprint="test",
+        language_dim=384,
+    )
+    instructions = ["pick up the bowl", "open the top drawer", "turn on the stove"]
+    direction = rng.normal(size=(FEATURE[0], 7)) / np.sqrt(FEATURE[0])
+    for t, instruction in enumerate(instructions):
+        task = store.add_task(TaskInfo(f"task{t}", "libero_object", instruction, "base"), np.zeros(384))
+        for e in range(episodes_per_task):
+            av = rng.random((length, *FEATURE), dtype=np.float32)
+            actions = np.tanh(av.mean(axis=(2, 3)) @ direction * 4 + (t - 1) * 0.5).astype(np.float32)
+            store.append_episode(
+                EpisodeMeta(task, length, f"task{t}.hdf5", f"demo_{e}"),
+                {
+                    "backbone/agentview": av.astype(np.float16),
+                    "backbone/eye_in_hand": rng.random((length, *FEATURE), dtype=np.float32).astype(
+                        np.float16
+                    ),
+                    "proprio": rng.normal(size=(length, 9)).astype(np.float32),
+                    "actions": actions,
+                },
+            )
+    return store
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    return _backbone_store(tmp_path_factory.mktemp("stores") / "backbone.zarr")
+
+
+def test_window_tokens_match_per_step_tokens_with_start_padding(store):
+    torch.manual_seed(0)
+    policy = Policy(preset("tiny")).eval()
+    L = policy.config.window
+    data = StepData(store, [0, 1], L)
+    language = policy.front.language_features([t.instruction for t in store.tasks])
+    first = int(store.episodes().start[1])  # an episode start: its window repeats the first step
+    picked = np.searchsorted(data.steps, [first, first + 1, first + L + 2])
+    with torch.no_grad():
+        H = window_tokens(policy, data, data.windows[picked], language)
+        for b, step in enumerate(data.steps[picked]):
+            for i in range(L):
+                row = max(first, int(step) - L + 1 + i)
+                av = torch.from_numpy(data.agentview[[row]]).float()
+                eih = torch.from_numpy(data.eye_in_hand[[row]]).float()
+                lang = language[int(data.task_of_row[row])][None]
+                expected = policy.front.tokens(av, eih, data.proprio[[row]], lang)[0]
+                assert torch.allclose(H[b, i], expected, atol=1e-5)
+    assert H.shape == (3, L, NUM_TOKENS, policy.config.embed_dim)
+    assert torch.equal(H[0, 0], H[0, -1])  # window at the episode start: first step repeated
+
+
+def test_pretrain_loss_falls_checkpoints_and_resumes_exactly(store, tmp_path):
+    straight = pretrain(_config(3), store, [0, 1, 2], tmp_path / "straight", progress=False)
+    assert straight.epoch_losses[-1] < straight.epoch_losses[0] - 1.0
+    assert (tmp_path / "straight" / "loss.png").stat().st_size > 1000
+
+    pretrain(_config(2), store, [0, 1, 2], tmp_path / "resumed", progress=False)
+    with pytest.raises(InputError, match="--resume"):
+        pretrain(_config(2), store, [0, 1, 2], tmp_path / "resumed", progress=False)
+    resumed = pretrain(_config(3), store, [0, 1, 2], tmp_path / "resumed", resume=True, progress=False)
+    assert len(resumed.epoch_losses) == 3
+    np.testing.assert_allclose(resumed.epoch_losses, straight.epoch_losses, rtol=1e-4)
+
+    a, config, meta = load_checkpoint(straight.checkpoint)
+    b, _, meta_b = load_checkpoint(resumed.checkpoint)
+    assert meta["complete"] and meta["epoch"] == 3 and meta["seed"] == config.train.seed
+    assert meta["task_names"] == ["task0", "task1", "task2"] and "optimizer" in meta
+    H = torch.randn(4, config.window, NUM_TOKENS, config.embed_dim)
+    assert torch.allclose(a.back.act(H), b.back.act(H), atol=1e-4)
+
+
+def test_bad_store_is_a_clear_error(tmp_path):
+    other = FeatureStore.create(
+        tmp_path / "latents.zarr",
+        {"latents": ArraySpec((4, 32), "float16")},
+        {},
+        fingerprint="x",
+        language_dim=4,
+    )
+    with pytest.raises(InputError, match="needs proprio"):
+        StepData(other, [0], 4)

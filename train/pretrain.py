@@ -1,0 +1,249 @@
+"""Multi-task behaviour-cloning pretraining of the whole trainable policy on the base tasks.
+
+Reads a step store (``featurestore.store.FeatureStore``): either a *backbone* store (cached frozen-backbone
+features ``backbone/agentview``, ``backbone/eye_in_hand``) or a *frames* store (raw ``frames/agentview``,
+``frames/eye_in_hand`` uint8, for a backbone with LoRA that trains here), plus ``proprio`` and ``actions``.
+Each batch gathers the windows' unique steps, runs the front on them once, and scatters the tokens into
+[B, L, M, E] windows (padding rule of ``FeatureStore.window_index``); the loss is the GMM NLL of the last step.
+Checkpoints are written atomically after every epoch and hold what ``--resume`` needs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from featurestore.errors import InputError
+from featurestore.store import FeatureStore
+from train.checkpoint import load_checkpoint, save_checkpoint
+from train.config import PolicyConfig, TrainConfig
+from train.policy import NUM_TOKENS, Policy
+
+log = logging.getLogger(__name__)
+
+SOURCES = {
+    "backbone": ("backbone/agentview", "backbone/eye_in_hand"),
+    "frames": ("frames/agentview", "frames/eye_in_hand"),
+}
+CHECKPOINT_NAME = "policy.pt"
+
+
+@dataclass
+class PretrainResult:
+    checkpoint: Path
+    epoch_losses: list[float]
+    wall_s: float
+    steps: int
+
+
+class StepData:
+    """The base tasks' steps of a store held in RAM, and the front's inputs for any set of them."""
+
+    def __init__(self, store: FeatureStore, task_ids: list[int], window: int) -> None:
+        self.kind = next((k for k, names in SOURCES.items() if all(n in store.specs for n in names)), None)
+        if self.kind is None or not {"proprio", "actions"} <= set(store.specs):
+            raise InputError(
+                f"store {store.url}: needs proprio, actions and {SOURCES['backbone']} or {SOURCES['frames']}; "
+                f"has {sorted(store.specs)}"
+            )
+        self.steps = store.steps_of(task_ids=task_ids)
+        if not len(self.steps):
+            raise InputError(f"store {store.url}: no committed episodes for task ids {task_ids}")
+        self.windows = store.window_index(self.steps, window)  # [S, L] global rows
+        episodes = store.episodes()
+        task_of_row = np.full(store.n_steps, -1, dtype=np.int64)
+        for start, length, task in zip(episodes.start, episodes.length, episodes.task_id, strict=True):
+            task_of_row[start : start + length] = task
+        self.task_of_row = torch.from_numpy(task_of_row)
+        names = SOURCES[self.kind]
+        self.agentview, self.eye_in_hand = (store.load(n) for n in names)
+        self.proprio = torch.from_numpy(store.load("proprio"))
+        self.actions = torch.from_numpy(store.load("actions"))
+
+    def front_inputs(self, policy: Policy, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """(agent-view, eye-in-hand) backbone features of global rows, from the cache or the live backbone."""
+        av = torch.from_numpy(np.ascontiguousarray(self.agentview[rows]))
+        eih = torch.from_numpy(np.ascontiguousarray(self.eye_in_hand[rows]))
+        if self.kind == "frames":
+            return policy.front.backbone_features(av), policy.front.backbone_features(eih)
+        return av.float(), eih.float()
+
+
+def window_tokens(
+    policy: Policy, data: StepData, windows: np.ndarray, language: torch.Tensor
+) -> torch.Tensor:
+    """Tokens of [B, L] windows of global rows -> H [B, L, M, E], the front run once per distinct step."""
+    rows, inverse = np.unique(windows.reshape(-1), return_inverse=True)
+    av, eih = data.front_inputs(policy, rows)
+    tokens = policy.front.tokens(av, eih, data.proprio[rows], language[data.task_of_row[rows]])
+    return tokens[torch.from_numpy(inverse)].reshape(*windows.shape, NUM_TOKENS, -1)
+
+
+def lr_lambda(config: TrainConfig, total_steps: int):
+    """Linear warm-up, then ``schedule`` (linear or cosine decay to 0, or constant)."""
+
+    def factor(step: int) -> float:
+        if step < config.warmup_steps:
+            return (step + 1) / config.warmup_steps
+        progress = min(1.0, (step - config.warmup_steps) / max(1, total_steps - config.warmup_steps))
+        if config.schedule == "linear":
+            return 1.0 - progress
+        if config.schedule == "cosine":
+            return 0.5 * (1.0 + math.cos(math.pi * progress))
+        return 1.0
+
+    return factor
+
+
+def epoch_order(data: StepData, config: TrainConfig, epoch: int) -> np.ndarray:
+    """Positions into ``data.steps`` for one epoch: a seeded permutation (optionally truncated)."""
+    rng = np.random.default_rng([config.seed, epoch])
+    order = rng.permutation(len(data.steps))
+    if config.max_windows_per_epoch:
+        order = order[: config.max_windows_per_epoch]
+    return order
+
+
+def pretrain(
+    config: PolicyConfig,
+    store: FeatureStore,
+    task_ids: list[int],
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    meta: dict | None = None,
+) -> PretrainResult:
+    """Train ``config``'s policy on the store's ``task_ids``; checkpoints in ``out_dir/policy.pt`` every epoch."""
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    ckpt_path = out_dir / CHECKPOINT_NAME
+    tc = config.train
+    torch.manual_seed(tc.seed)
+    state: dict = {}
+    if resume and ckpt_path.exists():
+        policy, saved_config, state = load_checkpoint(ckpt_path)
+        if _without_epochs(saved_config) != _without_epochs(config):
+            raise InputError(f"--resume: {ckpt_path} was trained with another config; use a new --out")
+        log.info("resuming from %s at epoch %d", ckpt_path, state["epoch"])
+    else:
+        if ckpt_path.exists():
+            raise InputError(f"{ckpt_path} exists: pass --resume to continue it or choose another --out")
+        policy = Policy(config)
+    policy.train()
+    data = StepData(store, task_ids, config.window)
+    instructions = [t.instruction for t in store.tasks]
+    with torch.no_grad():
+        language = policy.front.language_features(instructions).float()
+    parameters = policy.trainable_parameters()
+    optimizer = torch.optim.AdamW(parameters, lr=tc.lr, weight_decay=tc.weight_decay)
+    batches_per_epoch = math.ceil(len(epoch_order(data, tc, 0)) / tc.batch_size)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(tc, batches_per_epoch * tc.epochs))
+    if state:
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+    start_epoch = int(state.get("epoch", 0))
+    epoch_losses: list[float] = list(state.get("epoch_losses", []))
+    step_losses: list[float] = list(state.get("step_losses", []))
+    wall = float(state.get("wall_s", 0.0))
+    log.info(
+        "pretraining %s: %d windows of %d tasks, %d trainable parameters, epochs %d..%d",
+        config.name,
+        len(data.steps),
+        len(task_ids),
+        sum(p.numel() for p in parameters),
+        start_epoch + 1,
+        tc.epochs,
+    )
+    for epoch in range(start_epoch, tc.epochs):
+        t0 = time.perf_counter()
+        order = epoch_order(data, tc, epoch)
+        total, count = 0.0, 0
+        bar = tqdm(
+            range(0, len(order), tc.batch_size), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress
+        )
+        for lo in bar:
+            picked = order[lo : lo + tc.batch_size]
+            H = window_tokens(policy, data, data.windows[picked], language)
+            loss = policy.back.nll(H, data.actions[data.steps[picked]])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(parameters, tc.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise RuntimeError(f"non-finite loss at epoch {epoch + 1}, batch {lo // tc.batch_size}")
+            total, count = total + value * len(picked), count + len(picked)
+            step_losses.append(value)
+            bar.set_postfix(loss=f"{value:.3f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
+        epoch_losses.append(total / count)
+        wall += time.perf_counter() - t0
+        log.info(
+            "epoch %d/%d: mean NLL %.4f (%.1f s)",
+            epoch + 1,
+            tc.epochs,
+            epoch_losses[-1],
+            time.perf_counter() - t0,
+        )
+        save_checkpoint(
+            ckpt_path,
+            policy,
+            config,
+            {
+                **(meta or {}),
+                "seed": tc.seed,
+                "epoch": epoch + 1,
+                "complete": epoch + 1 == tc.epochs,
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "epoch_losses": epoch_losses,
+                "step_losses": step_losses,
+                "wall_s": wall,
+                "task_ids": list(task_ids),
+                "task_names": [store.tasks[i].name for i in task_ids],
+                "store": {"url": str(store.url), "fingerprint": store.fingerprint},
+            },
+        )
+        plot_losses(out_dir / "loss.png", epoch_losses, step_losses, batches_per_epoch)
+    return PretrainResult(ckpt_path, epoch_losses, wall, len(step_losses))
+
+
+def _without_epochs(config: PolicyConfig) -> dict:
+    """The config as a dict minus ``train.epochs`` (a resumed run may be extended)."""
+    from featurestore.persist import to_dict
+
+    d = to_dict(config)
+    d["train"].pop("epochs")
+    return d
+
+
+def plot_losses(path: Path, epoch_losses: list[float], step_losses: list[float], per_epoch: int) -> None:
+    """Loss curve PNG: per-batch NLL (faint) and per-epoch mean, written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from featurestore.persist import atomic_path
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    ax.plot(
+        np.arange(1, len(step_losses) + 1) / max(1, per_epoch), step_losses, alpha=0.3, lw=0.6, label="batch"
+    )
+    ax.plot(np.arange(1, len(epoch_losses) + 1), epoch_losses, "o-", label="epoch mean")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("GMM NLL (nats / action)")
+    ax.set_title("pretraining loss")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
