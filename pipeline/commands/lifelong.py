@@ -1,0 +1,119 @@
+"""Train the lifelong stages of a protocol from a latent store (decoder + GMM head only).
+
+Algorithms: sequential, er (raw replay through the frozen front; needs --data), mlr (latent replay),
+mlr_ifa (MLR + Incremental Feature Adjustment), multitask (upper reference). A killed run resumes at the last
+finished stage when re-run with the same arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--store", required=True, help="latent store written by `pipeline encode`")
+    parser.add_argument("--checkpoint", required=True, help="pretrained policy checkpoint")
+    parser.add_argument("--algo", required=True, help="sequential | er | mlr | mlr_ifa | multitask")
+    parser.add_argument("--out", required=True, help="run directory")
+    parser.add_argument(
+        "--suite", default="libero_object", help="protocol: libero_object, libero_goal, libero_50"
+    )
+    parser.add_argument("--preset", default="cpu", help="optimisation preset: cpu, paper, tiny")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--data", help="demo directory (raw frames for --algo er)")
+    parser.add_argument("--stages", type=int, help="train only the first N stages")
+    parser.add_argument("--epochs", type=int, help="epochs per stage (default: the preset's)")
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--replay-p", type=float, help="probability a finished task's step is kept (0.5)")
+    ifa = parser.add_argument_group("IFA ablations")
+    ifa.add_argument("--alpha", type=float, help="margin scale (default per suite: 0.3 / 0.7 / 0.1)")
+    ifa.add_argument("--lam", type=float, help="IFA loss weight (0.1)")
+    ifa.add_argument("--distance", choices=("angle", "cosine"))
+    ifa.add_argument("--reference", choices=("language", "mean-global"))
+    ifa.add_argument("--pair-proportion", type=float, help="top proportion of pairs in every modality (0.5)")
+    ifa.add_argument("--modalities", help="similarity modalities, comma separated (agentview,language)")
+
+
+def build_config(args: argparse.Namespace):
+    """The run's LifelongConfig: the preset, then every option given on the command line."""
+    import copy
+    import dataclasses
+
+    from featurestore.errors import InputError
+    from train.lifelong.config import LIFELONG_PRESETS
+
+    if args.preset not in LIFELONG_PRESETS:
+        raise InputError(
+            f"--preset: unknown preset {args.preset!r}; choose one of {sorted(LIFELONG_PRESETS)}"
+        )
+    config = copy.deepcopy(LIFELONG_PRESETS[args.preset])
+    top = {
+        "epochs": args.epochs,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "replay_probability": args.replay_p,
+    }
+    config = dataclasses.replace(
+        config,
+        suite=args.suite,
+        algo=args.algo,
+        seed=args.seed,
+        **{k: v for k, v in top.items() if v is not None},
+    )
+    modalities = tuple(m.strip() for m in args.modalities.split(",")) if args.modalities else None
+    ifa = {
+        "alpha": args.alpha,
+        "lam": args.lam,
+        "distance": args.distance,
+        "reference": args.reference,
+        "pair_proportion": args.pair_proportion,
+        "modalities": modalities,
+    }
+    config.ifa = dataclasses.replace(config.ifa, **{k: v for k, v in ifa.items() if v is not None})
+    if not 0.0 < config.replay_probability <= 1.0:
+        raise InputError(f"--replay-p must be in (0, 1], got {config.replay_probability}")
+    return config
+
+
+def main(args: argparse.Namespace) -> int:
+    from featurestore.errors import InputError
+    from featurestore.store import FeatureStore
+    from pipeline.raw_frames import HDF5FrameLoader
+    from train.checkpoint import load_checkpoint
+    from train.lifelong.algorithms import get_algorithm
+    from train.lifelong.trainer import train_lifelong
+    from train.protocols import get_protocol, task_name
+
+    config = build_config(args)
+    get_algorithm(config.algo)
+    protocol = get_protocol(config.suite)
+    stages = [[task_name(t) for t in stage] for stage in protocol.stages]
+    if args.stages is not None:
+        if not 1 <= args.stages <= len(stages):
+            raise InputError(f"--stages must be in 1..{len(stages)}")
+        stages = stages[: args.stages]
+    policy, _pcfg, _meta = load_checkpoint(args.checkpoint)
+    store = FeatureStore.open(args.store)
+    loader = HDF5FrameLoader(args.data) if config.algo == "er" else None
+    summaries = train_lifelong(
+        store,
+        policy,
+        args.checkpoint,
+        config,
+        args.out,
+        stages,
+        [task_name(t) for t in protocol.base],
+        frame_loader=loader,
+    )
+    print(
+        f"{'stage':>5}  {'new tasks':<48} {'steps':>6} {'replay':>6} {'buffer MiB':>10} {'BC':>8}  IFA pairs"
+    )
+    for s in summaries:
+        pairs = "; ".join(f"{a} / {b}" for a, b in s.ifa_pairs) or "-"
+        print(
+            f"{s.stage + 1:>5}  {', '.join(s.new_tasks)[:48]:<48} {s.current_steps:>6} {s.replay_steps:>6} "
+            f"{s.buffer_bytes / 2**20:>10.2f} {s.epoch_bc_loss[-1]:>8.3f}  {pairs}"
+        )
+    print(f"run directory: {args.out}")
+    return 0

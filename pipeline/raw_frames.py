@@ -1,0 +1,64 @@
+"""Raw-frame access for ER's replay: read a demo's frames at given time steps straight from its HDF5 file."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from featurestore.errors import InputError
+
+OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")
+
+
+class HDF5FrameLoader:
+    """Callable ``(source_file, demo_key, t) -> obs arrays``; keeps a few files open (LRU).
+
+    ``data_dir`` relocates files: a source path that does not exist is looked up by name under it, so a store
+    encoded on one machine replays from a copy of the demos elsewhere.
+    """
+
+    def __init__(self, data_dir: str | Path | None = None, max_open: int = 16) -> None:
+        self.data_dir = Path(data_dir) if data_dir else None
+        self.max_open = max_open
+        self._files: OrderedDict[str, h5py.File] = OrderedDict()
+        self.frames_read = 0
+
+    def _resolve(self, source: str) -> Path:
+        path = Path(source)
+        if path.is_file():
+            return path
+        if self.data_dir is not None:
+            matches = sorted(self.data_dir.rglob(path.name))
+            if matches:
+                return matches[0]
+        raise InputError(f"raw replay: demo file {source} not found (pass --data DIR holding it)")
+
+    def _file(self, source: str) -> h5py.File:
+        if source in self._files:
+            self._files.move_to_end(source)
+            return self._files[source]
+        handle = h5py.File(self._resolve(source), "r")
+        self._files[source] = handle
+        if len(self._files) > self.max_open:
+            self._files.popitem(last=False)[1].close()
+        return handle
+
+    def __call__(self, source: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
+        t = np.asarray(t, dtype=np.int64)
+        unique = np.unique(t)  # h5py fancy indexing needs increasing indices
+        obs = self._file(source)["data"][demo_key]["obs"]
+        out = {}
+        for key in OBS_KEYS:
+            if key not in obs:
+                raise InputError(f"{source}: {demo_key}: missing obs key {key!r}")
+            out[key] = obs[key][unique][np.searchsorted(unique, t)]
+        self.frames_read += len(t)
+        return out
+
+    def close(self) -> None:
+        for handle in self._files.values():
+            handle.close()
+        self._files.clear()
