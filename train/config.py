@@ -174,7 +174,13 @@ def _paper() -> PolicyConfig:
 
 
 def _cpu() -> PolicyConfig:
-    return PolicyConfig(name="cpu")
+    # Sized for 2 shared CPU cores: 6 base tasks x 20 demos (~21k windows) train in ~15 minutes.
+    return PolicyConfig(
+        name="cpu",
+        train=TrainConfig(
+            batch_size=64, epochs=20, lr=3e-4, weight_decay=0.01, warmup_steps=200, schedule="cosine"
+        ),
+    )
 
 
 def _tiny() -> PolicyConfig:

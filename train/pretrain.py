@@ -139,6 +139,8 @@ def pretrain(
         policy = Policy(config)
     policy.train()
     data = StepData(store, task_ids, config.window)
+    if not state:
+        policy.front.state_encoder.set_normalisation(data.proprio[torch.from_numpy(data.steps)])
     instructions = [t.instruction for t in store.tasks]
     with torch.no_grad():
         language = policy.front.language_features(instructions).float()
