@@ -1,0 +1,59 @@
+"""The main job: demos -> pretrain -> encode -> lifelong -> eval -> report for one protocol, resumable.
+
+Re-running with the same options skips every finished stage and resumes an interrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _csv(kind):
+    return lambda text: tuple(kind(v.strip()) for v in text.split(",") if v.strip())
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--suite", default="libero_object", help="protocol: libero_object, libero_goal, libero_50"
+    )
+    parser.add_argument(
+        "--preset", default="cpu", help="cpu (default, this machine) or paper (GPU, official data)"
+    )
+    parser.add_argument("--algos", type=_csv(str), default=("sequential", "er", "mlr", "mlr_ifa"))
+    parser.add_argument("--seeds", type=_csv(int), default=(0,))
+    parser.add_argument("--out", default=None, help="output directory (default runs/<suite>)")
+    parser.add_argument("--data", help="use these demos (e.g. official LIBERO files) instead of generating")
+    parser.add_argument("--demos-base", type=int, default=20, help="generated demos per base task")
+    parser.add_argument("--demos-lifelong", type=int, default=10, help="generated demos per lifelong task")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--episodes", type=int, default=10, help="eval episodes per task and stage")
+    parser.add_argument("--max-steps", type=int, help="eval episode step limit (default per suite)")
+    parser.add_argument("--pretrain-epochs", type=int)
+    parser.add_argument("--lifelong-epochs", type=int)
+    parser.add_argument("--stages", type=int, help="only the first N lifelong stages")
+    parser.add_argument("--eval-base", action="store_true", help="also evaluate the base tasks")
+
+
+def main(args: argparse.Namespace) -> int:
+    from pipeline.run import RunConfig, run_pipeline
+
+    config = RunConfig(
+        suite=args.suite,
+        preset=args.preset,
+        algos=args.algos,
+        seeds=args.seeds,
+        out=args.out or f"runs/{args.suite}",
+        data=args.data,
+        demos_per_base_task=args.demos_base,
+        demos_per_lifelong_task=args.demos_lifelong,
+        workers=args.workers,
+        episodes=args.episodes,
+        max_steps=args.max_steps,
+        pretrain_epochs=args.pretrain_epochs,
+        lifelong_epochs=args.lifelong_epochs,
+        stages=args.stages,
+        eval_base=args.eval_base,
+    )
+    report = run_pipeline(config)
+    print(f"report: {report}")
+    return 0

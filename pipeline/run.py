@@ -1,0 +1,203 @@
+"""`pipeline run`: demos -> pretrain -> encode -> lifelong (per algorithm and seed) -> eval -> report.
+
+Each stage is the corresponding `pipeline` subcommand, called in-process with arguments derived from one
+``RunConfig``; each stage resumes on its own when interrupted. ``OUT/progress.json`` records finished stages with
+the exact arguments and wall time, so a re-run skips them (and refuses an OUT made with other settings).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from featurestore.errors import InputError
+from featurestore.persist import to_dict, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+PROGRESS_FILE = "progress.json"
+
+
+@dataclass
+class RunConfig:
+    """Everything `pipeline run` needs; saved to OUT/run_config.json."""
+
+    suite: str = "libero_object"
+    preset: str = "cpu"
+    algos: tuple[str, ...] = ("sequential", "er", "mlr", "mlr_ifa")
+    seeds: tuple[int, ...] = (0,)
+    out: str = "runs/libero_object"
+    data: str | None = None  # official or pre-generated demos; None: generate into OUT/demos
+    demos_per_base_task: int = 20
+    demos_per_lifelong_task: int = 10
+    demo_tasks: str = "all"
+    workers: int = 2
+    episodes: int = 10
+    max_steps: int | None = None
+    pretrain_epochs: int | None = None
+    lifelong_epochs: int | None = None
+    stages: int | None = None
+    eval_base: bool = False
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    argv: list[str]
+
+
+def plan_stages(config: RunConfig) -> list[Stage]:
+    """The ordered subcommand invocations of a run."""
+    out = Path(config.out)
+    data = config.data or str(out / "demos")
+    pretrain_dir = out / "pretrain"
+    checkpoint = str(pretrain_dir / "policy.pt")
+    store = str(out / "latents.zarr")
+    stages = []
+    if config.data is None:
+        stages.append(
+            Stage(
+                "demos",
+                [
+                    "demos",
+                    "--suite",
+                    config.suite,
+                    "--tasks",
+                    config.demo_tasks,
+                    "--out",
+                    data,
+                    "--per-task",
+                    str(config.demos_per_base_task),
+                    "--per-task-lifelong",
+                    str(config.demos_per_lifelong_task),
+                    "--workers",
+                    str(config.workers),
+                    "--seed",
+                    "0",
+                ],
+            )
+        )
+    pretrain = [
+        "pretrain",
+        "--suite",
+        config.suite,
+        "--data",
+        data,
+        "--preset",
+        config.preset,
+        "--out",
+        str(pretrain_dir),
+        "--workers",
+        str(config.workers),
+        "--no-progress",
+    ]
+    if config.pretrain_epochs is not None:
+        pretrain += ["--epochs", str(config.pretrain_epochs)]
+    stages.append(Stage("pretrain", pretrain))
+    stages.append(
+        Stage(
+            "encode",
+            [
+                "encode",
+                "--kind",
+                "latents",
+                "--checkpoint",
+                checkpoint,
+                "--data",
+                data,
+                "--store",
+                store,
+                "--suite",
+                config.suite,
+                "--workers",
+                str(config.workers),
+            ],
+        )
+    )
+    runs = []
+    for algo in config.algos:
+        for seed in config.seeds:
+            run = str(out / "lifelong" / f"{algo}_seed{seed}")
+            runs.append(run)
+            lifelong = [
+                "lifelong",
+                "--store",
+                store,
+                "--checkpoint",
+                checkpoint,
+                "--algo",
+                algo,
+                "--out",
+                run,
+                "--suite",
+                config.suite,
+                "--preset",
+                config.preset,
+                "--seed",
+                str(seed),
+                "--data",
+                data,
+            ]
+            if config.lifelong_epochs is not None:
+                lifelong += ["--epochs", str(config.lifelong_epochs)]
+            if config.stages is not None:
+                lifelong += ["--stages", str(config.stages)]
+            stages.append(Stage(f"lifelong:{algo}:seed{seed}", lifelong))
+    for run in runs:
+        evaluate = [
+            "eval",
+            "--run",
+            run,
+            "--episodes",
+            str(config.episodes),
+            "--workers",
+            str(config.workers),
+            "--tasks",
+            "all" if config.eval_base else "lifelong",
+        ]
+        if config.max_steps is not None:
+            evaluate += ["--max-steps", str(config.max_steps)]
+        stages.append(Stage(f"eval:{Path(run).name}", evaluate))
+    stages.append(Stage("report", ["report", *runs, "--out", str(out / "report")]))
+    return stages
+
+
+def run_pipeline(config: RunConfig) -> Path:
+    """Run every unfinished stage in order; returns the report's markdown path."""
+    from pipeline.cli import main as cli_main
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "run_config.json"
+    if saved.is_file() and json.loads(saved.read_text()) != to_dict(config):
+        raise InputError(f"{saved}: {out} was made with other settings; use a new --out or the same options")
+    write_json_atomic(saved, to_dict(config))
+    progress_file = out / PROGRESS_FILE
+    progress: dict[str, Any] = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
+    stages = plan_stages(config)
+    for number, stage in enumerate(stages, 1):
+        done = progress.get(stage.name)
+        if done and done["argv"] == stage.argv:
+            log.info(
+                "[%d/%d] %s: finished earlier (%.0f s), skipped",
+                number,
+                len(stages),
+                stage.name,
+                done["seconds"],
+            )
+            continue
+        log.info("[%d/%d] %s: pipeline %s", number, len(stages), stage.name, " ".join(stage.argv))
+        started = time.perf_counter()
+        code = cli_main(stage.argv)
+        if code != 0:
+            raise InputError(f"stage {stage.name} failed (exit {code}); fix the cause and re-run to resume")
+        progress[stage.name] = {"argv": stage.argv, "seconds": round(time.perf_counter() - started, 1)}
+        write_json_atomic(progress_file, progress)
+    report = out / "report" / "report.md"
+    times = ", ".join(f"{k} {v['seconds']:.0f}s" for k, v in progress.items())
+    log.info("stage wall times: %s", times)
+    return report
