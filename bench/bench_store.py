@@ -1,0 +1,221 @@
+"""Benchmark the feature store: encode throughput and bytes per step, against the authors' per-window way.
+
+Measures, with one encoder (the front of ``--checkpoint``, or of ``--preset`` with its untrained head: the
+cost is the same):
+- frames/s of ``pipeline encode`` (each frame through the backbone once, batched) for several
+  worker/thread settings, wall time including cluster start and model loading;
+- frames/s when each training window of L steps is encoded separately at batch 1 (the authors' release
+  writes one file per window, so every frame is encoded L times);
+- bytes per step of this store (stored, compressed), of per-window float32 ``.pt`` files, and of raw image
+  replay (the demo HDF5 bytes per step), plus a P=0.5 replay buffer's referenced bytes.
+
+    nice -n 10 .venv/bin/python bench/bench_store.py --data data/demos --suite libero_object --tasks 0,1 \
+        --out bench/results/store.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import logging
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from featurestore.persist import atomic_path  # noqa: E402
+from featurestore.replay import ReplayBuffer, ReplayConfig  # noqa: E402
+from featurestore.store import FeatureStore  # noqa: E402
+from pipeline.encode import EncodeConfig, EncoderSpec, StepEncoder, read_episode, resolve_tasks, run_encode  # noqa: E402
+
+
+def parse() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True)
+    p.add_argument("--suite", default="libero_object")
+    p.add_argument("--tasks", default="0,1")
+    p.add_argument("--checkpoint")
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--settings", default="0x1,1x1,2x1,1x2", help="workers x torch-threads runs of encode")
+    p.add_argument("--windows", type=int, default=40, help="windows encoded one by one (authors' way)")
+    p.add_argument("--out", default="bench/results/store.md")
+    return p.parse_args()
+
+
+def checkpoint_for(args: argparse.Namespace, tmp: Path) -> str:
+    if args.checkpoint:
+        return args.checkpoint
+    from train.checkpoint import save_checkpoint
+    from train.config import preset
+    from train.policy import Policy
+
+    torch.manual_seed(0)
+    config = preset(args.preset)
+    path = tmp / f"{args.preset}.pt"
+    save_checkpoint(path, Policy(config), config, {"note": "bench: untrained head"})
+    return str(path)
+
+
+def encode_runs(args, checkpoint: str, tasks, tmp: Path) -> tuple[list[dict], Path]:
+    rows, store_path = [], None
+    for setting in args.settings.split(","):
+        workers, threads = (int(x) for x in setting.split("x"))
+        path = tmp / f"store_{workers}x{threads}.zarr"
+        spec = EncoderSpec("latents", checkpoint, batch=32, torch_threads=threads)
+        config = EncodeConfig(
+            spec, args.data, str(path), args.suite, tuple(args.tasks.split(",")), workers=workers
+        )
+        torch.set_num_threads(threads)
+        start = time.perf_counter()
+        store = run_encode(config, tasks)
+        wall = time.perf_counter() - start
+        frames = 2 * store.n_steps
+        rows.append(
+            {
+                "workers": workers,
+                "threads": threads,
+                "steps": store.n_steps,
+                "wall_s": wall,
+                "frames_per_s": frames / wall,
+            }
+        )
+        logging.info("encode %sx%s: %.1f s, %.1f frames/s", workers, threads, wall, frames / wall)
+        store_path = store_path or path
+    return rows, store_path
+
+
+def per_window(encoder: StepEncoder, store: FeatureStore, n_windows: int, window: int) -> dict:
+    """Encode ``n_windows`` windows of ``window`` steps separately, one frame at a time (batch 1)."""
+    rng = np.random.default_rng(0)
+    steps = np.sort(rng.choice(store.steps_of(), size=n_windows, replace=False))
+    index = store.window_index(steps, window)
+    eps = store.episodes()
+    episode_ids = store.episode_of(steps)
+    cache: dict[int, tuple] = {}
+    lang = torch.from_numpy(encoder.language([store.tasks[0].instruction])[0][0])[None]
+    torch.set_num_threads(1)
+    elapsed = 0.0
+    for row, ep in zip(index, episode_ids, strict=True):
+        if ep not in cache:
+            i = int(np.flatnonzero(eps.id == ep)[0])
+            cache = {ep: (read_episode(str(eps.source_file[i]), str(eps.demo_key[i])), int(eps.start[i]))}
+        (obs, _), start = cache[ep]
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            for g in row:
+                j = int(g) - start
+                av = encoder.front.backbone_features(
+                    torch.from_numpy(np.ascontiguousarray(obs["agentview_rgb"][j : j + 1]))
+                )
+                eih = encoder.front.backbone_features(
+                    torch.from_numpy(np.ascontiguousarray(obs["eye_in_hand_rgb"][j : j + 1]))
+                )
+                proprio = torch.from_numpy(
+                    np.concatenate([obs["joint_states"][j : j + 1], obs["gripper_states"][j : j + 1]], 1)
+                ).float()
+                encoder.front.tokens(av, eih, proprio, lang)
+        elapsed += time.perf_counter() - t0
+    return {
+        "windows": n_windows,
+        "s_per_window": elapsed / n_windows,
+        "frames_per_s": 2 * window * n_windows / elapsed,
+        "dataset_steps_per_s": n_windows / elapsed,
+    }
+
+
+def sizes(store: FeatureStore, window: int) -> dict:
+    m, e = store.specs["latents"].shape_tail
+    buf = io.BytesIO()
+    torch.save({"obs": torch.zeros(window, m, e), "actions": torch.zeros(7)}, buf)
+    stored = store.stored_bytes()
+    demo_bytes = sum(Path(p).stat().st_size for p in store.sources)
+    replay = ReplayBuffer(ReplayConfig(p=0.5), store.fingerprint)
+    for t in range(len(store.tasks)):
+        replay.add_task(store, t)
+    rb = replay.nbytes(store, window)
+    return {
+        "store_stored": sum(stored.values()) / store.n_steps,
+        "store_raw": store.row_bytes(),
+        "per_window_pt": len(buf.getvalue()),
+        "per_window_raw": window * m * e * 4 + 7 * 4,
+        "raw_images": 2 * 128 * 128 * 3,
+        "demo_hdf5": demo_bytes / store.n_steps,
+        "replay_bytes": rb["bytes"],
+        "replay_steps": rb["steps"],
+        "steps": store.n_steps,
+    }
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    args = parse()
+    with tempfile.TemporaryDirectory(prefix="bench_store_") as tmp_name:
+        tmp = Path(tmp_name)
+        checkpoint = checkpoint_for(args, tmp)
+        tasks = resolve_tasks(args.data, args.suite, tuple(args.tasks.split(",")))
+        runs, store_path = encode_runs(args, checkpoint, tasks, tmp)
+        store = FeatureStore.open(store_path)
+        encoder = StepEncoder(EncoderSpec("latents", checkpoint))
+        window = int(store.attrs["window"])
+        pw = per_window(encoder, store, args.windows, window)
+        sz = sizes(store, window)
+        lines = [
+            "# Feature store benchmark",
+            "",
+            f"Command: `nice -n 10 .venv/bin/python {' '.join(shlex.quote(a) for a in sys.argv)}`",
+            "",
+            f"Machine: {torch.get_num_threads()} torch threads available, CPU shared with other jobs. Data: "
+            f"{args.data} {args.suite} tasks {args.tasks}, {store.n_steps} steps ({2 * store.n_steps} frames), "
+            f"encoder: front of {'--checkpoint' if args.checkpoint else f'preset {args.preset} (untrained head)'}, "
+            f"E={store.attrs['E']}, M={store.attrs['M']}, window L={window}.",
+            "",
+            "## Encode throughput",
+            "",
+            "| how | workers | torch threads | wall s | frames/s |",
+            "|---|---|---|---|---|",
+        ]
+        for r in runs:
+            how = "pipeline encode (inline)" if r["workers"] == 0 else "pipeline encode (dask LocalCluster)"
+            lines.append(
+                f"| {how} | {r['workers']} | {r['threads']} | {r['wall_s']:.1f} | {r['frames_per_s']:.1f} |"
+            )
+        best = max(r["frames_per_s"] for r in runs)
+        lines += [
+            f"| per window, batch 1 ({pw['windows']} windows) | 0 | 1 | {pw['s_per_window'] * pw['windows']:.1f} | "
+            f"{pw['frames_per_s']:.1f} |",
+            "",
+            f"Per-window encoding covers {pw['dataset_steps_per_s']:.2f} dataset steps/s (each window re-encodes "
+            f"{window} steps x 2 cameras); the store covers {best / 2:.1f} steps/s: "
+            f"{best / 2 / pw['dataset_steps_per_s']:.1f}x faster for one pass over the data. Wall times include "
+            "cluster start and model loading in every worker.",
+            "",
+            "## Bytes per step",
+            "",
+            "| storage | bytes/step |",
+            "|---|---|",
+            f"| this store, stored (latents f16 + actions f32, blosc-zstd) | {sz['store_stored']:.0f} |",
+            f"| this store, uncompressed | {sz['store_raw']} |",
+            f"| per-window float32 `.pt` file (torch.save of [L, M, E] + action) | {sz['per_window_pt']} |",
+            f"| per-window float32, raw tensor bytes | {sz['per_window_raw']} |",
+            f"| raw image replay, two 128x128x3 uint8 frames | {sz['raw_images']} |",
+            f"| raw demo HDF5 files (all keys), measured | {sz['demo_hdf5']:.0f} |",
+            "",
+            f"Replay buffer at P=0.5 over these tasks: {sz['replay_steps']} of {sz['steps']} steps, "
+            f"{sz['replay_bytes'] / 2**20:.2f} MiB referenced (latents over the union of the kept windows + "
+            "actions, uncompressed).",
+            "",
+        ]
+        out = Path(args.out)
+        with atomic_path(out) as tmp_out:
+            tmp_out.write_text("\n".join(lines))
+        print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,255 @@
+"""`pipeline encode`: stored latents equal the online front, resume after SIGKILL is bitwise, bad input is clear.
+
+Uses the shared real demo fixture ``tiny_demo_dir`` (LIBERO-OBJECT task 0, 2 demos) and the ``tiny`` policy
+preset (real EfficientNet-Lite0 and MiniLM encoders, small head) saved as a checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from featurestore.errors import InputError
+from featurestore.store import FeatureStore, FingerprintMismatch
+from featurestore.verify import verify
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    from train.checkpoint import save_checkpoint
+    from train.config import PRESETS
+    from train.policy import Policy
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    config = PRESETS["tiny"]
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, Policy(config), config, {"seed": 0})
+    return path
+
+
+def encode_config(kind, checkpoint, data, store, workers=0, **kw):
+    from pipeline.encode import EncodeConfig, EncoderSpec
+
+    spec = EncoderSpec(kind, str(checkpoint) if checkpoint else None, kw.pop("preset", None), batch=16)
+    return EncodeConfig(spec, str(data), str(store), "libero_object", ("0",), workers=workers, **kw)
+
+
+@pytest.fixture(scope="module")
+def latent_store(checkpoint, tiny_demo_dir, tmp_path_factory) -> Path:
+    from pipeline.encode import run_encode
+
+    path = tmp_path_factory.mktemp("stores") / "latents.zarr"
+    run_encode(encode_config("latents", checkpoint, tiny_demo_dir, path))
+    return path
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_latents_equal_online_front(latent_store, checkpoint, tiny_demo_dir):
+    from pipeline.demos.reader import open_demo_file
+    from train.checkpoint import load_checkpoint
+
+    policy, _, _ = load_checkpoint(checkpoint)
+    store = FeatureStore.open(latent_store)
+    assert verify(store) == []
+    assert store.fingerprint == policy.front.fingerprint()
+    assert store.attrs["token_layout"] == ["agentview", "eye_in_hand", "state", "language"]
+    eps = store.episodes()
+    assert len(eps) == 2 and store.complete and store.tasks[0].split == "base"
+    for i in range(len(eps)):
+        demo = open_demo_file(eps.source_file[i]).demo(eps.demo_key[i])
+        obs = {
+            k: torch.as_tensor(np.asarray(demo.obs[k]))
+            for k in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")
+        }
+        with torch.no_grad():
+            lang = policy.front.language_features([store.tasks[0].instruction])
+            online = policy.front.encode_step(obs, lang.expand(len(demo.actions), -1)).numpy()
+            reference = policy.front.language_proj(lang)[0].numpy()
+        stored = store.read("latents", store.steps_of(episode_ids=[eps.id[i]])).astype(np.float32)
+        np.testing.assert_allclose(stored, online, rtol=2e-3, atol=2e-3)  # float16 storage
+        np.testing.assert_allclose(
+            store.read("actions", store.steps_of(episode_ids=[eps.id[i]])), demo.actions, rtol=1e-6
+        )
+        np.testing.assert_allclose(store.task_language[0], reference, rtol=1e-5, atol=1e-6)
+    # windows at an episode start repeat the first step (the rollout ring buffer's initial state)
+    first = int(eps.start[1])
+    window = store.read_windows("latents", np.array([first + 1]), 4)[0]
+    np.testing.assert_array_equal(window[:3], np.repeat(window[:1], 3, axis=0))
+
+
+def test_rerun_skips_and_other_fingerprint_refused(latent_store, checkpoint, tiny_demo_dir, tmp_path):
+    from pipeline.encode import run_encode
+    from train.checkpoint import save_checkpoint
+    from train.config import PRESETS
+    from train.policy import Policy
+
+    before = tree_digest(latent_store)
+    run_encode(encode_config("latents", checkpoint, tiny_demo_dir, latent_store))  # nothing left to do
+    assert tree_digest(latent_store) == before
+    torch.manual_seed(1)
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 1})
+    with pytest.raises(FingerprintMismatch):
+        run_encode(encode_config("latents", other, tiny_demo_dir, latent_store))
+    assert tree_digest(latent_store) == before
+
+
+def test_sigkill_midway_then_rerun_is_bitwise_identical(latent_store, checkpoint, tiny_demo_dir, tmp_path):
+    """Kill a dask encode (1 worker process) after its first committed episode, re-run (inline): same bytes
+    as the uninterrupted inline run."""
+    target = tmp_path / "killed.zarr"
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.cli",
+        "encode",
+        "--kind",
+        "latents",
+        "--checkpoint",
+        str(checkpoint),
+        "--data",
+        str(tiny_demo_dir),
+        "--store",
+        str(target),
+        "--suite",
+        "libero_object",
+        "--tasks",
+        "0",
+        "--workers",
+        "1",
+        "--batch",
+        "16",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
+    killed_with_partial = False
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if (target / "zarr.json").exists():
+            try:
+                committed = FeatureStore.open(target).committed
+            except InputError:
+                committed = np.zeros(0, dtype=bool)
+            if committed.any():
+                os.killpg(proc.pid, signal.SIGKILL)
+                killed_with_partial = not committed.all()
+                break
+        time.sleep(0.05)
+    proc.wait(timeout=60)
+    assert killed_with_partial, "the encode was not caught mid-way"
+    partial = FeatureStore.open(target)
+    assert not partial.complete and len(partial.episodes()) >= 1
+    assert any("not committed" in p for p in verify(partial))
+    rerun = subprocess.run(
+        [*cmd[:-4], "--workers", "0", *cmd[-2:]],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert tree_digest(target) == tree_digest(latent_store)
+
+
+def test_backbone_store_matches_backbone(checkpoint, tiny_demo_dir, tmp_path):
+    from pipeline.demos.reader import open_demo_file
+    from pipeline.encode import run_encode
+    from train.checkpoint import load_checkpoint
+
+    path = tmp_path / "backbone.zarr"
+    run_encode(encode_config("backbone", checkpoint, tiny_demo_dir, path))
+    policy, _, _ = load_checkpoint(checkpoint)
+    store = FeatureStore.open(path, fingerprint=policy.front.backbone_fingerprint())
+    assert set(store.specs) == {"backbone/agentview", "backbone/eye_in_hand", "proprio", "actions"}
+    assert verify(store) == []
+    eps = store.episodes()
+    demo = open_demo_file(eps.source_file[0]).demo(eps.demo_key[0])
+    steps = store.steps_of(episode_ids=[eps.id[0]])[:8]
+    with torch.no_grad():
+        frames = torch.as_tensor(np.asarray(demo.obs["eye_in_hand_rgb"][:8]))
+        online = policy.front.backbone_features(frames).numpy()
+    np.testing.assert_allclose(
+        store.read("backbone/eye_in_hand", steps).astype(np.float32), online, rtol=2e-3, atol=2e-3
+    )
+    proprio = np.concatenate([demo.obs["joint_states"][:8], demo.obs["gripper_states"][:8]], axis=1)
+    np.testing.assert_allclose(store.read("proprio", steps), proprio, rtol=1e-6)
+    assert store.task_language.shape == (1, policy.front.language_dim)
+
+
+def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, tiny_demo_dir, tmp_path):
+    from pipeline.cli import main
+    from pipeline.encode import EncoderSpec, run_encode
+
+    with pytest.raises(InputError, match="--checkpoint"):
+        EncoderSpec("latents")
+    with pytest.raises(InputError, match="--kind"):
+        EncoderSpec("pixels", preset="tiny")
+    store = tmp_path / "s.zarr"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(InputError, match="no demo files"):
+        run_encode(encode_config("latents", checkpoint, empty, store))
+    broken = tmp_path / "broken" / "libero_object"
+    broken.mkdir(parents=True)
+    (src,) = (Path(tiny_demo_dir) / "libero_object").glob("*_demo.hdf5")
+    (broken / src.name).write_bytes(src.read_bytes()[:4096])  # truncated HDF5
+    assert (
+        main(
+            [
+                "encode",
+                "--checkpoint",
+                str(checkpoint),
+                "--data",
+                str(broken.parent),
+                "--store",
+                str(store),
+                "--tasks",
+                "0",
+                "--workers",
+                "0",
+            ]
+        )
+        == 2
+    )
+    assert not store.exists()
+    assert (
+        main(
+            [
+                "encode",
+                "--checkpoint",
+                str(tmp_path / "missing.pt"),
+                "--data",
+                str(tiny_demo_dir),
+                "--store",
+                str(store),
+                "--tasks",
+                "0",
+                "--workers",
+                "0",
+            ]
+        )
+        == 2
+    )
+    assert not store.exists()
