@@ -113,6 +113,7 @@ class TaskSpec:
     bddl_file: Path
     problem_folder: str
     problem_name: str
+    domain_name: str
 
     def init_states(self) -> np.ndarray:
         """The suite's fixed init states for this task, [K, S] float64."""
@@ -170,6 +171,7 @@ def suite_tasks(suite: str) -> list[TaskSpec]:
                 bddl_file=bddl,
                 problem_folder=task.problem_folder,
                 problem_name=info["problem_name"],
+                domain_name=info["domain_name"],
             )
         )
     expected = EXPECTED_LIFELONG_TASKS.get(suite)
@@ -237,6 +239,7 @@ class TaskEnv:
         }
         if not config.cameras:
             kwargs.update(use_camera_obs=False, has_offscreen_renderer=False)
+        self.env_kwargs = dict(kwargs)
         with _quiet():
             self._env = OffScreenRenderEnv(**kwargs)
         # Soft resets: the model never changes between episodes, and a hard reset (model rebuild) costs seconds.
@@ -249,6 +252,15 @@ class TaskEnv:
     @property
     def instruction(self) -> str:
         return self.task.instruction
+
+    @property
+    def problem_info(self) -> dict[str, str]:
+        """LIBERO's ``problem_info``: problem_name, domain_name, language_instruction (from the BDDL file)."""
+        return {
+            "problem_name": self._env.problem_name,
+            "domain_name": self._env.domain_name,
+            "language_instruction": self._env.language_instruction,
+        }
 
     @property
     def robosuite_env(self) -> Any:

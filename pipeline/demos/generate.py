@@ -1,0 +1,438 @@
+"""Generate demonstrations with the scripted experts, in parallel worker processes, into LIBERO HDF5 files.
+
+Each attempt is one episode: reset to a fixed init state, run the expert with cameras on (frames recorded as
+they are rendered, so every step is simulated once), keep it only if it succeeds within the step limit.
+Workers keep one env per task (at most two alive); the parent owns every file write.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import logging
+import math
+import multiprocessing
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from featurestore.errors import InputError
+from featurestore.persist import to_dict, write_json_atomic
+from pipeline.demos import schema
+from pipeline.demos.writer import GENERATION_ATTR, DemoFileWriter, Episode
+
+log = logging.getLogger(__name__)
+
+SUMMARY_NAME = "demos_summary.json"
+LIFELONG_START = 6  # LIBERO-OBJECT/GOAL: tasks 0-5 base, 6-9 lifelong
+
+
+def _default_env_config() -> Any:
+    from eval.envs import EnvConfig
+
+    return EnvConfig()
+
+
+@dataclass(frozen=True)
+class DemoGenConfig:
+    """What ``pipeline demos`` generates. ``per_task_lifelong`` (tasks >= 6) defaults to ``per_task``."""
+
+    suite: str
+    tasks: tuple[int, ...]
+    out_dir: str
+    per_task: int = 20
+    per_task_lifelong: int | None = None
+    workers: int = 1
+    seed: int = 0
+    init_offset: int = 20
+    max_steps: int | None = None
+    max_attempt_factor: float = 2.0
+    env: Any = field(default_factory=_default_env_config)
+
+    def wanted(self, task_index: int) -> int:
+        if task_index >= LIFELONG_START and self.per_task_lifelong is not None:
+            return self.per_task_lifelong
+        return self.per_task
+
+    def max_attempts(self, task_index: int) -> int:
+        return math.ceil(self.wanted(task_index) * self.max_attempt_factor) + 5
+
+
+@dataclass(frozen=True)
+class Attempt:
+    suite: str
+    task_index: int
+    attempt: int
+    init_index: int
+    seed: int
+    max_steps: int
+
+
+@dataclass
+class AttemptResult:
+    attempt: Attempt
+    success: bool
+    steps: int
+    env_steps: int
+    wall_s: float
+    reason: str | None = None
+    episode: Episode | None = None
+
+
+# -- worker side --------------------------------------------------------------------------------------------
+_ENVS: OrderedDict[tuple[str, int], Any] = OrderedDict()
+_MAX_ENVS = 2
+
+
+def _worker_env(suite: str, task_index: int, env_config: Any) -> Any:
+    from eval.envs import make_env
+
+    key = (suite, task_index)
+    if key in _ENVS:
+        _ENVS.move_to_end(key)
+        return _ENVS[key]
+    while len(_ENVS) >= _MAX_ENVS:
+        _, old = _ENVS.popitem(last=False)
+        old.close()
+    _ENVS[key] = make_env(suite, task_index, env_config)
+    return _ENVS[key]
+
+
+def record_episode(
+    env: Any, expert: Any, init_index: int, max_steps: int
+) -> tuple[Episode | None, int, str | None]:
+    """Run ``expert`` from init state ``init_index``; return (episode if it succeeded, steps, failure reason)."""
+    obs = env.reset(init_index)
+    expert.reset(env)
+    frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+    actions, states, robot_states = [], [], []
+    model_file = env.model_xml()
+    for _ in range(max_steps):
+        for k, v in obs.items():
+            frames[k].append(v)
+        states.append(env.sim_state())
+        robot_states.append(env.robot_state())
+        action = expert.act(env)
+        if expert.failed:
+            return None, len(actions), "expert gave up"
+        actions.append(action)
+        obs, success = env.step(action)
+        if success:
+            episode = Episode(
+                obs={k: np.stack(v) for k, v in frames.items()},
+                actions=np.stack(actions),
+                states=np.stack(states),
+                robot_states=np.stack(robot_states),
+                model_file=model_file,
+            )
+            return episode, len(actions), None
+    return None, len(actions), f"no success within {max_steps} steps"
+
+
+def run_attempt(attempt: Attempt, env_config: Any) -> AttemptResult:
+    """One episode in this process (module-level so worker processes can run it)."""
+    from pipeline.experts import make_expert
+
+    t0 = time.perf_counter()
+    env = _worker_env(attempt.suite, attempt.task_index, env_config)
+    expert = make_expert(env.task, attempt.seed)
+    episode, steps, reason = record_episode(env, expert, attempt.init_index, attempt.max_steps)
+    wall = time.perf_counter() - t0
+    if episode is not None:
+        episode.meta = {
+            "suite": attempt.suite,
+            "task_index": attempt.task_index,
+            "task": env.task.name,
+            "attempt": attempt.attempt,
+            "init_index": attempt.init_index,
+            "seed": attempt.seed,
+            "expert": expert.params,
+            "steps": steps,
+            "wall_s": round(wall, 3),
+        }
+    return AttemptResult(
+        attempt, episode is not None, steps, steps + env.config.settle_steps, wall, reason, episode
+    )
+
+
+def _init_worker() -> None:
+    logging.basicConfig(level=logging.WARNING)
+
+
+# -- parent side --------------------------------------------------------------------------------------------
+@dataclass
+class _TaskRun:
+    spec: Any
+    wanted: int
+    final: Path
+    writer: DemoFileWriter | None = None
+    next_attempt: int = 0
+    in_flight: int = 0
+    kept: int = 0
+    attempts: int = 0
+    env_steps: int = 0
+    worker_s: float = 0.0
+    lengths: list[int] = field(default_factory=list)
+    failures: list[dict[str, Any]] = field(default_factory=list)
+    status: str = "pending"
+
+    @property
+    def needed(self) -> int:
+        return self.wanted - self.kept - self.in_flight
+
+
+def _existing_complete(final: Path, wanted: int) -> bool:
+    if not final.is_file():
+        return False
+    from pipeline.demos.reader import open_demo_file
+
+    try:
+        return open_demo_file(final).num_demos >= wanted
+    except InputError as err:
+        log.warning("%s exists but is not a valid demo file (%s): regenerating", final, err)
+        return False
+
+
+def _header(env_spec: Any, cfg: DemoGenConfig) -> dict[str, Any]:
+    """``data`` attributes as LIBERO writes them, plus the generation settings."""
+    import robosuite.macros as macros
+
+    from eval.envs import DEFAULT_MAX_STEPS
+
+    problem_info = {
+        "problem_name": env_spec.problem_name,
+        "domain_name": env_spec.domain_name,
+        "language_instruction": env_spec.instruction,
+    }
+    env_kwargs = {
+        "bddl_file_name": str(env_spec.bddl_file),
+        "robots": ["Panda"],
+        "controller": "OSC_POSE",
+        "camera_heights": cfg.env.camera_size,
+        "camera_widths": cfg.env.camera_size,
+        "camera_names": ["agentview", "robot0_eye_in_hand"],
+        "control_freq": cfg.env.control_freq,
+    }
+    env_name = "".join(p.capitalize() + "_" for p in env_spec.problem_name.split("_")).rstrip("_")
+    generation = {
+        "generator": "mlr-ifa pipeline demos (scripted experts)",
+        "config": {k: v for k, v in to_dict(cfg).items() if k not in ("tasks",)},
+        "max_steps": cfg.max_steps or DEFAULT_MAX_STEPS[cfg.suite],
+    }
+    return {
+        "problem_info": json.dumps(problem_info),
+        "bddl_file_name": str(env_spec.bddl_file),
+        "bddl_file_content": Path(env_spec.bddl_file).read_text(),
+        "env_name": env_name,
+        "env_args": json.dumps(
+            {
+                "type": 1,
+                "env_name": env_name,
+                "problem_name": env_spec.problem_name,
+                "bddl_file": str(env_spec.bddl_file),
+                "env_kwargs": env_kwargs,
+            }
+        ),
+        "macros_image_convention": macros.IMAGE_CONVENTION,
+        GENERATION_ATTR: json.dumps(generation, sort_keys=True),
+    }
+
+
+def _attempt_seed(seed: int, task_index: int, attempt: int) -> int:
+    return int(np.random.SeedSequence([seed, task_index, attempt]).generate_state(1)[0])
+
+
+def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
+    """Generate (or complete) the demo files of ``cfg``; return the summary (also written as JSON)."""
+    from eval.envs import DEFAULT_MAX_STEPS, suite_tasks
+    from pipeline.experts import make_expert
+
+    specs = suite_tasks(cfg.suite)
+    max_steps = cfg.max_steps or DEFAULT_MAX_STEPS[cfg.suite]
+    folder = Path(cfg.out_dir) / cfg.suite
+    folder.mkdir(parents=True, exist_ok=True)
+    runs: list[_TaskRun] = []
+    for i in cfg.tasks:
+        if not 0 <= i < len(specs):
+            raise InputError(f"--tasks: index {i} out of range for {cfg.suite} (0..{len(specs) - 1})")
+        make_expert(specs[i], 0)  # raises UnsupportedTaskError before any work starts
+        runs.append(_TaskRun(specs[i], cfg.wanted(i), folder / schema.demo_file_name(specs[i].name)))
+
+    n_init = {r.spec.index: len(r.spec.init_states()) for r in runs}
+    for r in runs:
+        if _existing_complete(r.final, r.wanted):
+            r.status = "skipped (complete)"
+            log.info("%s: complete, skipping", r.final.name)
+            continue
+        r.writer = DemoFileWriter(r.final, _header(r.spec, cfg))
+        done_meta = r.writer.episode_meta()
+        r.kept = len(done_meta)
+        r.lengths = [int(m.get("steps", 0)) for m in done_meta]
+        r.next_attempt = 1 + max((int(m.get("attempt", -1)) for m in done_meta), default=-1)
+        r.status = "running"
+
+    def next_attempt() -> Attempt | None:
+        for r in runs:
+            if r.status == "running" and r.needed > 0:
+                if r.next_attempt >= cfg.max_attempts(r.spec.index):
+                    continue
+                a = r.next_attempt
+                r.next_attempt += 1
+                r.in_flight += 1
+                init_index = (cfg.init_offset + a) % n_init[r.spec.index]
+                return Attempt(
+                    cfg.suite,
+                    r.spec.index,
+                    a,
+                    init_index,
+                    _attempt_seed(cfg.seed, r.spec.index, a),
+                    max_steps,
+                )
+        return None
+
+    by_index = {r.spec.index: r for r in runs}
+    total_needed = sum(max(r.wanted - r.kept, 0) for r in runs if r.status == "running")
+    bar = tqdm(total=total_needed, desc=f"demos {cfg.suite}", unit="demo")
+    t_start = time.perf_counter()
+
+    def handle(res: AttemptResult) -> None:
+        r = by_index[res.attempt.task_index]
+        r.in_flight -= 1
+        r.attempts += 1
+        r.env_steps += res.env_steps
+        r.worker_s += res.wall_s
+        if res.success and r.kept < r.wanted:
+            r.writer.append(res.episode)
+            r.kept += 1
+            r.lengths.append(res.steps)
+            bar.update(1)
+        elif not res.success:
+            r.failures.append(
+                {
+                    "attempt": res.attempt.attempt,
+                    "init_index": res.attempt.init_index,
+                    "seed": res.attempt.seed,
+                    "steps": res.steps,
+                    "reason": res.reason,
+                }
+            )
+        bar.set_postfix(
+            task=r.spec.index,
+            attempts=sum(x.attempts for x in runs),
+            failed=sum(len(x.failures) for x in runs),
+        )
+        _maybe_finish(r, cfg)
+
+    try:
+        if cfg.workers <= 1:
+            while (a := next_attempt()) is not None:
+                handle(run_attempt(a, cfg.env))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with cf.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker) as pool:
+                pending: set[cf.Future] = set()
+                while True:
+                    while len(pending) < cfg.workers and (a := next_attempt()) is not None:
+                        pending.add(pool.submit(run_attempt, a, cfg.env))
+                    if not pending:
+                        break
+                    finished, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+                    for fut in finished:
+                        handle(fut.result())
+    finally:
+        bar.close()
+        for r in runs:
+            if r.writer is not None and r.status == "running":
+                r.status = "incomplete" if r.kept < r.wanted else r.status
+                r.writer.close()
+    wall = time.perf_counter() - t_start
+    summary = _summary(cfg, runs, wall, max_steps)
+    _write_summary(folder / SUMMARY_NAME, summary)
+    return summary
+
+
+def _maybe_finish(r: _TaskRun, cfg: DemoGenConfig) -> None:
+    if r.status != "running" or r.in_flight:
+        return
+    if r.kept >= r.wanted:
+        r.writer.finish()
+        r.status = "done"
+        log.info("%s: %d demos written (%d attempts)", r.final.name, r.kept, r.attempts)
+    elif r.next_attempt >= cfg.max_attempts(r.spec.index):
+        r.writer.close()
+        r.status = "gave up"
+        log.error("%s: only %d/%d successes after %d attempts", r.spec.name, r.kept, r.wanted, r.next_attempt)
+
+
+def _summary(cfg: DemoGenConfig, runs: list[_TaskRun], wall: float, max_steps: int) -> dict[str, Any]:
+    tasks = {}
+    for r in runs:
+        entry: dict[str, Any] = {
+            "index": r.spec.index,
+            "status": r.status,
+            "wanted": r.wanted,
+            "kept": r.kept,
+        }
+        if r.attempts:
+            successes = r.attempts - len(r.failures)
+            entry.update(
+                attempts=r.attempts,
+                successes=successes,
+                success_rate=round(successes / r.attempts, 4),
+                failures=r.failures,
+                env_steps=r.env_steps,
+                worker_s=round(r.worker_s, 1),
+                env_steps_per_s_per_worker=round(r.env_steps / r.worker_s, 2) if r.worker_s else None,
+            )
+        if r.lengths:
+            entry["length"] = {
+                "min": min(r.lengths),
+                "max": max(r.lengths),
+                "mean": round(float(np.mean(r.lengths)), 1),
+            }
+        tasks[r.spec.name] = entry
+    steps = sum(r.env_steps for r in runs)
+    attempts = sum(r.attempts for r in runs)
+    return {
+        "suite": cfg.suite,
+        "config": to_dict(cfg),
+        "max_steps": max_steps,
+        "tasks": tasks,
+        "run": {
+            "wall_s": round(wall, 1),
+            "workers": cfg.workers,
+            "attempts": attempts,
+            "successes": attempts - sum(len(r.failures) for r in runs),
+            "env_steps": steps,
+            "env_steps_per_s": round(steps / wall, 2) if wall > 0 and steps else None,
+        },
+    }
+
+
+def _write_summary(path: Path, summary: dict[str, Any]) -> None:
+    """Merge this run's task entries into the summary beside the files (earlier runs' entries are kept)."""
+    previous: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            previous = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            log.warning("%s unreadable: overwriting", path)
+    tasks = dict(previous.get("tasks", {}))
+    for name, entry in summary["tasks"].items():
+        if entry["status"].startswith("skipped") and name in tasks:
+            continue
+        tasks[name] = entry
+    merged = {
+        "suite": summary["suite"],
+        "tasks": tasks,
+        "runs": [
+            *previous.get("runs", []),
+            summary["run"] | {"config": summary["config"], "max_steps": summary["max_steps"]},
+        ],
+    }
+    write_json_atomic(path, merged)
