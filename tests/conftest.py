@@ -1,0 +1,35 @@
+"""Shared fixtures. ``tiny_demo_dir``: one small real LIBERO demo file, generated once per test session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+TINY_SUITE = "libero_object"
+TINY_TASK = 0
+TINY_DEMOS = 2
+
+
+@pytest.fixture(scope="session")
+def tiny_demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A data dir holding ``libero_object/<task 0 name>_demo.hdf5`` with 2 scripted-expert demos (128x128
+    cameras, LIBERO's layout), made by ``pipeline.demos.generate`` in this process (~1 min)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from pipeline.demos.generate import DemoGenConfig, generate_demos
+
+    out = tmp_path_factory.mktemp("tiny_demos")
+    summary = generate_demos(
+        DemoGenConfig(
+            suite=TINY_SUITE, tasks=(TINY_TASK,), out_dir=str(out), per_task=TINY_DEMOS, workers=1, seed=0
+        )
+    )
+    status = next(iter(summary["tasks"].values()))["status"]
+    assert status == "done", f"tiny demo generation failed: {summary}"
+    return out
