@@ -19,9 +19,6 @@ TINY_DEMOS = 2
 def tiny_demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A data dir holding ``libero_object/<task 0 name>_demo.hdf5`` with 2 scripted-expert demos (128x128
     cameras, LIBERO's layout), made by ``pipeline.demos.generate`` in this process (~1 min)."""
-    import torch
-
-    torch.set_num_threads(1)
     from pipeline.demos.generate import DemoGenConfig, generate_demos
 
     out = tmp_path_factory.mktemp("tiny_demos")
