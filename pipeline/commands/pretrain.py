@@ -20,6 +20,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="cpu", help="policy preset: cpu (default), paper, tiny")
     parser.add_argument("--out", required=True, help="run directory (checkpoint, loss curve, stores)")
     parser.add_argument(
+        "--tasks",
+        default="",
+        help="comma list of base task names or positions 0..5 (default: every base task)",
+    )
+    parser.add_argument(
         "--store", help="step store to train from (default RUN/backbone.zarr or RUN/frames.zarr)"
     )
     parser.add_argument("--epochs", type=int, help="override the preset's epochs")
@@ -60,6 +65,8 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)
     base = [task_name(ref) for ref in get_protocol(args.suite).base]
+    if args.tasks:
+        base = [_base_task(t.strip(), base) for t in args.tasks.split(",") if t.strip()]
     frozen = config.vision.backbone == "efficientnet_lite0" or config.vision.lora_rank == 0
     store_path = args.store or str(out / ("backbone.zarr" if frozen else "frames.zarr"))
     if frozen:
@@ -95,6 +102,16 @@ def main(args: argparse.Namespace) -> int:
         f"training wall time {result.wall_s:.0f} s; loss curve {out / 'loss.png'}"
     )
     return 0
+
+
+def _base_task(wanted: str, base: list[str]) -> str:
+    from featurestore.errors import InputError
+
+    if wanted.isdigit() and int(wanted) < len(base):
+        return base[int(wanted)]
+    if wanted in base:
+        return wanted
+    raise InputError(f"--tasks: {wanted!r} is neither a base task name nor a position 0..{len(base) - 1}")
 
 
 def build_frames_store(data: str, suite: str, tasks: list[str], path: str) -> None:
