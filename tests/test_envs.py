@@ -1,0 +1,90 @@
+"""eval.envs: the numpy-2 compat patch, the task catalogue, and a real LIBERO-OBJECT env."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from featurestore.errors import InputError
+
+
+def test_numpy2_compat_patches_transform_utils():
+    import robosuite.utils.transform_utils as T
+
+    import eval.compat  # noqa: F401  (eval.envs applies it on import too)
+    from eval.compat import apply_numpy2_compat
+
+    apply_numpy2_compat()
+    assert apply_numpy2_compat() == []  # idempotent
+    c, s = math.cos(0.3), math.sin(0.3)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # float64: needs a copy to float32
+    np.testing.assert_allclose(T.mat2euler(rz), [0.0, 0.0, 0.3], atol=1e-6)
+    m = T.rotation_matrix(math.pi / 2, [0, 0, 1], point=[1.0, 0.0, 0.0])  # list point
+    np.testing.assert_allclose(m[:3, 3], [1.0, -1.0, 0.0], atol=1e-6)
+    out = np.zeros(3)
+    T.unit_vector([3.0, 4.0, 0.0], out=out)  # list data with out=
+    np.testing.assert_allclose(out, [0.6, 0.8, 0.0])
+
+
+def test_suite_tasks_match_libero_order():
+    from eval.envs import EXPECTED_LIFELONG_TASKS, suite_tasks
+
+    for suite in ("libero_object", "libero_goal"):
+        tasks = suite_tasks(suite)
+        assert len(tasks) == 10
+        assert tuple(t.name for t in tasks[6:]) == EXPECTED_LIFELONG_TASKS[suite]
+        assert all(t.bddl_file.is_file() and t.instruction for t in tasks)
+    assert suite_tasks("libero_object")[0].instruction == "pick the alphabet soup and place it in the basket"
+    l100 = suite_tasks("libero_100")
+    assert len(l100) == 100 and [t.index for t in l100] == list(range(100))
+    assert l100[90].name == suite_tasks("libero_10")[0].name and l100[90].problem_folder == "libero_10"
+    assert suite_tasks("libero_goal")[7].init_states().shape[0] == 50
+
+
+def test_resolve_task_and_bad_input():
+    from eval.envs import resolve_task
+
+    assert resolve_task("libero_goal", 7).name == "turn_on_the_stove"
+    assert resolve_task("libero_goal", "turn on the stove").index == 7
+    assert resolve_task("libero_object", "9").name.startswith("pick_up_the_orange_juice")
+    with pytest.raises(InputError, match="unknown suite"):
+        resolve_task("libero_nope", 0)
+    with pytest.raises(InputError, match="out of range"):
+        resolve_task("libero_object", 10)
+    with pytest.raises(InputError, match="no task named"):
+        resolve_task("libero_object", "fly to the moon")
+
+
+@pytest.mark.sim
+def test_make_env_reset_step_observation():
+    from eval.envs import EnvConfig, make_env
+
+    with make_env("libero_object", 0, EnvConfig()) as env:
+        assert env.instruction == "pick the alphabet soup and place it in the basket"
+        assert env.max_steps == 280
+        assert env.sim.model.vis.quality.offsamples == 0  # RenderConfig applied
+        obs = env.reset(0)
+        shapes = {k: v.shape for k, v in obs.items()}
+        assert shapes == {
+            "agentview_rgb": (128, 128, 3),
+            "eye_in_hand_rgb": (128, 128, 3),
+            "joint_states": (7,),
+            "gripper_states": (2,),
+            "ee_states": (6,),
+            "ee_pos": (3,),
+            "ee_ori": (3,),
+        }
+        assert obs["agentview_rgb"].dtype == np.uint8 and obs["agentview_rgb"].std() > 10
+        np.testing.assert_array_equal(obs["ee_states"][:3], obs["ee_pos"])
+        state0 = env.sim_state()
+        assert state0.shape == env.init_states[0].shape
+        obs2, success = env.step(np.zeros(7))
+        assert success is False and env.steps == 1
+        assert not np.array_equal(env.sim_state(), state0)
+        # init states cycle modulo their count, and a reset reproduces the same settled state
+        env.reset(len(env.init_states))
+        np.testing.assert_allclose(env.sim_state(), state0, atol=1e-9)
+        with pytest.raises(InputError, match="shape"):
+            env.step(np.zeros(6))

@@ -1,0 +1,84 @@
+"""Scripted experts: servo maths, grasp-yaw choice, registry, and one real closed-loop success."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.experts import motion
+from pipeline.experts.pick_place import choose_yaw
+from pipeline.experts.scene import footprint_of_points
+
+
+def _box_points(center, size, yaw, z=(0.0, 0.05)):
+    c, s = math.cos(yaw), math.sin(yaw)
+    pts = []
+    for dx in (-1, 1):
+        for dy in (-1, 1):
+            x, y = dx * size[0] / 2, dy * size[1] / 2
+            for zz in z:
+                pts.append([center[0] + c * x - s * y, center[1] + s * x + c * y, zz])
+    return np.array(pts)
+
+
+def test_rotation_error_takes_short_way_and_flips_sign():
+    q = motion.down_quat(0.2)
+    np.testing.assert_allclose(motion.rotation_error(q, q), 0.0, atol=1e-12)
+    np.testing.assert_allclose(motion.rotation_error(q, -q), 0.0, atol=1e-12)  # same rotation, w < 0
+    err = motion.rotation_error(motion.down_quat(0.0), motion.down_quat(0.3))
+    np.testing.assert_allclose(err, [0.0, 0.0, 0.3], atol=1e-9)
+    big = motion.rotation_error(
+        motion.down_quat(-3.0), motion.down_quat(3.0)
+    )  # 6 rad apart = 0.28 the short way
+    assert abs(np.linalg.norm(big) - (2 * math.pi - 6.0)) < 1e-9
+
+
+def test_yaw_axis_roundtrip_and_servo_clipping():
+    for yaw in (-1.2, -0.3, 0.0, 0.7, 1.5):
+        axis = motion.closing_axis(yaw)
+        assert abs(motion.yaw_for_axis(axis) - yaw) < 1e-9
+        assert abs(motion.yaw_for_axis(-axis) - yaw) < 1e-9
+    a = motion.servo_action(np.zeros(3), motion.DOWN_QUAT, np.array([1.0, 0, 0]), motion.DOWN_QUAT, 1.0, 0.5)
+    np.testing.assert_allclose(a, [0.5, 0, 0, 0, 0, 0, 1.0])
+
+
+def test_footprint_axes_and_yaw_choice():
+    fp = footprint_of_points(_box_points((0.1, 0.2), (0.08, 0.04), yaw=0.5))
+    np.testing.assert_allclose(fp.center, [0.1, 0.2], atol=1e-9)
+    np.testing.assert_allclose(sorted(fp.half_extents), [0.02, 0.04], atol=1e-9)
+    assert not fp.is_round
+    # a box is grasped across its short side
+    yaw = choose_yaw(fp, [])
+    axis = motion.closing_axis(yaw)
+    assert abs(abs(axis @ fp.axes[1]) - 1.0) < 0.02
+    # a round object next to a neighbour on +x: the fingers must not close along x
+    can = footprint_of_points(_box_points((0.0, 0.0), (0.06, 0.06), 0.0))
+    other = footprint_of_points(_box_points((0.09, 0.0), (0.05, 0.05), 0.0))
+    axis = motion.closing_axis(choose_yaw(can, [other]))
+    assert abs(axis[0]) < 0.5
+
+
+def test_unsupported_task_raises():
+    from eval.envs import resolve_task
+    from pipeline.experts import UnsupportedTaskError, make_expert, supported_tasks
+
+    assert supported_tasks("libero_object") == list(range(10))
+    with pytest.raises(UnsupportedTaskError, match="no reliable scripted expert"):
+        make_expert(resolve_task("libero_10", 0), seed=0)
+
+
+@pytest.mark.sim
+def test_expert_succeeds_closed_loop():
+    from eval.envs import EnvConfig, make_env
+    from pipeline.experts import make_expert
+
+    with make_env("libero_object", 6, EnvConfig(cameras=False)) as env:  # butter: a flat box
+        expert = make_expert(env.task, seed=3)
+        env.reset(1)
+        expert.reset(env)
+        success = False
+        while not success and env.steps < env.max_steps and not expert.failed:
+            _, success = env.step(expert.act(env))
+        assert success, f"expert failed after {env.steps} steps (params {expert.params})"
