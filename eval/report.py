@@ -1,0 +1,249 @@
+"""Reports over evaluated lifelong runs: success-matrix heatmaps, and FWT / NBT / AUC per algorithm and suite
+as mean +- std over seeds in the layout of the paper's Table 1 (methods as rows; per suite FWT, NBT, AUC).
+
+A run is read from ``RUN/eval/success_matrix.json`` (written by ``pipeline eval --run``), which records its
+algorithm, suite and seed. Percentages throughout; std is the population std over seeds (numpy's default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
+from featurestore.errors import InputError
+from featurestore.persist import atomic_path, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+#: Column order of the table (the paper's), then any other suite alphabetically.
+SUITE_ORDER = ("libero_object", "libero_goal", "libero_50")
+SUITE_TITLES = {"libero_object": "LIBERO-OBJECT", "libero_goal": "LIBERO-GOAL", "libero_50": "LIBERO-50"}
+#: Row order of the table, then any other algorithm alphabetically.
+ALGO_ORDER = ("sequential", "er", "mlr", "mlr_ifa")
+METRICS = (("fwt", "FWT ↑"), ("nbt", "NBT ↓"), ("auc", "AUC ↑"))
+
+
+@dataclasses.dataclass
+class RunResult:
+    """One evaluated run: where it is, what it is, its success matrix and metrics (None if incomplete)."""
+
+    path: Path
+    algo: str
+    suite: str
+    seed: int
+    tasks: list[str]
+    r: list[list[float | None]]
+    stages: list[list[int]]
+    metrics: dict[str, float | None] | None
+
+    @property
+    def label(self) -> str:
+        return f"{self.algo}/{self.suite}/seed{self.seed}"
+
+
+def load_run_result(run: str | Path) -> RunResult:
+    """Read ``RUN/eval/success_matrix.json``; InputError naming the file when absent or malformed."""
+    path = Path(run) / "eval" / "success_matrix.json"
+    if not path.is_file():
+        raise InputError(f"{path}: no success matrix; run `pipeline eval --run {run}` first")
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise InputError(f"{path}: not valid JSON ({err})") from None
+    missing = [k for k in ("r", "tasks", "stages", "algo", "suite", "seed") if k not in doc]
+    if missing:
+        raise InputError(f"{path}: missing key(s) {missing}")
+    metrics = None
+    try:
+        stage_of = stage_of_task_from_stages(doc["stages"], len(doc["tasks"]), str(path))
+        metrics = compute_metrics(doc["r"], stage_of, where=str(path)).summary()
+    except MatrixError as err:
+        log.warning("%s: metrics left out of the table (%s)", path, err)
+    return RunResult(
+        path=Path(run),
+        algo=str(doc["algo"]),
+        suite=str(doc["suite"]),
+        seed=int(doc["seed"]),
+        tasks=list(doc["tasks"]),
+        r=doc["r"],
+        stages=doc["stages"],
+        metrics=metrics,
+    )
+
+
+def _ordered(values: set[str], order: tuple[str, ...]) -> list[str]:
+    return [v for v in order if v in values] + sorted(values - set(order))
+
+
+def aggregate(results: list[RunResult]) -> dict[str, dict[str, dict[str, dict[str, float | int | None]]]]:
+    """``table[algo][suite][metric] = {"mean", "std", "n", "seeds"}`` in percent over the complete runs."""
+    groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
+    for res in results:
+        if res.metrics is not None:
+            groups[(res.algo, res.suite)].append(res)
+    table: dict[str, dict[str, dict[str, dict[str, Any]]]] = defaultdict(dict)
+    for (algo, suite), runs in groups.items():
+        seeds = [r.seed for r in runs]
+        if len(set(seeds)) != len(seeds):
+            log.warning("%s on %s: repeated seeds %s", algo, suite, seeds)
+        cell = {}
+        for key, _ in METRICS:
+            values = [100 * r.metrics[key] for r in runs if r.metrics[key] is not None]
+            mean, std = mean_std(values)
+            cell[key] = {
+                "mean": None if math.isnan(mean) else mean,
+                "std": None if math.isnan(std) else std,
+                "n": len(values),
+                "seeds": sorted(seeds),
+            }
+        table[algo][suite] = cell
+    return dict(table)
+
+
+def table_markdown(table: dict[str, Any]) -> str:
+    """The paper's Table 1 layout: one row per algorithm; per suite FWT, NBT, AUC as mean ± std (n seeds)."""
+    suites = _ordered({s for cells in table.values() for s in cells}, SUITE_ORDER)
+    algos = _ordered(set(table), ALGO_ORDER)
+    header = ["Method"] + [f"{SUITE_TITLES.get(s, s)} {name}" for s in suites for _, name in METRICS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for algo in algos:
+        row = [algo]
+        for suite in suites:
+            cell = table[algo].get(suite)
+            for key, _ in METRICS:
+                row.append(_fmt_cell(cell[key]) if cell else "NA")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def _fmt_cell(c: dict[str, Any]) -> str:
+    if c["mean"] is None:
+        return "NA"
+    return f"{c['mean']:.1f} ± {c['std']:.1f} (n={c['n']})"
+
+
+def matrix_markdown(res: RunResult) -> str:
+    """A run's success matrix as a markdown table (rows: stages 1.., columns: tasks), percent."""
+    header = ["after stage"] + [f"T{j + 1}" for j in range(len(res.tasks))]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for i, row in enumerate(res.r):
+        lines.append(
+            "| " + " | ".join([str(i + 1)] + ["-" if x is None else f"{100 * x:.0f}" for x in row]) + " |"
+        )
+    legend = ", ".join(f"T{j + 1} = {t}" for j, t in enumerate(res.tasks))
+    return "\n".join(lines) + f"\n\n{legend}"
+
+
+def plot_heatmap(res: RunResult, path: Path) -> Path:
+    """PNG heatmap of ``r`` (percent; cells not evaluated are blank)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = np.array([[np.nan if x is None else 100 * x for x in row] for row in res.r], dtype=float)
+    fig, ax = plt.subplots(figsize=(1.2 + 0.9 * r.shape[1], 1.0 + 0.7 * r.shape[0]))
+    image = ax.imshow(r, vmin=0, vmax=100, cmap="viridis")
+    for (i, j), value in np.ndenumerate(r):
+        if not np.isnan(value):
+            ax.text(j, i, f"{value:.0f}", ha="center", va="center", color="white" if value < 60 else "black")
+    ax.set_xticks(range(r.shape[1]), [f"T{j + 1}" for j in range(r.shape[1])])
+    ax.set_yticks(range(r.shape[0]), [f"stage {i + 1}" for i in range(r.shape[0])])
+    ax.set_xlabel("lifelong task")
+    ax.set_title(res.label, fontsize=9)
+    fig.colorbar(image, ax=ax, label="success %")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def write_report(runs: list[Path], out: Path, umap: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Heatmaps, the Table-1 table and (optionally) the UMAP into ``out``; returns the report document.
+
+    ``umap``: {"run", "stage" (0-based or None), "store" (or None), "per_task", "seed"}.
+    """
+    results = [load_run_result(r) for r in runs]
+    out.mkdir(parents=True, exist_ok=True)
+    heatmaps = {}
+    for k, res in enumerate(results):
+        name = f"heatmap_{k:02d}_{res.algo}_{res.suite}_seed{res.seed}.png"
+        heatmaps[res.label] = str(plot_heatmap(res, out / name).name)
+    table = aggregate(results)
+    doc: dict[str, Any] = {
+        "runs": [
+            {
+                "path": str(r.path),
+                "algo": r.algo,
+                "suite": r.suite,
+                "seed": r.seed,
+                "tasks": r.tasks,
+                "r": r.r,
+                "metrics": r.metrics,
+                "heatmap": heatmaps[r.label],
+            }
+            for r in results
+        ],
+        "table": table,
+        "table_markdown": table_markdown(table),
+        "units": "percent; std over seeds with ddof=0",
+    }
+    if umap is not None:
+        from eval.umap_plot import umap_of_run
+
+        info = umap_of_run(umap["run"], umap["stage"], out, umap["store"], umap["per_task"], umap["seed"])
+        info["png"] = Path(info["png"]).name
+        info["points"] = Path(info["points"]).name
+        doc["umap"] = info
+    write_json_atomic(out / "report.json", doc)
+    with atomic_path(out / "report.md") as tmp:
+        tmp.write_text(_markdown(doc, results))
+    return doc
+
+
+def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
+    parts = [
+        "# Lifelong imitation learning: results",
+        "",
+        "FWT ↑, NBT ↓, AUC ↑ in percent, mean ± std over seeds (n = seeds with a complete success matrix), "
+        "the layout of the paper's Table 1.",
+        "",
+        doc["table_markdown"],
+        "",
+        "## Success matrices",
+        "",
+        "r[i][j]: success % on lifelong task j after stage i (rows: stages, columns: tasks).",
+    ]
+    for res, run in zip(results, doc["runs"], strict=True):
+        metrics = run["metrics"]
+        summary = (
+            "incomplete: metrics not computed"
+            if metrics is None
+            else ", ".join(
+                f"{key.upper()} {'n/a' if metrics[key] is None else f'{100 * metrics[key]:.1f}'}"
+                for key, _ in METRICS
+            )
+        )
+        parts += ["", f"### {res.label} ({res.path})", "", summary, "", matrix_markdown(res), ""]
+        parts += [f"![{res.label}]({run['heatmap']})"]
+    if "umap" in doc:
+        u = doc["umap"]
+        parts += [
+            "",
+            "## Global latents g per task (UMAP)",
+            "",
+            f"{u['n']} windows from {u['store']}, decoder of stage {u['stage'] + 1}; "
+            "dots: base tasks, crosses: lifelong tasks.",
+            "",
+            f"![umap]({u['png']})",
+        ]
+    return "\n".join(parts) + "\n"

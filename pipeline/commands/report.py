@@ -1,0 +1,49 @@
+"""Write a report over evaluated lifelong runs: heatmaps, the Table-1 layout (FWT/NBT/AUC mean ± std over
+seeds per algorithm and suite) and a UMAP of the global latents per task.
+
+Each RUN must have been evaluated (`pipeline eval --run RUN`). Writes OUT/report.md, OUT/report.json and PNGs.
+The UMAP uses the store recorded in the run (or --umap-store) and one stage's decoder (default: the last
+finished stage of the first run; --no-umap to skip).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("runs", nargs="+", metavar="RUN", help="evaluated lifelong run directories")
+    parser.add_argument("--out", default="report", help="output directory (default ./report)")
+    parser.add_argument("--no-umap", action="store_true", help="skip the UMAP plot")
+    parser.add_argument("--umap-run", help="run whose decoder embeds the latents (default: the first RUN)")
+    parser.add_argument(
+        "--umap-stage", type=int, help="stage (1-based) whose decoder is used (default: last)"
+    )
+    parser.add_argument("--umap-store", help="latent store (default: the store recorded in the run)")
+    parser.add_argument(
+        "--umap-per-task", type=int, default=200, help="windows sampled per task (default 200)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the UMAP sampling and embedding")
+
+
+def main(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from eval.report import write_report
+    from featurestore.errors import InputError
+
+    if args.umap_stage is not None and args.umap_stage < 1:
+        raise InputError(f"--umap-stage is 1-based, got {args.umap_stage}")
+    umap = None
+    if not args.no_umap:
+        umap = {
+            "run": args.umap_run or args.runs[0],
+            "stage": None if args.umap_stage is None else args.umap_stage - 1,
+            "store": args.umap_store,
+            "per_task": args.umap_per_task,
+            "seed": args.seed,
+        }
+    doc = write_report([Path(r) for r in args.runs], Path(args.out), umap)
+    print(doc["table_markdown"])
+    print(f"\nreport written to {Path(args.out) / 'report.md'}")
+    return 0

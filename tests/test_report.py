@@ -1,0 +1,159 @@
+"""`pipeline report`: heatmaps, the Table-1 aggregation over seeds, and the UMAP of g from a real store."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from eval.report import aggregate, load_run_result, table_markdown
+from pipeline.cli import main as cli_main
+
+TASKS = ["butter", "milk", "pudding", "juice"]
+
+
+def _matrix(fwt: float, drop: float) -> list[list[float | None]]:
+    """4x4 lower-triangular matrix: r[m][m] = fwt, each later stage loses ``drop`` on every old task."""
+    return [[None if j > i else max(0.0, fwt - drop * (i - j)) for j in range(4)] for i in range(4)]
+
+
+def _write_run(root: Path, name: str, algo: str, suite: str, seed: int, r, extra_meta=None) -> Path:
+    run = root / name
+    (run / "eval").mkdir(parents=True)
+    doc = {"r": r, "tasks": TASKS, "stages": [[0], [1], [2], [3]], "algo": algo, "suite": suite, "seed": seed}
+    (run / "eval" / "success_matrix.json").write_text(json.dumps(doc))
+    if extra_meta is not None:
+        (run / "run.json").write_text(json.dumps(extra_meta))
+    return run
+
+
+@pytest.fixture
+def runs(tmp_path):
+    return [
+        _write_run(tmp_path, "er0", "er", "libero_object", 0, _matrix(0.6, 0.1)),
+        _write_run(tmp_path, "er1", "er", "libero_object", 1, _matrix(0.8, 0.2)),
+        _write_run(tmp_path, "mlr0", "mlr_ifa", "libero_object", 0, _matrix(0.9, 0.0)),
+        _write_run(tmp_path, "mlrg", "mlr_ifa", "libero_goal", 0, _matrix(0.7, 0.05)),
+        # an unfinished run: the last stage not evaluated -> listed, but not in the table
+        _write_run(
+            tmp_path,
+            "er2",
+            "er",
+            "libero_object",
+            2,
+            [row[:] for row in _matrix(0.5, 0.1)[:3]] + [[None] * 4],
+        ),
+    ]
+
+
+def test_aggregate_mean_std_over_seeds(runs):
+    results = [load_run_result(r) for r in runs]
+    assert results[-1].metrics is None
+    table = aggregate(results)
+    er = table["er"]["libero_object"]
+    # FWT: 60 and 80 -> 70 +- 10; NBT of the drop-per-stage matrix: mean over (m, q>m) weighted per m
+    assert er["fwt"]["mean"] == pytest.approx(70.0) and er["fwt"]["std"] == pytest.approx(10.0)
+    assert er["fwt"]["n"] == 2 and er["fwt"]["seeds"] == [0, 1]
+    # NBT for drop d: NBT_1 = mean(d, 2d, 3d) = 2d, NBT_2 = 1.5d, NBT_3 = d -> 1.5 d; d = 10, 20 -> 15, 30
+    assert er["nbt"]["mean"] == pytest.approx(22.5) and er["nbt"]["std"] == pytest.approx(7.5)
+    assert table["mlr_ifa"]["libero_object"]["nbt"]["mean"] == pytest.approx(0.0)
+    assert table["mlr_ifa"]["libero_object"]["auc"]["mean"] == pytest.approx(90.0)
+    md = table_markdown(table)
+    lines = md.splitlines()
+    assert lines[0].startswith("| Method | LIBERO-OBJECT FWT")
+    assert "LIBERO-GOAL AUC" in lines[0]
+    assert lines[2].startswith("| er | 70.0 ± 10.0 (n=2)")
+    assert lines[2].endswith("NA | NA | NA |")  # er has no LIBERO-GOAL runs
+    assert lines[3].startswith("| mlr_ifa | 90.0 ± 0.0 (n=1) | 0.0 ± 0.0 (n=1)")
+
+
+def test_report_cli_writes_markdown_json_heatmaps(runs, tmp_path, capsys):
+    out = tmp_path / "report"
+    assert cli_main(["report", *map(str, runs), "--out", str(out), "--no-umap"]) == 0
+    doc = json.loads((out / "report.json").read_text())
+    assert len(doc["runs"]) == 5
+    for run in doc["runs"]:
+        png = out / run["heatmap"]
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "report.md").read_text()
+    assert "| er | 70.0 ± 10.0 (n=2)" in md and "incomplete" in md
+    assert "![er/libero_object/seed0]" in md
+    assert "| Method |" in capsys.readouterr().out
+    assert not list(out.glob(".*tmp"))
+
+
+def test_report_bad_input(tmp_path, capsys):
+    assert cli_main(["report", str(tmp_path), "--no-umap"]) == 2
+    assert "pipeline eval --run" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    (bad / "eval").mkdir(parents=True)
+    (bad / "eval" / "success_matrix.json").write_text(json.dumps({"r": [[1.0]]}))
+    assert cli_main(["report", str(bad), "--no-umap"]) == 2
+    assert "missing key(s)" in capsys.readouterr().err
+
+
+def test_umap_of_global_latents_from_store(tmp_path):
+    """A real latent store of 3 tasks, a stage checkpoint of the tiny policy: the UMAP embeds g of every task."""
+    from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+    from train.checkpoint import save_checkpoint
+    from train.config import preset
+    from train.lifelong.rundir import stage_checkpoint_path
+    from train.policy import Policy
+
+    torch.manual_seed(0)
+    policy = Policy(preset("tiny")).eval()
+    E = policy.config.embed_dim
+    ckpt = save_checkpoint(tmp_path / "pretrain.pt", policy, policy.config, {})
+    store = FeatureStore.create(
+        tmp_path / "latents.zarr",
+        {"latents": ArraySpec((4, E), "float16"), "actions": ArraySpec((7,), "float32")},
+        attrs={"E": E, "M": 4},
+        fingerprint=policy.front.fingerprint(),
+        language_dim=8,
+    )
+    rng = np.random.default_rng(0)
+    for k, name in enumerate(["soup", "butter", "milk"]):
+        task = store.add_task(
+            TaskInfo(name, "libero_object", name, split="base" if k == 0 else "lifelong"), np.zeros(8)
+        )
+        centre = rng.normal(size=(1, 4, E)) * 3
+        for ep in range(2):
+            latents = (centre + rng.normal(size=(30, 4, E))).astype(np.float16)
+            store.append_episode(
+                EpisodeMeta(task, 30, f"{name}.hdf5", f"demo_{ep}"),
+                {"latents": latents, "actions": np.zeros((30, 7), np.float32)},
+            )
+    run = _write_run(
+        tmp_path,
+        "run",
+        "mlr_ifa",
+        "libero_object",
+        0,
+        _matrix(0.9, 0.0),
+        extra_meta={
+            "suite": "libero_object",
+            "algo": "mlr_ifa",
+            "config": {"seed": 0},
+            "stages": [[t] for t in TASKS],
+            "lifelong_tasks": TASKS,
+            "base_tasks": ["soup"],
+            "pretrain_checkpoint": str(ckpt),
+            "store": str(tmp_path / "latents.zarr"),
+            "store_fingerprint": store.fingerprint,
+        },
+    )
+    (run / "stages").mkdir()
+    torch.save({"back": policy.back.state_dict()}, stage_checkpoint_path(run, 0))
+    out = tmp_path / "report"
+    assert cli_main(["report", str(run), "--out", str(out), "--umap-per-task", "40"]) == 0
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["umap"]["n"] == 120 and doc["umap"]["stage"] == 0
+    points = np.load(out / doc["umap"]["points"])
+    assert points["xy"].shape == (120, 2) and np.isfinite(points["xy"]).all()
+    assert sorted(np.unique(points["task_id"]).tolist()) == [0, 1, 2]
+    assert (out / doc["umap"]["png"]).read_bytes()[:4] == b"\x89PNG"
+    assert "UMAP" in (out / "report.md").read_text()
+    assert cli_main(["report", str(run), "--out", str(out), "--umap-stage", "3"]) == 2
