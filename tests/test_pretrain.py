@@ -117,3 +117,36 @@ def test_bad_store_is_a_clear_error(tmp_path):
     )
     with pytest.raises(InputError, match="needs proprio"):
         StepData(other, [0], 4)
+
+
+@pytest.mark.sim
+def test_pipeline_pretrain_on_real_demos_then_drives_the_env(tiny_demo_dir, tmp_path, capsys):
+    from eval.envs import make_env
+    from eval.records import EpisodeSpec
+    from eval.rollout import PolicyRunner, run_episode
+    from pipeline.cli import main
+
+    run = tmp_path / "run"
+    common = ["pretrain", "--suite", "libero_object", "--data", str(tiny_demo_dir), "--tasks", "0"]
+    common += ["--preset", "tiny", "--out", str(run), "--workers", "0", "--no-progress"]
+    assert main([*common, "--epochs", "1"]) == 0
+    assert main([*common, "--epochs", "2", "--resume"]) == 0
+    assert "2 epochs" in capsys.readouterr().out
+    policy, config, meta = load_checkpoint(run / "policy.pt")
+    assert meta["epoch"] == 2 and len(meta["epoch_losses"]) == 2 and meta["preset"] == "tiny"
+    assert meta["task_names"] == ["pick_up_the_alphabet_soup_and_place_it_in_the_basket"]
+    store = FeatureStore.open(run / "backbone.zarr")
+    assert store.fingerprint == policy.front.backbone_fingerprint()
+    assert (run / "loss.png").exists()
+    assert main([*common, "--epochs", "2"]) == 2  # exists without --resume: refused, named
+    assert "--resume" in capsys.readouterr().err
+    bad = [a if a != "0" else "7" for a in common]  # --tasks 7 is not a base task
+    assert main([*bad, "--epochs", "1"]) == 2
+
+    env = make_env("libero_object", 0)
+    try:
+        spec = EpisodeSpec(0, "libero_object", meta["task_names"][0], "base", episode=0, init_index=0, seed=0)
+        record = run_episode(env, PolicyRunner(policy, config.window), spec, max_steps=3)
+    finally:
+        env.close()
+    assert record.steps == 3
