@@ -62,6 +62,18 @@ def checkpoint_for(args: argparse.Namespace, tmp: Path) -> str:
     return str(path)
 
 
+class SteadyRate(logging.Handler):
+    """Picks the steady-state frames/s that ``run_encode`` logs (time after its first episode)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rate = float("nan")
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.getMessage().startswith("steady state:"):
+            self.rate = float(record.args[-1])
+
+
 def encode_runs(args, checkpoint: str, tasks, tmp: Path) -> tuple[list[dict], Path]:
     rows, store_path = [], None
     for setting in args.settings.split(","):
@@ -72,9 +84,12 @@ def encode_runs(args, checkpoint: str, tasks, tmp: Path) -> tuple[list[dict], Pa
             spec, args.data, str(path), args.suite, tuple(args.tasks.split(",")), workers=workers
         )
         torch.set_num_threads(threads)
+        steady = SteadyRate()
+        logging.getLogger("pipeline.encode").addHandler(steady)
         start = time.perf_counter()
         store = run_encode(config, tasks)
         wall = time.perf_counter() - start
+        logging.getLogger("pipeline.encode").removeHandler(steady)
         frames = 2 * store.n_steps
         rows.append(
             {
@@ -83,6 +98,7 @@ def encode_runs(args, checkpoint: str, tasks, tmp: Path) -> tuple[list[dict], Pa
                 "steps": store.n_steps,
                 "wall_s": wall,
                 "frames_per_s": frames / wall,
+                "steady_frames_per_s": steady.rate,
             }
         )
         logging.info("encode %sx%s: %.1f s, %.1f frames/s", workers, threads, wall, frames / wall)
@@ -177,23 +193,25 @@ def main() -> None:
             "",
             "## Encode throughput",
             "",
-            "| how | workers | torch threads | wall s | frames/s |",
-            "|---|---|---|---|---|",
+            "| how | workers | torch threads | wall s | frames/s (wall) | frames/s (after 1st episode) |",
+            "|---|---|---|---|---|---|",
         ]
         for r in runs:
             how = "pipeline encode (inline)" if r["workers"] == 0 else "pipeline encode (dask LocalCluster)"
             lines.append(
-                f"| {how} | {r['workers']} | {r['threads']} | {r['wall_s']:.1f} | {r['frames_per_s']:.1f} |"
+                f"| {how} | {r['workers']} | {r['threads']} | {r['wall_s']:.1f} | {r['frames_per_s']:.1f} | "
+                f"{r['steady_frames_per_s']:.1f} |"
             )
-        best = max(r["frames_per_s"] for r in runs)
+        best = max(r["steady_frames_per_s"] for r in runs)
         lines += [
             f"| per window, batch 1 ({pw['windows']} windows) | 0 | 1 | {pw['s_per_window'] * pw['windows']:.1f} | "
-            f"{pw['frames_per_s']:.1f} |",
+            f"{pw['frames_per_s']:.1f} | {pw['frames_per_s']:.1f} |",
             "",
             f"Per-window encoding covers {pw['dataset_steps_per_s']:.2f} dataset steps/s (each window re-encodes "
             f"{window} steps x 2 cameras); the store covers {best / 2:.1f} steps/s: "
             f"{best / 2 / pw['dataset_steps_per_s']:.1f}x faster for one pass over the data. Wall times include "
-            "cluster start and model loading in every worker.",
+            "cluster start and model loading in every worker; the last column excludes them (time from the first "
+            "committed episode to the last).",
             "",
             "## Bytes per step",
             "",

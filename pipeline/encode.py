@@ -23,6 +23,7 @@ import contextlib
 import logging
 import os
 import re
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -348,11 +349,24 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     driver_encoder = StepEncoder(config.encoder)
     _WORKER_ENCODERS[config.encoder] = driver_encoder
     store, jobs = prepare_store(config, driver_encoder, tasks)
-    frames = sum(j.length for j in jobs)
-    with tqdm(total=frames, unit="step", desc="encode", disable=not jobs) as bar:
+    total = sum(j.length for j in jobs)
+    first_done, steps_after_first = None, 0
+    with tqdm(total=total, unit="step", desc="encode", disable=not jobs) as bar:
         for episode_id, data in _results(config, jobs):
             store.write_episode(episode_id, data)
             bar.update(len(data["actions"]))
+            if first_done is None:
+                first_done = time.perf_counter()
+            else:
+                steps_after_first += len(data["actions"])
+    if first_done is not None and steps_after_first:
+        seconds = time.perf_counter() - first_done
+        log.info(
+            "steady state: %d steps in %.2f s after the first episode, %.1f frames/s",
+            steps_after_first,
+            seconds,
+            2 * steps_after_first / seconds,
+        )
     if not store.complete:
         raise RuntimeError(f"{config.store}: encode finished with uncommitted episodes")
     log.info("store %s complete: %d episodes, %d steps", config.store, len(store.episodes()), store.n_steps)
@@ -375,6 +389,8 @@ def _results(config: EncodeConfig, jobs: list[EpisodeJob]) -> Iterator[tuple[int
 def _client(config: EncodeConfig) -> Iterator[Any]:
     from distributed import Client, LocalCluster
 
+    for name in ("distributed", "bokeh", "tornado"):  # cluster chatter stays out of the job's log
+        logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger(name).getEffectiveLevel()))
     if config.scheduler:
         with Client(config.scheduler) as client:
             yield client
