@@ -167,10 +167,17 @@ def plot_heatmap(res: RunResult, path: Path) -> Path:
     return path
 
 
-def write_report(runs: list[Path], out: Path, umap: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Heatmaps, the Table-1 table and (optionally) the UMAP into ``out``; returns the report document.
+def write_report(
+    runs: list[Path],
+    out: Path,
+    umap: dict[str, Any] | None = None,
+    videos: list[tuple[int, str, int]] | None = None,
+) -> dict[str, Any]:
+    """Heatmaps, the Table-1 table and optionally the UMAP and episode GIFs (of the first run) into ``out``;
+    returns the report document.
 
-    ``umap``: {"run", "stage" (0-based or None), "store" (or None), "per_task", "seed"}.
+    ``umap``: {"run", "stage" (0-based or None), "store" (or None), "per_task", "seed"};
+    ``videos``: (stage 0-based, task name or "T<j>", episode) of recorded episodes to re-run and film.
     """
     results = [load_run_result(r) for r in runs]
     out.mkdir(parents=True, exist_ok=True)
@@ -204,6 +211,8 @@ def write_report(runs: list[Path], out: Path, umap: dict[str, Any] | None = None
         info["png"] = Path(info["png"]).name
         info["points"] = Path(info["points"]).name
         doc["umap"] = info
+    if videos:
+        doc["videos"] = [episode_video(runs[0], *v, out) for v in videos]
     write_json_atomic(out / "report.json", doc)
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text(_markdown(doc, results))
@@ -246,4 +255,56 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
             "",
             f"![umap]({u['png']})",
         ]
+    for v in doc.get("videos", []):
+        outcome = "success" if v["success"] else "failure"
+        check = "" if v["matches_record"] else " (differs from its record!)"
+        parts += [
+            "",
+            f"Episode {v['episode']} of {v['task']} after stage {v['stage'] + 1}: {outcome} in "
+            f"{v['steps']} steps{check}",
+            "",
+            f"![episode]({v['gif']})",
+        ]
     return "\n".join(parts) + "\n"
+
+
+def episode_video(run_dir: Path, stage: int, task: str, episode: int, out: Path) -> dict[str, Any]:
+    """Re-run a recorded episode of ``run_dir`` (same policy, init state, seed and settings) with both cameras
+    and write it as a GIF; the replay's outcome is checked against the record."""
+    from eval.envs import EnvConfig
+    from eval.records import EpisodeLog, EpisodeSpec
+    from eval.rollout import write_video
+    from eval.workers import ActorSource, EpisodeJob, close_cached_envs, run_job
+    from featurestore.persist import from_dict
+
+    eval_dir = Path(run_dir) / "eval"
+    lifelong = load_run_result(run_dir).tasks
+    name = lifelong[int(task[1:]) - 1] if task[:1] == "T" and task[1:].isdigit() else task
+    records = {r.key: r for r in EpisodeLog(eval_dir / "episodes.jsonl").read()}
+    record = records.get((stage, name, episode))
+    if record is None:
+        raise InputError(
+            f"--video: no recorded episode {episode} of {name!r} at stage {stage + 1} in {eval_dir}"
+        )
+    settings = json.loads((eval_dir / "eval_config.json").read_text())
+    source = ActorSource(**settings["source"])
+    spec = EpisodeSpec(**{f.name: getattr(record, f.name) for f in dataclasses.fields(EpisodeSpec)})
+    env_config = from_dict(EnvConfig, settings["env"], where=str(eval_dir / "eval_config.json"))
+    job = EpisodeJob(spec, source, env_config, settings["max_steps_per_suite"][spec.suite])
+    frames: list[dict[str, np.ndarray]] = []
+    try:
+        replay = run_job(job, frames)
+    finally:
+        close_cached_envs()
+    path = write_video(frames, out / f"episode_stage{stage + 1}_{name[:40]}_{episode}.gif")
+    if replay.success != record.success or replay.steps != record.steps:
+        log.warning("replay of %s differs from its record: %s vs %s", record.key, replay, record)
+    return {
+        "gif": path.name,
+        "stage": stage,
+        "task": name,
+        "episode": episode,
+        "success": replay.success,
+        "steps": replay.steps,
+        "matches_record": replay.success == record.success and replay.steps == record.steps,
+    }

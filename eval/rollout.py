@@ -13,6 +13,7 @@ import logging
 import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -138,6 +139,35 @@ class ZeroActor:
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.zeros(7)
+
+
+class FrameRecorder:
+    """Wraps an actor and keeps every observation it is shown (``frames``), for videos and audits."""
+
+    def __init__(self, actor: Actor, frames: list[dict[str, np.ndarray]]) -> None:
+        self.actor = actor
+        self.frames = frames
+
+    def begin(self, env: Any, obs: dict[str, np.ndarray]) -> None:
+        self.actor.begin(env, obs)
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        self.frames.append(obs)
+        return self.actor.act(obs)
+
+
+def write_video(frames: list[dict[str, np.ndarray]], path: str | os.PathLike, fps: int = 20) -> Path:
+    """Both cameras side by side, upright (LIBERO renders them upside down), as a GIF or MP4 (by suffix)."""
+    import imageio.v3 as iio
+
+    from featurestore.persist import atomic_path
+
+    path = Path(path)
+    images = [np.concatenate([f["agentview_rgb"][::-1], f["eye_in_hand_rgb"][::-1]], axis=1) for f in frames]
+    options = {"duration": 1000 / fps, "loop": 0} if path.suffix == ".gif" else {"fps": fps}
+    with atomic_path(path) as tmp:
+        iio.imwrite(tmp, np.stack(images), extension=path.suffix, **options)
+    return path
 
 
 def run_episode(env: Any, actor: Actor, spec: EpisodeSpec, max_steps: int) -> EpisodeRecord:

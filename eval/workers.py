@@ -145,12 +145,18 @@ class ExpertActor:
         return self.expert.act(self.env)
 
 
-def run_job(job: EpisodeJob) -> EpisodeRecord:
-    """Run one episode in this process (worker or driver), reusing cached envs and policies."""
-    from eval.rollout import run_episode
+def run_job(job: EpisodeJob, frames: list[Any] | None = None) -> EpisodeRecord:
+    """Run one episode in this process (worker or driver), reusing cached envs and policies.
+
+    ``frames``, when given, collects each step's observation (e.g. to write a video of the episode).
+    """
+    from eval.rollout import FrameRecorder, run_episode
 
     env = _env_for(job)
-    return run_episode(env, _actor_for(job), job.spec, job.max_steps)
+    actor = _actor_for(job)
+    if frames is not None:
+        actor = FrameRecorder(actor, frames)
+    return run_episode(env, actor, job.spec, job.max_steps)
 
 
 def close_cached_envs() -> None:

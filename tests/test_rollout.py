@@ -356,6 +356,15 @@ def test_pipeline_eval_run_and_resume(tiny_run, capsys):
     # other settings on the same records are refused
     assert cli_main([*argv[:-1], "4"]) == 2
     assert "other settings" in capsys.readouterr().err
+    # the report re-runs a recorded episode with both cameras and films it
+    out = run / "report"
+    assert cli_main(["report", str(run), "--out", str(out), "--no-umap", "--video", "2:T2:0"]) == 0
+    video = json.loads((out / "report.json").read_text())["videos"][0]
+    assert video["task"] == lifelong[1] and video["matches_record"]
+    import imageio.v3 as iio
+
+    gif = iio.imread(out / video["gif"], index=None)
+    assert gif.shape[0] == 3 and gif.shape[1:3] == (128, 256)
 
 
 @pytest.mark.sim

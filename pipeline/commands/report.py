@@ -24,6 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--umap-per-task", type=int, default=200, help="windows sampled per task (default 200)"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the UMAP sampling and embedding")
+    parser.add_argument(
+        "--video",
+        action="append",
+        metavar="STAGE:TASK:EPISODE",
+        help="re-run a recorded episode of the first RUN and save it as a GIF (stage 1-based; TASK a name or "
+        "T<j> for lifelong task j); repeatable",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -43,7 +50,17 @@ def main(args: argparse.Namespace) -> int:
             "per_task": args.umap_per_task,
             "seed": args.seed,
         }
-    doc = write_report([Path(r) for r in args.runs], Path(args.out), umap)
+    videos = [_parse_video(v) for v in args.video or []]
+    doc = write_report([Path(r) for r in args.runs], Path(args.out), umap, videos)
     print(doc["table_markdown"])
     print(f"\nreport written to {Path(args.out) / 'report.md'}")
     return 0
+
+
+def _parse_video(text: str) -> tuple[int, str, int]:
+    from featurestore.errors import InputError
+
+    parts = text.split(":")
+    if len(parts) != 3 or not parts[0].isdigit() or not parts[2].isdigit() or int(parts[0]) < 1:
+        raise InputError(f"--video {text!r}: expected STAGE:TASK:EPISODE, e.g. 2:T1:0")
+    return int(parts[0]) - 1, parts[1], int(parts[2])
