@@ -9,7 +9,7 @@ cost is the same):
 - bytes per step of this store (stored, compressed), of per-window float32 ``.pt`` files, and of raw image
   replay (the demo HDF5 bytes per step), plus a P=0.5 replay buffer's referenced bytes.
 
-    nice -n 10 .venv/bin/python bench/bench_store.py --data data/demos --suite libero_object --tasks 0,1 \
+    nice -n 10 .venv/bin/python bench/bench_store.py [--data data/demos] --suite libero_object --tasks 0,1 \
         --out bench/results/store.md
 """
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import io
 import logging
+import os
 import shlex
 import sys
 import tempfile
@@ -37,7 +38,8 @@ from pipeline.encode import EncodeConfig, EncoderSpec, StepEncoder, read_episode
 
 def parse() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", required=True)
+    p.add_argument("--data", help="demo dir; default: render random-walk episodes (see --render)")
+    p.add_argument("--render", default="3x80", help="without --data: EPISODESxSTEPS per task to render")
     p.add_argument("--suite", default="libero_object")
     p.add_argument("--tasks", default="0,1")
     p.add_argument("--checkpoint")
@@ -46,6 +48,38 @@ def parse() -> argparse.Namespace:
     p.add_argument("--windows", type=int, default=40, help="windows encoded one by one (authors' way)")
     p.add_argument("--out", default="bench/results/store.md")
     return p.parse_args()
+
+
+def render_demos(out: Path, suite: str, tasks: list[int], episodes: int, steps: int) -> None:
+    """Real LIBERO frames for the bench: seeded random-walk episodes (not demonstrations of success)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from eval.envs import make_env
+    from pipeline.demos import DemoFileWriter, Episode
+    from pipeline.demos.schema import demo_file_name
+
+    for task in tasks:
+        env = make_env(suite, task)
+        header = {"problem_info": env.problem_info, "bddl_file_name": str(env.task.bddl_file), "env_args": {}}
+        writer = DemoFileWriter(out / suite / demo_file_name(env.task.name), header)
+        rng = np.random.default_rng(task)
+        for ep in range(episodes):
+            obs = env.reset(ep)
+            record: dict[str, list] = {k: [] for k in obs}
+            actions, states, robot = [], [], []
+            for _ in range(steps):
+                for k, v in obs.items():
+                    record[k].append(v)
+                states.append(env.sim_state())
+                robot.append(env.robot_state())
+                actions.append(np.concatenate([rng.uniform(-0.3, 0.3, 6), [-1.0]]))
+                obs, _ = env.step(actions[-1])
+            arrays = {k: np.stack(v) for k, v in record.items()}
+            writer.append(
+                Episode(arrays, np.stack(actions), np.stack(states), np.stack(robot), env.model_xml())
+            )
+        writer.finish()
+        env.close()
 
 
 def checkpoint_for(args: argparse.Namespace, tmp: Path) -> str:
@@ -171,9 +205,19 @@ def sizes(store: FeatureStore, window: int) -> dict:
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args = parse()
+    load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="bench_store_") as tmp_name:
         tmp = Path(tmp_name)
         checkpoint = checkpoint_for(args, tmp)
+        if not args.data:
+            episodes, steps = (int(x) for x in args.render.split("x"))
+            args.data = str(tmp / "demos")
+            render_demos(
+                Path(args.data), args.suite, [int(t) for t in args.tasks.split(",")], episodes, steps
+            )
+            data_note = f"rendered random-walk episodes ({args.render} per task, real LIBERO frames)"
+        else:
+            data_note = args.data
         tasks = resolve_tasks(args.data, args.suite, tuple(args.tasks.split(",")))
         runs, store_path = encode_runs(args, checkpoint, tasks, tmp)
         store = FeatureStore.open(store_path)
@@ -186,8 +230,8 @@ def main() -> None:
             "",
             f"Command: `nice -n 10 .venv/bin/python {' '.join(shlex.quote(a) for a in sys.argv)}`",
             "",
-            f"Machine: {torch.get_num_threads()} torch threads available, CPU shared with other jobs. Data: "
-            f"{args.data} {args.suite} tasks {args.tasks}, {store.n_steps} steps ({2 * store.n_steps} frames), "
+            f"Machine: {os.cpu_count()} cores shared with other jobs (load average {load:.1f} at start). Data: "
+            f"{data_note}, {args.suite} tasks {args.tasks}, {store.n_steps} steps ({2 * store.n_steps} frames), "
             f"encoder: front of {'--checkpoint' if args.checkpoint else f'preset {args.preset} (untrained head)'}, "
             f"E={store.attrs['E']}, M={store.attrs['M']}, window L={window}.",
             "",
