@@ -268,7 +268,7 @@ _INTERRUPTED = textwrap.dedent(
 
 @pytest.mark.sim
 def test_interrupted_eval_resumes_without_rerunning(tmp_path):
-    """SIGKILL a 2-worker eval after its first records, re-run: only the missing episodes run."""
+    """SIGKILL a 2-worker eval after its first records, re-run on dask: only the missing episodes run."""
     out, total = tmp_path / "eval", 6
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen(
@@ -278,20 +278,27 @@ def test_interrupted_eval_resumes_without_rerunning(tmp_path):
         start_new_session=True,
     )
     log = EpisodeLog(out / "episodes.jsonl")
-    deadline = time.monotonic() + 150
+    deadline = time.monotonic() + 400  # generous: worker start-up is slow on a loaded 2-core machine
     while time.monotonic() < deadline and proc.poll() is None and len(log.read()) < 2:
         time.sleep(0.2)
+    still_running = proc.poll() is None
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     before = log.read()
-    assert 2 <= len(before) < total, "the eval finished before it could be interrupted"
+    assert still_running and 2 <= len(before) < total, f"not interrupted mid-way ({len(before)} records)"
 
     from eval.envs import EnvConfig
 
     config = EvalConfig(episodes=total, max_steps=3)
     specs = episode_specs(0, [("libero_object", TASK0)], "lifelong", config)
     plan = make_plan(out, specs, ActorSource("zero"), EnvConfig(cameras=False), config)
-    written = run_episodes(plan.jobs, plan.episode_log, workers=1, progress=False)
+    from distributed import LocalCluster
+
+    # resume on a dask cluster (the --scheduler path)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        written = run_episodes(
+            plan.jobs, plan.episode_log, scheduler=cluster.scheduler_address, progress=False
+        )
     assert {r.key for r in written}.isdisjoint({r.key for r in before})
     after = log.read()
     assert sorted(r.episode for r in after) == list(range(total))
