@@ -34,12 +34,35 @@ _OBJECT_TASKS = {
 _BASKET = PlaceTarget("site", "basket_1_contain_region", top_object="basket_1", release_gap=0.02)
 
 
-def _object_suite(obj: str) -> Callable[[int], Expert]:
-    return lambda seed: PickPlaceExpert(obj, _BASKET, seed)
+_GOAL_PICK_PLACE = {
+    "put_the_bowl_on_the_stove": (
+        "akita_black_bowl_1",
+        PlaceTarget("site", "flat_stove_1_cook_region", top_object="flat_stove_1", release_gap=0.02),
+    ),
+    "put_the_wine_bottle_on_top_of_the_cabinet": (
+        "wine_bottle_1",
+        PlaceTarget("site", "wooden_cabinet_1_top_side", release_gap=0.015),
+    ),
+    "put_the_bowl_on_top_of_the_cabinet": (
+        "akita_black_bowl_1",
+        PlaceTarget("site", "wooden_cabinet_1_top_side", release_gap=0.015),
+    ),
+    "put_the_cream_cheese_in_the_bowl": ("cream_cheese_1", PlaceTarget("object", "akita_black_bowl_1")),
+    "put_the_bowl_on_the_plate": ("akita_black_bowl_1", PlaceTarget("object", "plate_1", release_gap=0.015)),
+    "put_the_wine_bottle_on_the_rack": (
+        "wine_bottle_1",
+        PlaceTarget("site", "wine_rack_1_top_region", release_gap=0.02),
+    ),
+}
+
+
+def _pick_place(obj: str, target: PlaceTarget) -> Callable[[int], Expert]:
+    return lambda seed: PickPlaceExpert(obj, target, seed)
 
 
 _REGISTRY: dict[tuple[str, str], Callable[[int], Expert]] = {
-    ("libero_object", name): _object_suite(obj) for name, obj in _OBJECT_TASKS.items()
+    **{("libero_object", name): _pick_place(obj, _BASKET) for name, obj in _OBJECT_TASKS.items()},
+    **{("libero_goal", name): _pick_place(obj, target) for name, (obj, target) in _GOAL_PICK_PLACE.items()},
 }
 
 

@@ -21,6 +21,8 @@ from pipeline.experts.scene import (
 
 FINGER_REACH = 0.055  # half distance between the open fingers' outer faces, metres
 MAX_GRASP_WIDTH = 0.075  # widest object section the open Panda gripper fits around
+RIM_INSET = 0.012  # rim grasps: how far inside the outer edge the fingers close, metres
+RIM_DEPTH = 0.02  # rim grasps: how far below the rim top
 
 
 @dataclass(frozen=True)
@@ -125,10 +127,18 @@ class PickPlaceExpert(Expert):
 
     def _grasp_plan(self, env: Any) -> list[Waypoint]:
         fp = object_footprint(env, self.obj)
-        yaw = choose_yaw(fp, self._others(env), self.p.yaw_jitter)
+        others = self._others(env)
+        if 2 * fp.half_extents[1] > MAX_GRASP_WIDTH:
+            # Too wide to straddle (a bowl): pinch the rim on the side facing the robot, fingers radial.
+            direction = _rim_direction(env, fp)
+            xy = fp.center + direction * (fp.half_extents[1] - RIM_INSET) + np.asarray(self.p.grasp_offset)
+            yaw = motion.yaw_for_axis(direction) + 0.3 * self.p.yaw_jitter
+            z = fp.z_max - RIM_DEPTH
+        else:
+            yaw = choose_yaw(fp, others, self.p.yaw_jitter)
+            xy = fp.center + np.asarray(self.p.grasp_offset)
+            z = max(fp.z_max - min(self.p.grasp_depth, 0.5 * fp.height), fp.z_min + 0.01)
         quat = motion.down_quat(yaw)
-        xy = fp.center + np.asarray(self.p.grasp_offset)
-        z = max(fp.z_max - min(self.p.grasp_depth, 0.5 * fp.height), fp.z_min + 0.01)
         hover = np.array([*xy, fp.z_max + self.p.hover])
         pos, _ = eef_pose(env)
         s = self.p.speed
@@ -165,9 +175,10 @@ class PickPlaceExpert(Expert):
         held = object_footprint(env, self.obj)
         below = pos[2] - held.z_min  # eef height above the held object's bottom
         xy, top = self._target_xy_top(env)
-        others = [f for f in self._others(env)]
-        obstacle_top = max([top] + [f.z_max for f in others])
-        carry_z = min(max(obstacle_top + self.p.carry_margin + below, pos[2]), 0.6)
+        xy = xy - (held.center - pos[:2])  # put the held object's centre, not the gripper, over the target
+        path = [f.z_max for f in self._others(env) if _near_segment(f, pos[:2], xy)]
+        obstacle_top = max([top, *path])
+        carry_z = max(obstacle_top + self.p.carry_margin + below, pos[2])
         release_z = top + self.target.release_gap + below
         quat_carry = motion.down_quat(_yaw_of(quat))
         s = self.p.speed
@@ -207,6 +218,20 @@ class PickPlaceExpert(Expert):
             return
         self.stage = "grasp"
         self.follower = WaypointFollower(self._grasp_plan(env))
+
+
+def _rim_direction(env: Any, fp: Footprint) -> np.ndarray:
+    """Unit xy direction from a wide object's centre towards the robot base (the rim side to pinch)."""
+    base = np.asarray(env.robosuite_env.robots[0].base_pos)[:2]
+    d = base - fp.center
+    return d / (np.linalg.norm(d) + 1e-9)
+
+
+def _near_segment(fp: Footprint, a: np.ndarray, b: np.ndarray, margin: float = 0.08) -> bool:
+    """Whether a footprint lies within ``margin`` of the straight carry path from ``a`` to ``b`` (xy)."""
+    ab = b - a
+    t = float(np.clip((fp.center - a) @ ab / (ab @ ab + 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(fp.center - (a + t * ab))) < fp.radius + margin
 
 
 def _yaw_of(quat: np.ndarray) -> float:
