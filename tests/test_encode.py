@@ -1,6 +1,6 @@
 """`pipeline encode`: stored latents equal the online front, resume after SIGKILL is bitwise, bad input is clear.
 
-Uses the shared real demo fixture ``tiny_demo_dir`` (LIBERO-OBJECT task 0, 2 demos) and the ``tiny`` policy
+Uses the shared real demo fixture ``tiny_demo_dir`` (LIBERO-OBJECT task 0, 2 demos, cut short) and the ``tiny`` policy
 preset (real EfficientNet-Lite0 and MiniLM encoders, small head) saved as a checkpoint.
 """
 
@@ -46,12 +46,41 @@ def encode_config(kind, checkpoint, data, store, workers=0, **kw):
     return EncodeConfig(spec, str(data), str(store), "libero_object", ("0",), workers=workers, **kw)
 
 
+SHORT_STEPS = 40
+
+
 @pytest.fixture(scope="module")
-def latent_store(checkpoint, tiny_demo_dir, tmp_path_factory) -> Path:
+def short_demo_dir(tiny_demo_dir, tmp_path_factory) -> Path:
+    """The shared real demos cut to their first SHORT_STEPS steps, each written twice (real frames, LIBERO's
+    layout): 4 short episodes keep the encodes fast."""
+    from pipeline.demos import DemoFileWriter, Episode, find_demo_files, open_demo_file
+
+    out = tmp_path_factory.mktemp("short_demos")
+    for path in find_demo_files(tiny_demo_dir, "libero_object").values():
+        source = open_demo_file(path)
+        header = {k: v for k, v in source.attrs.items() if k not in ("num_demos", "total")}
+        writer = DemoFileWriter(out / "libero_object" / path.name, header)
+        for demo in [*source.demos(), *source.demos()]:  # 4 episodes: room to kill an encode mid-way
+            cut = slice(0, SHORT_STEPS)
+            writer.append(
+                Episode(
+                    {k: v[cut] for k, v in demo.obs.items()},
+                    demo.actions[cut],
+                    demo.states[cut],
+                    demo.robot_states[cut],
+                    demo.model_file,
+                )
+            )
+        writer.finish()
+    return out
+
+
+@pytest.fixture(scope="module")
+def latent_store(checkpoint, short_demo_dir, tmp_path_factory) -> Path:
     from pipeline.encode import run_encode
 
     path = tmp_path_factory.mktemp("stores") / "latents.zarr"
-    run_encode(encode_config("latents", checkpoint, tiny_demo_dir, path))
+    run_encode(encode_config("latents", checkpoint, short_demo_dir, path))
     return path
 
 
@@ -63,8 +92,8 @@ def tree_digest(root: Path) -> dict[str, str]:
     }
 
 
-def test_latents_equal_online_front(latent_store, checkpoint, tiny_demo_dir):
-    from pipeline.demos.reader import open_demo_file
+def test_latents_equal_online_front(latent_store, checkpoint, short_demo_dir):
+    from pipeline.demos import open_demo_file
     from train.checkpoint import load_checkpoint
 
     policy, _, _ = load_checkpoint(checkpoint)
@@ -73,7 +102,7 @@ def test_latents_equal_online_front(latent_store, checkpoint, tiny_demo_dir):
     assert store.fingerprint == policy.front.fingerprint()
     assert store.attrs["token_layout"] == ["agentview", "eye_in_hand", "state", "language"]
     eps = store.episodes()
-    assert len(eps) == 2 and store.complete and store.tasks[0].split == "base"
+    assert len(eps) == 4 and store.complete and store.tasks[0].split == "base"
     for i in range(len(eps)):
         demo = open_demo_file(eps.source_file[i]).demo(eps.demo_key[i])
         obs = {
@@ -96,24 +125,24 @@ def test_latents_equal_online_front(latent_store, checkpoint, tiny_demo_dir):
     np.testing.assert_array_equal(window[:3], np.repeat(window[:1], 3, axis=0))
 
 
-def test_rerun_skips_and_other_fingerprint_refused(latent_store, checkpoint, tiny_demo_dir, tmp_path):
+def test_rerun_skips_and_other_fingerprint_refused(latent_store, checkpoint, short_demo_dir, tmp_path):
     from pipeline.encode import run_encode
     from train.checkpoint import save_checkpoint
     from train.config import PRESETS
     from train.policy import Policy
 
     before = tree_digest(latent_store)
-    run_encode(encode_config("latents", checkpoint, tiny_demo_dir, latent_store))  # nothing left to do
+    run_encode(encode_config("latents", checkpoint, short_demo_dir, latent_store))  # nothing left to do
     assert tree_digest(latent_store) == before
     torch.manual_seed(1)
     other = tmp_path / "other.pt"
     save_checkpoint(other, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 1})
     with pytest.raises(FingerprintMismatch):
-        run_encode(encode_config("latents", other, tiny_demo_dir, latent_store))
+        run_encode(encode_config("latents", other, short_demo_dir, latent_store))
     assert tree_digest(latent_store) == before
 
 
-def test_sigkill_midway_then_rerun_is_bitwise_identical(latent_store, checkpoint, tiny_demo_dir, tmp_path):
+def test_sigkill_midway_then_rerun_is_bitwise_identical(latent_store, checkpoint, short_demo_dir, tmp_path):
     """Kill a dask encode (1 worker process) after its first committed episode, re-run (inline): same bytes
     as the uninterrupted inline run."""
     target = tmp_path / "killed.zarr"
@@ -127,7 +156,7 @@ def test_sigkill_midway_then_rerun_is_bitwise_identical(latent_store, checkpoint
         "--checkpoint",
         str(checkpoint),
         "--data",
-        str(tiny_demo_dir),
+        str(short_demo_dir),
         "--store",
         str(target),
         "--suite",
@@ -140,23 +169,27 @@ def test_sigkill_midway_then_rerun_is_bitwise_identical(latent_store, checkpoint
         "16",
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(
-        cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
-    )
+    log_file = (tmp_path / "encode.log").open("w")  # a file, not a pipe: a full pipe would block the job
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log_file, stderr=log_file, start_new_session=True)
     killed_with_partial = False
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if (target / "zarr.json").exists():
-            try:
-                committed = FeatureStore.open(target).committed
-            except InputError:
-                committed = np.zeros(0, dtype=bool)
-            if committed.any():
-                os.killpg(proc.pid, signal.SIGKILL)
-                killed_with_partial = not committed.all()
-                break
-        time.sleep(0.05)
-    proc.wait(timeout=60)
+    deadline = time.time() + 600  # generous: CI machines are shared
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if (target / "zarr.json").exists():
+                try:
+                    committed = FeatureStore.open(target).committed
+                except InputError:
+                    committed = np.zeros(0, dtype=bool)
+                if committed.any():
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    killed_with_partial = not committed.all()
+                    break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+        log_file.close()
     assert killed_with_partial, "the encode was not caught mid-way"
     partial = FeatureStore.open(target)
     assert not partial.complete and len(partial.episodes()) >= 1
@@ -173,13 +206,13 @@ def test_sigkill_midway_then_rerun_is_bitwise_identical(latent_store, checkpoint
     assert tree_digest(target) == tree_digest(latent_store)
 
 
-def test_backbone_store_matches_backbone(checkpoint, tiny_demo_dir, tmp_path):
-    from pipeline.demos.reader import open_demo_file
+def test_backbone_store_matches_backbone(checkpoint, short_demo_dir, tmp_path):
+    from pipeline.demos import open_demo_file
     from pipeline.encode import run_encode
     from train.checkpoint import load_checkpoint
 
     path = tmp_path / "backbone.zarr"
-    run_encode(encode_config("backbone", checkpoint, tiny_demo_dir, path))
+    run_encode(encode_config("backbone", checkpoint, short_demo_dir, path))
     policy, _, _ = load_checkpoint(checkpoint)
     store = FeatureStore.open(path, fingerprint=policy.front.backbone_fingerprint())
     assert set(store.specs) == {"backbone/agentview", "backbone/eye_in_hand", "proprio", "actions"}
@@ -198,7 +231,7 @@ def test_backbone_store_matches_backbone(checkpoint, tiny_demo_dir, tmp_path):
     assert store.task_language.shape == (1, policy.front.language_dim)
 
 
-def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, tiny_demo_dir, tmp_path):
+def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, short_demo_dir, tmp_path):
     from pipeline.cli import main
     from pipeline.encode import EncoderSpec, run_encode
 
@@ -213,7 +246,7 @@ def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, tiny_demo_dir, tm
         run_encode(encode_config("latents", checkpoint, empty, store))
     broken = tmp_path / "broken" / "libero_object"
     broken.mkdir(parents=True)
-    (src,) = (Path(tiny_demo_dir) / "libero_object").glob("*_demo.hdf5")
+    (src,) = (Path(short_demo_dir) / "libero_object").glob("*_demo.hdf5")
     (broken / src.name).write_bytes(src.read_bytes()[:4096])  # truncated HDF5
     assert (
         main(
@@ -241,7 +274,7 @@ def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, tiny_demo_dir, tm
                 "--checkpoint",
                 str(tmp_path / "missing.pt"),
                 "--data",
-                str(tiny_demo_dir),
+                str(short_demo_dir),
                 "--store",
                 str(store),
                 "--tasks",
