@@ -221,7 +221,7 @@ def encode_episode(spec: EncoderSpec, job: EpisodeJob) -> tuple[int, dict[str, n
 # ------------------------------------------------------------------------------------------- demo files
 def read_episode(path: str, demo_key: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The observation arrays the encoder needs and the actions of one demo (via ``pipeline.demos``)."""
-    from pipeline.demos.reader import open_demo_file
+    from pipeline.demos import open_demo_file
 
     demo = open_demo_file(path).demo(demo_key, obs_keys=(*IMAGE_KEYS, *PROPRIO_KEYS))
     obs = {k: np.asarray(demo.obs[k]) for k in (*IMAGE_KEYS, *PROPRIO_KEYS)}
@@ -245,7 +245,7 @@ def resolve_tasks(data_dir: str, suite: str, wanted: Sequence[str]) -> list[Sour
 
     ``wanted`` narrows them by task name or by position in the protocol (``0``.. base, then lifelong).
     """
-    from pipeline.demos.reader import find_demo_files, open_demo_file
+    from pipeline.demos import find_demo_files, open_demo_file
     from train.protocols import get_protocol, task_name
 
     protocol = get_protocol(suite)
@@ -285,7 +285,7 @@ def resolve_tasks(data_dir: str, suite: str, wanted: Sequence[str]) -> list[Sour
 
 def demo_lengths(path: Path) -> list[tuple[str, int]]:
     """(demo key, length) of each demo of a file, in natural key order."""
-    from pipeline.demos.reader import open_demo_file
+    from pipeline.demos import open_demo_file
 
     lengths = dict(open_demo_file(path).lengths)
     return [(k, int(lengths[k])) for k in sorted(lengths, key=_natural_key)]
