@@ -76,6 +76,8 @@ class DecoderConfig:
     layers: int = 4
     heads: int = 4
     dropout: float = 0.15
+    # Width of each block's MLP as a multiple of E (GPT-2 uses 4).
+    mlp_ratio: int = 4
 
 
 @dataclass
@@ -174,11 +176,19 @@ def _paper() -> PolicyConfig:
 
 
 def _cpu() -> PolicyConfig:
-    # Sized for 2 shared CPU cores: 6 base tasks x 20 demos (~21k windows) train in ~15 minutes.
+    # Sized for 2 shared CPU cores: 8 x 100 batches of 64 windows (~2.4 passes over 6 base tasks x 20 demos)
+    # in ~15 minutes; GPT-2 blocks with a 2E-wide MLP cost 0.6x the standard 4E (measured).
     return PolicyConfig(
         name="cpu",
+        decoder=DecoderConfig(layers=4, heads=4, dropout=0.15, mlp_ratio=2),
         train=TrainConfig(
-            batch_size=64, epochs=20, lr=3e-4, weight_decay=0.01, warmup_steps=200, schedule="cosine"
+            batch_size=64,
+            epochs=8,
+            lr=3e-4,
+            weight_decay=0.01,
+            warmup_steps=100,
+            schedule="cosine",
+            max_windows_per_epoch=6400,
         ),
     )
 

@@ -57,6 +57,7 @@ class Back(nn.Module):
             n_embd=config.embed_dim,
             n_layer=d.layers,
             n_head=d.heads,
+            n_inner=d.mlp_ratio * config.embed_dim,
             resid_pdrop=d.dropout,
             embd_pdrop=d.dropout,
             attn_pdrop=d.dropout,
