@@ -109,7 +109,8 @@ def test_g_is_the_last_steps_language_token_output(tiny):
     L, e = tiny.config.window, tiny.config.embed_dim
     H = torch.randn(3, L, NUM_TOKENS, e)
     out = tiny.back(H)
-    hidden = tiny.back.decoder(inputs_embeds=H.reshape(3, L * NUM_TOKENS, e)).last_hidden_state
+    tokens = tiny.back.input_norm(H.reshape(3, L * NUM_TOKENS, e))
+    hidden = tiny.back.decoder(inputs_embeds=tokens).last_hidden_state
     assert torch.allclose(out.g, hidden[:, (L - 1) * NUM_TOKENS + LANGUAGE_TOKEN])
     H2 = H.clone()
     H2[:, 0, 0] += torch.randn(e)  # the first step's image token is seen through the causal mask

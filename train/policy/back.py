@@ -64,6 +64,12 @@ class Back(nn.Module):
             use_cache=False,
         )
         self.decoder = GPT2Model(gpt2_config)
+        # GPT-2 is initialised for input embeddings of std ~initializer_range (0.02); the front's tokens are O(1).
+        # Unscaled, each position's own token would dominate its residual stream and g (read at the language
+        # token) would start as nearly the language embedding alone. A LayerNorm whose gain starts at
+        # initializer_range puts the tokens on GPT-2's scale, so attention can mix the window into g from the start.
+        self.input_norm = nn.LayerNorm(config.embed_dim)
+        nn.init.constant_(self.input_norm.weight, gpt2_config.initializer_range)
         self.decoder.wte.requires_grad_(False)  # unused: tokens come in as inputs_embeds
         self.head = GMMHead(config.embed_dim, config.head)
 
@@ -79,7 +85,8 @@ class Back(nn.Module):
                 f"back expects H [B, L<={self.window}, {NUM_TOKENS}, {self.embed_dim}], got {tuple(H.shape)}"
             )
         b, length = H.shape[:2]
-        hidden = self.decoder(inputs_embeds=H.float().reshape(b, length * NUM_TOKENS, self.embed_dim))
+        tokens = self.input_norm(H.float().reshape(b, length * NUM_TOKENS, self.embed_dim))
+        hidden = self.decoder(inputs_embeds=tokens)
         g = hidden.last_hidden_state[:, (length - 1) * NUM_TOKENS + LANGUAGE_TOKEN]
         return BackOutput(gmm=self.head(g), g=g)
 
