@@ -115,8 +115,9 @@ def train_lifelong(
             log.info("stage %d/%d already finished: resumed from %s", stage + 1, len(stages), ckpt)
             continue
         summary = _train_stage(ctx, algorithm, stage, buffer, latent)
-        for task in stage_tasks[stage]:
-            buffer.add_task(store, task)
+        if algorithm.replay_source is not None:
+            for task in stage_tasks[stage]:
+                buffer.add_task(store, task)
         nbytes = buffer.nbytes(store, window=policy.config.window)
         summary.buffer_steps, summary.buffer_bytes = int(nbytes["steps"]), int(nbytes["bytes"])
         buffer.save(_buffer_path(out, stage))
