@@ -12,6 +12,8 @@ import torch
 from eval.report import aggregate, load_run_result, table_markdown
 from pipeline.cli import main as cli_main
 
+torch.set_num_threads(1)  # 2 shared cores: avoid OpenMP oversubscription
+
 TASKS = ["butter", "milk", "pudding", "juice"]
 
 

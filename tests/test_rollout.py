@@ -22,6 +22,8 @@ from eval.rollout import PolicyRunner, RingWindow, ZeroActor, run_episode
 from eval.workers import ActorSource, pending, run_episodes
 from featurestore.errors import InputError
 
+torch.set_num_threads(1)  # 2 shared cores: avoid OpenMP oversubscription
+
 REPO = Path(__file__).resolve().parents[1]
 TASK0 = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
 
