@@ -10,6 +10,15 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread() -> None:
+    """Tests use one torch thread: on this 2-core VM two threads were up to 16x slower at small batch sizes,
+    and sim tests run renderer threads beside torch."""
+    import torch
+
+    torch.set_num_threads(1)
+
 TINY_SUITE = "libero_object"
 TINY_TASK = 0
 TINY_DEMOS = 2
