@@ -1,0 +1,38 @@
+"""`pipeline run`: every planned stage is a valid subcommand invocation; finished stages are skipped."""
+
+import pytest
+
+from featurestore.errors import InputError
+from pipeline import cli
+from pipeline.run import RunConfig, plan_stages, run_pipeline
+
+
+def test_every_planned_stage_parses_as_a_subcommand():
+    parser = cli.build_parser()
+    stages = plan_stages(RunConfig(algos=("mlr", "mlr_ifa"), seeds=(0, 1)))
+    names = [s.name for s in stages]
+    assert names[:3] == ["demos", "pretrain", "encode"] and names[-1] == "report"
+    assert sum(n.startswith("lifelong:") for n in names) == 4
+    for stage in stages:
+        parser.parse_args(stage.argv)
+    assert "demos" not in [s.name for s in plan_stages(RunConfig(data="official/"))]
+
+
+def test_rerun_skips_finished_stages_and_refuses_other_settings(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(cli, "main", lambda argv: calls.append(argv[0]) or 0)
+    config = RunConfig(out=str(tmp_path), algos=("mlr",))
+    run_pipeline(config)
+    first = list(calls)
+    assert first == ["demos", "pretrain", "encode", "lifelong", "eval", "report"]
+    run_pipeline(config)
+    assert calls == first  # nothing re-run
+    with pytest.raises(InputError, match="other settings"):
+        run_pipeline(RunConfig(out=str(tmp_path), algos=("sequential",)))
+
+
+def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path, monkeypatch):
+    monkeypatch.setattr(cli, "main", lambda argv: 1 if argv[0] == "encode" else 0)
+    with pytest.raises(InputError, match="stage encode failed"):
+        run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)))
+    assert '"encode"' not in (tmp_path / "progress.json").read_text()
