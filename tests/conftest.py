@@ -19,6 +19,7 @@ def _one_torch_thread() -> None:
 
     torch.set_num_threads(1)
 
+
 TINY_SUITE = "libero_object"
 TINY_TASK = 0
 TINY_DEMOS = 2

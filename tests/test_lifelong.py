@@ -71,7 +71,9 @@ def _config(algo: str, **kw):
 
 
 @pytest.mark.parametrize("algo", sorted(ALGORITHMS))
-def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(algo, tmp_path, tiny_policy_ckpt, monkeypatch):
+def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(
+    algo, tmp_path, tiny_policy_ckpt, monkeypatch
+):
     policy, config, ckpt = tiny_policy_ckpt
     store = _make_store(tmp_path / "store.zarr", policy, config)
     front_before = {k: v.clone() for k, v in policy.front.state_dict().items()}
@@ -81,7 +83,14 @@ def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(algo, tmp_path,
         monkeypatch.setattr(h5py, "File", lambda *a, **k: pytest.fail("opened an HDF5 file"))
     loader = _raw_frames if algo == "er" else (lambda *a: pytest.fail("read raw frames"))
     summaries = train_lifelong(
-        store, policy, ckpt, _config(algo), tmp_path / "run", [["task_a"], ["task_b"]], [], frame_loader=loader
+        store,
+        policy,
+        ckpt,
+        _config(algo),
+        tmp_path / "run",
+        [["task_a"], ["task_b"]],
+        [],
+        frame_loader=loader,
     )
     assert [s.new_tasks for s in summaries] == [["task_a"], ["task_b"]]
     for key, value in policy.front.state_dict().items():
@@ -109,7 +118,13 @@ def test_replay_keeps_about_p_of_each_finished_task(tmp_path, tiny_policy_ckpt):
     policy, config, ckpt = tiny_policy_ckpt
     store = _make_store(tmp_path / "store.zarr", policy, config)
     train_lifelong(
-        store, policy, ckpt, _config("mlr", epochs=1), tmp_path / "run", [["task_a"], ["task_b"], ["task_c"]], []
+        store,
+        policy,
+        ckpt,
+        _config("mlr", epochs=1),
+        tmp_path / "run",
+        [["task_a"], ["task_b"], ["task_c"]],
+        [],
     )
     summary = json.loads((tmp_path / "run" / "stages" / "stage_02.json").read_text())
     per_task = EPISODES_PER_TASK * LENGTH
