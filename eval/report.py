@@ -19,7 +19,7 @@ import numpy as np
 
 from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
 from featurestore.errors import InputError
-from featurestore.persist import atomic_path, write_json_atomic
+from featurestore.persist import atomic_path, save_figure_png, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -160,11 +160,7 @@ def plot_heatmap(res: RunResult, path: Path) -> Path:
     ax.set_xlabel("lifelong task")
     ax.set_title(res.label, fontsize=9)
     fig.colorbar(image, ax=ax, label="success %")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    return save_figure_png(fig, path)
 
 
 def write_report(

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from featurestore.errors import InputError
-from featurestore.persist import atomic_path
+from featurestore.persist import atomic_path, save_figure_png
 
 log = logging.getLogger(__name__)
 
@@ -83,11 +83,7 @@ def plot_umap(
     ax.set_xticks([])
     ax.set_yticks([])
     ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5), markerscale=2)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    return save_figure_png(fig, path)
 
 
 def umap_of_run(

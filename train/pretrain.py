@@ -234,7 +234,7 @@ def plot_losses(path: Path, epoch_losses: list[float], step_losses: list[float],
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from featurestore.persist import atomic_path
+    from featurestore.persist import save_figure_png
 
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     ax.plot(
@@ -245,7 +245,4 @@ def plot_losses(path: Path, epoch_losses: list[float], step_losses: list[float],
     ax.set_ylabel("GMM NLL (nats / action)")
     ax.set_title("pretraining loss")
     ax.legend()
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    save_figure_png(fig, path, dpi=100)

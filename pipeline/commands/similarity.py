@@ -111,7 +111,7 @@ def _plot(path: str, ids, sims) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from featurestore.persist import atomic_path
+    from featurestore.persist import save_figure_png
 
     fig, axes = plt.subplots(1, len(sims), figsize=(4.5 * len(sims), 4), squeeze=False)
     for ax, (modality, sim) in zip(axes[0], sims.items(), strict=True):
@@ -120,7 +120,4 @@ def _plot(path: str, ids, sims) -> None:
         ax.set_xticks(range(len(ids)), ids)
         ax.set_yticks(range(len(ids)), ids)
         fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
+    save_figure_png(fig, path, dpi=120)
