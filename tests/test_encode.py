@@ -21,6 +21,7 @@ import torch
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore, FingerprintMismatch
 from featurestore.verify import verify
+from pipeline.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -232,7 +233,6 @@ def test_backbone_store_matches_backbone(checkpoint, short_demo_dir, tmp_path):
 
 
 def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, short_demo_dir, tmp_path):
-    from pipeline.cli import main
     from pipeline.encode import EncoderSpec, run_encode
 
     with pytest.raises(InputError, match="--checkpoint"):
@@ -248,41 +248,13 @@ def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, short_demo_dir, t
     broken.mkdir(parents=True)
     (src,) = (Path(short_demo_dir) / "libero_object").glob("*_demo.hdf5")
     (broken / src.name).write_bytes(src.read_bytes()[:4096])  # truncated HDF5
-    assert (
-        main(
-            [
-                "encode",
-                "--checkpoint",
-                str(checkpoint),
-                "--data",
-                str(broken.parent),
-                "--store",
-                str(store),
-                "--tasks",
-                "0",
-                "--workers",
-                "0",
-            ]
-        )
-        == 2
-    )
+    assert _cli_encode(checkpoint, broken.parent, store) == 2
     assert not store.exists()
-    assert (
-        main(
-            [
-                "encode",
-                "--checkpoint",
-                str(tmp_path / "missing.pt"),
-                "--data",
-                str(short_demo_dir),
-                "--store",
-                str(store),
-                "--tasks",
-                "0",
-                "--workers",
-                "0",
-            ]
-        )
-        == 2
-    )
+    assert _cli_encode(tmp_path / "missing.pt", short_demo_dir, store) == 2
     assert not store.exists()
+
+
+def _cli_encode(checkpoint, data, store) -> int:
+    """`pipeline encode` of task 0, inline; returns the exit code."""
+    argv = ["encode", "--checkpoint", str(checkpoint), "--data", str(data), "--store", str(store)]
+    return main([*argv, "--tasks", "0", "--workers", "0"])

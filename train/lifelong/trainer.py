@@ -9,9 +9,10 @@ killed run resumes after the last finished stage and, with per-stage seeds, ends
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -160,8 +161,6 @@ def _write_run_file(
     }
     run_file = out / RUN_FILE
     if run_file.is_file():
-        import json
-
         old = json.loads(run_file.read_text())
         if {k: old.get(k) for k in meta} != meta:
             changed = sorted(k for k in meta if old.get(k) != meta[k])
@@ -405,8 +404,6 @@ def _task_of_steps(store: FeatureStore, steps: np.ndarray) -> np.ndarray:
 
 
 def _save_stage(out: Path, stage: int, policy: Policy, config: LifelongConfig, summary: StageSummary) -> None:
-    from dataclasses import asdict
-
     write_json_atomic(stage_summary_path(out, stage), asdict(summary))
     with atomic_path(stage_checkpoint_path(out, stage)) as tmp:
         torch.save(
