@@ -123,6 +123,22 @@ def test_g_is_the_last_steps_language_token_output(tiny):
         tiny.back.act(H, mode="median")
 
 
+def test_every_step_nll_is_the_mean_of_each_causal_prefix_nll(tiny):
+    tiny.eval()  # dropout off: the prefix outputs must be exact
+    config = tiny.config
+    b, L = 3, config.window
+    H = torch.randn(b, L, NUM_TOKENS, config.embed_dim, generator=torch.Generator().manual_seed(1))
+    actions = torch.rand(b, L, 7, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    with torch.no_grad():
+        every = tiny.back.nll(H, actions, torch.ones(b, L, dtype=torch.bool))
+        prefixes = [tiny.back.nll(H[:, : j + 1], actions[:, j]) for j in range(L)]
+        last_only = tiny.back.nll(H, actions, torch.eye(L, dtype=torch.bool)[-1].expand(b, L))
+    assert torch.allclose(every, torch.stack(prefixes).mean(), atol=1e-5)
+    assert torch.allclose(last_only, tiny.back.nll(H, actions[:, -1]), atol=1e-6)
+    with pytest.raises(InputError, match="valid"):
+        tiny.back.nll(H, actions)
+
+
 def test_gmm_log_prob_matches_torch_distributions():
     g = torch.Generator().manual_seed(0)
     b, k, a = 16, 5, 7

@@ -13,7 +13,7 @@ from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
 from train.checkpoint import load_checkpoint
 from train.config import preset
 from train.policy import NUM_TOKENS, Policy
-from train.pretrain import StepData, pretrain, window_tokens
+from train.pretrain import StepData, pretrain, valid_steps, window_tokens
 
 torch.set_num_threads(1)
 FEATURE = (112, 8, 8)  # EfficientNet-Lite0 after block 10 at 128x128
@@ -105,6 +105,22 @@ def test_pretrain_loss_falls_checkpoints_and_resumes_exactly(store, tmp_path):
     assert meta["task_names"] == ["task0", "task1", "task2"] and "optimizer" in meta
     H = torch.randn(4, config.window, NUM_TOKENS, config.embed_dim)
     assert torch.allclose(a.back.act(H), b.back.act(H), atol=1e-4)
+
+
+def test_valid_steps_mask_only_the_start_padding(store):
+    windows = store.window_index(np.array([0, 2, 11]), 4)  # episode of 12 steps starting at row 0
+    np.testing.assert_array_equal(windows[:2], [[0, 0, 0, 0], [0, 0, 1, 2]])
+    np.testing.assert_array_equal(
+        valid_steps(windows), [[False, False, False, True], [False, True, True, True], [True] * 4]
+    )
+
+
+def test_every_step_loss_trains(store, tmp_path):
+    config = _config(3)
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train, loss_steps="all"))
+    result = pretrain(config, store, [0, 1, 2], tmp_path / "every", progress=False)
+    assert result.epoch_losses[-1] < result.epoch_losses[0] - 1.0
+    assert load_checkpoint(result.checkpoint)[1].train.loss_steps == "all"
 
 
 def test_bad_store_is_a_clear_error(tmp_path):

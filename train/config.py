@@ -18,6 +18,7 @@ BACKBONES = ("efficientnet_lite0", "clip")
 LANGUAGE_ENCODERS = ("minilm", "clip")
 ORIENTATIONS = ("flip_vertical", "rotate_180", "none")
 SCHEDULES = ("linear", "cosine", "constant")
+LOSS_STEPS = ("last", "all")
 
 
 @dataclass
@@ -104,6 +105,9 @@ class TrainConfig:
     seed: int = 0
     # At most this many windows per epoch (0 = every window once).
     max_windows_per_epoch: int = 0
+    # Which steps of a window the BC loss covers: the last (the acting position) or every step, each from its
+    # causal prefix (LIBERO's BC-Transformer loss; L targets per window at the same decoder cost).
+    loss_steps: str = "last"
 
 
 @dataclass
@@ -135,6 +139,7 @@ def validate(config: PolicyConfig) -> None:
         ),
         (config.vision.orientation in ORIENTATIONS, f"vision.orientation must be one of {ORIENTATIONS}"),
         (config.train.schedule in SCHEDULES, f"train.schedule must be one of {SCHEDULES}"),
+        (config.train.loss_steps in LOSS_STEPS, f"train.loss_steps must be one of {LOSS_STEPS}"),
         (0 <= config.vision.feature_block <= 16, "vision.feature_block must be in 0..16"),
         (config.embed_dim % config.decoder.heads == 0, "embed_dim must be divisible by decoder.heads"),
         (config.window >= 1, "window must be >= 1"),

@@ -85,6 +85,13 @@ def window_tokens(
     return tokens[torch.from_numpy(inverse)].reshape(*windows.shape, NUM_TOKENS, -1)
 
 
+def valid_steps(windows: np.ndarray) -> np.ndarray:
+    """[B, L] bool: False at the repeated-first-step padding of windows that start before their episode."""
+    valid = np.ones(windows.shape, dtype=bool)
+    valid[:, :-1] = windows[:, :-1] != windows[:, 1:]
+    return valid
+
+
 def lr_lambda(config: TrainConfig, total_steps: int):
     """Linear warm-up, then ``schedule`` (linear or cosine decay to 0, or constant)."""
 
@@ -172,9 +179,12 @@ def pretrain(
             range(0, len(order), tc.batch_size), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress
         )
         for lo in bar:
-            picked = order[lo : lo + tc.batch_size]
-            H = window_tokens(policy, data, data.windows[picked], language)
-            loss = policy.back.nll(H, data.actions[data.steps[picked]])
+            windows = data.windows[order[lo : lo + tc.batch_size]]
+            H = window_tokens(policy, data, windows, language)
+            if tc.loss_steps == "all":
+                loss = policy.back.nll(H, data.actions[windows], torch.from_numpy(valid_steps(windows)))
+            else:
+                loss = policy.back.nll(H, data.actions[windows[:, -1]])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(parameters, tc.grad_clip)
@@ -183,7 +193,7 @@ def pretrain(
             value = float(loss.detach())
             if not math.isfinite(value):
                 raise RuntimeError(f"non-finite loss at epoch {epoch + 1}, batch {lo // tc.batch_size}")
-            total, count = total + value * len(picked), count + len(picked)
+            total, count = total + value * len(windows), count + len(windows)
             step_losses.append(value)
             bar.set_postfix(loss=f"{value:.3f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
         epoch_losses.append(total / count)

@@ -25,6 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int, help="epochs per stage (default: the preset's)")
     parser.add_argument("--batch-size", type=int)
     parser.add_argument("--lr", type=float)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
     parser.add_argument("--replay-p", type=float, help="probability a finished task's step is kept (0.5)")
     ifa = parser.add_argument_group("IFA ablations")
     ifa.add_argument("--alpha", type=float, help="margin scale (default per suite: 0.3 / 0.7 / 0.1)")
@@ -77,6 +78,8 @@ def build_config(args: argparse.Namespace):
 
 
 def main(args: argparse.Namespace) -> int:
+    import torch
+
     from featurestore.errors import InputError
     from featurestore.store import FeatureStore
     from pipeline.raw_frames import HDF5FrameLoader
@@ -87,6 +90,7 @@ def main(args: argparse.Namespace) -> int:
 
     config = build_config(args)
     get_algorithm(config.algo)
+    torch.set_num_threads(max(1, args.threads))
     protocol = get_protocol(config.suite)
     stages = [[task_name(t) for t in stage] for stage in protocol.stages]
     if args.stages is not None:

@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="override the preset's seed")
     parser.add_argument("--batch-size", type=int, help="override the preset's batch size")
     parser.add_argument("--max-windows", type=int, help="at most this many windows per epoch")
+    parser.add_argument(
+        "--loss-steps", choices=("last", "all"), help="BC loss on the window's last step or on every step"
+    )
     parser.add_argument("--workers", type=int, default=None, help="encode worker processes (default: cores)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
     parser.add_argument("--resume", action="store_true", help="continue RUN/policy.pt where it stopped")
@@ -61,6 +64,8 @@ def main(args: argparse.Namespace) -> int:
         if value is not None and value < (0 if key in ("seed", "max_windows_per_epoch") else 1):
             raise InputError(f"--{key.replace('_', '-')} must be positive, got {value}")
     train = dataclasses.replace(config.train, **{k: v for k, v in overrides.items() if v is not None})
+    if args.loss_steps:
+        train = dataclasses.replace(train, loss_steps=args.loss_steps)
     config = dataclasses.replace(config, train=train)
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)

@@ -75,6 +75,11 @@ class Back(nn.Module):
 
     def forward(self, H: torch.Tensor) -> BackOutput:
         """H [B, L, M, E] (L <= window) -> GMM over the action at the last step, and g."""
+        g = self.step_latents(H)[:, -1]
+        return BackOutput(gmm=self.head(g), g=g)
+
+    def step_latents(self, H: torch.Tensor) -> torch.Tensor:
+        """Decoder outputs at every step's language token [B, L, E]; the last one is g."""
         if (
             H.ndim != 4
             or H.shape[2] != NUM_TOKENS
@@ -86,13 +91,24 @@ class Back(nn.Module):
             )
         b, length = H.shape[:2]
         tokens = self.input_norm(H.float().reshape(b, length * NUM_TOKENS, self.embed_dim))
-        hidden = self.decoder(inputs_embeds=tokens)
-        g = hidden.last_hidden_state[:, (length - 1) * NUM_TOKENS + LANGUAGE_TOKEN]
-        return BackOutput(gmm=self.head(g), g=g)
+        hidden = self.decoder(inputs_embeds=tokens).last_hidden_state
+        return hidden[:, LANGUAGE_TOKEN::NUM_TOKENS]
 
-    def nll(self, H: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Mean negative log-likelihood of the last step's actions [B, 7]."""
-        return -self(H).gmm.log_prob(actions.float()).mean()
+    def nll(self, H: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean negative log-likelihood of the actions.
+
+        ``actions`` [B, 7]: the last step's action only. ``actions`` [B, L, 7] with ``valid`` [B, L] (bool): every
+        valid step of the window, each predicted from the causal prefix ending at it (LIBERO's BC-Transformer
+        loss); padding steps before an episode start are marked invalid.
+        """
+        if actions.ndim == 2:
+            return -self(H).gmm.log_prob(actions.float()).mean()
+        if valid is None or valid.shape != actions.shape[:2] or actions.shape[1] != H.shape[1]:
+            raise InputError(
+                f"every-step nll needs actions [B, L, 7] and valid [B, L]; got {tuple(actions.shape)}"
+            )
+        latents = self.step_latents(H)[valid]
+        return -self.head(latents).log_prob(actions[valid].float()).mean()
 
     @torch.no_grad()
     def act(
