@@ -574,3 +574,10 @@ _INDEX_COLUMNS = {
     "demo_key": str,
 }
 _TASK_COLUMNS = ("name", "suite", "instruction", "split")
+
+
+def valid_steps(windows: np.ndarray) -> np.ndarray:
+    """[B, L] bool: False at the repeated-first-step padding of windows that start before their episode."""
+    valid = np.ones(windows.shape, dtype=bool)
+    valid[:, :-1] = windows[:, :-1] != windows[:, 1:]
+    return valid

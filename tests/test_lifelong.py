@@ -114,6 +114,23 @@ def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(
         assert stage2.current_steps == 2 * EPISODES_PER_TASK * LENGTH
 
 
+def test_every_step_loss_with_replay_and_ifa(tmp_path, tiny_policy_ckpt):
+    policy, config, ckpt = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    summaries = train_lifelong(
+        store,
+        policy,
+        ckpt,
+        _config("mlr_ifa", loss_steps="all"),
+        tmp_path / "run",
+        [["task_a"], ["task_b"]],
+        [],
+    )
+    assert summaries[1].replay_steps > 0 and summaries[1].epoch_ifa_loss[-1] is not None
+    assert all(np.isfinite(s.epoch_bc_loss).all() for s in summaries)
+    assert LifelongRunDir(tmp_path / "run").config["loss_steps"] == "all"
+
+
 def test_replay_keeps_about_p_of_each_finished_task(tmp_path, tiny_policy_ckpt):
     policy, config, ckpt = tiny_policy_ckpt
     store = _make_store(tmp_path / "store.zarr", policy, config)

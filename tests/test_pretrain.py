@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from featurestore.errors import InputError
-from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, valid_steps
 from train.checkpoint import load_checkpoint
 from train.config import preset
 from train.policy import NUM_TOKENS, Policy
-from train.pretrain import StepData, pretrain, valid_steps, window_tokens
+from train.pretrain import StepData, pretrain, window_tokens
 
 torch.set_num_threads(1)
 FEATURE = (112, 8, 8)  # EfficientNet-Lite0 after block 10 at 128x128

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from featurestore.errors import InputError
-from featurestore.store import FeatureStore
+from featurestore.store import FeatureStore, valid_steps
 from train.checkpoint import load_checkpoint, save_checkpoint
 from train.config import PolicyConfig, TrainConfig
 from train.policy import NUM_TOKENS, Policy
@@ -83,13 +83,6 @@ def window_tokens(
     av, eih = data.front_inputs(policy, rows)
     tokens = policy.front.tokens(av, eih, data.proprio[rows], language[data.task_of_row[rows]])
     return tokens[torch.from_numpy(inverse)].reshape(*windows.shape, NUM_TOKENS, -1)
-
-
-def valid_steps(windows: np.ndarray) -> np.ndarray:
-    """[B, L] bool: False at the repeated-first-step padding of windows that start before their episode."""
-    valid = np.ones(windows.shape, dtype=bool)
-    valid[:, :-1] = windows[:, :-1] != windows[:, 1:]
-    return valid
 
 
 def lr_lambda(config: TrainConfig, total_steps: int):

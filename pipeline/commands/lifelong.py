@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int, help="epochs per stage (default: the preset's)")
     parser.add_argument("--batch-size", type=int)
     parser.add_argument("--lr", type=float)
+    parser.add_argument(
+        "--loss-steps", choices=("last", "all"), help="BC loss on the window's last step or on every step"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
     parser.add_argument("--replay-p", type=float, help="probability a finished task's step is kept (0.5)")
     ifa = parser.add_argument_group("IFA ablations")
@@ -54,6 +57,7 @@ def build_config(args: argparse.Namespace):
         "batch_size": args.batch_size,
         "lr": args.lr,
         "replay_probability": args.replay_p,
+        "loss_steps": args.loss_steps,
     }
     config = dataclasses.replace(
         config,

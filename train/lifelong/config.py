@@ -38,6 +38,8 @@ class LifelongConfig:
     warmup_steps: int = 50
     grad_clip: float = 100.0
     replay_probability: float = 0.5
+    # BC loss on the window's last step, or on every step from its causal prefix (as in pretraining).
+    loss_steps: Literal["last", "all"] = "last"
     ifa: IFAConfig = field(default_factory=IFAConfig)
 
 

@@ -24,7 +24,7 @@ from featurestore.errors import InputError
 from featurestore.persist import atomic_path, to_dict, write_json_atomic
 from featurestore.replay import ReplayBuffer, ReplayConfig
 from featurestore.similarity import ifa_pairs
-from featurestore.store import FeatureStore
+from featurestore.store import FeatureStore, valid_steps
 from train.lifelong.algorithms import LifelongAlgorithm, StagePlan, get_algorithm
 from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, LatentWindows, RawFrameWindows
@@ -327,17 +327,21 @@ def _fit(
             pick = order[b * config.batch_size : (b + 1) * config.batch_size]
             loaded = time.perf_counter()
             H = _gather(steps[pick], is_replay[pick], latent, replay_windows)
-            actions = latent.actions(steps[pick])
+            valid = None
+            if config.loss_steps == "all":
+                index = store.window_index(steps[pick], latent.window)
+                actions, valid = latent.actions(index), torch.from_numpy(valid_steps(index))
+            else:
+                actions = latent.actions(steps[pick])
             tasks = torch.from_numpy(task_of_step[pick])
             summary.data_seconds += time.perf_counter() - loaded
-            out = back(H)
-            loss = -out.gmm.log_prob(actions).mean()
+            loss, g = back.bc_loss(H, actions, valid)
             bc_sum += float(loss.detach())
             if pairs:
                 refs = references
                 if mean_global:
-                    refs = _running_references(references, running, out.g, tasks)
-                term = ifa_loss(out.g, tasks, refs, pairs, alpha=alpha, distance=config.ifa.distance)
+                    refs = _running_references(references, running, g, tasks)
+                term = ifa_loss(g, tasks, refs, pairs, alpha=alpha, distance=config.ifa.distance)
                 if term is not None:
                     loss = loss + config.ifa.lam * term
                     ifa_sum, ifa_n = ifa_sum + float(term.detach()), ifa_n + 1

@@ -95,20 +95,27 @@ class Back(nn.Module):
         return hidden[:, LANGUAGE_TOKEN::NUM_TOKENS]
 
     def nll(self, H: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-        """Mean negative log-likelihood of the actions.
+        """Mean negative log-likelihood of the actions (see ``bc_loss``)."""
+        return self.bc_loss(H, actions, valid)[0]
+
+    def bc_loss(
+        self, H: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean NLL, g [B, E]) from one decoder pass.
 
         ``actions`` [B, 7]: the last step's action only. ``actions`` [B, L, 7] with ``valid`` [B, L] (bool): every
         valid step of the window, each predicted from the causal prefix ending at it (LIBERO's BC-Transformer
         loss); padding steps before an episode start are marked invalid.
         """
+        latents = self.step_latents(H)
+        g = latents[:, -1]
         if actions.ndim == 2:
-            return -self(H).gmm.log_prob(actions.float()).mean()
+            return -self.head(g).log_prob(actions.float()).mean(), g
         if valid is None or valid.shape != actions.shape[:2] or actions.shape[1] != H.shape[1]:
             raise InputError(
                 f"every-step nll needs actions [B, L, 7] and valid [B, L]; got {tuple(actions.shape)}"
             )
-        latents = self.step_latents(H)[valid]
-        return -self.head(latents).log_prob(actions[valid].float()).mean()
+        return -self.head(latents[valid]).log_prob(actions[valid].float()).mean(), g
 
     @torch.no_grad()
     def act(
