@@ -1,0 +1,88 @@
+"""Benchmark the main job: per-stage wall times of `pipeline run`, from the run's own OUT/progress.json.
+
+Runs `pipeline run` with the options given after ``--`` (nothing: the default main job), then tabulates every
+recorded stage. A run that is already complete is only tabulated (its stages keep the times of the run that did
+them). Take it on an otherwise idle machine; the load averages before and after go into the results file.
+
+    .venv/bin/python bench/bench_run.py --out bench/results/pipeline_run.md -- --suite libero_object
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from featurestore.persist import atomic_path  # noqa: E402
+from pipeline.cli import main as cli_main  # noqa: E402
+from pipeline.run import PROGRESS_FILE  # noqa: E402
+
+
+def parse() -> tuple[argparse.Namespace, list[str]]:
+    argv = sys.argv[1:]
+    run_args = argv[argv.index("--") + 1 :] if "--" in argv else []
+    own = argv[: argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="bench/results/pipeline_run.md", help="results markdown file")
+    return p.parse_args(own), run_args
+
+
+def run_dir(run_args: list[str]) -> Path:
+    """OUT of the `pipeline run` invocation (its --out, else runs/<suite>)."""
+    args = argparse.ArgumentParser(add_help=False)
+    args.add_argument("--out")
+    args.add_argument("--suite", default="libero_object")
+    known, _ = args.parse_known_args(run_args)
+    return Path(known.out or f"runs/{known.suite}")
+
+
+def table(progress: dict) -> list[str]:
+    total = sum(v["seconds"] for v in progress.values())
+    lines = ["| stage | wall time (s) | minutes | share |", "|---|---:|---:|---:|"]
+    for name, v in progress.items():
+        lines.append(
+            f"| {name} | {v['seconds']:.0f} | {v['seconds'] / 60:.1f} | {v['seconds'] / total:.0%} |"
+        )
+    lines.append(f"| **total** | **{total:.0f}** | **{total / 60:.1f}** | 100% |")
+    return lines
+
+
+def main() -> int:
+    args, run_args = parse()
+    load_before = os.getloadavg()
+    started = time.perf_counter()
+    code = cli_main(["run", *run_args])
+    wall = time.perf_counter() - started
+    if code != 0:
+        return code
+    out_dir = run_dir(run_args)
+    progress = json.loads((out_dir / PROGRESS_FILE).read_text())
+    lines = [
+        "# `pipeline run`: per-stage wall times",
+        "",
+        f"Command: `.venv/bin/python bench/bench_run.py --out {args.out} -- {shlex.join(run_args)}`",
+        f"(run directory `{out_dir}`; this invocation took {wall:.0f} s, stages it skipped keep their recorded times)",
+        "",
+        f"Machine: {os.cpu_count()} cores, {platform.processor() or platform.machine()}; "
+        f"load average before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f} (1 min).",
+        "",
+        *table(progress),
+        "",
+    ]
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        Path(tmp).write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
