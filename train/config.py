@@ -107,7 +107,7 @@ class TrainConfig:
     max_windows_per_epoch: int = 0
     # Which steps of a window the BC loss covers: the last (the acting position) or every step, each from its
     # causal prefix (LIBERO's BC-Transformer loss; L targets per window at the same decoder cost).
-    loss_steps: str = "last"
+    loss_steps: str = "all"
 
 
 @dataclass
@@ -181,14 +181,15 @@ def _paper() -> PolicyConfig:
 
 
 def _cpu() -> PolicyConfig:
-    # Sized for 2 shared CPU cores: 8 x 100 batches of 64 windows (~2.4 passes over 6 base tasks x 20 demos)
-    # in ~15 minutes; GPT-2 blocks with a 2E-wide MLP cost 0.6x the standard 4E (measured).
+    # Sized for 2 CPU cores: 10 x 100 batches of 64 windows with the every-step loss (8 targets per window) in
+    # ~8 minutes; GPT-2 blocks with a 2E-wide MLP cost 0.6x the standard 4E (measured). docs/policy.md has the
+    # closed-loop success this reaches.
     return PolicyConfig(
         name="cpu",
         decoder=DecoderConfig(layers=4, heads=4, dropout=0.15, mlp_ratio=2),
         train=TrainConfig(
             batch_size=64,
-            epochs=8,
+            epochs=10,
             lr=3e-4,
             weight_decay=0.01,
             warmup_steps=100,

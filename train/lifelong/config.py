@@ -39,15 +39,15 @@ class LifelongConfig:
     grad_clip: float = 100.0
     replay_probability: float = 0.5
     # BC loss on the window's last step, or on every step from its causal prefix (as in pretraining).
-    loss_steps: Literal["last", "all"] = "last"
+    loss_steps: Literal["last", "all"] = "all"
     ifa: IFAConfig = field(default_factory=IFAConfig)
 
 
 # `paper`: batch 10, 100 epochs, AdamW 1e-4 with a linear schedule (paper Sec. 4 "Setup"); the authors' release
-# adds weight decay 0.1, 500 warm-up steps and gradient clipping at 100. `cpu`: fewer epochs and a larger batch so
-# a LIBERO-OBJECT stage trains in minutes on 2 cores.
+# adds weight decay 0.1, 500 warm-up steps and gradient clipping at 100. `cpu`: 5 epochs and a larger batch so a
+# LIBERO-OBJECT stage trains in about a minute on 2 cores (the every-step loss gives 8 targets per window).
 LIFELONG_PRESETS: dict[str, LifelongConfig] = {
     "paper": LifelongConfig(epochs=100, batch_size=10, warmup_steps=500),
-    "cpu": LifelongConfig(),
+    "cpu": LifelongConfig(epochs=5),
     "tiny": LifelongConfig(epochs=2, batch_size=8, warmup_steps=2),
 }
