@@ -93,7 +93,8 @@ def _print(ids, names, sims, new, pairs) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    # Wide enough for every column (a redirected console defaults to 80 and would elide the values).
+    console = Console(width=max(Console().width, 8 * len(ids) + 12))
     for i, name in zip(ids, names, strict=True):
         console.print(f"{i:3d}  {name}")
     for modality, sim in sims.items():
