@@ -94,7 +94,10 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         "--workers",
         str(config.workers),
         "--no-progress",
+        "--resume",  # a run killed mid-pretraining continues from the last epoch's checkpoint
     ]
+    if config.data is None and config.demo_tasks != "all":
+        pretrain += ["--tasks", ",".join(_generated_base_tasks(config))]
     if config.pretrain_epochs is not None:
         pretrain += ["--epochs", str(config.pretrain_epochs)]
     stages.append(Stage("pretrain", pretrain))
@@ -164,6 +167,22 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         stages.append(Stage(f"eval:{Path(run).name}", evaluate))
     stages.append(Stage("report", ["report", *runs, "--out", str(out / "report")]))
     return stages
+
+
+def _generated_base_tasks(config: RunConfig) -> list[str]:
+    """Names of the protocol's base tasks among ``config.demo_tasks`` (what pretraining can train on)."""
+    from eval.envs import resolve_task
+    from train.protocols import get_protocol
+
+    specs = (resolve_task(config.suite, t.strip()) for t in config.demo_tasks.split(",") if t.strip())
+    wanted = {(spec.suite, spec.index) for spec in specs}
+    protocol = get_protocol(config.suite)
+    base = [resolve_task(r.suite, r.index).name for r in protocol.base if (r.suite, r.index) in wanted]
+    if not base:
+        raise InputError(
+            f"--tasks {config.demo_tasks}: no base task of {config.suite}, nothing to pretrain on"
+        )
+    return base
 
 
 def run_pipeline(config: RunConfig) -> Path:

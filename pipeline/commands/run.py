@@ -25,6 +25,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", help="use these demos (e.g. official LIBERO files) instead of generating")
     parser.add_argument("--demos-base", type=int, default=20, help="generated demos per base task")
     parser.add_argument("--demos-lifelong", type=int, default=10, help="generated demos per lifelong task")
+    parser.add_argument(
+        "--tasks",
+        default="all",
+        help="tasks to generate demos for: comma-separated indices or names, or 'all' (default); "
+        "pretraining uses the base tasks among them",
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=10, help="eval episodes per task and stage")
     parser.add_argument("--max-steps", type=int, help="eval episode step limit (default per suite)")
@@ -46,6 +52,7 @@ def main(args: argparse.Namespace) -> int:
         data=args.data,
         demos_per_base_task=args.demos_base,
         demos_per_lifelong_task=args.demos_lifelong,
+        demo_tasks=args.tasks,
         workers=args.workers,
         episodes=args.episodes,
         max_steps=args.max_steps,

@@ -1,0 +1,214 @@
+"""`pipeline run` end to end on a tiny LIBERO-OBJECT protocol, as the console command in subprocesses.
+
+Real scenes and scripted-expert demos made by the run (task 0 as the base task, task 6 as the one lifelong
+stage, one demo each), the ``tiny`` presets, two algorithms, one 40-step eval episode per stage. The
+uninterrupted run happens once per module; the kill test compares its results with a run killed twice.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import torch
+
+from eval.metrics import compute_metrics
+from featurestore.persist import from_dict
+from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages
+
+pytestmark = pytest.mark.sim
+
+REPO = Path(__file__).resolve().parents[1]
+ALGOS = ("sequential", "mlr")
+BASE_TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"  # LIBERO-OBJECT task 0
+LIFELONG_TASK = "pick_up_the_butter_and_place_it_in_the_basket"  # task 6, lifelong stage 1
+MAX_STEPS = 40
+TINY_RUN = [
+    "run",
+    "--suite",
+    "libero_object",
+    "--preset",
+    "tiny",
+    "--tasks",
+    "0,6",
+    "--demos-base",
+    "1",
+    "--demos-lifelong",
+    "1",
+    "--stages",
+    "1",
+    "--algos",
+    ",".join(ALGOS),
+    "--seeds",
+    "0",
+    "--episodes",
+    "1",
+    "--max-steps",
+    str(MAX_STEPS),
+    "--workers",
+    "1",
+]
+TIMEOUT_S = 1800  # a hang guard: a run took 2.7 min un-niced here, 11 min at nice 10 beside other jobs
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # conftest sets the headless MUJOCO_GL for the children too
+STAGE_START = re.compile(r"\[\d+/\d+\] (\S+): pipeline ")
+STAGE_SKIPPED = re.compile(r"\[\d+/\d+\] (\S+): finished earlier \(\d+ s\), skipped")
+
+
+def _command(out: Path) -> list[str]:
+    return [sys.executable, "-m", "pipeline.cli", *TINY_RUN, "--out", str(out)]
+
+
+def _run(out: Path) -> subprocess.CompletedProcess:
+    proc = subprocess.run(_command(out), cwd=REPO, env=ENV, capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def _kill_when(out: Path, log: Path, ready: Callable[[], bool]) -> None:
+    """Start the run, SIGKILL its process group as soon as ``ready()`` holds; fail if it never does."""
+    with log.open("w") as sink:  # a file, not a pipe: a full pipe would block the run
+        proc = subprocess.Popen(
+            _command(out), cwd=REPO, env=ENV, stdout=sink, stderr=sink, start_new_session=True
+        )
+        deadline = time.monotonic() + TIMEOUT_S
+        try:
+            while time.monotonic() < deadline and proc.poll() is None and not ready():
+                time.sleep(0.02)
+            assert proc.poll() is None, f"the run ended (exit {proc.returncode}) before the kill point"
+            assert ready(), "the kill point was not reached in time"
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
+
+
+def _progress(out: Path) -> dict:
+    path = out / PROGRESS_FILE
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _runs(out: Path) -> list[Path]:
+    return [out / "lifelong" / f"{algo}_seed0" for algo in ALGOS]
+
+
+def _episodes(run: Path) -> list[dict]:
+    """The eval's episode records without the fields that describe the machine (wall time, worker)."""
+    lines = (run / "eval" / "episodes.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if k not in ("wall_s", "worker")} for line in lines]
+
+
+def _back_weights(run: Path) -> dict[str, torch.Tensor]:
+    return torch.load(run / "stages" / "stage_00.pt", map_location="cpu", weights_only=False)["back"]
+
+
+def _pretrained(out: Path) -> dict:
+    return torch.load(out / "pretrain" / "policy.pt", map_location="cpu", weights_only=False)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess.CompletedProcess]:
+    """The uninterrupted tiny run: its OUT and its process (stdout, stderr)."""
+    out = tmp_path_factory.mktemp("e2e") / "run"
+    return out, _run(out)
+
+
+def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
+    out, first = finished
+    config = from_dict(RunConfig, json.loads((out / "run_config.json").read_text()))
+    assert config.demo_tasks == "0,6" and config.algos == ALGOS and config.out == str(out)
+    planned = plan_stages(config)
+    names = [s.name for s in planned]
+    assert STAGE_START.findall(first.stderr) == names  # every stage ran, in order
+    progress = _progress(out)
+    assert sorted(progress) == sorted(names)
+    assert all(progress[s.name]["argv"] == s.argv for s in planned)
+    assert _pretrained(out)["meta"]["task_names"] == [BASE_TASK]  # the base task that has demos
+
+    report = out / "report" / "report.md"
+    assert first.stdout.rstrip().endswith(f"report: {report}")
+    text = report.read_text()
+    table = json.loads((out / "report" / "report.json").read_text())["table_markdown"]
+    assert table in first.stdout and table in text
+    for algo in ALGOS:
+        assert re.search(rf"^\| {algo} \| ", table, re.M)
+    for run in _runs(out):
+        matrix = json.loads((run / "eval" / "success_matrix.json").read_text())
+        records = _episodes(run)
+        assert len(records) == 1 and records[0]["stage"] == 0
+        assert records[0]["task"] == matrix["tasks"][0] == LIFELONG_TASK
+        assert 1 <= records[0]["steps"] <= MAX_STEPS and (
+            records[0]["success"] or records[0]["steps"] == MAX_STEPS
+        )
+        assert matrix["r"] == [[float(records[0]["success"])]]
+        expected = compute_metrics(matrix["r"])
+        fwt, nbt, auc = (matrix["metrics"][k] for k in ("fwt", "nbt", "auc"))
+        assert math.isfinite(fwt) and math.isfinite(auc) and 0.0 <= fwt <= 1.0
+        assert (fwt, auc) == (expected.fwt, expected.auc) == (matrix["r"][0][0],) * 2
+        assert nbt is None and math.isnan(expected.nbt)  # one lifelong task: NBT is undefined
+        assert f"{run.name.split('_seed')[0]}/libero_object/seed0" in text
+
+    outputs = [
+        out / "demos" / "libero_object" / f"{LIFELONG_TASK}_demo.hdf5",
+        out / "pretrain" / "policy.pt",
+        out / "latents.zarr" / "zarr.json",
+        *[run / "stages" / "stage_00.pt" for run in _runs(out)],
+        *[run / "eval" / "episodes.jsonl" for run in _runs(out)],
+        report,
+    ]
+    before = {p: p.stat().st_mtime_ns for p in outputs}
+    again = _run(out)
+    assert STAGE_START.findall(again.stderr) == []
+    assert STAGE_SKIPPED.findall(again.stderr) == names
+    assert again.stdout.strip() == f"report: {report}"
+    assert {p: p.stat().st_mtime_ns for p in outputs} == before
+    assert _progress(out) == progress
+
+
+def test_killed_twice_then_resumed_ends_where_the_uninterrupted_run_ends(finished, tmp_path):
+    """SIGKILL mid-pretraining (after epoch 1 of 2) and mid-eval (an episode under way), then finish: same
+    checkpoints, episode records and metrics as the uninterrupted run. The demos are copied from it (saving a
+    minute of simulation); the demos stage still runs and must accept the complete files."""
+    reference, _ = finished
+    out = tmp_path / "run"
+    shutil.copytree(reference / "demos", out / "demos")
+    policy = out / "pretrain" / "policy.pt"
+
+    _kill_when(out, tmp_path / "kill1.log", policy.is_file)
+    meta = _pretrained(out)["meta"]
+    assert meta["epoch"] == 1 and not meta["complete"], "not killed mid-pretraining"
+    assert sorted(_progress(out)) == ["demos"]
+
+    sequential, mlr = _runs(out)
+    _kill_when(out, tmp_path / "kill2.log", (mlr / "eval" / "eval_config.json").is_file)
+    progress = _progress(out)
+    assert "eval:sequential_seed0" in progress and "eval:mlr_seed0" not in progress
+    assert not (mlr / "eval" / "success_matrix.json").exists(), "not killed mid-eval"
+
+    resumed = _run(out)
+    assert STAGE_START.findall(resumed.stderr) == ["eval:mlr_seed0", "report"]
+    assert "resuming from" not in resumed.stderr  # pretraining had been resumed by the second run
+    assert "resuming from" in (tmp_path / "kill2.log").read_text()
+
+    expected, got = _pretrained(reference), _pretrained(out)
+    assert got["meta"]["epoch_losses"] == expected["meta"]["epoch_losses"]
+    assert expected["state_dict"].keys() == got["state_dict"].keys()
+    assert all(torch.equal(v, got["state_dict"][k]) for k, v in expected["state_dict"].items())
+    for run, ref in zip(_runs(out), _runs(reference), strict=True):
+        weights, ref_weights = _back_weights(run), _back_weights(ref)
+        assert weights.keys() == ref_weights.keys()
+        assert all(torch.equal(v, weights[k]) for k, v in ref_weights.items()), run.name
+        assert _episodes(run) == _episodes(ref)
+        matrix = json.loads((run / "eval" / "success_matrix.json").read_text())
+        assert matrix == json.loads((ref / "eval" / "success_matrix.json").read_text())
+    table = json.loads((out / "report" / "report.json").read_text())["table"]
+    assert table == json.loads((reference / "report" / "report.json").read_text())["table"]
