@@ -28,15 +28,18 @@ class RunConfig:
 
     suite: str = "libero_object"
     preset: str = "cpu"
-    algos: tuple[str, ...] = ("sequential", "er", "mlr", "mlr_ifa")
+    # er is opt-in: raw replay re-encodes every replayed frame (36x slower per step than latents, measured in
+    # bench/results/lifelong.md), which alone would exceed the default's one-hour budget on 2 cores.
+    algos: tuple[str, ...] = ("sequential", "mlr", "mlr_ifa")
     seeds: tuple[int, ...] = (0,)
     out: str = "runs/libero_object"
     data: str | None = None  # official or pre-generated demos; None: generate into OUT/demos
-    demos_per_base_task: int = 20
-    demos_per_lifelong_task: int = 10
+    # Sized so the cpu default fits an hour on 2 cores (README "Main job: sizes and times").
+    demos_per_base_task: int = 10
+    demos_per_lifelong_task: int = 5
     demo_tasks: str = "all"
     workers: int = 2
-    episodes: int = 10
+    episodes: int = 1
     max_steps: int | None = None
     pretrain_epochs: int | None = None
     lifelong_epochs: int | None = None

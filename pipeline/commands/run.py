@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 
+from pipeline.run import RunConfig
+
 
 def _csv(kind):
     return lambda text: tuple(kind(v.strip()) for v in text.split(",") if v.strip())
@@ -19,12 +21,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset", default="cpu", help="cpu (default, this machine) or paper (GPU, official data)"
     )
-    parser.add_argument("--algos", type=_csv(str), default=("sequential", "er", "mlr", "mlr_ifa"))
+    parser.add_argument(
+        "--algos",
+        type=_csv(str),
+        default=RunConfig.algos,
+        help=f"comma list of lifelong algorithms (default {','.join(RunConfig.algos)}; er is opt-in: slow)",
+    )
     parser.add_argument("--seeds", type=_csv(int), default=(0,))
     parser.add_argument("--out", default=None, help="output directory (default runs/<suite>)")
     parser.add_argument("--data", help="use these demos (e.g. official LIBERO files) instead of generating")
-    parser.add_argument("--demos-base", type=int, default=20, help="generated demos per base task")
-    parser.add_argument("--demos-lifelong", type=int, default=10, help="generated demos per lifelong task")
+    parser.add_argument(
+        "--demos-base", type=int, default=RunConfig.demos_per_base_task, help="generated demos per base task"
+    )
+    parser.add_argument(
+        "--demos-lifelong",
+        type=int,
+        default=RunConfig.demos_per_lifelong_task,
+        help="generated demos per lifelong task",
+    )
     parser.add_argument(
         "--tasks",
         default="all",
@@ -32,7 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "pretraining uses the base tasks among them",
     )
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--episodes", type=int, default=10, help="eval episodes per task and stage")
+    parser.add_argument(
+        "--episodes", type=int, default=RunConfig.episodes, help="eval episodes per task and stage"
+    )
     parser.add_argument("--max-steps", type=int, help="eval episode step limit (default per suite)")
     parser.add_argument("--pretrain-epochs", type=int)
     parser.add_argument("--lifelong-epochs", type=int)
@@ -41,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from pipeline.run import RunConfig, run_pipeline
+    from pipeline.run import run_pipeline
 
     config = RunConfig(
         suite=args.suite,
