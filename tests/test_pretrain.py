@@ -87,15 +87,21 @@ def test_window_tokens_match_per_step_tokens_with_start_padding(store):
     assert torch.equal(H[0, 0], H[0, -1])  # window at the episode start: first step repeated
 
 
+def _with_dropout(config):
+    return dataclasses.replace(config, decoder=dataclasses.replace(config.decoder, dropout=0.15))
+
+
 def test_pretrain_loss_falls_checkpoints_and_resumes_exactly(store, tmp_path):
-    straight = pretrain(_config(3), store, [0, 1, 2], tmp_path / "straight", progress=False)
+    straight = pretrain(_with_dropout(_config(3)), store, [0, 1, 2], tmp_path / "straight", progress=False)
     assert straight.epoch_losses[-1] < straight.epoch_losses[0] - 1.0
     assert (tmp_path / "straight" / "loss.png").stat().st_size > 1000
 
-    pretrain(_config(2), store, [0, 1, 2], tmp_path / "resumed", progress=False)
+    pretrain(_with_dropout(_config(2)), store, [0, 1, 2], tmp_path / "resumed", progress=False)
     with pytest.raises(InputError, match="--resume"):
-        pretrain(_config(2), store, [0, 1, 2], tmp_path / "resumed", progress=False)
-    resumed = pretrain(_config(3), store, [0, 1, 2], tmp_path / "resumed", resume=True, progress=False)
+        pretrain(_with_dropout(_config(2)), store, [0, 1, 2], tmp_path / "resumed", progress=False)
+    resumed = pretrain(
+        _with_dropout(_config(3)), store, [0, 1, 2], tmp_path / "resumed", resume=True, progress=False
+    )
     assert len(resumed.epoch_losses) == 3
     np.testing.assert_allclose(resumed.epoch_losses, straight.epoch_losses, rtol=1e-4)
 

@@ -165,6 +165,8 @@ def pretrain(
         tc.epochs,
     )
     for epoch in range(start_epoch, tc.epochs):
+        # Dropout's randomness per epoch depends on (seed, epoch) only, so a resumed run matches a straight one.
+        torch.manual_seed(int(np.random.SeedSequence([tc.seed, epoch]).generate_state(1)[0]))
         t0 = time.perf_counter()
         order = epoch_order(data, tc, epoch)
         total, count = 0.0, 0
