@@ -39,12 +39,20 @@ class RunConfig:
     demos_per_lifelong_task: int = 5
     demo_tasks: str = "all"
     workers: int = 2
-    episodes: int = 1
+    episodes: int | None = None  # eval episodes per (stage, task); None: the preset's (EVAL_EPISODES)
+    clip: str | None = None  # CLIP checkpoint (local directory or cached hub id) for the paper preset
     max_steps: int | None = None
     pretrain_epochs: int | None = None
     lifelong_epochs: int | None = None
     stages: int | None = None
     eval_base: bool = False
+
+    def eval_episodes(self) -> int:
+        return self.episodes if self.episodes is not None else EVAL_EPISODES.get(self.preset, 1)
+
+
+# cpu: one episode per cell keeps the default main job within an hour on 2 cores; paper: Sec. 4 (20 episodes).
+EVAL_EPISODES = {"cpu": 1, "paper": 20, "tiny": 1}
 
 
 @dataclass(frozen=True)
@@ -103,6 +111,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         pretrain += ["--tasks", ",".join(_generated_base_tasks(config))]
     if config.pretrain_epochs is not None:
         pretrain += ["--epochs", str(config.pretrain_epochs)]
+    if config.clip is not None:
+        pretrain += ["--clip", config.clip]
     stages.append(Stage("pretrain", pretrain))
     stages.append(
         Stage(
@@ -159,7 +169,7 @@ def plan_stages(config: RunConfig) -> list[Stage]:
             "--run",
             run,
             "--episodes",
-            str(config.episodes),
+            str(config.eval_episodes()),
             "--workers",
             str(config.workers),
             "--tasks",

@@ -36,3 +36,25 @@ def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path, monkeypatch):
     with pytest.raises(InputError, match="stage encode failed"):
         run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)))
     assert '"encode"' not in (tmp_path / "progress.json").read_text()
+
+
+def test_paper_preset_takes_clip_and_twenty_episodes_cpu_one():
+    parser = cli.build_parser()
+    paper = {
+        s.name: s.argv
+        for s in plan_stages(RunConfig(preset="paper", clip="/models/clip-b16", algos=("mlr",)))
+    }
+    assert paper["pretrain"][-2:] == ["--clip", "/models/clip-b16"] and "--preset" in paper["pretrain"]
+    episodes = paper["eval:mlr_seed0"]
+    assert episodes[episodes.index("--episodes") + 1] == "20"
+    for argv in paper.values():
+        parser.parse_args(argv)
+    cpu = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",)))}
+    assert cpu["eval:mlr_seed0"][cpu["eval:mlr_seed0"].index("--episodes") + 1] == "1"
+    assert "--clip" not in cpu["pretrain"]
+
+
+def test_clip_flag_needs_a_clip_preset(tmp_path, capsys):
+    argv = ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--clip", "/models/clip"]
+    assert cli.main(argv) == 2
+    assert "--clip" in capsys.readouterr().err

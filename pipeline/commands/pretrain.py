@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, help="override the preset's batch size")
     parser.add_argument("--max-windows", type=int, help="at most this many windows per epoch")
     parser.add_argument(
+        "--clip", help="CLIP model (local directory or cached hub id) for a CLIP preset such as paper"
+    )
+    parser.add_argument(
         "--loss-steps", choices=("last", "all"), help="BC loss on the window's last step or on every step"
     )
     parser.add_argument("--workers", type=int, default=None, help="encode worker processes (default: cores)")
@@ -67,6 +70,10 @@ def main(args: argparse.Namespace) -> int:
     if args.loss_steps:
         train = dataclasses.replace(train, loss_steps=args.loss_steps)
     config = dataclasses.replace(config, train=train)
+    if args.clip:
+        if config.vision.backbone != "clip":
+            raise InputError(f"--clip: preset {args.preset!r} has no CLIP backbone (use --preset paper)")
+        config = dataclasses.replace(config, vision=dataclasses.replace(config.vision, clip_model=args.clip))
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)
     base = [task_name(ref) for ref in get_protocol(args.suite).base]

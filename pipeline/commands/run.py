@@ -47,7 +47,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
-        "--episodes", type=int, default=RunConfig.episodes, help="eval episodes per task and stage"
+        "--episodes",
+        type=int,
+        help="eval episodes per task and stage (default: 1 for cpu, 20 for paper)",
+    )
+    parser.add_argument(
+        "--clip", help="CLIP model (local directory or cached hub id) for --preset paper; never downloads"
     )
     parser.add_argument("--max-steps", type=int, help="eval episode step limit (default per suite)")
     parser.add_argument("--pretrain-epochs", type=int)
@@ -71,6 +76,7 @@ def main(args: argparse.Namespace) -> int:
         demo_tasks=args.tasks,
         workers=args.workers,
         episodes=args.episodes,
+        clip=args.clip,
         max_steps=args.max_steps,
         pretrain_epochs=args.pretrain_epochs,
         lifelong_epochs=args.lifelong_epochs,
