@@ -1,8 +1,8 @@
 """Benchmark the main job: per-stage wall times of `pipeline run`, from the run's own OUT/progress.json.
 
 Runs `pipeline run` with the options given after ``--`` (nothing: the default main job), then tabulates every
-recorded stage. A run that is already complete is only tabulated (its stages keep the times of the run that did
-them). Take it on an otherwise idle machine; the load averages before and after go into the results file.
+recorded stage in run order. ``--from-run OUT`` only tabulates a finished run. Take it on an otherwise idle
+machine; the load averages before and after go into the results file.
 
     .venv/bin/python bench/bench_run.py --out bench/results/pipeline_run.md -- --suite libero_object
 """
@@ -20,9 +20,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from featurestore.persist import atomic_path  # noqa: E402
+from featurestore.persist import atomic_path, from_dict  # noqa: E402
 from pipeline.cli import main as cli_main  # noqa: E402
-from pipeline.run import PROGRESS_FILE  # noqa: E402
+from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages  # noqa: E402
 
 
 def parse() -> tuple[argparse.Namespace, list[str]]:
@@ -31,6 +31,7 @@ def parse() -> tuple[argparse.Namespace, list[str]]:
     own = argv[: argv.index("--")] if "--" in argv else argv
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="bench/results/pipeline_run.md", help="results markdown file")
+    p.add_argument("--from-run", help="tabulate this finished run directory instead of running")
     return p.parse_args(own), run_args
 
 
@@ -43,10 +44,15 @@ def run_dir(run_args: list[str]) -> Path:
     return Path(known.out or f"runs/{known.suite}")
 
 
-def table(progress: dict) -> list[str]:
+def table(out_dir: Path) -> list[str]:
+    """Markdown rows of the run's recorded stages, in the order the run plans them."""
+    progress = json.loads((out_dir / PROGRESS_FILE).read_text())
+    config = from_dict(RunConfig, json.loads((out_dir / "run_config.json").read_text()))
+    order = [s.name for s in plan_stages(config) if s.name in progress]
     total = sum(v["seconds"] for v in progress.values())
     lines = ["| stage | wall time (s) | minutes | share |", "|---|---:|---:|---:|"]
-    for name, v in progress.items():
+    for name in order:
+        v = progress[name]
         lines.append(
             f"| {name} | {v['seconds']:.0f} | {v['seconds'] / 60:.1f} | {v['seconds'] / total:.0%} |"
         )
@@ -56,26 +62,24 @@ def table(progress: dict) -> list[str]:
 
 def main() -> int:
     args, run_args = parse()
-    load_before = os.getloadavg()
-    started = time.perf_counter()
-    code = cli_main(["run", *run_args])
-    wall = time.perf_counter() - started
-    if code != 0:
-        return code
-    out_dir = run_dir(run_args)
-    progress = json.loads((out_dir / PROGRESS_FILE).read_text())
-    lines = [
-        "# `pipeline run`: per-stage wall times",
-        "",
-        f"Command: `.venv/bin/python bench/bench_run.py --out {args.out} -- {shlex.join(run_args)}`",
-        f"(run directory `{out_dir}`; this invocation took {wall:.0f} s, stages it skipped keep their recorded times)",
-        "",
-        f"Machine: {os.cpu_count()} cores, {platform.processor() or platform.machine()}; "
-        f"load average before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f} (1 min).",
-        "",
-        *table(progress),
-        "",
-    ]
+    if args.from_run:
+        out_dir, header = Path(args.from_run), [f"Tabulated from the finished run `{args.from_run}`."]
+    else:
+        load_before = os.getloadavg()
+        started = time.perf_counter()
+        code = cli_main(["run", *run_args])
+        if code != 0:
+            return code
+        out_dir = run_dir(run_args)
+        header = [
+            f"Command: `.venv/bin/python bench/bench_run.py --out {args.out} -- {shlex.join(run_args)}`",
+            f"(run directory `{out_dir}`; this invocation took {time.perf_counter() - started:.0f} s, stages it "
+            "skipped keep their recorded times)",
+            "",
+            f"Machine: {os.cpu_count()} cores, {platform.processor() or platform.machine()}; "
+            f"load average before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f} (1 min).",
+        ]
+    lines = ["# `pipeline run`: per-stage wall times", "", *header, "", *table(out_dir), ""]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out) as tmp:
