@@ -115,6 +115,6 @@ def save_figure_png(fig: Any, path: str | os.PathLike, dpi: int = 110) -> Path:
 
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
+        fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")  # keeps legends placed outside the axes
     plt.close(fig)
     return Path(path)
