@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from featurestore.errors import InputError
-from featurestore.store import FeatureStore, valid_steps
+from featurestore.store import FeatureStore, target_steps
 from train.checkpoint import load_checkpoint, save_checkpoint
 from train.config import PolicyConfig, TrainConfig
 from train.policy import NUM_TOKENS, Policy
@@ -176,10 +176,8 @@ def pretrain(
         for lo in bar:
             windows = data.windows[order[lo : lo + tc.batch_size]]
             H = window_tokens(policy, data, windows, language)
-            if tc.loss_steps == "all":
-                loss = policy.back.nll(H, data.actions[windows], torch.from_numpy(valid_steps(windows)))
-            else:
-                loss = policy.back.nll(H, data.actions[windows[:, -1]])
+            rows, valid = target_steps(windows, tc.loss_steps)
+            loss = policy.back.nll(H, data.actions[rows], valid)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(parameters, tc.grad_clip)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 
+from train.config import LOSS_STEPS
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", required=True, help="latent store written by `pipeline encode`")
@@ -26,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int)
     parser.add_argument("--lr", type=float)
     parser.add_argument(
-        "--loss-steps", choices=("last", "all"), help="BC loss on the window's last step or on every step"
+        "--loss-steps", choices=LOSS_STEPS, help="BC loss on the window's last step or on every step"
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
     parser.add_argument("--replay-p", type=float, help="probability a finished task's step is kept (0.5)")

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from train.config import LOSS_STEPS
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
@@ -35,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--clip", help="CLIP model (local directory or cached hub id) for a CLIP preset such as paper"
     )
     parser.add_argument(
-        "--loss-steps", choices=("last", "all"), help="BC loss on the window's last step or on every step"
+        "--loss-steps", choices=LOSS_STEPS, help="BC loss on the window's last step or on every step"
     )
     parser.add_argument("--workers", type=int, default=None, help="encode worker processes (default: cores)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")

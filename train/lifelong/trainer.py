@@ -24,7 +24,7 @@ from featurestore.errors import InputError
 from featurestore.persist import atomic_path, to_dict, write_json_atomic
 from featurestore.replay import ReplayBuffer, ReplayConfig
 from featurestore.similarity import ifa_pairs
-from featurestore.store import FeatureStore, valid_steps
+from featurestore.store import FeatureStore, target_steps
 from train.lifelong.algorithms import LifelongAlgorithm, StagePlan, get_algorithm
 from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, LatentWindows, RawFrameWindows
@@ -327,12 +327,8 @@ def _fit(
             pick = order[b * config.batch_size : (b + 1) * config.batch_size]
             loaded = time.perf_counter()
             H = _gather(steps[pick], is_replay[pick], latent, replay_windows)
-            valid = None
-            if config.loss_steps == "all":
-                index = store.window_index(steps[pick], latent.window)
-                actions, valid = latent.actions(index), torch.from_numpy(valid_steps(index))
-            else:
-                actions = latent.actions(steps[pick])
+            rows, valid = target_steps(store.window_index(steps[pick], latent.window), config.loss_steps)
+            actions = latent.actions(rows)
             tasks = torch.from_numpy(task_of_step[pick])
             summary.data_seconds += time.perf_counter() - loaded
             loss, g = back.bc_loss(H, actions, valid)

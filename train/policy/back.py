@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from numpy.typing import ArrayLike
 from torch import nn
 
 from featurestore.errors import InputError
@@ -94,16 +95,17 @@ class Back(nn.Module):
         hidden = self.decoder(inputs_embeds=tokens).last_hidden_state
         return hidden[:, LANGUAGE_TOKEN::NUM_TOKENS]
 
-    def nll(self, H: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    def nll(self, H: torch.Tensor, actions: torch.Tensor, valid: ArrayLike | None = None) -> torch.Tensor:
         """Mean negative log-likelihood of the actions (see ``bc_loss``)."""
         return self.bc_loss(H, actions, valid)[0]
 
     def bc_loss(
-        self, H: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor | None = None
+        self, H: torch.Tensor, actions: torch.Tensor, valid: ArrayLike | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(mean NLL, g [B, E]) from one decoder pass.
 
-        ``actions`` [B, 7]: the last step's action only. ``actions`` [B, L, 7] with ``valid`` [B, L] (bool): every
+        ``actions`` [B, 7]: the last step's action only. ``actions`` [B, L, 7] with ``valid`` [B, L] (bool tensor or
+        array, e.g. from ``featurestore.store.target_steps``): every
         valid step of the window, each predicted from the causal prefix ending at it (LIBERO's BC-Transformer
         loss); padding steps before an episode start are marked invalid.
         """
@@ -111,6 +113,7 @@ class Back(nn.Module):
         g = latents[:, -1]
         if actions.ndim == 2:
             return -self.head(g).log_prob(actions.float()).mean(), g
+        valid = None if valid is None else torch.as_tensor(valid, dtype=torch.bool)
         if valid is None or valid.shape != actions.shape[:2] or actions.shape[1] != H.shape[1]:
             raise InputError(
                 f"every-step nll needs actions [B, L, 7] and valid [B, L]; got {tuple(actions.shape)}"
