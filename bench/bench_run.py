@@ -21,7 +21,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from featurestore.persist import atomic_path, from_dict  # noqa: E402
+from pipeline.cli import build_parser  # noqa: E402
 from pipeline.cli import main as cli_main  # noqa: E402
+from pipeline.commands.run import run_config  # noqa: E402
 from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages  # noqa: E402
 
 
@@ -36,12 +38,8 @@ def parse() -> tuple[argparse.Namespace, list[str]]:
 
 
 def run_dir(run_args: list[str]) -> Path:
-    """OUT of the `pipeline run` invocation (its --out, else runs/<suite>)."""
-    args = argparse.ArgumentParser(add_help=False)
-    args.add_argument("--out")
-    args.add_argument("--suite", default="libero_object")
-    known, _ = args.parse_known_args(run_args)
-    return Path(known.out or f"runs/{known.suite}")
+    """OUT of the `pipeline run` invocation, as the command itself resolves it."""
+    return Path(run_config(build_parser().parse_args(["run", *run_args])).out)
 
 
 def table(out_dir: Path) -> list[str]:

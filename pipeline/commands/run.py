@@ -64,7 +64,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from pipeline.run import run_pipeline
 
-    config = RunConfig(
+    report = run_pipeline(run_config(args))
+    print(f"report: {report}")
+    return 0
+
+
+def run_config(args: argparse.Namespace) -> RunConfig:
+    """The RunConfig these parsed options describe."""
+    return RunConfig(
         suite=args.suite,
         preset=args.preset,
         algos=args.algos,
@@ -83,6 +90,3 @@ def main(args: argparse.Namespace) -> int:
         stages=args.stages,
         eval_base=args.eval_base,
     )
-    report = run_pipeline(config)
-    print(f"report: {report}")
-    return 0
