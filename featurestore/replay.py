@@ -106,15 +106,19 @@ class ReplayBuffer:
         window: int,
         window_arrays: tuple[str, ...] = ("latents",),
         step_arrays: tuple[str, ...] = ("actions",),
+        window_row_bytes: int | None = None,
     ) -> dict[str, int]:
         """Bytes the buffer references: ``window_arrays`` over the union of the kept steps' windows
         (what replay must keep to rebuild each window) and ``step_arrays`` at the kept steps only.
 
-        Returns ``{"bytes", "steps", "window_steps"}``; uncompressed sizes from the store's array specs.
+        ``window_row_bytes`` replaces the per-step size of ``window_arrays`` when replay keeps something else per
+        window step (raw replay keeps frames and proprio). Returns ``{"bytes", "steps", "window_steps"}``;
+        uncompressed sizes from the store's array specs.
         """
         steps = self.steps()
         window_steps = np.unique(store.window_index(steps, window)) if len(steps) else steps
-        total = len(window_steps) * store.row_bytes(window_arrays) + len(steps) * store.row_bytes(step_arrays)
+        per_window_step = store.row_bytes(window_arrays) if window_row_bytes is None else window_row_bytes
+        total = len(window_steps) * per_window_step + len(steps) * store.row_bytes(step_arrays)
         return {"bytes": int(total), "steps": int(len(steps)), "window_steps": int(len(window_steps))}
 
     # ---------------------------------------------------------------- persistence

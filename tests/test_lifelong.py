@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from featurestore.replay import ReplayBuffer
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
 from train.checkpoint import save_checkpoint
 from train.config import preset
@@ -106,6 +107,12 @@ def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(
         assert stage2.replay_steps == 0
     if algo == "er":
         assert stage2.frames_encoded > 0
+        # raw replay keeps each window step's frames + proprio (as _raw_frames returns them), not its latents
+        buffer = ReplayBuffer.load(tmp_path / "run" / "stages" / "buffer_01.npz", store=store)
+        sizes = buffer.nbytes(store, window=config.window)
+        raw_step = 2 * 128 * 128 * 3 + (7 + 2) * 8
+        assert stage2.buffer_bytes == sizes["window_steps"] * raw_step + sizes["steps"] * 7 * 4
+        assert stage2.buffer_bytes > sizes["bytes"]
     if algo == "mlr_ifa":
         assert stage2.ifa_pairs == [["task_a", "task_b"]]  # the only old-new pair is in the top 50%
         assert stage2.epoch_ifa_loss[-1] is not None

@@ -17,6 +17,16 @@ from featurestore.store import FeatureStore
 FrameLoader = Callable[[str, str, np.ndarray], dict[str, np.ndarray]]
 
 
+def raw_step_bytes(store: FeatureStore, frame_loader: FrameLoader, step: int) -> int:
+    """Uncompressed bytes of one step's raw observation (frames + proprio), read from its demonstration file:
+    what raw replay keeps per window step where latent replay keeps the step's latents."""
+    episodes = store.episodes()
+    row = int(np.flatnonzero(episodes.id == store.episode_of(np.array([step]))[0])[0])
+    local_t = np.array([step - int(episodes.start[row])])
+    obs = frame_loader(str(episodes.source_file[row]), str(episodes.demo_key[row]), local_t)
+    return int(sum(np.asarray(v).nbytes for v in obs.values()))
+
+
 class LatentWindows:
     """Windows sliced from the store's ``latents`` (held in RAM: CPU-scale stores are a few hundred MB)."""
 

@@ -27,7 +27,7 @@ from featurestore.similarity import ifa_pairs
 from featurestore.store import FeatureStore, target_steps
 from train.lifelong.algorithms import LifelongAlgorithm, StagePlan, get_algorithm
 from train.lifelong.config import LifelongConfig
-from train.lifelong.data import FrameLoader, LatentWindows, RawFrameWindows
+from train.lifelong.data import FrameLoader, LatentWindows, RawFrameWindows, raw_step_bytes
 from train.lifelong.ifa import ifa_loss
 from train.lifelong.rundir import RUN_FILE, stage_checkpoint_path, stage_summary_path
 from train.policy import TOKEN_LAYOUT, Policy
@@ -119,12 +119,22 @@ def train_lifelong(
         if algorithm.replay_source is not None:
             for task in stage_tasks[stage]:
                 buffer.add_task(store, task)
-        nbytes = buffer.nbytes(store, window=policy.config.window)
+        nbytes = buffer.nbytes(
+            store, window=policy.config.window, window_row_bytes=_raw_row_bytes(ctx, algorithm, buffer)
+        )
         summary.buffer_steps, summary.buffer_bytes = int(nbytes["steps"]), int(nbytes["bytes"])
         buffer.save(_buffer_path(out, stage))
         _save_stage(out, stage, policy, config, summary)
         summaries.append(summary)
     return summaries
+
+
+def _raw_row_bytes(ctx: LifelongContext, algorithm: LifelongAlgorithm, buffer: ReplayBuffer) -> int | None:
+    """Per window step, what the buffer keeps: raw frames for raw replay (None: the store's latents)."""
+    steps = buffer.steps()
+    if algorithm.replay_source != "raw" or not len(steps):
+        return None
+    return raw_step_bytes(ctx.store, ctx.frame_loader, int(steps[0]))
 
 
 def _task_id(store: FeatureStore, name: str) -> int:
