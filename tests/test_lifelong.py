@@ -184,3 +184,53 @@ def test_changed_settings_in_existing_run_dir_are_refused(tmp_path, tiny_policy_
     train_lifelong(store, policy, ckpt, _config("mlr", epochs=1), tmp_path / "run", [["task_a"]], [])
     with pytest.raises(InputError, match="different settings"):
         train_lifelong(store, policy, ckpt, _config("mlr", epochs=2), tmp_path / "run", [["task_a"]], [])
+
+
+def _demo_frames(source_file: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
+    """Deterministic raw frames: the same (file, demo, t) always gives the same observation."""
+    out = {"agentview_rgb": [], "eye_in_hand_rgb": [], "joint_states": [], "gripper_states": []}
+    for step in t:
+        rng = np.random.default_rng([len(source_file), int(demo_key.split("_")[1]), int(step)])
+        out["agentview_rgb"].append(rng.integers(0, 255, (128, 128, 3), dtype=np.uint8))
+        out["eye_in_hand_rgb"].append(rng.integers(0, 255, (128, 128, 3), dtype=np.uint8))
+        out["joint_states"].append(rng.normal(size=7))
+        out["gripper_states"].append(rng.normal(size=2))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def test_raw_replay_rebuilds_the_stored_latent_windows(tmp_path, tiny_policy_ckpt):
+    """With the front frozen, ER's re-encoded windows equal MLR's stored ones up to float16 rounding."""
+    from train.lifelong.data import LatentWindows, RawFrameWindows
+
+    policy, config, _ = tiny_policy_ckpt
+    store = FeatureStore.create(
+        tmp_path / "store.zarr",
+        {
+            "latents": ArraySpec((NUM_TOKENS, config.embed_dim), "float16"),
+            "actions": ArraySpec((7,), "float32"),
+        },
+        {"E": config.embed_dim, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
+        fingerprint=policy.front.fingerprint(),
+        language_dim=config.embed_dim,
+    )
+    with torch.no_grad():
+        language = policy.front.language_features([f"do {name}" for name in TASKS[:2]])
+        for tid, name in enumerate(TASKS[:2]):
+            store.add_task(
+                TaskInfo(name, "libero_object", f"do {name}", "lifelong"),
+                np.zeros(config.embed_dim, np.float32),
+            )
+            for e in range(2):
+                source = f"/demos/{name}_demo.hdf5"
+                obs = _demo_frames(source, f"demo_{e}", np.arange(LENGTH))
+                tokens = policy.front.encode_step(
+                    {k: torch.from_numpy(v) for k, v in obs.items()}, language[tid].expand(LENGTH, -1)
+                )
+                meta = EpisodeMeta(tid, LENGTH, source, f"demo_{e}", success=True)
+                actions = np.zeros((LENGTH, 7), np.float32)
+                store.append_episode(meta, {"latents": tokens.numpy().astype(np.float16), "actions": actions})
+    steps = np.array([0, 5, LENGTH + 1, 3 * LENGTH - 1])  # window starts padded, mid-episode and last steps
+    stored = LatentWindows(store, config.window).windows(steps)
+    raw = RawFrameWindows(store, config.window, policy.front, _demo_frames, language).windows(steps)
+    assert raw.shape == stored.shape
+    torch.testing.assert_close(raw, stored, rtol=2e-3, atol=2e-3)
