@@ -10,8 +10,9 @@ d(ref_k, ref_j), so any alpha < 1 leaves the margin satisfiable.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -59,3 +60,17 @@ def ifa_loss(
     if not terms:
         return None
     return torch.stack(terms).mean()
+
+
+def language_references(store: Any) -> torch.Tensor:
+    """[T, E] the language token h^(l) of every store task exactly as the decoder sees it (read from one stored
+    step: it is the same on every step of a task); zeros for a task with no step."""
+    from train.policy import TOKEN_LAYOUT
+
+    token = TOKEN_LAYOUT.index("language")
+    refs = torch.zeros(len(store.tasks), store.specs["latents"].shape_tail[-1])
+    for task in range(len(store.tasks)):
+        steps = store.steps_of(task_ids=[task])
+        if len(steps):
+            refs[task] = torch.from_numpy(store.read("latents", steps[:1])[0, token].astype(np.float32))
+    return refs

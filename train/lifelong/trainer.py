@@ -28,9 +28,9 @@ from featurestore.store import FeatureStore, target_steps
 from train.lifelong.algorithms import LifelongAlgorithm, StagePlan, get_algorithm
 from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, LatentWindows, RawFrameWindows, raw_step_bytes
-from train.lifelong.ifa import ifa_loss
+from train.lifelong.ifa import ifa_loss, language_references
 from train.lifelong.rundir import RUN_FILE, stage_checkpoint_path, stage_summary_path
-from train.policy import TOKEN_LAYOUT, Policy
+from train.policy import Policy
 
 log = logging.getLogger(__name__)
 
@@ -275,14 +275,7 @@ def _references(ctx: LifelongContext, plan: StagePlan, buffer: ReplayBuffer) -> 
     global latents under the stage's starting weights; new tasks' references are updated during training.
     """
     store, window = ctx.store, ctx.policy.config.window
-    language_token = TOKEN_LAYOUT.index("language")
-    refs = torch.zeros(len(ctx.task_names), ctx.policy.config.embed_dim)
-    for task in range(len(ctx.task_names)):
-        steps = store.steps_of(task_ids=[task])
-        if len(steps):
-            refs[task] = torch.from_numpy(
-                store.read("latents", steps[:1])[0, language_token].astype(np.float32)
-            )
+    refs = language_references(store)
     if ctx.config.ifa.reference == "language" or not plan.use_ifa:
         return refs
     ctx.policy.back.eval()
