@@ -142,15 +142,12 @@ def matrix_markdown(res: RunResult) -> str:
     return "\n".join(lines) + f"\n\n{legend}"
 
 
-def plot_heatmap(res: RunResult, path: Path) -> Path:
-    """PNG heatmap of ``r`` (percent; cells not evaluated are blank)."""
-    import matplotlib
+def _matrix_percent(r: list[list[float | None]]) -> np.ndarray:
+    return np.array([[np.nan if x is None else 100 * x for x in row] for row in r], dtype=float)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    r = np.array([[np.nan if x is None else 100 * x for x in row] for row in res.r], dtype=float)
-    fig, ax = plt.subplots(figsize=(1.2 + 0.9 * r.shape[1], 1.0 + 0.7 * r.shape[0]))
+def _draw_matrix(ax: Any, r: np.ndarray, title: str) -> Any:
+    """Success-matrix heatmap (percent, blank where not evaluated) on ``ax``; returns the image."""
     image = ax.imshow(r, vmin=0, vmax=100, cmap="viridis")
     for (i, j), value in np.ndenumerate(r):
         if not np.isnan(value):
@@ -158,9 +155,64 @@ def plot_heatmap(res: RunResult, path: Path) -> Path:
     ax.set_xticks(range(r.shape[1]), [f"T{j + 1}" for j in range(r.shape[1])])
     ax.set_yticks(range(r.shape[0]), [f"stage {i + 1}" for i in range(r.shape[0])])
     ax.set_xlabel("lifelong task")
-    ax.set_title(res.label, fontsize=9)
-    fig.colorbar(image, ax=ax, label="success %")
+    ax.set_title(title, fontsize=9)
+    return image
+
+
+def plot_heatmap(res: RunResult, path: Path) -> Path:
+    """PNG heatmap of ``r`` (percent; cells not evaluated are blank)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = _matrix_percent(res.r)
+    fig, ax = plt.subplots(figsize=(1.2 + 0.9 * r.shape[1], 1.0 + 0.7 * r.shape[0]))
+    fig.colorbar(_draw_matrix(ax, r, res.label), ax=ax, label="success %")
     return save_figure_png(fig, path)
+
+
+def mean_matrices(results: list[RunResult]) -> dict[tuple[str, str], tuple[np.ndarray, int]]:
+    """(algorithm, suite) -> (success matrix in percent averaged over its complete runs, number of runs), in the
+    table's order; cells no run evaluated stay NaN."""
+    groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
+    for res in results:
+        if res.metrics is not None:
+            groups[(res.algo, res.suite)].append(res)
+    keys = sorted(groups, key=lambda k: (_rank(k[1], SUITE_ORDER), _rank(k[0], ALGO_ORDER)))
+    return {k: (_nanmean([_matrix_percent(r.r) for r in groups[k]]), len(groups[k])) for k in keys}
+
+
+def plot_mean_heatmaps(results: list[RunResult], path: Path) -> Path | None:
+    """One PNG, one panel per (algorithm, suite) of ``mean_matrices``; None when fewer than two runs are
+    complete (nothing to compare)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    means = mean_matrices(results)
+    if sum(n for _, n in means.values()) < 2:
+        return None
+    rows, cols = next(iter(means.values()))[0].shape
+    fig, axes = plt.subplots(1, len(means), figsize=(0.4 + (0.9 * cols + 0.6) * len(means), 1.2 + 0.7 * rows))
+    axes = np.atleast_1d(axes)
+    for ax, ((algo, suite), (r, n)) in zip(axes, means.items(), strict=True):
+        image = _draw_matrix(ax, r, f"{algo} ({SUITE_TITLES.get(suite, suite)}), {n} seed{'s' * (n > 1)}")
+    fig.colorbar(image, ax=list(axes), label="mean success %")
+    return save_figure_png(fig, path)
+
+
+def _nanmean(mats: list[np.ndarray]) -> np.ndarray:
+    """Element-wise mean over ``mats`` ignoring NaN; NaN where every matrix is NaN (cells never evaluated)."""
+    stack = np.stack(mats)
+    count = np.sum(~np.isnan(stack), axis=0)
+    total = np.nansum(stack, axis=0)
+    return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+def _rank(value: str, order: tuple[str, ...]) -> tuple[int, str]:
+    return (order.index(value), "") if value in order else (len(order), value)
 
 
 def write_report(
@@ -182,6 +234,7 @@ def write_report(
         name = f"heatmap_{k:02d}_{res.algo}_{res.suite}_seed{res.seed}.png"
         heatmaps[res.label] = str(plot_heatmap(res, out / name).name)
     table = aggregate(results)
+    mean_png = plot_mean_heatmaps(results, out / "heatmap_mean.png")
     doc: dict[str, Any] = {
         "runs": [
             {
@@ -199,6 +252,7 @@ def write_report(
         "table": table,
         "table_markdown": table_markdown(table),
         "units": "percent; std over seeds with ddof=0",
+        "mean_heatmap": None if mean_png is None else mean_png.name,
     }
     if umap is not None:
         from eval.umap_plot import umap_of_run
@@ -224,6 +278,15 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
         "",
         doc["table_markdown"],
         "",
+    ]
+    if doc["mean_heatmap"]:
+        parts += [
+            "Success matrices averaged over seeds:",
+            "",
+            f"![mean success matrices]({doc['mean_heatmap']})",
+            "",
+        ]
+    parts += [
         "## Success matrices",
         "",
         "r[i][j]: success % on lifelong task j after stage i (rows: stages, columns: tasks).",

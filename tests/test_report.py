@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from eval.report import aggregate, load_run_result, table_markdown
+from eval.report import aggregate, load_run_result, mean_matrices, table_markdown
 from pipeline.cli import main as cli_main
 
 torch.set_num_threads(1)  # 2 shared cores: avoid OpenMP oversubscription
@@ -72,6 +72,15 @@ def test_aggregate_mean_std_over_seeds(runs):
     assert lines[3].startswith("| mlr_ifa | 90.0 ± 0.0 (n=1) | 0.0 ± 0.0 (n=1)")
 
 
+def test_mean_matrices_average_complete_runs_per_algorithm(runs):
+    means = mean_matrices([load_run_result(r) for r in runs])
+    assert list(means) == [("er", "libero_object"), ("mlr_ifa", "libero_object"), ("mlr_ifa", "libero_goal")]
+    er, n = means[("er", "libero_object")]
+    assert n == 2  # the unfinished seed 2 is left out
+    assert er[0, 0] == pytest.approx(70.0) and er[3, 0] == pytest.approx(25.0)  # (30 + 20) / 2
+    assert np.isnan(er[0, 1])  # never evaluated: not learned yet at stage 1
+
+
 def test_report_cli_writes_markdown_json_heatmaps(runs, tmp_path, capsys):
     out = tmp_path / "report"
     assert cli_main(["report", *map(str, runs), "--out", str(out), "--no-umap"]) == 0
@@ -83,6 +92,8 @@ def test_report_cli_writes_markdown_json_heatmaps(runs, tmp_path, capsys):
     md = (out / "report.md").read_text()
     assert "| er | 70.0 ± 10.0 (n=2)" in md and "incomplete" in md
     assert "![er/libero_object/seed0]" in md
+    assert (out / doc["mean_heatmap"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"![mean success matrices]({doc['mean_heatmap']})" in md
     assert "| Method |" in capsys.readouterr().out
     assert not list(out.glob(".*tmp"))
 
