@@ -195,7 +195,8 @@ def plot_mean_heatmaps(results: list[RunResult], path: Path) -> Path | None:
     if sum(n for _, n in means.values()) < 2:
         return None
     rows, cols = next(iter(means.values()))[0].shape
-    fig, axes = plt.subplots(1, len(means), figsize=(0.4 + (0.9 * cols + 0.6) * len(means), 1.2 + 0.7 * rows))
+    size = (0.4 + (0.9 * cols + 0.6) * len(means), 1.2 + 0.7 * rows)
+    fig, axes = plt.subplots(1, len(means), figsize=size, layout="constrained")
     axes = np.atleast_1d(axes)
     for ax, ((algo, suite), (r, n)) in zip(axes, means.items(), strict=True):
         image = _draw_matrix(ax, r, f"{algo} ({SUITE_TITLES.get(suite, suite)}), {n} seed{'s' * (n > 1)}")

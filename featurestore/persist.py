@@ -110,10 +110,11 @@ def _dataclass_in(hint: Any) -> type | None:
 
 
 def save_figure_png(fig: Any, path: str | os.PathLike, dpi: int = 110) -> Path:
-    """Save a matplotlib figure as PNG atomically (tight layout), then close it."""
+    """Save a matplotlib figure as PNG atomically (tight layout unless it has a layout engine), then close it."""
     import matplotlib.pyplot as plt
 
-    fig.tight_layout()
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")  # keeps legends placed outside the axes
     plt.close(fig)
