@@ -49,6 +49,11 @@ def separation(
     return learned, matrix, pairs
 
 
+def _short(task: str) -> str:
+    """LIBERO-OBJECT task name without its shared wording ("butter" for pick_up_the_butter_and_place_...)."""
+    return task.removeprefix("pick_up_the_").removesuffix("_and_place_it_in_the_basket")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -74,14 +79,15 @@ def main() -> int:
         names, matrix, pairs = separation(
             run_dir, None if args.stage is None else args.stage - 1, args.per_task, args.seed
         )
-        short = [n.removeprefix("pick_up_the_").removesuffix("_and_place_it_in_the_basket") for n in names]
+        short = [_short(n) for n in names]
         lines += [
             "",
             f"## {run_dir}",
             "",
             "IFA pairs (old, new) per stage: "
             + "; ".join(
-                f"{k}: {', '.join('(' + ', '.join(p) + ')' for p in v) or 'none'}" for k, v in pairs.items()
+                f"{k}: {', '.join('(' + ', '.join(map(_short, p)) + ')' for p in v) or 'none'}"
+                for k, v in pairs.items()
             ),
             "",
             "| g of \\ ref | " + " | ".join(short) + " |",
@@ -89,7 +95,7 @@ def main() -> int:
         ]
         for name, row in zip(short, matrix, strict=True):
             lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in row) + " |")
-    text = "\n".join(lines).replace("pick_up_the_", "").replace("_and_place_it_in_the_basket", "") + "\n"
+    text = "\n".join(lines) + "\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(args.out) as tmp:
         tmp.write_text(text)
