@@ -2,7 +2,8 @@
 
 Each stage is the corresponding `pipeline` subcommand, called in-process with arguments derived from one
 ``RunConfig``; each stage resumes on its own when interrupted. ``OUT/progress.json`` records finished stages with
-the exact arguments and wall time, so a re-run skips them (and refuses an OUT made with other settings).
+the exact arguments and wall time, so a re-run skips them. An OUT made with other settings is refused, except
+for other algorithms or seeds, which only add runs.
 """
 
 from __future__ import annotations
@@ -198,6 +199,25 @@ def _generated_base_tasks(config: RunConfig) -> list[str]:
     return base
 
 
+#: Settings a finished run may be re-invoked with differently: they only add (or drop) lifelong runs, whose
+#: stages are recorded by name and arguments, so earlier ones are still skipped and the report is rebuilt.
+EXTENDABLE = ("algos", "seeds")
+
+
+def _check_same_settings(path: Path, saved: dict[str, Any], wanted: dict[str, Any]) -> None:
+    changed = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
+    fixed = [k for k in changed if k not in EXTENDABLE]
+    if fixed:
+        raise InputError(
+            f"{path}: {path.parent} was made with other settings ({', '.join(fixed)}); use a new --out or the "
+            f"same options (only {' and '.join(EXTENDABLE)} may change, to add runs)"
+        )
+    if changed:
+        log.info(
+            "%s: extending the run (%s changed); finished stages are kept", path.parent, ", ".join(changed)
+        )
+
+
 def run_pipeline(config: RunConfig) -> Path:
     """Run every unfinished stage in order; returns the report's markdown path."""
     from pipeline.cli import main as cli_main
@@ -205,8 +225,8 @@ def run_pipeline(config: RunConfig) -> Path:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     saved = out / "run_config.json"
-    if saved.is_file() and json.loads(saved.read_text()) != to_dict(config):
-        raise InputError(f"{saved}: {out} was made with other settings; use a new --out or the same options")
+    if saved.is_file():
+        _check_same_settings(saved, json.loads(saved.read_text()), to_dict(config))
     write_json_atomic(saved, to_dict(config))
     progress_file = out / PROGRESS_FILE
     progress: dict[str, Any] = json.loads(progress_file.read_text()) if progress_file.is_file() else {}

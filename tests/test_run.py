@@ -27,8 +27,23 @@ def test_rerun_skips_finished_stages_and_refuses_other_settings(tmp_path, monkey
     assert first == ["demos", "pretrain", "encode", "lifelong", "eval", "report"]
     run_pipeline(config)
     assert calls == first  # nothing re-run
-    with pytest.raises(InputError, match="other settings"):
-        run_pipeline(RunConfig(out=str(tmp_path), algos=("sequential",)))
+    with pytest.raises(InputError, match=r"other settings \(demos_per_base_task\)"):
+        run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",), demos_per_base_task=3))
+
+
+def test_rerun_with_more_algorithms_and_seeds_runs_only_the_new_ones(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(cli, "main", lambda argv: calls.append(argv) or 0)
+    run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)))
+    calls.clear()
+    run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr", "er"), seeds=(0, 1)))
+    ran = [(argv[0], argv[argv.index("--out") + 1] if argv[0] == "lifelong" else None) for argv in calls]
+    new_runs = {str(tmp_path / "lifelong" / r) for r in ("er_seed0", "er_seed1", "mlr_seed1")}
+    assert sorted(r for kind, r in ran if kind == "lifelong") == sorted(new_runs)
+    assert [kind for kind, _ in ran].count("eval") == 3 and ran[-1][0] == "report"
+    assert "demos" not in [kind for kind, _ in ran]
+    report = calls[-1]
+    assert len(report) == 1 + 4 + 2  # report, the four runs, --out DIR
 
 
 def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path, monkeypatch):
