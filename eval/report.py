@@ -83,12 +83,18 @@ def _ordered(values: set[str], order: tuple[str, ...]) -> list[str]:
     return [v for v in order if v in values] + sorted(values - set(order))
 
 
-def aggregate(results: list[RunResult]) -> dict[str, dict[str, dict[str, dict[str, float | int | None]]]]:
-    """``table[algo][suite][metric] = {"mean", "std", "n", "seeds"}`` in percent over the complete runs."""
+def _complete_runs_by_method(results: list[RunResult]) -> dict[tuple[str, str], list[RunResult]]:
+    """The runs with a complete success matrix, grouped by (algorithm, suite)."""
     groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
     for res in results:
         if res.metrics is not None:
             groups[(res.algo, res.suite)].append(res)
+    return groups
+
+
+def aggregate(results: list[RunResult]) -> dict[str, dict[str, dict[str, dict[str, float | int | None]]]]:
+    """``table[algo][suite][metric] = {"mean", "std", "n", "seeds"}`` in percent over the complete runs."""
+    groups = _complete_runs_by_method(results)
     table: dict[str, dict[str, dict[str, dict[str, Any]]]] = defaultdict(dict)
     for (algo, suite), runs in groups.items():
         seeds = [r.seed for r in runs]
@@ -175,11 +181,10 @@ def plot_heatmap(res: RunResult, path: Path) -> Path:
 def mean_matrices(results: list[RunResult]) -> dict[tuple[str, str], tuple[np.ndarray, int]]:
     """(algorithm, suite) -> (success matrix in percent averaged over its complete runs, number of runs), in the
     table's order; cells no run evaluated stay NaN."""
-    groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
-    for res in results:
-        if res.metrics is not None:
-            groups[(res.algo, res.suite)].append(res)
-    keys = sorted(groups, key=lambda k: (_rank(k[1], SUITE_ORDER), _rank(k[0], ALGO_ORDER)))
+    groups = _complete_runs_by_method(results)
+    suites = _ordered({suite for _, suite in groups}, SUITE_ORDER)
+    algos = _ordered({algo for algo, _ in groups}, ALGO_ORDER)
+    keys = [(algo, suite) for suite in suites for algo in algos if (algo, suite) in groups]
     return {k: (_nanmean([_matrix_percent(r.r) for r in groups[k]]), len(groups[k])) for k in keys}
 
 
@@ -210,10 +215,6 @@ def _nanmean(mats: list[np.ndarray]) -> np.ndarray:
     count = np.sum(~np.isnan(stack), axis=0)
     total = np.nansum(stack, axis=0)
     return np.where(count > 0, total / np.maximum(count, 1), np.nan)
-
-
-def _rank(value: str, order: tuple[str, ...]) -> tuple[int, str]:
-    return (order.index(value), "") if value in order else (len(order), value)
 
 
 def write_report(
