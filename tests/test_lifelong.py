@@ -34,15 +34,20 @@ def tiny_policy_ckpt(tmp_path_factory):
     return policy, config, path
 
 
-def _make_store(url, policy, config) -> FeatureStore:
+def _empty_store(url, policy, config) -> FeatureStore:
     E = config.embed_dim
-    store = FeatureStore.create(
+    return FeatureStore.create(
         url,
         {"latents": ArraySpec((NUM_TOKENS, E), "float16"), "actions": ArraySpec((7,), "float32")},
         {"E": E, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
         fingerprint=policy.front.fingerprint(),
         language_dim=E,
     )
+
+
+def _make_store(url, policy, config) -> FeatureStore:
+    E = config.embed_dim
+    store = _empty_store(url, policy, config)
     rng = np.random.default_rng(0)
     for k, name in enumerate(TASKS):
         language = rng.normal(size=E).astype(np.float32)
@@ -58,13 +63,15 @@ def _make_store(url, policy, config) -> FeatureStore:
 
 
 def _raw_frames(source_file: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(len(t))
-    return {
-        "agentview_rgb": rng.integers(0, 255, (len(t), 128, 128, 3), dtype=np.uint8),
-        "eye_in_hand_rgb": rng.integers(0, 255, (len(t), 128, 128, 3), dtype=np.uint8),
-        "joint_states": rng.normal(size=(len(t), 7)),
-        "gripper_states": rng.normal(size=(len(t), 2)),
-    }
+    """Deterministic raw frames: the same (file, demo, t) always gives the same observation."""
+    out = {"agentview_rgb": [], "eye_in_hand_rgb": [], "joint_states": [], "gripper_states": []}
+    for step in t:
+        rng = np.random.default_rng([len(source_file), int(demo_key.split("_")[1]), int(step)])
+        out["agentview_rgb"].append(rng.integers(0, 255, (128, 128, 3), dtype=np.uint8))
+        out["eye_in_hand_rgb"].append(rng.integers(0, 255, (128, 128, 3), dtype=np.uint8))
+        out["joint_states"].append(rng.normal(size=7))
+        out["gripper_states"].append(rng.normal(size=2))
+    return {k: np.stack(v) for k, v in out.items()}
 
 
 def _config(algo: str, **kw):
@@ -186,33 +193,12 @@ def test_changed_settings_in_existing_run_dir_are_refused(tmp_path, tiny_policy_
         train_lifelong(store, policy, ckpt, _config("mlr", epochs=2), tmp_path / "run", [["task_a"]], [])
 
 
-def _demo_frames(source_file: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
-    """Deterministic raw frames: the same (file, demo, t) always gives the same observation."""
-    out = {"agentview_rgb": [], "eye_in_hand_rgb": [], "joint_states": [], "gripper_states": []}
-    for step in t:
-        rng = np.random.default_rng([len(source_file), int(demo_key.split("_")[1]), int(step)])
-        out["agentview_rgb"].append(rng.integers(0, 255, (128, 128, 3), dtype=np.uint8))
-        out["eye_in_hand_rgb"].append(rng.integers(0, 255, (128, 128, 3), dtype=np.uint8))
-        out["joint_states"].append(rng.normal(size=7))
-        out["gripper_states"].append(rng.normal(size=2))
-    return {k: np.stack(v) for k, v in out.items()}
-
-
 def test_raw_replay_rebuilds_the_stored_latent_windows(tmp_path, tiny_policy_ckpt):
     """With the front frozen, ER's re-encoded windows equal MLR's stored ones up to float16 rounding."""
     from train.lifelong.data import LatentWindows, RawFrameWindows
 
     policy, config, _ = tiny_policy_ckpt
-    store = FeatureStore.create(
-        tmp_path / "store.zarr",
-        {
-            "latents": ArraySpec((NUM_TOKENS, config.embed_dim), "float16"),
-            "actions": ArraySpec((7,), "float32"),
-        },
-        {"E": config.embed_dim, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
-        fingerprint=policy.front.fingerprint(),
-        language_dim=config.embed_dim,
-    )
+    store = _empty_store(tmp_path / "store.zarr", policy, config)
     with torch.no_grad():
         language = policy.front.language_features([f"do {name}" for name in TASKS[:2]])
         for tid, name in enumerate(TASKS[:2]):
@@ -222,7 +208,7 @@ def test_raw_replay_rebuilds_the_stored_latent_windows(tmp_path, tiny_policy_ckp
             )
             for e in range(2):
                 source = f"/demos/{name}_demo.hdf5"
-                obs = _demo_frames(source, f"demo_{e}", np.arange(LENGTH))
+                obs = _raw_frames(source, f"demo_{e}", np.arange(LENGTH))
                 tokens = policy.front.encode_step(
                     {k: torch.from_numpy(v) for k, v in obs.items()}, language[tid].expand(LENGTH, -1)
                 )
@@ -231,6 +217,6 @@ def test_raw_replay_rebuilds_the_stored_latent_windows(tmp_path, tiny_policy_ckp
                 store.append_episode(meta, {"latents": tokens.numpy().astype(np.float16), "actions": actions})
     steps = np.array([0, 5, LENGTH + 1, 3 * LENGTH - 1])  # window starts padded, mid-episode and last steps
     stored = LatentWindows(store, config.window).windows(steps)
-    raw = RawFrameWindows(store, config.window, policy.front, _demo_frames, language).windows(steps)
+    raw = RawFrameWindows(store, config.window, policy.front, _raw_frames, language).windows(steps)
     assert raw.shape == stored.shape
     torch.testing.assert_close(raw, stored, rtol=2e-3, atol=2e-3)

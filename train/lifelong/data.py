@@ -17,13 +17,31 @@ from featurestore.store import FeatureStore
 FrameLoader = Callable[[str, str, np.ndarray], dict[str, np.ndarray]]
 
 
+class EpisodeFrames:
+    """Raw observations of global store steps, read from each step's demonstration file by ``frame_loader``."""
+
+    def __init__(self, store: FeatureStore, frame_loader: FrameLoader) -> None:
+        self.store = store
+        self.frame_loader = frame_loader
+        self._episodes = store.episodes()
+        self._row = {int(e): i for i, e in enumerate(self._episodes.id)}
+
+    def read(self, episode: int, steps: np.ndarray) -> tuple[dict[str, np.ndarray], int]:
+        """Observation arrays of ``steps`` (global store steps, all of ``episode``) and the episode's task id."""
+        row = self._row[int(episode)]
+        obs = self.frame_loader(
+            str(self._episodes.source_file[row]),
+            str(self._episodes.demo_key[row]),
+            steps - int(self._episodes.start[row]),
+        )
+        return obs, int(self._episodes.task_id[row])
+
+
 def raw_step_bytes(store: FeatureStore, frame_loader: FrameLoader, step: int) -> int:
     """Uncompressed bytes of one step's raw observation (frames + proprio), read from its demonstration file:
     what raw replay keeps per window step where latent replay keeps the step's latents."""
-    episodes = store.episodes()
-    row = int(np.flatnonzero(episodes.id == store.episode_of(np.array([step]))[0])[0])
-    local_t = np.array([step - int(episodes.start[row])])
-    obs = frame_loader(str(episodes.source_file[row]), str(episodes.demo_key[row]), local_t)
+    steps = np.array([step])
+    obs, _task = EpisodeFrames(store, frame_loader).read(int(store.episode_of(steps)[0]), steps)
     return int(sum(np.asarray(v).nbytes for v in obs.values()))
 
 
@@ -61,11 +79,8 @@ class RawFrameWindows:
         self.store = store
         self.window = window
         self.front = front
-        self.frame_loader = frame_loader
+        self.frames = EpisodeFrames(store, frame_loader)
         self.language_features = language_features  # [T, D_lang] frozen-encoder output per store task id
-        episodes = store.episodes()
-        self._by_id = {int(e): i for i, e in enumerate(episodes.id)}
-        self._episodes = episodes
         self.frames_encoded = 0
 
     @torch.no_grad()
@@ -75,17 +90,12 @@ class RawFrameWindows:
         episode_ids = self.store.episode_of(unique)
         tokens = torch.empty(0)
         for episode in np.unique(episode_ids):
-            row = self._by_id[int(episode)]
             mask = episode_ids == episode
-            local_t = unique[mask] - int(self._episodes.start[row])
-            obs = self.frame_loader(
-                str(self._episodes.source_file[row]), str(self._episodes.demo_key[row]), local_t
-            )
-            task = int(self._episodes.task_id[row])
-            language = self.language_features[task].expand(len(local_t), -1)
+            obs, task = self.frames.read(int(episode), unique[mask])
+            language = self.language_features[task].expand(int(mask.sum()), -1)
             encoded = self.front.encode_step({k: torch.from_numpy(v) for k, v in obs.items()}, language)
             if tokens.numel() == 0:
                 tokens = torch.empty((len(unique), *encoded.shape[1:]), dtype=torch.float32)
             tokens[torch.from_numpy(np.flatnonzero(mask))] = encoded.float()
-            self.frames_encoded += len(local_t)
+            self.frames_encoded += int(mask.sum())
         return tokens[torch.from_numpy(inverse.reshape(index.shape))]
