@@ -45,7 +45,7 @@ def time_source(name, windows, latent, policy, batches) -> dict[str, float]:
     data_s = total_s = 0.0
     for steps in batches:
         start = time.perf_counter()
-        H = windows.windows(steps)
+        H = windows.windows(latent.store.window_index(steps, latent.window))
         actions = latent.actions(steps)
         loaded = time.perf_counter()
         loss = back.nll(H, actions)

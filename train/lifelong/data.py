@@ -1,7 +1,7 @@
 """Where a lifelong batch's windows come from: the latent store, or raw frames through the frozen front (ER).
 
-Both give the same thing for a set of global step indices of the latent store: H [B, L, M, E] float32 and the
-actions [B, 7] of the last step of each window, with windows padded at episode starts as the store defines it.
+Both give the same thing for a window index [B, L] of global store steps (``FeatureStore.window_index``, which
+pads windows at episode starts): H [B, L, M, E] float32.
 """
 
 from __future__ import annotations
@@ -57,8 +57,8 @@ class LatentWindows:
     def actions(self, steps: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(self.store.read("actions", steps).astype(np.float32))
 
-    def windows(self, steps: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(self.store.read_windows("latents", steps, self.window).astype(np.float32))
+    def windows(self, index: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(self.store.read("latents", index).astype(np.float32))
 
 
 class RawFrameWindows:
@@ -84,8 +84,7 @@ class RawFrameWindows:
         self.frames_encoded = 0
 
     @torch.no_grad()
-    def windows(self, steps: np.ndarray) -> torch.Tensor:
-        index = self.store.window_index(steps, self.window)  # [B, L] global steps
+    def windows(self, index: np.ndarray) -> torch.Tensor:
         unique, inverse = np.unique(index, return_inverse=True)
         episode_ids = self.store.episode_of(unique)
         tokens = torch.empty(0)

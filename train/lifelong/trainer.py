@@ -329,8 +329,9 @@ def _fit(
         for b in range(batches_per_epoch):
             pick = order[b * config.batch_size : (b + 1) * config.batch_size]
             loaded = time.perf_counter()
-            H = _gather(steps[pick], is_replay[pick], latent, replay_windows)
-            rows, valid = target_steps(store.window_index(steps[pick], latent.window), config.loss_steps)
+            index = store.window_index(steps[pick], latent.window)  # [B, L] global steps
+            H = _gather(index, is_replay[pick], latent, replay_windows)
+            rows, valid = target_steps(index, config.loss_steps)
             actions = latent.actions(rows)
             tasks = torch.from_numpy(task_of_step[pick])
             summary.data_seconds += time.perf_counter() - loaded
@@ -383,19 +384,17 @@ def _running_references(
 
 
 def _gather(
-    steps: np.ndarray,
+    index: np.ndarray,
     replay: np.ndarray,
     latent: LatentWindows,
     replay_windows: LatentWindows | RawFrameWindows,
 ) -> torch.Tensor:
     if replay_windows is latent or not replay.any():
-        return latent.windows(steps)
-    H = torch.empty(
-        (len(steps), latent.window, *latent.store.specs["latents"].shape_tail), dtype=torch.float32
-    )
+        return latent.windows(index)
+    H = torch.empty((*index.shape, *latent.store.specs["latents"].shape_tail), dtype=torch.float32)
     if (~replay).any():
-        H[torch.from_numpy(~replay)] = latent.windows(steps[~replay])
-    H[torch.from_numpy(replay)] = replay_windows.windows(steps[replay])
+        H[torch.from_numpy(~replay)] = latent.windows(index[~replay])
+    H[torch.from_numpy(replay)] = replay_windows.windows(index[replay])
     return H
 
 
