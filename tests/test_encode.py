@@ -126,6 +126,25 @@ def test_latents_equal_online_front(latent_store, checkpoint, short_demo_dir):
     np.testing.assert_array_equal(window[:3], np.repeat(window[:1], 3, axis=0))
 
 
+def test_raw_replay_from_demo_files_rebuilds_the_encoded_windows(latent_store, checkpoint):
+    """ER's path (HDF5 frames -> frozen front) gives the windows `pipeline encode` stored, up to float16."""
+    from pipeline.raw_frames import HDF5FrameLoader
+    from train.checkpoint import load_checkpoint
+    from train.lifelong.data import LatentWindows, RawFrameWindows
+
+    policy, _, _ = load_checkpoint(checkpoint)
+    store = FeatureStore.open(latent_store)
+    with torch.no_grad():
+        language = policy.front.language_features([t.instruction for t in store.tasks])
+    first = int(store.episodes().start[2])
+    index = store.window_index(np.array([0, 7, first + 1, store.n_steps - 1]), policy.config.window)
+    loader = HDF5FrameLoader()
+    raw = RawFrameWindows(store, policy.config.window, policy.front, loader, language).windows(index)
+    stored = LatentWindows(store, policy.config.window).windows(index)
+    torch.testing.assert_close(raw, stored, rtol=2e-3, atol=2e-3)
+    assert loader.frames_read == len(np.unique(index))
+
+
 def test_rerun_skips_and_other_fingerprint_refused(latent_store, checkpoint, short_demo_dir, tmp_path):
     from pipeline.encode import run_encode
     from train.checkpoint import save_checkpoint
