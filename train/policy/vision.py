@@ -20,14 +20,18 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
 class EfficientNetBackbone(nn.Module):
-    """Frozen ImageNet EfficientNet-Lite0 cut after MBConv block ``feature_block``: a spatial map [C, h, w]."""
+    """Frozen ImageNet EfficientNet-Lite0 cut after MBConv block ``feature_block``: a spatial map [C, h, w].
+
+    Runs in channels-last memory format: oneDNN's convolutions are faster so on this CPU
+    (`bench/results/backbone.md`), equal to the default layout up to float32 rounding (~4e-5).
+    """
 
     is_frozen = True
 
     def __init__(self, config: VisionConfig) -> None:
         super().__init__()
         self.config = config
-        self.net = load_pretrained_lite0()
+        self.net = load_pretrained_lite0().to(memory_format=torch.channels_last)
         self.net.requires_grad_(False)
         with torch.no_grad():
             probe = self.net.features(
@@ -41,9 +45,9 @@ class EfficientNetBackbone(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = to_upright_float(images, self.config.orientation, self.config.image_size)
-        x = (x - INPUT_MEAN) / INPUT_STD
+        x = ((x - INPUT_MEAN) / INPUT_STD).contiguous(memory_format=torch.channels_last)
         with torch.no_grad():
-            return self.net.features(x, self.config.feature_block)
+            return self.net.features(x, self.config.feature_block).contiguous()
 
 
 class ClipBackbone(nn.Module):
