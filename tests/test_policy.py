@@ -63,6 +63,13 @@ def test_backbone_features_shape_orientation_and_frozen(tiny):
     # flip_vertical: the stored frame's bottom row is the upright image's top row
     upright = to_upright_float(images, "flip_vertical", 128)
     assert torch.equal(upright[0, :, 0], images[0, -1].permute(1, 0).float())
+    # channels-last execution (for speed) gives the default layout's features
+    reference = load_pretrained_lite0()
+    x = (to_upright_float(images, "flip_vertical", 128) - INPUT_MEAN) / INPUT_STD
+    with torch.no_grad():
+        expected = reference.features(x, front.config.vision.feature_block)
+    assert feats.is_contiguous()
+    torch.testing.assert_close(feats, expected, rtol=1e-4, atol=1e-4)
     front.train()
     assert not front.backbone.net.training  # batch-norm statistics stay frozen
     front.eval()
