@@ -46,15 +46,21 @@ NUM_BLOCKS = sum(s.repeats for s in LITE0_STAGES)
 
 
 class SameConv2d(nn.Conv2d):
-    """Conv2d with TensorFlow "same" padding computed from the input size (extra pixel on the bottom/right)."""
+    """Conv2d with TensorFlow "same" padding computed from the input size (extra pixel on the bottom/right).
+
+    Symmetric padding (1x1 and stride-1 convolutions) goes to the convolution itself; only an asymmetric one
+    costs a padded copy of the input.
+    """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        pads = []
-        for size, k, s in zip(
-            reversed(x.shape[-2:]), reversed(self.kernel_size), reversed(self.stride), strict=True
-        ):
+        before, after = [], []
+        for size, k, s in zip(x.shape[-2:], self.kernel_size, self.stride, strict=True):
             total = max((math.ceil(size / s) - 1) * s + k - size, 0)
-            pads += [total // 2, total - total // 2]
+            before.append(total // 2)
+            after.append(total - total // 2)
+        if before == after:
+            return F.conv2d(x, self.weight, self.bias, self.stride, before, self.dilation, self.groups)
+        pads = [before[1], after[1], before[0], after[0]]  # F.pad order: last dim first
         return F.conv2d(F.pad(x, pads), self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
 
 
