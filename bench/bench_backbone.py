@@ -21,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from featurestore.persist import atomic_path  # noqa: E402
+from featurestore.persist import write_lines_atomic  # noqa: E402
 from train.config import PRESETS  # noqa: E402
 from train.policy.efficientnet_lite import load_pretrained_lite0  # noqa: E402
 
@@ -86,8 +86,7 @@ def main() -> None:
         f"Largest difference between the two layouts' features: {float((a - b).abs().max()):.1e}.",
         "",
     ]
-    with atomic_path(args.out) as tmp:
-        tmp.write_text("\n".join(lines))
+    write_lines_atomic(args.out, lines)
     print("\n".join(lines))
 
 

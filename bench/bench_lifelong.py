@@ -20,7 +20,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from featurestore.persist import atomic_path  # noqa: E402
+from featurestore.persist import write_lines_atomic  # noqa: E402
 from featurestore.store import FeatureStore  # noqa: E402
 from pipeline.raw_frames import HDF5FrameLoader  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
@@ -95,8 +95,7 @@ def main() -> None:
         f"Latent replay trains **{ratio:.1f}x** faster per step than raw replay with the same model and batches.",
         "",
     ]
-    with atomic_path(args.out) as tmp:
-        tmp.write_text("\n".join(lines))
+    write_lines_atomic(args.out, lines)
     print("\n".join(lines))
 
 

@@ -43,6 +43,12 @@ def atomic_path(final: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
             tmp.unlink()
 
 
+def write_lines_atomic(path: str | os.PathLike, lines: list[str]) -> None:
+    """Write ``lines`` (a markdown report, say) to ``path`` atomically, newline-joined."""
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines))
+
+
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     """Write ``obj`` as indented JSON to ``path`` atomically."""
     with atomic_path(path) as tmp:
