@@ -68,7 +68,7 @@ def main() -> None:
     latent = LatentWindows(store, policy.config.window)
     with torch.no_grad():
         language = policy.front.language_features([t.instruction for t in store.tasks])
-    raw = RawFrameWindows(store, policy.config.window, policy.front, HDF5FrameLoader(args.data), language)
+    raw = RawFrameWindows(store, policy.front, HDF5FrameLoader(args.data), language)
     rng = np.random.default_rng(0)
     all_steps = store.steps_of()
     batches = [rng.choice(all_steps, size=args.batch, replace=False) for _ in range(args.steps)]

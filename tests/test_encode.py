@@ -139,7 +139,7 @@ def test_raw_replay_from_demo_files_rebuilds_the_encoded_windows(latent_store, c
     first = int(store.episodes().start[2])
     index = store.window_index(np.array([0, 7, first + 1, store.n_steps - 1]), policy.config.window)
     loader = HDF5FrameLoader()
-    raw = RawFrameWindows(store, policy.config.window, policy.front, loader, language).windows(index)
+    raw = RawFrameWindows(store, policy.front, loader, language).windows(index)
     stored = LatentWindows(store, policy.config.window).windows(index)
     torch.testing.assert_close(raw, stored, rtol=2e-3, atol=2e-3)
     assert loader.frames_read == len(np.unique(index))

@@ -218,6 +218,6 @@ def test_raw_replay_rebuilds_the_stored_latent_windows(tmp_path, tiny_policy_ckp
     steps = np.array([0, 5, LENGTH + 1, 3 * LENGTH - 1])  # window starts padded, mid-episode and last steps
     index = store.window_index(steps, config.window)
     stored = LatentWindows(store, config.window).windows(index)
-    raw = RawFrameWindows(store, config.window, policy.front, _raw_frames, language).windows(index)
+    raw = RawFrameWindows(store, policy.front, _raw_frames, language).windows(index)
     assert raw.shape == stored.shape
     torch.testing.assert_close(raw, stored, rtol=2e-3, atol=2e-3)

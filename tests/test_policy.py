@@ -65,7 +65,7 @@ def test_backbone_features_shape_orientation_and_frozen(tiny):
     assert torch.equal(upright[0, :, 0], images[0, -1].permute(1, 0).float())
     # channels-last execution (for speed) gives the default layout's features
     reference = load_pretrained_lite0()
-    x = (to_upright_float(images, "flip_vertical", 128) - INPUT_MEAN) / INPUT_STD
+    x = (upright - INPUT_MEAN) / INPUT_STD
     with torch.no_grad():
         expected = reference.features(x, front.config.vision.feature_block)
     assert feats.is_contiguous()

@@ -71,13 +71,11 @@ class RawFrameWindows:
     def __init__(
         self,
         store: FeatureStore,
-        window: int,
         front: torch.nn.Module,
         frame_loader: FrameLoader,
         language_features: torch.Tensor,
     ) -> None:
         self.store = store
-        self.window = window
         self.front = front
         self.frames = EpisodeFrames(store, frame_loader)
         self.language_features = language_features  # [T, D_lang] frozen-encoder output per store task id

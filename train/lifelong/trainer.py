@@ -218,9 +218,7 @@ def _train_stage(
     if plan.replay_source == "raw" and len(plan.replay_steps):
         with torch.no_grad():
             language = policy.front.language_features([t.instruction for t in store.tasks])
-        replay_windows = RawFrameWindows(
-            store, policy.config.window, policy.front, ctx.frame_loader, language
-        )
+        replay_windows = RawFrameWindows(store, policy.front, ctx.frame_loader, language)
     references = _references(ctx, plan, buffer)
     _fit(ctx, plan, pairs, references, latent, replay_windows, rng, summary)
     if isinstance(replay_windows, RawFrameWindows):

@@ -22,8 +22,8 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 class EfficientNetBackbone(nn.Module):
     """Frozen ImageNet EfficientNet-Lite0 cut after MBConv block ``feature_block``: a spatial map [C, h, w].
 
-    Runs in channels-last memory format: oneDNN's convolutions are faster so on this CPU
-    (`bench/results/backbone.md`), equal to the default layout up to float32 rounding (~4e-5).
+    Runs in channels-last memory format: oneDNN's convolutions are faster so on this CPU (timed by
+    `bench/bench_backbone.py`), equal to the default layout up to float32 rounding (~4e-5).
     """
 
     is_frozen = True
