@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from featurestore.persist import atomic_path, from_dict  # noqa: E402
+from featurestore.persist import from_dict, write_lines_atomic  # noqa: E402
 from pipeline.cli import build_parser  # noqa: E402
 from pipeline.cli import main as cli_main  # noqa: E402
 from pipeline.commands.run import run_config  # noqa: E402
@@ -78,10 +78,7 @@ def main() -> int:
             f"load average before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f} (1 min).",
         ]
     lines = ["# `pipeline run`: per-stage wall times", "", *header, "", *table(out_dir), ""]
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out) as tmp:
-        Path(tmp).write_text("\n".join(lines))
+    write_lines_atomic(args.out, lines)
     print("\n".join(lines))
     return 0
 

@@ -30,7 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from featurestore.persist import atomic_path  # noqa: E402
+from featurestore.persist import write_lines_atomic  # noqa: E402
 from featurestore.replay import ReplayBuffer, ReplayConfig  # noqa: E402
 from featurestore.store import FeatureStore  # noqa: E402
 from pipeline.encode import EncodeConfig, EncoderSpec, StepEncoder, read_episode, resolve_tasks, run_encode  # noqa: E402
@@ -273,9 +273,7 @@ def main() -> None:
             "actions, uncompressed).",
             "",
         ]
-        out = Path(args.out)
-        with atomic_path(out) as tmp_out:
-            tmp_out.write_text("\n".join(lines))
+        write_lines_atomic(args.out, lines)
         print("\n".join(lines))
 
 

@@ -19,7 +19,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from featurestore.persist import atomic_path  # noqa: E402
+from featurestore.persist import write_lines_atomic  # noqa: E402
 from featurestore.store import FeatureStore  # noqa: E402
 from train.lifelong.ifa import language_references  # noqa: E402
 
@@ -95,11 +95,8 @@ def main() -> int:
         ]
         for name, row in zip(short, matrix, strict=True):
             lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in row) + " |")
-    text = "\n".join(lines) + "\n"
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(args.out) as tmp:
-        tmp.write_text(text)
-    print(text)
+    write_lines_atomic(args.out, [*lines, ""])
+    print("\n".join(lines))
     return 0
 
 
