@@ -130,6 +130,39 @@ def table_markdown(table: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def protocol_coverage(results: list[RunResult]) -> dict[str, dict[str, Any]]:
+    """Suite -> {"covered", "of", "missing"}: the protocol's lifelong tasks that none of the suite's runs
+    evaluated (a run limited to the tasks with a scripted expert, or to its first stages); suites whose runs
+    cover every lifelong task are left out."""
+    from train.protocols import get_protocol, task_name
+
+    coverage = {}
+    for suite in _ordered({r.suite for r in results}, SUITE_ORDER):
+        protocol = [task_name(ref) for ref in get_protocol(suite).lifelong]
+        evaluated = {t for r in results if r.suite == suite for t in r.tasks}
+        missing = [t for t in protocol if t not in evaluated]
+        if missing:
+            coverage[suite] = {
+                "covered": len(protocol) - len(missing),
+                "of": len(protocol),
+                "missing": missing,
+            }
+    return coverage
+
+
+def coverage_markdown(coverage: dict[str, dict[str, Any]]) -> list[str]:
+    """The report's lines on lifelong tasks the runs leave out (none when they cover the protocol)."""
+    lines = []
+    for suite, c in coverage.items():
+        lines.append(
+            f"{SUITE_TITLES.get(suite, suite)}: these runs cover {c['covered']} of the protocol's {c['of']} "
+            f"lifelong tasks; not covered: {', '.join(c['missing'])}. FWT, NBT and AUC are over the covered "
+            "tasks (generated demonstrations exist only for tasks with a scripted expert, docs/demos.md; "
+            "`--stages` trains only the first stages)."
+        )
+    return lines
+
+
 def _fmt_cell(c: dict[str, Any]) -> str:
     if c["mean"] is None:
         return "NA"
@@ -253,6 +286,7 @@ def write_report(
         ],
         "table": table,
         "table_markdown": table_markdown(table),
+        "coverage": protocol_coverage(results),
         "units": "percent; std over seeds with ddof=0",
         "mean_heatmap": None if mean_png is None else mean_png.name,
     }
@@ -281,6 +315,8 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
         doc["table_markdown"],
         "",
     ]
+    if doc["coverage"]:
+        parts += [*coverage_markdown(doc["coverage"]), ""]
     if doc["mean_heatmap"]:
         parts += [
             "Success matrices averaged over seeds:",

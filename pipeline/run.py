@@ -17,6 +17,7 @@ from typing import Any
 
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
+from train.protocols import Protocol, TaskRef, get_protocol, task_name
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +65,7 @@ class Stage:
 
 def plan_stages(config: RunConfig) -> list[Stage]:
     """The ordered subcommand invocations of a run."""
+    protocol, covered = covered_protocol(config)
     out = Path(config.out)
     data = config.data or str(out / "demos")
     pretrain_dir = out / "pretrain"
@@ -108,8 +110,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         "--no-progress",
         "--resume",  # a run killed mid-pretraining continues from the last epoch's checkpoint
     ]
-    if config.data is None and config.demo_tasks != "all":
-        pretrain += ["--tasks", ",".join(_generated_base_tasks(config))]
+    if covered.base != protocol.base:
+        pretrain += ["--tasks", _names(covered.base)]
     if config.pretrain_epochs is not None:
         pretrain += ["--epochs", str(config.pretrain_epochs)]
     if config.clip is not None:
@@ -159,6 +161,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                 "--data",
                 data,
             ]
+            if covered != protocol:
+                lifelong += ["--tasks", _names(covered.base + covered.lifelong)]
             if config.lifelong_epochs is not None:
                 lifelong += ["--epochs", str(config.lifelong_epochs)]
             if config.stages is not None:
@@ -183,20 +187,34 @@ def plan_stages(config: RunConfig) -> list[Stage]:
     return stages
 
 
-def _generated_base_tasks(config: RunConfig) -> list[str]:
-    """Names of the protocol's base tasks among ``config.demo_tasks`` (what pretraining can train on)."""
-    from eval.envs import resolve_task
-    from train.protocols import get_protocol
+def _names(refs: tuple[TaskRef, ...]) -> str:
+    return ",".join(task_name(ref) for ref in refs)
 
-    specs = (resolve_task(config.suite, t.strip()) for t in config.demo_tasks.split(",") if t.strip())
-    wanted = {(spec.suite, spec.index) for spec in specs}
+
+def covered_protocol(config: RunConfig) -> tuple[Protocol, Protocol]:
+    """(the suite's protocol, the part of it this run covers). With ``--data`` that is all of it; generated
+    demonstrations cover ``--tasks``, by default every task with a scripted expert (docs/demos.md)."""
+    from eval.envs import resolve_task
+    from pipeline.experts import supported_tasks
+
     protocol = get_protocol(config.suite)
-    base = [resolve_task(r.suite, r.index).name for r in protocol.base if (r.suite, r.index) in wanted]
-    if not base:
+    if config.data is not None:
+        return protocol, protocol
+    if protocol.suites != (config.suite,):
         raise InputError(
-            f"--tasks {config.demo_tasks}: no base task of {config.suite}, nothing to pretrain on"
+            f"--suite {config.suite}: its tasks (LIBERO suites {list(protocol.suites)}) have no scripted expert "
+            "to generate demonstrations; pass --data DIR with the official LIBERO demonstration files"
         )
-    return base
+    if config.demo_tasks == "all":
+        indices = supported_tasks(config.suite)
+    else:
+        indices = [
+            resolve_task(config.suite, t.strip()).index for t in config.demo_tasks.split(",") if t.strip()
+        ]
+    try:
+        return protocol, protocol.restricted({TaskRef(config.suite, i) for i in indices})
+    except InputError as err:
+        raise InputError(f"--tasks {config.demo_tasks}: {err}, nothing to run") from None
 
 
 #: Settings a finished run may be re-invoked with differently: they only add (or drop) lifelong runs, whose
@@ -231,6 +249,23 @@ def run_pipeline(config: RunConfig) -> Path:
     progress_file = out / PROGRESS_FILE
     progress: dict[str, Any] = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
     stages = plan_stages(config)
+    protocol, covered = covered_protocol(config)
+    if covered != protocol:
+        left_out = [
+            task_name(t)
+            for t in protocol.base + protocol.lifelong
+            if t not in covered.base + covered.lifelong
+        ]
+        log.info(
+            "%s with generated demonstrations: %d of %d base and %d of %d lifelong tasks (those with a scripted "
+            "expert, or --tasks); left out: %s",
+            config.suite,
+            len(covered.base),
+            len(protocol.base),
+            len(covered.lifelong),
+            len(protocol.lifelong),
+            ", ".join(left_out),
+        )
     for number, stage in enumerate(stages, 1):
         done = progress.get(stage.name)
         if done and done["argv"] == stage.argv:

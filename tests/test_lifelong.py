@@ -12,6 +12,7 @@ import torch
 
 from featurestore.replay import ReplayBuffer
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from pipeline.cli import main as cli_main
 from train.checkpoint import save_checkpoint
 from train.config import preset
 from train.lifelong.algorithms import ALGORITHMS
@@ -19,6 +20,7 @@ from train.lifelong.config import LIFELONG_PRESETS
 from train.lifelong.rundir import LifelongRunDir
 from train.lifelong.trainer import train_lifelong
 from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
+from train.protocols import get_protocol, task_name
 
 TASKS = ["task_a", "task_b", "task_c"]
 EPISODES_PER_TASK, LENGTH = 3, 12
@@ -45,13 +47,13 @@ def _empty_store(url, policy, config) -> FeatureStore:
     )
 
 
-def _make_store(url, policy, config) -> FeatureStore:
+def _make_store(url, policy, config, tasks=TASKS, suite="libero_object") -> FeatureStore:
     E = config.embed_dim
     store = _empty_store(url, policy, config)
     rng = np.random.default_rng(0)
-    for k, name in enumerate(TASKS):
+    for k, name in enumerate(tasks):
         language = rng.normal(size=E).astype(np.float32)
-        tid = store.add_task(TaskInfo(name, "libero_object", f"do {name}", "lifelong"), language)
+        tid = store.add_task(TaskInfo(name, suite, f"do {name}", "lifelong"), language)
         for e in range(EPISODES_PER_TASK):
             latents = rng.normal(size=(LENGTH, NUM_TOKENS, E)).astype(np.float16)
             latents[:, 0] += k  # task-specific agent-view direction
@@ -221,3 +223,22 @@ def test_raw_replay_rebuilds_the_stored_latent_windows(tmp_path, tiny_policy_ckp
     raw = RawFrameWindows(store, policy.front, _raw_frames, language).windows(index)
     assert raw.shape == stored.shape
     torch.testing.assert_close(raw, stored, rtol=2e-3, atol=2e-3)
+
+
+def test_cli_tasks_limit_the_protocol_to_the_tasks_kept(tmp_path, tiny_policy_ckpt):
+    """LIBERO-GOAL without its stove task (no scripted expert): `--tasks` drops its stage; without it the
+    run is refused before anything is written."""
+    policy, config, ckpt = tiny_policy_ckpt
+    goal = get_protocol("libero_goal")
+    base = [task_name(t) for t in goal.base if t.index in (1, 2, 4)]
+    lifelong = [task_name(t) for t in goal.lifelong if t.index != 7]
+    store = _make_store(str(tmp_path / "goal.zarr"), policy, config, tasks=lifelong, suite="libero_goal")
+    argv = ["lifelong", "--store", str(store.url), "--checkpoint", str(ckpt), "--algo", "mlr"]
+    argv += ["--suite", "libero_goal", "--preset", "tiny", "--epochs", "1"]
+    out = tmp_path / "run"
+    assert cli_main([*argv, "--out", str(out)]) == 2
+    assert not out.exists()  # nothing written: the retry below is not refused as another run's directory
+    assert cli_main([*argv, "--out", str(out), "--tasks", ",".join(base + lifelong)]) == 0
+    run = LifelongRunDir(out)
+    assert run.meta["stages"] == [[t] for t in lifelong] and run.base_tasks == base
+    assert [s.new_tasks for s in run.stages] == [[t] for t in lifelong]

@@ -37,3 +37,22 @@ def test_lotus_lifelong_task_names():
 def test_unknown_protocol_is_named_in_error():
     with pytest.raises(InputError, match="--suite"):
         get_protocol("libero_spatial_typo")
+
+
+def test_restricted_protocol_drops_left_out_tasks_and_the_stages_they_empty():
+    goal = get_protocol("libero_goal")
+    keep = [t for t in goal.base + goal.lifelong if t.index in (1, 2, 4, 6, 8, 9)]
+    part = goal.restricted(keep)
+    assert [t.index for t in part.base] == [1, 2, 4]
+    assert [[t.index for t in s] for s in part.stages] == [[6], [8], [9]]
+    assert part.name == "libero_goal" and goal.restricted(goal.base + goal.lifelong) == goal
+    with pytest.raises(InputError, match="no lifelong task left"):
+        goal.restricted(goal.base)
+
+
+def test_restricted_by_name_names_the_unknown_task():
+    goal = get_protocol("libero_goal")
+    named = goal.restricted_by_name([task_name(goal.base[0]), "turn_on_the_stove"])
+    assert [task_name(t) for t in named.lifelong] == ["turn_on_the_stove"]
+    with pytest.raises(InputError, match=r"--tasks: \['turn_on_the_oven'\] are not tasks of libero_goal"):
+        goal.restricted_by_name(["turn_on_the_oven"])

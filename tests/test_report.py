@@ -9,8 +9,17 @@ import numpy as np
 import pytest
 import torch
 
-from eval.report import aggregate, load_run_result, mean_matrices, table_markdown
+from eval.report import (
+    RunResult,
+    aggregate,
+    coverage_markdown,
+    load_run_result,
+    mean_matrices,
+    protocol_coverage,
+    table_markdown,
+)
 from pipeline.cli import main as cli_main
+from train.protocols import get_protocol, task_name
 
 torch.set_num_threads(1)  # 2 shared cores: avoid OpenMP oversubscription
 
@@ -96,6 +105,20 @@ def test_report_cli_writes_markdown_json_heatmaps(runs, tmp_path, capsys):
     assert f"![mean success matrices]({doc['mean_heatmap']})" in md
     assert "| Method |" in capsys.readouterr().out
     assert not list(out.glob(".*tmp"))
+
+
+def test_report_states_the_lifelong_tasks_its_runs_leave_out():
+    def result(suite: str, tasks: list[str]) -> RunResult:
+        return RunResult(Path(suite), "mlr", suite, 0, tasks, [], [], None)
+
+    goal = [task_name(t) for t in get_protocol("libero_goal").lifelong]
+    obj = [task_name(t) for t in get_protocol("libero_object").lifelong]
+    coverage = protocol_coverage([result("libero_object", obj), result("libero_goal", goal[:1] + goal[2:])])
+    assert coverage == {"libero_goal": {"covered": 3, "of": 4, "missing": ["turn_on_the_stove"]}}
+    (line,) = coverage_markdown(coverage)
+    assert line.startswith(
+        "LIBERO-GOAL: these runs cover 3 of the protocol's 4 lifelong tasks; not covered: turn_on"
+    )
 
 
 def test_report_bad_input(tmp_path, capsys):

@@ -5,6 +5,7 @@ import pytest
 from featurestore.errors import InputError
 from pipeline import cli
 from pipeline.run import RunConfig, plan_stages, run_pipeline
+from train.protocols import get_protocol, task_name
 
 
 def test_every_planned_stage_parses_as_a_subcommand():
@@ -73,3 +74,33 @@ def test_clip_flag_needs_a_clip_preset(tmp_path, capsys):
     argv = ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--clip", "/models/clip"]
     assert cli.main(argv) == 2
     assert "--clip" in capsys.readouterr().err
+
+
+def _option(argv: list[str], flag: str) -> str | None:
+    return argv[argv.index(flag) + 1] if flag in argv else None
+
+
+def test_generated_goal_protocol_covers_the_tasks_with_a_scripted_expert():
+    stages = {s.name: s.argv for s in plan_stages(RunConfig(suite="libero_goal", algos=("mlr",)))}
+    protocol = get_protocol("libero_goal")
+    names = {t.index: task_name(t) for t in protocol.base + protocol.lifelong}
+    assert _option(stages["pretrain"], "--tasks") == ",".join(names[i] for i in (1, 2, 4))
+    kept = _option(stages["lifelong:mlr:seed0"], "--tasks").split(",")
+    assert kept == [names[i] for i in (1, 2, 4, 6, 8, 9)] and "turn_on_the_stove" not in kept
+    for argv in stages.values():
+        cli.build_parser().parse_args(argv)
+    official = {s.name: s.argv for s in plan_stages(RunConfig(suite="libero_goal", data="official/"))}
+    assert "--tasks" not in official["pretrain"] and "--tasks" not in official["lifelong:sequential:seed0"]
+    full = {s.name: s.argv for s in plan_stages(RunConfig())}  # every LIBERO-OBJECT task has an expert
+    assert "--tasks" not in full["pretrain"] and "--tasks" not in full["lifelong:mlr:seed0"]
+
+
+def test_generated_libero50_is_refused_and_points_at_official_data():
+    with pytest.raises(InputError, match="no scripted expert.*--data DIR"):
+        plan_stages(RunConfig(suite="libero_50"))
+    assert plan_stages(RunConfig(suite="libero_50", data="official/"))[0].name == "pretrain"
+
+
+def test_tasks_without_a_lifelong_task_are_refused_by_name():
+    with pytest.raises(InputError, match="--tasks 0,1: .*no lifelong task left"):
+        plan_stages(RunConfig(demo_tasks="0,1"))

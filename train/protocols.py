@@ -9,6 +9,7 @@ libero_10 task i); all 50 are the KITCHEN scenes; 25 base tasks then 5 stages of
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 
 from featurestore.errors import InputError
@@ -38,6 +39,24 @@ class Protocol:
     @property
     def suites(self) -> tuple[str, ...]:
         return tuple(sorted({t.suite for t in self.base + self.lifelong}))
+
+    def restricted(self, keep: Collection[TaskRef]) -> Protocol:
+        """This protocol on the tasks in ``keep`` only: the other base tasks go, and the other lifelong tasks
+        with the stages they leave empty. InputError when no base task or no stage is left."""
+        base = tuple(t for t in self.base if t in keep)
+        stages = tuple(s for s in (tuple(t for t in stage if t in keep) for stage in self.stages) if s)
+        if not base or not stages:
+            part = "base task" if not base else "lifelong task"
+            raise InputError(f"protocol {self.name}: no {part} left among the {len(keep)} task(s) kept")
+        return Protocol(self.name, base, stages)
+
+    def restricted_by_name(self, names: Collection[str]) -> Protocol:
+        """``restricted`` to the tasks named (LIBERO names); an unknown name is an InputError listing them."""
+        refs = {task_name(ref): ref for ref in self.base + self.lifelong}
+        unknown = sorted(set(names) - set(refs))
+        if unknown:
+            raise InputError(f"--tasks: {unknown} are not tasks of {self.name}; its tasks are {sorted(refs)}")
+        return self.restricted({refs[n] for n in names})
 
 
 def _libero100(index: int) -> TaskRef:

@@ -23,7 +23,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="cpu", help="optimisation preset: cpu, paper, tiny")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", help="demo directory (raw frames for --algo er)")
-    parser.add_argument("--stages", type=int, help="train only the first N stages")
+    parser.add_argument(
+        "--tasks",
+        help="comma-separated LIBERO names of the protocol tasks to keep (default all): base and lifelong "
+        "tasks left out are dropped, with the stages they leave empty",
+    )
+    parser.add_argument("--stages", type=int, help="train only the first N stages (after --tasks)")
     parser.add_argument("--epochs", type=int, help="epochs per stage (default: the preset's)")
     parser.add_argument("--batch-size", type=int)
     parser.add_argument("--lr", type=float)
@@ -98,6 +103,8 @@ def main(args: argparse.Namespace) -> int:
     get_algorithm(config.algo)
     torch.set_num_threads(max(1, args.threads))
     protocol = get_protocol(config.suite)
+    if args.tasks:
+        protocol = protocol.restricted_by_name([t.strip() for t in args.tasks.split(",") if t.strip()])
     stages = [[task_name(t) for t in stage] for stage in protocol.stages]
     if args.stages is not None:
         if not 1 <= args.stages <= len(stages):

@@ -89,9 +89,9 @@ def train_lifelong(
             f"checkpoint {policy.front.fingerprint()[:12]}); re-run `pipeline encode` with this checkpoint"
         )
     out = Path(out)
+    stage_tasks = [[_task_id(store, n) for n in stage] for stage in stages]  # before the run file is written
     _write_run_file(out, config, pretrain_checkpoint, store, stages, base_tasks)
     names = [t.name for t in store.tasks]
-    stage_tasks = [[_task_id(store, n) for n in stage] for stage in stages]
     policy.freeze_front()
     ctx = LifelongContext(
         store=store,
