@@ -1,8 +1,10 @@
-"""`pipeline run` end to end on a tiny LIBERO-OBJECT protocol, as the console command in subprocesses.
+"""`pipeline run` end to end on tiny LIBERO-OBJECT and LIBERO-GOAL protocols, as the console command in
+subprocesses.
 
-Real scenes and scripted-expert demos made by the run (task 0 as the base task, task 6 as the one lifelong
-stage, one demo each), the ``tiny`` presets, two algorithms, one 40-step eval episode per stage. The
-uninterrupted run happens once per module; the kill test compares its results with a run killed twice.
+Real scenes and scripted-expert demos made by the run (LIBERO-OBJECT: task 0 as the base task, task 6 as the
+one lifelong stage, one demo each; LIBERO-GOAL: every task with an expert), the ``tiny`` presets, one 40-step
+eval episode per stage. The uninterrupted OBJECT run happens once per module; the kill test compares its
+results with a run killed twice.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import torch
 from eval.metrics import compute_metrics
 from featurestore.persist import from_dict
 from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages
+from train.protocols import get_protocol, task_name
 
 pytestmark = pytest.mark.sim
 
@@ -212,3 +215,33 @@ def test_killed_twice_then_resumed_ends_where_the_uninterrupted_run_ends(finishe
         assert matrix == json.loads((ref / "eval" / "success_matrix.json").read_text())
     table = json.loads((out / "report" / "report.json").read_text())["table"]
     assert table == json.loads((reference / "report" / "report.json").read_text())["table"]
+
+
+def test_generated_goal_protocol_runs_the_tasks_with_an_expert(tmp_path):
+    """`pipeline run --suite libero_goal` with generated demos: the three base and three lifelong tasks with a
+    scripted expert, so three stages (the stove task has none), and the report names the task left out."""
+    out = tmp_path / "goal"
+    argv = ["run", "--suite", "libero_goal", "--preset", "tiny", "--demos-base", "1", "--demos-lifelong", "1"]
+    argv += ["--algos", "mlr", "--episodes", "1", "--max-steps", str(MAX_STEPS), "--workers", "2"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", *argv, "--out", str(out)],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    goal = get_protocol("libero_goal")
+    names = {t.index: task_name(t) for t in goal.base + goal.lifelong}
+    assert _pretrained(out)["meta"]["task_names"] == [names[i] for i in (1, 2, 4)]
+    run = out / "lifelong" / "mlr_seed0"
+    lifelong = [names[i] for i in (6, 8, 9)]
+    assert json.loads((run / "run.json").read_text())["stages"] == [[t] for t in lifelong]
+    matrix = json.loads((run / "eval" / "success_matrix.json").read_text())
+    assert matrix["tasks"] == lifelong and len(matrix["r"]) == 3 and matrix["metrics"] is not None
+    report = (out / "report" / "report.md").read_text()
+    assert (
+        "LIBERO-GOAL: these runs cover 3 of the protocol's 4 lifelong tasks; not covered: turn_on_the_stove"
+        in report
+    )
