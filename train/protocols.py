@@ -9,6 +9,9 @@ libero_10 task i); all 50 are the KITCHEN scenes; 25 base tasks then 5 stages of
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import io
 from collections.abc import Collection
 from dataclasses import dataclass
 
@@ -127,7 +130,13 @@ def get_protocol(name: str) -> Protocol:
 
 def task_name(ref: TaskRef) -> str:
     """The installed LIBERO package's name for ``ref`` (imports LIBERO lazily)."""
+    return _suite_task_names(ref.suite)[ref.index]
+
+
+@functools.cache
+def _suite_task_names(suite: str) -> tuple[str, ...]:
     from libero.libero import benchmark
 
-    suite = benchmark.get_benchmark_dict()[ref.suite]()
-    return suite.get_task(ref.index).name
+    with contextlib.redirect_stdout(io.StringIO()):  # the package prints its task order to stdout
+        bench = benchmark.get_benchmark_dict()[suite]()
+    return tuple(bench.get_task(i).name for i in range(bench.get_num_tasks()))
