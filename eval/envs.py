@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 
 from eval.compat import apply_numpy2_compat  # noqa: E402
 from featurestore.errors import InputError  # noqa: E402
+from train.protocols import libero_benchmark  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +118,7 @@ class TaskSpec:
 
     def init_states(self) -> np.ndarray:
         """The suite's fixed init states for this task, [K, S] float64."""
-        return _benchmark(self.problem_folder).get_task_init_states(
+        return libero_benchmark(self.problem_folder).get_task_init_states(
             _package_index(self.problem_folder, self.name)
         )
 
@@ -129,20 +130,8 @@ def _quiet() -> Any:
         yield
 
 
-_BENCHMARKS: dict[str, Any] = {}
-
-
-def _benchmark(folder: str) -> Any:
-    if folder not in _BENCHMARKS:
-        from libero.libero import benchmark
-
-        with _quiet():
-            _BENCHMARKS[folder] = benchmark.get_benchmark_dict()[folder](task_order_index=0)
-    return _BENCHMARKS[folder]
-
-
 def _package_index(folder: str, name: str) -> int:
-    return _benchmark(folder).get_task_names().index(name)
+    return libero_benchmark(folder).get_task_names().index(name)
 
 
 def suite_tasks(suite: str) -> list[TaskSpec]:
@@ -154,7 +143,7 @@ def suite_tasks(suite: str) -> list[TaskSpec]:
         return [dataclasses.replace(t, suite=suite, index=i) for i, t in enumerate(parts)]
     import libero.libero.envs.bddl_utils as bddl_utils
 
-    bench = _benchmark(suite)
+    bench = libero_benchmark(suite)
     specs = []
     for i in range(bench.get_num_tasks()):
         task = bench.get_task(i)

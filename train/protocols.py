@@ -14,6 +14,7 @@ import functools
 import io
 from collections.abc import Collection
 from dataclasses import dataclass
+from typing import Any
 
 from featurestore.errors import InputError
 
@@ -130,13 +131,14 @@ def get_protocol(name: str) -> Protocol:
 
 def task_name(ref: TaskRef) -> str:
     """The installed LIBERO package's name for ``ref`` (imports LIBERO lazily)."""
-    return _suite_task_names(ref.suite)[ref.index]
+    return libero_benchmark(ref.suite).get_task_names()[ref.index]
 
 
 @functools.cache
-def _suite_task_names(suite: str) -> tuple[str, ...]:
+def libero_benchmark(suite: str) -> Any:
+    """The installed LIBERO package's benchmark for ``suite`` in its default task order, built once per
+    process with the task-order line the package prints on stdout silenced."""
     from libero.libero import benchmark
 
-    with contextlib.redirect_stdout(io.StringIO()):  # the package prints its task order to stdout
-        bench = benchmark.get_benchmark_dict()[suite]()
-    return tuple(bench.get_task(i).name for i in range(bench.get_num_tasks()))
+    with contextlib.redirect_stdout(io.StringIO()):
+        return benchmark.get_benchmark_dict()[suite](task_order_index=0)
