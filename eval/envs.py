@@ -24,6 +24,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import numpy as np  # noqa: E402
 
 from eval.compat import apply_numpy2_compat  # noqa: E402
+from eval.render_lod import lod_level, robosuite_lod  # noqa: E402
 from featurestore.errors import InputError  # noqa: E402
 from train.protocols import libero_benchmark  # noqa: E402
 
@@ -81,11 +82,15 @@ class RenderConfig:
     shadows: bool = False
     reflections: bool = False
     skybox: bool = False
+    lod: str = "fast"
+
+    def __post_init__(self) -> None:
+        lod_level(self.lod)  # refuses an unknown level by name
 
     @staticmethod
     def libero_default() -> RenderConfig:
         """MuJoCo's defaults, as LIBERO renders: 4x multisampling, shadows, reflections, skybox."""
-        return RenderConfig(multisamples=4, shadows=True, reflections=True, skybox=True)
+        return RenderConfig(multisamples=4, shadows=True, reflections=True, skybox=True, lod="full")
 
 
 @dataclass(frozen=True)
@@ -229,7 +234,8 @@ class TaskEnv:
         if not config.cameras:
             kwargs.update(use_camera_obs=False, has_offscreen_renderer=False)
         self.env_kwargs = dict(kwargs)
-        with _quiet():
+        lod = lod_level(config.render.lod) if config.cameras else lod_level("full")
+        with _quiet(), robosuite_lod(lod):
             self._env = OffScreenRenderEnv(**kwargs)
         # Soft resets: the model never changes between episodes, and a hard reset (model rebuild) costs seconds.
         self._env.env.hard_reset = False

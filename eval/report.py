@@ -386,7 +386,10 @@ def episode_video(run_dir: Path, stage: int, task: str, episode: int, out: Path)
     settings = json.loads((eval_dir / "eval_config.json").read_text())
     source = ActorSource(**settings["source"])
     spec = EpisodeSpec(**{f.name: getattr(record, f.name) for f in dataclasses.fields(EpisodeSpec)})
-    env_config = from_dict(EnvConfig, settings["env"], where=str(eval_dir / "eval_config.json"))
+    env = settings["env"]
+    # Evals recorded before the LOD setting existed rendered the full meshes.
+    env = {**env, "render": {"lod": "full", **env.get("render", {})}}
+    env_config = from_dict(EnvConfig, env, where=str(eval_dir / "eval_config.json"))
     job = EpisodeJob(spec, source, env_config, settings["max_steps_per_suite"][spec.suite])
     frames: list[dict[str, np.ndarray]] = []
     try:

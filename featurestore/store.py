@@ -49,6 +49,10 @@ class FingerprintMismatch(StoreError):
     """Latents from another encoder would be mixed into the store."""
 
 
+#: Root attributes the store writes itself; creators' attrs may not set them.
+RESERVED_ATTRS = frozenset({"schema_version", "fingerprint", "arrays", "sources", "language_dim"})
+
+
 @dataclass(frozen=True)
 class ArraySpec:
     """A per-step array: each step holds an array of ``shape_tail`` and ``dtype``."""
@@ -176,8 +180,7 @@ class FeatureStore:
             raise InputError(f"{url_s}: a store needs at least one array")
         if _exists(url_s) and not overwrite:
             raise StoreError(f"{url_s}: a store already exists there (open it with mode='a' to append)")
-        reserved = {"schema_version", "fingerprint", "arrays", "sources", "language_dim"}
-        if clash := reserved & set(attrs):
+        if clash := RESERVED_ATTRS & set(attrs):
             raise InputError(f"{url_s}: attrs may not set reserved key(s) {sorted(clash)}")
         if _is_url(url_s):
             cls._build(url_s, arrays, attrs, fingerprint, language_dim, chunk_bytes, chunks_per_shard)
@@ -351,6 +354,13 @@ class FeatureStore:
     def _writable(self) -> None:
         if self.mode != "a":
             raise StoreError(f"{self.url}: opened read-only")
+
+    def set_attrs(self, values: Mapping[str, Any]) -> None:
+        """Add root attributes (JSON values); the reserved ones the store keeps itself are refused."""
+        self._writable()
+        if reserved := RESERVED_ATTRS & set(values):
+            raise StoreError(f"{self.url}: attribute(s) {sorted(reserved)} are kept by the store itself")
+        self._group.attrs.update(dict(values))
 
     def add_task(self, task: TaskInfo, language: np.ndarray) -> int:
         """Add a task (or find it: same name, instruction, suite and embedding) and return its id."""

@@ -240,6 +240,31 @@ class SourceTask:
     path: Path
 
 
+def render_lod_of(tasks: Sequence[SourceTask]) -> str:
+    """The one render LOD the tasks' demo files were made at; a mix is refused, naming a file of each."""
+    from pipeline.demos.reader import open_demo_file
+
+    lods: dict[str, Path] = {}
+    for task in tasks:
+        lods.setdefault(open_demo_file(task.path).render_lod, task.path)
+    if len(lods) > 1:
+        raise InputError(
+            "demo files rendered at different levels of detail: "
+            + ", ".join(f"{lod} ({path})" for lod, path in lods.items())
+            + "; regenerate them with one --render-lod"
+        )
+    return next(iter(lods), "full")
+
+
+def check_render_lod(store: FeatureStore, lod: str) -> None:
+    """Record ``lod`` in a new store's attributes; refuse to add data of another LOD to an existing one."""
+    recorded = store.attrs.get("render_lod")
+    if recorded is None:
+        store.set_attrs({"render_lod": lod})
+    elif recorded != lod:
+        raise InputError(f"{store.url}: holds frames rendered at LOD {recorded!r}, these demos at {lod!r}")
+
+
 def resolve_tasks(data_dir: str, suite: str, wanted: Sequence[str]) -> list[SourceTask]:
     """Tasks of protocol ``suite`` that have demo files under ``data_dir``, in protocol order (base first).
 
@@ -312,6 +337,7 @@ def prepare_store(
             language_dim=encoder.reference_dim,
         )
     store.add_sources({str(t.path): file_sha256(t.path) for t in tasks})
+    check_render_lod(store, render_lod_of(tasks))
     feats, refs = encoder.language([t.info.instruction for t in tasks])
     metas, languages = [], []
     for task, feat, ref in zip(tasks, feats, refs, strict=True):

@@ -52,6 +52,12 @@ def save_checkpoint(
     return path
 
 
+def trained_render_lod(path: str | os.PathLike) -> str:
+    """The render LOD of the frames the checkpoint's front was trained on (``full`` for checkpoints made
+    before it was recorded: all their data was rendered at full detail)."""
+    return str(read_checkpoint(path)["meta"].get("render_lod", "full"))
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """The raw checkpoint dict, checked for format; ``InputError`` naming the file otherwise."""
     path = Path(path)

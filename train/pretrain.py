@@ -215,6 +215,8 @@ def pretrain(
                 "task_ids": list(task_ids),
                 "task_names": [store.tasks[i].name for i in task_ids],
                 "store": {"url": str(store.url), "fingerprint": store.fingerprint},
+                # The LOD the training frames were rendered at: evaluation renders at it by default.
+                "render_lod": store.attrs.get("render_lod", "full"),
             },
         )
         plot_losses(out_dir / "loss.png", epoch_losses, step_losses, batches_per_epoch)

@@ -43,6 +43,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--multisamples", type=int, default=None, help="render multisampling (default: EnvConfig)"
     )
+    parser.add_argument(
+        "--render-lod",
+        choices=("fast", "full"),
+        default="fast",
+        help="visual mesh/texture level of detail, recorded in the files (default fast; full = as shipped)",
+    )
 
 
 def _parse_tasks(suite: str, text: str) -> tuple[int, ...]:
@@ -64,11 +70,10 @@ def main(args: argparse.Namespace) -> int:
     for name in ("per_task", "workers"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1")
-    env = EnvConfig()
+    render = RenderConfig(lod=args.render_lod)
     if args.multisamples is not None:
-        env = dataclasses.replace(
-            env, render=dataclasses.replace(RenderConfig(), multisamples=args.multisamples)
-        )
+        render = dataclasses.replace(render, multisamples=args.multisamples)
+    env = EnvConfig(render=render)
     cfg = DemoGenConfig(
         suite=args.suite,
         tasks=_parse_tasks(args.suite, args.tasks),

@@ -40,11 +40,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mode", choices=("mean", "sample"), default="mean", help="GMM action: mode mean or sample"
     )
     parser.add_argument("--env-cache", type=int, default=4, help="envs kept per worker (one per task)")
+    parser.add_argument(
+        "--render-lod",
+        choices=("fast", "full"),
+        help="render level of detail (default: the one the policy's training frames were rendered at)",
+    )
     parser.add_argument("--out", help="output directory (default RUN/eval, or CKPT_DIR/eval_<ckpt name>)")
 
 
 def main(args: argparse.Namespace) -> int:
-    from eval.envs import EnvConfig
+    from eval.envs import EnvConfig, RenderConfig
     from eval.plan import EvalConfig, check_settings, checkpoint_plan, run_plan
     from eval.workers import run_episodes
     from featurestore.errors import InputError
@@ -60,7 +65,7 @@ def main(args: argparse.Namespace) -> int:
         workers=args.workers,
         env_cache=args.env_cache,
     )
-    env_config = EnvConfig()
+    env_config = EnvConfig(render=RenderConfig(lod=_render_lod(args)))
     if args.run:
         if args.suite:
             raise InputError("--suite is for --checkpoint; a run directory records its own suite")
@@ -80,6 +85,29 @@ def main(args: argparse.Namespace) -> int:
     summary = plan.write_results(records)
     _print(summary)
     return 0
+
+
+def _render_lod(args: argparse.Namespace) -> str:
+    """``--render-lod``, else the LOD of the frames the policy was trained on; a mismatch is logged, since
+    data rendered one way must never be evaluated the other way without saying so."""
+    from featurestore.errors import InputError
+    from train.checkpoint import trained_render_lod
+    from train.lifelong.rundir import LifelongRunDir
+
+    checkpoint = args.checkpoint or LifelongRunDir(args.run).meta["pretrain_checkpoint"]
+    trained = trained_render_lod(checkpoint) if Path(checkpoint).is_file() else None
+    if args.render_lod is None:
+        if trained is None:
+            raise InputError(
+                f"no checkpoint {checkpoint} to read the training frames' LOD from: pass --render-lod"
+            )
+        log.info("rendering at LOD %r, the policy's training frames' (%s)", trained, checkpoint)
+        return trained
+    if trained is not None and args.render_lod != trained:
+        log.warning(
+            "--render-lod %s: the policy was trained on frames rendered at %s", args.render_lod, trained
+        )
+    return args.render_lod
 
 
 def _print(summary: dict) -> None:

@@ -135,7 +135,15 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str) -> No
 
     from featurestore.persist import file_sha256
     from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore
-    from pipeline.encode import IMAGE_KEYS, PROPRIO_KEYS, demo_lengths, read_episode, resolve_tasks
+    from pipeline.encode import (
+        IMAGE_KEYS,
+        PROPRIO_KEYS,
+        check_render_lod,
+        demo_lengths,
+        read_episode,
+        render_lod_of,
+        resolve_tasks,
+    )
 
     sources = resolve_tasks(data, suite, tasks)
     first_obs, _ = read_episode(str(sources[0].path), demo_lengths(sources[0].path)[0][0])
@@ -153,6 +161,7 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str) -> No
             path, arrays, {"kind": "frames"}, fingerprint="raw-frames", language_dim=1
         )
     store.add_sources({str(t.path): file_sha256(t.path) for t in sources})
+    check_render_lod(store, render_lod_of(sources))
     metas = []
     for task in sources:
         task_id = store.add_task(task.info, np.zeros(1, dtype=np.float32))

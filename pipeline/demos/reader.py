@@ -60,6 +60,23 @@ class DemoFile:
         return len(self.demo_keys)
 
     @property
+    def render_lod(self) -> str:
+        """The render level of detail the frames were made at: generated files record it, and anything else
+        (LIBERO's official files, files generated before the setting existed) was rendered at ``full``."""
+        from pipeline.demos.writer import GENERATION_ATTR
+
+        raw = self.attrs.get(GENERATION_ATTR)
+        if raw is None:
+            return "full"
+        try:
+            render = json.loads(raw)["config"]["env"]["render"]
+        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            raise DemoFormatError(
+                f"{self.path}: data attribute {GENERATION_ATTR!r} is malformed ({err})"
+            ) from None
+        return str(render.get("lod", "full"))
+
+    @property
     def total(self) -> int:
         return sum(self.lengths.values())
 
