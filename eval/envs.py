@@ -290,6 +290,7 @@ class TaskEnv:
         """Reset and set the flattened MuJoCo ``state`` exactly (no settle steps): for replaying a demo."""
         if seed is not None:
             np.random.seed(seed)
+        self._make_gl_current()
         self._env.reset()
         for robot in self._env.env.robots:
             # Robosuite keeps the gripper's integrated command across soft resets; a hard reset zeroes it.
@@ -308,8 +309,17 @@ class TaskEnv:
         return adapt_observation(self.raw_obs), success
 
     def _step_raw(self, action: np.ndarray) -> bool:
+        self._make_gl_current()
         self.raw_obs, _reward, done, _info = self._env.step(action)
         return bool(done)
+
+    def _make_gl_current(self) -> None:
+        """Robosuite 1.4 never makes an env's GL context current before rendering: with several envs in one
+        process (a worker's env cache), an earlier env otherwise renders through the newest env's context
+        and its frames come out wrong (measured: mean |diff| 2.1/255 at full LOD, 0 with this switch)."""
+        ctx = getattr(self.sim, "_render_context_offscreen", None)
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
 
     def check_success(self) -> bool:
         return bool(self._env.check_success())

@@ -88,3 +88,17 @@ def test_make_env_reset_step_observation():
         np.testing.assert_allclose(env.sim_state(), state0, atol=1e-9)
         with pytest.raises(InputError, match="shape"):
             env.step(np.zeros(6))
+
+
+@pytest.mark.sim
+def test_several_envs_in_one_process_render_their_own_frames():
+    """A worker caches one env per task: an earlier env's frames must not change once a later one exists
+    (robosuite 1.4 renders through whichever GL context is current)."""
+    from eval.envs import EnvConfig, make_env
+
+    with make_env("libero_object", 0, EnvConfig()) as first:
+        before = first.reset(0)["agentview_rgb"].copy()
+        with make_env("libero_object", 1, EnvConfig()) as second:
+            second.reset(0)
+            after = first.reset(0)["agentview_rgb"]
+            np.testing.assert_array_equal(after, before)
