@@ -286,6 +286,19 @@ class TaskEnv:
         self.steps = 0
         return adapt_observation(self.raw_obs)
 
+    def reset_sampled(self, seed: int) -> dict[str, np.ndarray]:
+        """A new placement drawn by LIBERO's own samplers (the BDDL regions), seeded, then the settle steps:
+        for demonstrations beyond the fixed init states, which evaluation uses."""
+        np.random.seed(seed % 2**32)
+        self._make_gl_current()
+        self.raw_obs = self._env.reset()
+        for robot in self._env.env.robots:
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
+        for _ in range(self.config.settle_steps):
+            self._step_raw(np.zeros(7))
+        self.steps = 0
+        return adapt_observation(self.raw_obs)
+
     def reset_to_state(self, state: np.ndarray, seed: int | None = None) -> dict[str, np.ndarray]:
         """Reset and set the flattened MuJoCo ``state`` exactly (no settle steps): for replaying a demo."""
         if seed is not None:

@@ -13,7 +13,7 @@ import dataclasses
 import logging
 import multiprocessing
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from tqdm import tqdm
@@ -61,7 +61,7 @@ class _LoadedPolicy:
     stage: int | None  # for a run: the stage whose decoder + head are loaded
 
 
-_ENVS: OrderedDict[tuple[str, str, str], Any] = OrderedDict()
+_ENVS: OrderedDict[tuple[int, str, str, str], Any] = OrderedDict()
 _POLICIES: dict[ActorSource, _LoadedPolicy] = {}
 
 
@@ -72,14 +72,15 @@ def init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _env_for(job: EpisodeJob) -> Any:
+def _env_for(job: EpisodeJob, slot: int = 0, slots: int = 1) -> Any:
+    """The cached env of the job's task for ``slot`` (lockstep batches give each slot its own envs)."""
     from eval.envs import make_env
 
-    key = (job.spec.suite, job.spec.task, repr(job.env_config))
+    key = (slot, job.spec.suite, job.spec.task, repr(job.env_config))
     if key in _ENVS:
         _ENVS.move_to_end(key)
         return _ENVS[key]
-    while len(_ENVS) >= max(1, job.env_cache):
+    while len(_ENVS) >= max(1, job.env_cache) * slots:
         _, old = _ENVS.popitem(last=False)
         old.close()
     log.info("building env %s/%s", job.spec.suite, job.spec.task)
@@ -159,6 +160,45 @@ def run_job(job: EpisodeJob, frames: list[Any] | None = None) -> EpisodeRecord:
     return run_episode(env, actor, job.spec, job.max_steps)
 
 
+def iter_job_batch(jobs: Sequence[EpisodeJob], slots: int) -> Iterator[EpisodeRecord]:
+    """Run ``jobs`` (one actor source and stage) on ``slots`` envs in lockstep with one batched policy forward
+    per step (``eval.rollout.run_lockstep``); records are yielded as episodes end."""
+    from eval.rollout import BatchedPolicyRunner, SlotActors, run_lockstep
+
+    first = jobs[0]
+    if any((j.source, j.spec.stage) != (first.source, first.spec.stage) for j in jobs):
+        raise ValueError("a lockstep batch must share its actor source and stage")
+    by_key = {j.spec.key: j for j in jobs}
+    if first.source.kind in ("checkpoint", "run"):
+        policy, window = _policy_for(first.source, first.spec.stage)
+        actor: Any = BatchedPolicyRunner(policy, window, mode=first.source.mode, slots=slots)
+    else:
+        actor = SlotActors(lambda spec: _actor_for(by_key[spec.key]), slots)
+    episodes = [(j.spec, j.max_steps) for j in jobs]
+    yield from run_lockstep(
+        episodes, lambda slot, spec: _env_for(by_key[spec.key], slot, slots), actor, slots
+    )
+
+
+def run_job_batch(jobs: Sequence[EpisodeJob], slots: int) -> list[EpisodeRecord]:
+    """``iter_job_batch`` as a list (what a worker process returns)."""
+    return list(iter_job_batch(jobs, slots))
+
+
+def lockstep_batches(jobs: Sequence[EpisodeJob], slots: int, rounds: int = 4) -> list[list[EpisodeJob]]:
+    """Consecutive jobs of one actor source and stage, in chunks of ``slots * rounds`` episodes: enough for
+    finished episodes to hand their slot on, small enough to spread over workers and lose little on a crash."""
+    chunks: list[list[EpisodeJob]] = []
+    for job in jobs:
+        last = chunks[-1] if chunks else None
+        same = last is not None and (last[0].source, last[0].spec.stage) == (job.source, job.spec.stage)
+        if same and len(last) < slots * rounds:
+            last.append(job)
+        else:
+            chunks.append([job])
+    return chunks
+
+
 def close_cached_envs() -> None:
     """Close this process's cached envs (the driver calls it after inline runs)."""
     while _ENVS:
@@ -182,12 +222,17 @@ def run_episodes(
     workers: int = 1,
     scheduler: str | None = None,
     progress: bool = True,
+    batch: int = 1,
 ) -> list[EpisodeRecord]:
     """Run every job not yet recorded, appending each record to ``episode_log`` as it finishes.
 
     ``workers <= 1`` runs in this process; otherwise a spawn-context process pool of ``workers``; a dask
-    ``scheduler`` address runs them on that cluster instead. Returns the records written by this call.
+    ``scheduler`` address runs them on that cluster instead. ``batch > 1`` steps that many envs per worker
+    in lockstep with one batched policy forward (``lockstep_batches``: a worker returns a chunk's records
+    when the chunk ends). Returns the records written by this call.
     """
+    if batch < 1:
+        raise InputError(f"--batch must be >= 1, got {batch}")
     todo = pending(jobs, episode_log)
     skipped = len(jobs) - len(todo)
     if skipped:
@@ -206,26 +251,40 @@ def run_episodes(
         bar.set_postfix(success=f"{sum(r.success for r in written)}/{len(written)}")
 
     try:
-        if scheduler:
-            _run_on_dask(todo, scheduler, record)
-        elif workers <= 1:
+        if workers <= 1 and not scheduler:
             init_worker()
             try:
-                for job in todo:
-                    record(run_job(job))
+                if batch > 1:
+                    for chunk in lockstep_batches(todo, batch):
+                        for rec in iter_job_batch(chunk, batch):
+                            record(rec)
+                else:
+                    for job in todo:
+                        record(run_job(job))
             finally:
                 close_cached_envs()
         else:
-            _run_on_pool(todo, workers, record)
+            tasks = [(run_job, (job,)) for job in todo]
+            if batch > 1:
+                tasks = [(run_job_batch, (chunk, batch)) for chunk in lockstep_batches(todo, batch)]
+
+            def record_all(result: EpisodeRecord | list[EpisodeRecord]) -> None:
+                for rec in result if isinstance(result, list) else [result]:
+                    record(rec)
+
+            if scheduler:
+                _run_on_dask(tasks, scheduler, record_all)
+            else:
+                _run_on_pool(tasks, workers, record_all)
     finally:
         bar.close()
     return written
 
 
-def _run_on_pool(todo: Sequence[EpisodeJob], workers: int, record: Any) -> None:
+def _run_on_pool(tasks: Sequence[tuple[Any, tuple]], workers: int, record: Any) -> None:
     context = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker) as pool:
-        futures = [pool.submit(run_job, job) for job in todo]
+        futures = [pool.submit(fn, *args) for fn, args in tasks]
         try:
             for future in cf.as_completed(futures):
                 record(future.result())
@@ -235,20 +294,18 @@ def _run_on_pool(todo: Sequence[EpisodeJob], workers: int, record: Any) -> None:
             raise
 
 
-def _run_on_dask(todo: Sequence[EpisodeJob], address: str, record: Any) -> None:
+def _run_on_dask(tasks: Sequence[tuple[Any, tuple]], address: str, record: Any) -> None:
     from distributed import Client, as_completed
+
+    def key(i: int, args: tuple) -> str:
+        first = args[0][0] if isinstance(args[0], list) else args[0]
+        return f"episode-{first.spec.stage}-{first.spec.task}-{first.spec.episode}-{i}"
 
     with Client(address) as client:
         client.run(init_worker)
         futures = [
-            client.submit(
-                run_job,
-                job,
-                pure=False,
-                priority=-i,
-                key=f"episode-{job.spec.stage}-{job.spec.task}-{job.spec.episode}-{i}",
-            )
-            for i, job in enumerate(todo)
+            client.submit(fn, *args, pure=False, priority=-i, key=key(i, args))
+            for i, (fn, args) in enumerate(tasks)
         ]
         try:
             for future in as_completed(futures):

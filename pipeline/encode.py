@@ -20,6 +20,7 @@ task language = the language token, the IFA reference) and ``backbone`` (pretrai
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
 import re
@@ -49,6 +50,8 @@ class EncoderSpec:
     kind: str
     checkpoint: str | None = None
     preset: str | None = None
+    # With ``preset``: the EfficientNet block whose map is kept (None: the preset's ``vision.feature_block``).
+    feature_block: int | None = None
     batch: int = 32
     torch_threads: int = 1
 
@@ -105,6 +108,11 @@ class StepEncoder:
             from train.policy import Policy
 
             self.policy_config = preset(spec.preset)
+            if spec.feature_block is not None:
+                self.policy_config = dataclasses.replace(
+                    self.policy_config,
+                    vision=dataclasses.replace(self.policy_config.vision, feature_block=spec.feature_block),
+                )
             torch.manual_seed(self.policy_config.train.seed)
             policy = Policy(self.policy_config)
         self.front = policy.front.eval()

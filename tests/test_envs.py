@@ -102,3 +102,22 @@ def test_several_envs_in_one_process_render_their_own_frames():
             second.reset(0)
             after = first.reset(0)["agentview_rgb"]
             np.testing.assert_array_equal(after, before)
+
+
+@pytest.mark.sim
+def test_sampled_placements_are_seeded_and_new():
+    """Demonstrations beyond the fixed init states start from LIBERO's own placement samplers: the same seed
+    gives the same scene, and no sampled scene is one of the 50 fixed states (which evaluation uses)."""
+    from eval.envs import EnvConfig, make_env
+
+    with make_env("libero_object", 0, EnvConfig(cameras=False)) as env:
+        states = []
+        for seed in (7, 7, 8):
+            env.reset_sampled(seed)
+            states.append(env.sim_state())
+        a, b, c = states
+        np.testing.assert_array_equal(a, b)
+        assert np.abs(a - c).max() > 1e-3
+        fixed = env.init_states
+        objects = slice(1 + 9, 1 + env.sim.model.nq)  # after time and the robot's 9 joints
+        assert np.abs(fixed[:, objects] - a[objects]).max(axis=1).min() > 1e-3

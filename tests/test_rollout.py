@@ -402,3 +402,67 @@ def test_pipeline_eval_bad_options(tiny_run, tmp_path, capsys):
     assert cli_main(["eval", "--run", str(run), "--tasks", "base"]) == 2
     assert cli_main(["eval", "--checkpoint", str(ckpt), "--suite", "libero_object", "--only", "nope"]) == 2
     assert "--only" in capsys.readouterr().err
+
+
+# ---- lockstep batches ----------------------------------------------------------------------------------------
+
+
+def test_batched_runner_matches_one_runner_per_env(tiny_policy):
+    """Three slots stepped together give each slot the actions its own one-env runner gives, in mean mode
+    and (per-slot generators) in sample mode."""
+    from eval.rollout import BatchedPolicyRunner
+
+    rng = np.random.default_rng(1)
+    instructions = ["pick up the butter", "pick up the milk", "pick up the ketchup"]
+    trajectories = [[_fake_obs(rng) for _ in range(6)] for _ in instructions]
+    L = tiny_policy.config.window
+    for mode in ("mean", "sample"):
+        batched = BatchedPolicyRunner(tiny_policy, L, mode=mode, slots=3)
+        singles = [PolicyRunner(tiny_policy, L, mode=mode) for _ in instructions]
+        for slot, (instruction, single) in enumerate(zip(instructions, singles, strict=True)):
+            batched.start_slot(slot, instruction, seed=100 + slot)
+            single.start(instruction, seed=100 + slot)
+        for t in range(6):
+            slots = [0, 1, 2] if t % 2 == 0 else [2, 0]  # slots come and go
+            got = batched.act_batch(slots, [trajectories[s][t] for s in slots])
+            for row, s in enumerate(slots):
+                np.testing.assert_allclose(got[row], singles[s].act(trajectories[s][t]), rtol=1e-4, atol=1e-5)
+        assert batched.encode_calls == sum(singles[s].encode_calls for s in range(3))
+
+
+def test_lockstep_batches_group_by_source_and_stage():
+    from eval.workers import EpisodeJob, lockstep_batches
+
+    def job(stage: int, episode: int, kind: str = "zero") -> EpisodeJob:
+        spec = EpisodeSpec(stage, "libero_object", TASK0, "lifelong", episode, episode, episode)
+        return EpisodeJob(spec, ActorSource(kind), None, 5)
+
+    jobs = [job(0, e) for e in range(5)] + [job(1, e) for e in range(3)] + [job(1, 9, "expert")]
+    chunks = lockstep_batches(jobs, slots=2, rounds=2)
+    assert [[(j.spec.stage, j.spec.episode) for j in c] for c in chunks] == [
+        [(0, 0), (0, 1), (0, 2), (0, 3)],
+        [(0, 4)],
+        [(1, 0), (1, 1), (1, 2)],
+        [(1, 9)],
+    ]
+
+
+@pytest.mark.sim
+def test_lockstep_eval_gives_the_same_records_as_one_env_at_a_time(tmp_path):
+    """The scripted expert on 3 episodes: batch 2 (slots handed on as episodes end) and batch 1 give the same
+    success and steps for every episode, and the log holds each once."""
+    from eval.envs import EnvConfig
+
+    config = EvalConfig(episodes=3, max_steps=280)
+    specs = episode_specs(0, [("libero_object", TASK0)], "lifelong", config)
+    results = {}
+    for batch in (1, 2):
+        plan = make_plan(
+            tmp_path / f"b{batch}", specs, ActorSource("expert"), EnvConfig(cameras=False), config
+        )
+        run_episodes(plan.jobs, plan.episode_log, workers=1, progress=False, batch=batch)
+        results[batch] = {r.key: (r.success, r.steps, r.init_index, r.seed) for r in plan.episode_log.read()}
+    assert results[1] == results[2] and len(results[1]) == 3
+    assert all(success for success, *_ in results[1].values())
+    with pytest.raises(InputError, match="--batch"):
+        run_episodes(plan.jobs, plan.episode_log, batch=0)

@@ -29,6 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", help="comma-separated task names: evaluate only these of the chosen tasks")
     parser.add_argument("--episodes", type=int, default=20, help="episodes per task and stage (default 20)")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=1,
+        help="envs each worker steps in lockstep, with one batched policy forward per step (default 1)",
+    )
     parser.add_argument("--scheduler", help="dask scheduler address: run the episodes on that cluster")
     parser.add_argument(
         "--max-steps",
@@ -80,7 +86,9 @@ def main(args: argparse.Namespace) -> int:
         plan = plan.restricted([t.strip() for t in args.only.split(",") if t.strip()])
     check_settings(plan)
     log.info("%d episodes planned (%s), writing %s", len(plan.jobs), config.tasks, plan.out)
-    run_episodes(plan.jobs, plan.episode_log, workers=args.workers, scheduler=args.scheduler)
+    run_episodes(
+        plan.jobs, plan.episode_log, workers=args.workers, scheduler=args.scheduler, batch=args.batch
+    )
     records = plan.records()
     summary = plan.write_results(records)
     _print(summary)

@@ -39,6 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--loss-steps", choices=LOSS_STEPS, help="BC loss on the window's last step or on every step"
     )
+    parser.add_argument(
+        "--feature-block",
+        type=int,
+        help="EfficientNet-Lite0 block whose spatial map the front pools (0..15; cpu preset: 10, 8x8 at 128 px;"
+        " 4 gives 16x16)",
+    )
     parser.add_argument("--workers", type=int, default=None, help="encode worker processes (default: cores)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
     parser.add_argument("--resume", action="store_true", help="continue RUN/policy.pt where it stopped")
@@ -76,6 +82,11 @@ def main(args: argparse.Namespace) -> int:
         if config.vision.backbone != "clip":
             raise InputError(f"--clip: preset {args.preset!r} has no CLIP backbone (use --preset paper)")
         config = dataclasses.replace(config, vision=dataclasses.replace(config.vision, clip_model=args.clip))
+    if args.feature_block is not None:
+        if config.vision.backbone != "efficientnet_lite0":
+            raise InputError(f"--feature-block: preset {args.preset!r} has no EfficientNet backbone")
+        vision = dataclasses.replace(config.vision, feature_block=args.feature_block)
+        config = dataclasses.replace(config, vision=vision)
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)
     base = [task_name(ref) for ref in get_protocol(args.suite).base]
@@ -89,7 +100,7 @@ def main(args: argparse.Namespace) -> int:
         workers = default_workers() if args.workers is None else args.workers
         run_encode(
             EncodeConfig(
-                EncoderSpec("backbone", preset=args.preset),
+                EncoderSpec("backbone", preset=args.preset, feature_block=args.feature_block),
                 data=args.data,
                 store=store_path,
                 suite=args.suite,

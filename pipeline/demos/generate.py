@@ -68,7 +68,7 @@ class Attempt:
     suite: str
     task_index: int
     attempt: int
-    init_index: int
+    init_index: int | None  # None: a new placement from LIBERO's samplers, seeded by ``seed``
     seed: int
     max_steps: int
 
@@ -104,10 +104,11 @@ def _worker_env(suite: str, task_index: int, env_config: Any) -> Any:
 
 
 def record_episode(
-    env: Any, expert: Any, init_index: int, max_steps: int
+    env: Any, expert: Any, init_index: int | None, max_steps: int, seed: int = 0
 ) -> tuple[Episode | None, int, str | None]:
-    """Run ``expert`` from init state ``init_index``; return (episode if it succeeded, steps, failure reason)."""
-    obs = env.reset(init_index)
+    """Run ``expert`` from fixed init state ``init_index`` (None: a placement sampled with ``seed``); return
+    (episode if it succeeded, steps, failure reason)."""
+    obs = env.reset(init_index) if init_index is not None else env.reset_sampled(seed)
     expert.reset(env)
     frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
     actions, states, robot_states = [], [], []
@@ -141,7 +142,7 @@ def run_attempt(attempt: Attempt, env_config: Any) -> AttemptResult:
     t0 = time.perf_counter()
     env = _worker_env(attempt.suite, attempt.task_index, env_config)
     expert = make_expert(env.task, attempt.seed)
-    episode, steps, reason = record_episode(env, expert, attempt.init_index, attempt.max_steps)
+    episode, steps, reason = record_episode(env, expert, attempt.init_index, attempt.max_steps, attempt.seed)
     wall = time.perf_counter() - t0
     if episode is not None:
         episode.meta = {
@@ -150,6 +151,7 @@ def run_attempt(attempt: Attempt, env_config: Any) -> AttemptResult:
             "task": env.task.name,
             "attempt": attempt.attempt,
             "init_index": attempt.init_index,
+            "placement": "fixed" if attempt.init_index is not None else "sampled",
             "seed": attempt.seed,
             "expert": expert.params,
             "steps": steps,
@@ -284,7 +286,10 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
                 a = r.next_attempt
                 r.next_attempt += 1
                 r.in_flight += 1
-                init_index = (cfg.init_offset + a) % n_init[r.spec.index]
+                # Fixed init states from the offset on, then new sampled placements: never wrap round to
+                # the states below the offset, which evaluation uses.
+                k = cfg.init_offset + a
+                init_index = k if k < n_init[r.spec.index] else None
                 return Attempt(
                     cfg.suite,
                     r.spec.index,
