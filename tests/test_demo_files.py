@@ -277,3 +277,27 @@ def test_rerun_skips_complete_file_and_inspect(tiny_demo_dir: Path, tmp_path: Pa
 
     assert iio.imread(png).shape == (256, 4 * 128, 3)
     assert main(["demos", "--suite", "libero_10", "--tasks", "0", "--out", str(tmp_path)]) == 2  # unsupported
+
+
+@pytest.mark.sim
+def test_demos_past_the_fixed_states_start_from_sampled_placements(tmp_path: Path):
+    """With the fixed init states used up (offset 49 of 50), the next demo starts from a placement drawn by
+    LIBERO's samplers, never from a state below the offset (evaluation's), and records where it started."""
+    from pipeline.demos.generate import DemoGenConfig, generate_demos
+    from pipeline.demos.writer import EPISODE_ATTR
+
+    summary = generate_demos(
+        DemoGenConfig(
+            suite="libero_object", tasks=(0,), out_dir=str(tmp_path), per_task=2, seed=0, init_offset=49
+        )
+    )
+    assert next(iter(summary["tasks"].values()))["status"] == "done"
+    path = next(iter(find_demo_files(tmp_path, "libero_object").values()))
+    with h5py.File(path, "r") as f:
+        metas = [json.loads(f["data"][k].attrs[EPISODE_ATTR]) for k in ("demo_0", "demo_1")]
+        starts = [np.asarray(f["data"][k].attrs["init_state"]) for k in ("demo_0", "demo_1")]
+    assert [(m["placement"], m["init_index"]) for m in metas] == [("fixed", 49), ("sampled", None)]
+    from eval.envs import resolve_task
+
+    fixed = resolve_task("libero_object", 0).init_states()
+    assert np.abs(fixed[:, 10:] - starts[1][10:]).max(axis=1).min() > 1e-3  # objects placed anew
