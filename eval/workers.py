@@ -73,17 +73,20 @@ def init_worker() -> None:
 
 
 def _env_for(job: EpisodeJob, slot: int = 0, slots: int = 1) -> Any:
-    """The cached env of the job's task for ``slot`` (lockstep batches give each slot its own envs)."""
+    """The cached env of the job's task for ``slot``. Lockstep batches give each slot its own envs; a worker
+    keeps at most ``max(env_cache, slots)`` of them, and a slot only ever evicts its own (another slot's env
+    may be mid-episode)."""
     from eval.envs import make_env
 
     key = (slot, job.spec.suite, job.spec.task, repr(job.env_config))
     if key in _ENVS:
         _ENVS.move_to_end(key)
         return _ENVS[key]
-    while len(_ENVS) >= max(1, job.env_cache) * slots:
-        _, old = _ENVS.popitem(last=False)
-        old.close()
-    log.info("building env %s/%s", job.spec.suite, job.spec.task)
+    per_slot = max(1, job.env_cache // slots)
+    own = [k for k in _ENVS if k[0] == slot]
+    for old_key in own[: max(0, len(own) - per_slot + 1)]:  # least recently used first
+        _ENVS.pop(old_key).close()
+    log.info("building env %s/%s (slot %d)", job.spec.suite, job.spec.task, slot)
     env = make_env(job.spec.suite, job.spec.task, job.env_config)
     _ENVS[key] = env
     return env

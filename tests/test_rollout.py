@@ -466,3 +466,32 @@ def test_lockstep_eval_gives_the_same_records_as_one_env_at_a_time(tmp_path):
     assert all(success for success, *_ in results[1].values())
     with pytest.raises(InputError, match="--batch"):
         run_episodes(plan.jobs, plan.episode_log, batch=0)
+
+
+def test_env_cache_slots_only_evict_their_own(monkeypatch):
+    """With 2 slots and --env-cache 2 a worker holds one env per slot: a slot changing task closes its own
+    env, never the other slot's (which may be mid-episode)."""
+    import eval.envs
+    import eval.workers as workers
+
+    class FakeEnv:
+        def __init__(self, suite, task, config):
+            self.task, self.closed = task, False
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(eval.envs, "make_env", FakeEnv)
+    monkeypatch.setattr(workers, "_ENVS", workers.OrderedDict())
+
+    def job(task: str) -> workers.EpisodeJob:
+        return workers.EpisodeJob(
+            EpisodeSpec(0, "libero_object", task, "base", 0, 0, 0), ActorSource("zero"), None, 5, 2
+        )
+
+    a0 = workers._env_for(job("a"), slot=0, slots=2)
+    a1 = workers._env_for(job("a"), slot=1, slots=2)
+    assert workers._env_for(job("a"), slot=0, slots=2) is a0  # cached
+    b0 = workers._env_for(job("b"), slot=0, slots=2)
+    assert a0.closed and not a1.closed and not b0.closed
+    assert len(workers._ENVS) == 2
