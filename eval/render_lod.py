@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from featurestore.errors import InputError
+
 log = logging.getLogger(__name__)
 
 #: Bump when the decimation or the file format changes, so stale cache entries are never reused.
@@ -45,9 +47,9 @@ class RenderLod:
 
     def __post_init__(self) -> None:
         if self.mesh_max_faces is not None and self.mesh_max_faces < 4:
-            raise ValueError(f"RenderLod.mesh_max_faces must be >= 4 or None, got {self.mesh_max_faces}")
+            raise InputError(f"RenderLod.mesh_max_faces must be >= 4 or None, got {self.mesh_max_faces}")
         if self.texture_max_size is not None and self.texture_max_size < 8:
-            raise ValueError(f"RenderLod.texture_max_size must be >= 8 or None, got {self.texture_max_size}")
+            raise InputError(f"RenderLod.texture_max_size must be >= 8 or None, got {self.texture_max_size}")
 
     @property
     def is_full(self) -> bool:
@@ -73,7 +75,7 @@ def lod_level(name: str) -> RenderLod:
     try:
         return LOD_LEVELS[name]
     except KeyError:
-        raise ValueError(f"unknown render LOD {name!r}; expected one of {', '.join(LOD_LEVELS)}") from None
+        raise InputError(f"unknown render LOD {name!r}; expected one of {', '.join(LOD_LEVELS)}") from None
 
 
 def cache_dir() -> Path:
