@@ -11,6 +11,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import dataclasses
 import logging
+import math
 import multiprocessing
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -188,17 +189,22 @@ def run_job_batch(jobs: Sequence[EpisodeJob], slots: int) -> list[EpisodeRecord]
     return list(iter_job_batch(jobs, slots))
 
 
-def lockstep_batches(jobs: Sequence[EpisodeJob], slots: int, rounds: int = 4) -> list[list[EpisodeJob]]:
-    """Consecutive jobs of one actor source and stage, in chunks of ``slots * rounds`` episodes: enough for
-    finished episodes to hand their slot on, small enough to spread over workers and lose little on a crash."""
-    chunks: list[list[EpisodeJob]] = []
+def lockstep_batches(
+    jobs: Sequence[EpisodeJob], slots: int, rounds: int = 4, workers: int = 1
+) -> list[list[EpisodeJob]]:
+    """Consecutive jobs of one actor source and stage, in chunks of at most ``slots * rounds`` episodes: enough
+    for finished episodes to hand their slot on, small enough to lose little on a crash, and at least
+    ``workers`` chunks per group where it has the episodes, so no worker idles."""
+    groups: list[list[EpisodeJob]] = []
     for job in jobs:
-        last = chunks[-1] if chunks else None
-        same = last is not None and (last[0].source, last[0].spec.stage) == (job.source, job.spec.stage)
-        if same and len(last) < slots * rounds:
-            last.append(job)
+        if groups and (groups[-1][0].source, groups[-1][0].spec.stage) == (job.source, job.spec.stage):
+            groups[-1].append(job)
         else:
-            chunks.append([job])
+            groups.append([job])
+    chunks = []
+    for group in groups:
+        size = max(slots, min(slots * rounds, math.ceil(len(group) / max(1, workers))))
+        chunks += [group[i : i + size] for i in range(0, len(group), size)]
     return chunks
 
 
@@ -269,7 +275,10 @@ def run_episodes(
         else:
             tasks = [(run_job, (job,)) for job in todo]
             if batch > 1:
-                tasks = [(run_job_batch, (chunk, batch)) for chunk in lockstep_batches(todo, batch)]
+                tasks = [
+                    (run_job_batch, (chunk, batch))
+                    for chunk in lockstep_batches(todo, batch, workers=workers)
+                ]
 
             def record_all(result: EpisodeRecord | list[EpisodeRecord]) -> None:
                 for rec in result if isinstance(result, list) else [result]:

@@ -445,6 +445,9 @@ def test_lockstep_batches_group_by_source_and_stage():
         [(1, 0), (1, 1), (1, 2)],
         [(1, 9)],
     ]
+    # 2 workers: a group is split so both get work (5 stage-0 episodes -> 3 + 2, never below one slot each)
+    split = lockstep_batches(jobs, slots=2, rounds=4, workers=2)
+    assert [len(c) for c in split] == [3, 2, 2, 1, 1]
 
 
 @pytest.mark.sim
