@@ -240,6 +240,8 @@ class TaskEnv:
         # Soft resets: the model never changes between episodes, and a hard reset (model rebuild) costs seconds.
         self._env.env.hard_reset = False
         self._apply_render_config()
+        # MuJoCo saves a model's XML from the last model it loaded: take it now, while that is this env's.
+        self._model_xml = self.sim.model.get_xml()
         self.raw_obs: dict[str, Any] = {}
         self.steps = 0
 
@@ -346,8 +348,9 @@ class TaskEnv:
         return np.asarray(self._env.env.get_robot_state_vector(self.raw_obs), dtype=np.float64)
 
     def model_xml(self) -> str:
-        """The current MuJoCo model as XML (LIBERO's ``model_file`` attribute)."""
-        return self.sim.model.get_xml()
+        """The MuJoCo model as XML (LIBERO's ``model_file`` attribute), saved when the env was built: MuJoCo
+        can only save the last model it loaded, which is another env's once a second env exists."""
+        return self._model_xml
 
     @property
     def truncated(self) -> bool:

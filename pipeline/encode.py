@@ -50,10 +50,10 @@ class EncoderSpec:
     kind: str
     checkpoint: str | None = None
     preset: str | None = None
-    # With ``preset``: the EfficientNet block whose map is kept (None: the preset's ``vision.feature_block``).
-    feature_block: int | None = None
     batch: int = 32
     torch_threads: int = 1
+    # With ``preset``: the EfficientNet block whose map is kept (None: the preset's ``vision.feature_block``).
+    feature_block: int | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
