@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
+import importlib
 import logging
 import math
 import multiprocessing
@@ -30,7 +31,9 @@ ACTOR_KINDS = ("checkpoint", "run", "expert", "zero")
 @dataclasses.dataclass(frozen=True)
 class ActorSource:
     """Where a worker gets its actor: a pretrain ``checkpoint`` file, a lifelong ``run`` directory (the
-    episode's stage picks the checkpoint), the scripted ``expert`` or ``zero`` actions."""
+    episode's stage picks the checkpoint), ``zero`` actions, or an ``expert``: ``path`` is then the import
+    path ``module:callable`` of a factory ``seed -> Actor`` (e.g. ``pipeline.experts.actor:ExpertActor``), so
+    this layer never imports the scripted experts above it."""
 
     kind: str
     path: str = ""
@@ -39,6 +42,8 @@ class ActorSource:
     def __post_init__(self) -> None:
         if self.kind not in ACTOR_KINDS:
             raise InputError(f"actor source: kind {self.kind!r} is not one of {ACTOR_KINDS}")
+        if self.kind == "expert" and ":" not in self.path:
+            raise InputError(f"actor source 'expert': path must be 'module:callable', got {self.path!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,29 +130,10 @@ def _actor_for(job: EpisodeJob) -> Any:
     if kind == "zero":
         return ZeroActor()
     if kind == "expert":
-        return ExpertActor(job.spec.seed)
+        module, name = job.source.path.split(":", 1)
+        return getattr(importlib.import_module(module), name)(job.spec.seed)
     policy, window = _policy_for(job.source, job.spec.stage)
     return PolicyRunner(policy, window, mode=job.source.mode)
-
-
-class ExpertActor:
-    """Adapter from a scripted expert (``pipeline.experts``) to the ``Actor`` protocol: a fresh expert per
-    episode, its perturbations drawn from ``seed``; it reads privileged state from the env."""
-
-    def __init__(self, seed: int) -> None:
-        self.seed = seed
-        self.env: Any = None
-        self.expert: Any = None
-
-    def begin(self, env: Any, obs: Any) -> None:
-        from pipeline.experts import make_expert
-
-        self.env = env
-        self.expert = make_expert(env.task, self.seed)
-        self.expert.reset(env)
-
-    def act(self, obs: Any) -> Any:
-        return self.expert.act(self.env)
 
 
 def run_job(job: EpisodeJob, frames: list[Any] | None = None) -> EpisodeRecord:

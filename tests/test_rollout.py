@@ -198,7 +198,7 @@ def test_zero_actions_fail(blind_env):
 
 @pytest.mark.sim
 def test_scripted_expert_succeeds(blind_env):
-    from eval.workers import ExpertActor
+    from pipeline.experts.actor import ExpertActor
 
     record = run_episode(blind_env, ExpertActor(seed=0), _spec(), max_steps=280)
     assert record.success, record
@@ -433,11 +433,16 @@ def test_batched_runner_matches_one_runner_per_env(tiny_policy):
 def test_lockstep_batches_group_by_source_and_stage():
     from eval.workers import EpisodeJob, lockstep_batches
 
-    def job(stage: int, episode: int, kind: str = "zero") -> EpisodeJob:
-        spec = EpisodeSpec(stage, "libero_object", TASK0, "lifelong", episode, episode, episode)
-        return EpisodeJob(spec, ActorSource(kind), None, 5)
+    zero = ActorSource("zero")
 
-    jobs = [job(0, e) for e in range(5)] + [job(1, e) for e in range(3)] + [job(1, 9, "expert")]
+    def job(stage: int, episode: int, source: ActorSource = zero) -> EpisodeJob:
+        spec = EpisodeSpec(stage, "libero_object", TASK0, "lifelong", episode, episode, episode)
+        return EpisodeJob(spec, source, None, 5)
+
+    expert = ActorSource("expert", "pipeline.experts.actor:ExpertActor")
+    with pytest.raises(InputError, match="module:callable"):
+        ActorSource("expert")  # eval must be told where the experts live: it does not import pipeline
+    jobs = [job(0, e) for e in range(5)] + [job(1, e) for e in range(3)] + [job(1, 9, expert)]
     chunks = lockstep_batches(jobs, slots=2, rounds=2)
     assert [[(j.spec.stage, j.spec.episode) for j in c] for c in chunks] == [
         [(0, 0), (0, 1), (0, 2), (0, 3)],
@@ -455,13 +460,18 @@ def test_lockstep_eval_gives_the_same_records_as_one_env_at_a_time(tmp_path):
     """The scripted expert on 3 episodes: batch 2 (slots handed on as episodes end) and batch 1 give the same
     success and steps for every episode, and the log holds each once."""
     from eval.envs import EnvConfig
+    from pipeline.experts.actor import EXPERT_ACTOR
 
     config = EvalConfig(episodes=3, max_steps=280)
     specs = episode_specs(0, [("libero_object", TASK0)], "lifelong", config)
     results = {}
     for batch in (1, 2):
         plan = make_plan(
-            tmp_path / f"b{batch}", specs, ActorSource("expert"), EnvConfig(cameras=False), config
+            tmp_path / f"b{batch}",
+            specs,
+            ActorSource("expert", EXPERT_ACTOR),
+            EnvConfig(cameras=False),
+            config,
         )
         run_episodes(plan.jobs, plan.episode_log, workers=1, progress=False, batch=batch)
         results[batch] = {r.key: (r.success, r.steps, r.init_index, r.seed) for r in plan.episode_log.read()}
