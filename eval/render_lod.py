@@ -286,7 +286,8 @@ def apply_lod(xml: str, full_model: object, lod: RenderLod, out_dir: Path | None
             mesh.attrib.pop("scale", None)  # the decimated vertices are already scaled
             replaced["meshes"] += 1
             replaced["faces_before"] += nf
-            replaced["faces_after"] += int(np.frombuffer(target.read_bytes()[12:16], dtype=np.int32)[0])
+            with open(target, "rb") as f:  # the face count is the MSH header's 4th int32
+                replaced["faces_after"] += int(np.frombuffer(f.read(16), dtype=np.int32)[3])
     if lod.texture_max_size is not None:
         for texture in root.iter("texture"):
             file = texture.get("file")

@@ -129,9 +129,8 @@ class BatchedPolicyRunner:
         if any(self._current[s] is None for s in slots):
             raise RuntimeError("BatchedPolicyRunner.act_batch() on a slot before start()")
         with torch.inference_mode():
-            batch = {
-                k: torch.cat([obs_batch(o)[k] for o in observations]) for k in obs_batch(observations[0])
-            }
+            singles = [obs_batch(o) for o in observations]  # each observation converted once
+            batch = {k: torch.cat([one[k] for one in singles]) for k in singles[0]}
             language = torch.cat([self._current[s] for s in slots])
             tokens = self.policy.front.encode_step(batch, language)  # [B, M, E]
             self.encode_calls += len(slots)
