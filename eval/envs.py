@@ -281,36 +281,37 @@ class TaskEnv:
         placement is the one thing an init state does not fix).
         """
         states = self.init_states
-        state = states[init_index % len(states)]
-        self.reset_to_state(state, seed=seed)
-        for _ in range(self.config.settle_steps):
-            self._step_raw(np.zeros(7))
-        self.steps = 0
-        return adapt_observation(self.raw_obs)
+        self.reset_to_state(states[init_index % len(states)], seed=seed)
+        return self._settle()
 
     def reset_sampled(self, seed: int) -> dict[str, np.ndarray]:
         """A new placement drawn by LIBERO's own samplers (the BDDL regions), seeded, then the settle steps:
         for demonstrations beyond the fixed init states, which evaluation uses."""
-        np.random.seed(seed % 2**32)
-        self._make_gl_current()
-        self.raw_obs = self._env.reset()
-        for robot in self._env.env.robots:
-            robot.gripper.current_action = np.zeros(robot.gripper.dof)
-        for _ in range(self.config.settle_steps):
-            self._step_raw(np.zeros(7))
-        self.steps = 0
-        return adapt_observation(self.raw_obs)
+        self.raw_obs = self._soft_reset(seed % 2**32)
+        return self._settle()
 
     def reset_to_state(self, state: np.ndarray, seed: int | None = None) -> dict[str, np.ndarray]:
         """Reset and set the flattened MuJoCo ``state`` exactly (no settle steps): for replaying a demo."""
+        self._soft_reset(seed)
+        self.raw_obs = self._env.set_init_state(np.asarray(state, dtype=np.float64))
+        self.steps = 0
+        return adapt_observation(self.raw_obs)
+
+    def _soft_reset(self, seed: int | None) -> dict[str, Any]:
+        """Seed numpy (LIBERO's samplers), reset the sim in place and clear the gripper command."""
         if seed is not None:
             np.random.seed(seed)
         self._make_gl_current()
-        self._env.reset()
+        raw = self._env.reset()
         for robot in self._env.env.robots:
             # Robosuite keeps the gripper's integrated command across soft resets; a hard reset zeroes it.
             robot.gripper.current_action = np.zeros(robot.gripper.dof)
-        self.raw_obs = self._env.set_init_state(np.asarray(state, dtype=np.float64))
+        return raw
+
+    def _settle(self) -> dict[str, np.ndarray]:
+        """LIBERO's zero-action settle steps; the episode's step count starts after them."""
+        for _ in range(self.config.settle_steps):
+            self._step_raw(np.zeros(7))
         self.steps = 0
         return adapt_observation(self.raw_obs)
 
