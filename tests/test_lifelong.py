@@ -11,14 +11,14 @@ import pytest
 import torch
 
 from featurestore.replay import ReplayBuffer
-from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, valid_steps
 from pipeline.cli import main as cli_main
 from train.checkpoint import save_checkpoint
 from train.config import preset
 from train.lifelong.algorithms import ALGORITHMS
 from train.lifelong.config import LIFELONG_PRESETS
 from train.lifelong.rundir import LifelongRunDir
-from train.lifelong.trainer import train_lifelong
+from train.lifelong.trainer import StageSummary, train_lifelong
 from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
 from train.protocols import get_protocol, task_name
 
@@ -145,6 +145,75 @@ def test_every_step_loss_with_replay_and_ifa(tmp_path, tiny_policy_ckpt):
     assert summaries[1].replay_steps > 0 and summaries[1].epoch_ifa_loss[-1] is not None
     assert all(np.isfinite(s.epoch_bc_loss).all() for s in summaries)
     assert LifelongRunDir(tmp_path / "run").config["loss_steps"] == "all"
+
+
+@pytest.mark.parametrize("algo", ["er", "mlr", "mlr_ifa"])
+def test_replayed_windows_supervise_only_the_actions_the_buffer_holds(algo, tmp_path, tiny_policy_ckpt):
+    """The buffer is B = {(H_n, a_n)}: an old task's actions outside it are poisoned with NaN in the store and
+    stage 2 still trains to finite losses and weights; poisoning one action inside it makes the loss NaN."""
+    import copy
+    import shutil
+
+    policy, config, ckpt = tiny_policy_ckpt
+    policy = copy.deepcopy(policy)  # the poisoned run leaves NaN weights behind
+    url = tmp_path / "store.zarr"
+    store = _make_store(url, policy, config)
+    loader = _raw_frames if algo == "er" else None
+    run_config = _config(algo, loss_steps="all")  # current-task windows keep the every-step loss
+    train_lifelong(
+        store, policy, ckpt, run_config, tmp_path / "stage1", [["task_a"]], [], frame_loader=loader
+    )
+    kept = ReplayBuffer.load(tmp_path / "stage1" / "stages" / "buffer_00.npz", store=store).steps()
+    excluded = np.setdiff1d(store.steps_of(task_ids=[store.task_id("task_a")]), kept)
+    windows = store.window_index(kept, config.window)
+    assert np.isin(excluded, windows[valid_steps(windows)]).any()  # the kept windows do reach them
+    clean = store.array("actions")[:]
+
+    def second_stage(poisoned: np.ndarray, out: str) -> StageSummary:
+        actions = clean.copy()
+        actions[poisoned] = np.nan
+        FeatureStore.open(url, mode="a").array("actions")[:] = actions
+        shutil.copytree(tmp_path / "stage1" / "stages", tmp_path / out / "stages")  # stage 1 is resumed
+        summaries = train_lifelong(
+            FeatureStore.open(url),
+            policy,
+            ckpt,
+            run_config,
+            tmp_path / out,
+            [["task_a"], ["task_b"]],
+            [],
+            frame_loader=loader,
+        )
+        assert summaries[1].replay_steps == len(kept)
+        return summaries[1]
+
+    summary = second_stage(excluded, "excluded")
+    assert np.isfinite(summary.epoch_bc_loss).all()
+    assert all(torch.isfinite(p).all() for p in policy.back.parameters())  # so were the gradients
+    summary = second_stage(np.append(excluded, kept[len(kept) // 2]), "included")
+    assert not np.isfinite(summary.epoch_bc_loss).all()
+
+
+def test_batch_loss_weighs_each_window_once(tiny_policy_ckpt, tmp_path):
+    """Mixed batch: current windows on every step, replayed ones on their last step, one weight per window."""
+    from train.lifelong.data import LatentWindows
+    from train.lifelong.trainer import batch_bc_loss, bc_targets
+
+    policy, config, _ = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    latent = LatentWindows(store, config.window)
+    index = store.window_index(np.array([1, 5, 9, LENGTH + 2, LENGTH + 7]), config.window)
+    replay = np.array([False, True, False, True, False])
+    H = latent.windows(index)
+    targets = bc_targets(index, replay, "all", latent)
+    assert [t.actions.shape[:2] for t in targets] == [(3, config.window), (2, 7)]
+    policy.back.eval()
+    with torch.no_grad():
+        loss, g = batch_bc_loss(policy.back, H, targets)
+        current = policy.back.bc_loss(H[~replay], latent.actions(index[~replay]), valid_steps(index[~replay]))
+        replayed = policy.back.bc_loss(H[replay], latent.actions(index[replay, -1]))
+        torch.testing.assert_close(loss, (3 * current[0] + 2 * replayed[0]) / 5)
+        torch.testing.assert_close(g, policy.back.step_latents(H)[:, -1])
 
 
 def test_replay_keeps_about_p_of_each_finished_task(tmp_path, tiny_policy_ckpt):

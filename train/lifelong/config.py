@@ -38,16 +38,20 @@ class LifelongConfig:
     warmup_steps: int = 50
     grad_clip: float = 100.0
     replay_probability: float = 0.5
-    # BC loss on the window's last step, or on every step from its causal prefix (as in pretraining).
+    # BC targets of a current-task window: its last step, or every step from its causal prefix (as in
+    # pretraining). A replayed window is always supervised at its stored (last) step only: the buffer holds one
+    # action per stored step.
     loss_steps: Literal["last", "all"] = "all"
     ifa: IFAConfig = field(default_factory=IFAConfig)
 
 
-# `paper`: batch 10, 100 epochs, AdamW 1e-4 with a linear schedule (paper Sec. 4 "Setup"); the authors' release
-# adds weight decay 0.1, 500 warm-up steps and gradient clipping at 100. `cpu`: 5 epochs and a larger batch so a
-# LIBERO-OBJECT stage trains in about a minute on 2 cores (the every-step loss gives 8 targets per window).
+# `paper`: batch 10, 100 epochs, AdamW 1e-4 with a linear schedule (paper Sec. 4 "Setup") and the paper's
+# lifelong objective, one action per window for new and replayed samples alike (Sec. 3.1: the expectation over
+# (o_<=t, a_t) ~ D_k u B of L_BC(pi(a_t | o_<=t), a_t)); the authors' release adds weight decay 0.1, 500 warm-up
+# steps and gradient clipping at 100. `cpu`: 5 epochs and a larger batch so a LIBERO-OBJECT stage trains in about
+# a minute on 2 cores, with the every-step loss on the new task's windows (up to 8 targets per window).
 LIFELONG_PRESETS: dict[str, LifelongConfig] = {
-    "paper": LifelongConfig(epochs=100, batch_size=10, warmup_steps=500),
+    "paper": LifelongConfig(epochs=100, batch_size=10, warmup_steps=500, loss_steps="last"),
     "cpu": LifelongConfig(epochs=5),
     "tiny": LifelongConfig(epochs=2, batch_size=8, warmup_steps=2),
 }

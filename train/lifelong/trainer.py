@@ -1,8 +1,8 @@
 """Walk a protocol's lifelong stages, training only the temporal decoder and GMM head on store latents.
 
 Per stage: the algorithm plans the steps (new task data + replay), IFA pairs are chosen from the store's
-similarity matrices, the back is trained with BC (+ lambda * IFA), the replay buffer takes the finished tasks'
-steps with probability P, and the stage checkpoint is written atomically (it is the stage's commit point, so a
+similarity matrices, the back is trained with BC (+ lambda * IFA; a replayed window is supervised only at the
+step the buffer stored), the replay buffer takes the finished tasks' steps with probability P, and the stage checkpoint is written atomically (it is the stage's commit point, so a
 killed run resumes after the last finished stage and, with per-stage seeds, ends where an uninterrupted run ends).
 """
 
@@ -329,11 +329,10 @@ def _fit(
             loaded = time.perf_counter()
             index = store.window_index(steps[pick], latent.window)  # [B, L] global steps
             H = _gather(index, is_replay[pick], latent, replay_windows)
-            rows, valid = target_steps(index, config.loss_steps)
-            actions = latent.actions(rows)
+            targets = bc_targets(index, is_replay[pick], config.loss_steps, latent)
             tasks = torch.from_numpy(task_of_step[pick])
             summary.data_seconds += time.perf_counter() - loaded
-            loss, g = back.bc_loss(H, actions, valid)
+            loss, g = batch_bc_loss(back, H, targets)
             bc_sum += float(loss.detach())
             if pairs:
                 refs = references
@@ -364,6 +363,47 @@ def _fit(
         summary.epoch_bc_loss[-1],
         f", IFA {summary.epoch_ifa_loss[-1]:.4f}" if summary.epoch_ifa_loss[-1] is not None else "",
     )
+
+
+@dataclass(frozen=True)
+class BCTargets:
+    """The supervised actions of one group of a batch's windows (current-task or replayed)."""
+
+    rows: np.ndarray  # positions of the group's windows in the batch
+    actions: torch.Tensor  # [n, 7] (last step) or [n, L, 7] (every step)
+    valid: np.ndarray | None  # [n, L] for every-step targets
+
+
+def bc_targets(
+    index: np.ndarray, replay: np.ndarray, loss_steps: str, latent: LatentWindows
+) -> list[BCTargets]:
+    """Targets of a batch of windows ``index`` [B, L]: a current-task window per ``loss_steps``; a replayed
+    window only at its last step, the step the buffer stored with its action (the buffer is
+    B = {(H_n, a_n)}, one action per stored step): its other steps are context, and their actions are never read.
+    """
+    groups = []
+    for mask, steps in ((~replay, loss_steps), (replay, "last")):
+        rows = np.flatnonzero(mask)
+        if len(rows):
+            target_rows, valid = target_steps(index[rows], steps)
+            groups.append(BCTargets(rows, latent.actions(target_rows), valid))
+    return groups
+
+
+def batch_bc_loss(
+    back: torch.nn.Module, H: torch.Tensor, targets: list[BCTargets]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(BC loss, g [B, E] in batch order). Each window weighs one sample, as in the paper's expectation over
+    D_k and B: the group losses are averaged with the groups' window counts as weights (a current window's
+    every-step targets share its weight), so the every-step loss does not shrink replay's share."""
+    losses, gs = [], []
+    for group in targets:
+        loss, g = back.bc_loss(H[torch.from_numpy(group.rows)], group.actions, group.valid)
+        losses.append(loss * len(group.rows))
+        gs.append(g)
+    order = np.concatenate([group.rows for group in targets])
+    g = torch.cat(gs)[torch.from_numpy(np.argsort(order))]
+    return torch.stack(losses).sum() / len(order), g
 
 
 def _running_references(
