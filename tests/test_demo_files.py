@@ -301,3 +301,37 @@ def test_demos_past_the_fixed_states_start_from_sampled_placements(tmp_path: Pat
 
     fixed = resolve_task("libero_object", 0).init_states()
     assert np.abs(fixed[:, 10:] - starts[1][10:]).max(axis=1).min() > 1e-3  # objects placed anew
+
+
+@pytest.mark.sim
+def test_pushed_demo_records_expert_labels_and_replays_from_its_executed_actions(tmp_path: Path):
+    """With pushes on, `actions` are the expert's labels and `executed_actions` what the env ran: replaying the
+    executed ones from the recorded init state reproduces the recorded states and the success."""
+    from eval.envs import EnvConfig, make_env
+    from pipeline.demos.generate import DemoGenConfig, generate_demos
+    from pipeline.demos.perturb import PushConfig
+    from pipeline.demos.writer import EPISODE_ATTR
+
+    push = PushConfig(rate=0.1, magnitude=0.5)
+    summary = generate_demos(
+        DemoGenConfig(suite="libero_object", tasks=(0,), out_dir=str(tmp_path), per_task=1, seed=0, push=push)
+    )
+    assert next(iter(summary["tasks"].values()))["status"] == "done"
+    path = next(iter(find_demo_files(tmp_path, "libero_object").values()))
+    with h5py.File(path, "r") as f:
+        g = f["data"]["demo_0"]
+        labels, executed, states = g["actions"][:], g["executed_actions"][:], g["states"][:]
+        meta = json.loads(g.attrs[EPISODE_ATTR])
+        generation = json.loads(f["data"].attrs["mlr_ifa_generation"])
+    assert generation["config"]["push"] == {"rate": 0.1, "min_steps": 4, "max_steps": 10, "magnitude": 0.5}
+    pushed = np.any(labels != executed, axis=1)
+    assert pushed.sum() == meta["pushed_steps"] > 0 and len(meta["pushes"]) >= 1
+    np.testing.assert_array_equal(labels[:, 3:], executed[:, 3:])
+    with make_env("libero_object", 0, EnvConfig(cameras=False)) as env:
+        env.reset_to_state(states[0])
+        successes = []
+        for t, a in enumerate(executed):
+            if t in (len(executed) // 2, len(executed) - 1):
+                np.testing.assert_allclose(env.sim_state(), states[t], atol=1e-6)
+            successes.append(env.step(a)[1])
+    assert successes[-1]

@@ -49,6 +49,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="fast",
         help="visual mesh/texture level of detail, recorded in the files (default fast; full = as shipped)",
     )
+    parser.add_argument(
+        "--push-rate",
+        type=float,
+        default=0.0,
+        help="per-step probability of starting an execution push while the gripper is open: the expert's "
+        "action is recorded, a pushed one executed (DART; default 0 = clean demonstrations)",
+    )
+    parser.add_argument(
+        "--push-magnitude",
+        type=float,
+        default=0.5,
+        help="push speed in action units, 1.0 = 0.05 m per step (default 0.5)",
+    )
 
 
 def _parse_tasks(suite: str, text: str) -> tuple[int, ...]:
@@ -66,6 +79,7 @@ def main(args: argparse.Namespace) -> int:
     from eval.envs import EnvConfig, RenderConfig
     from featurestore.errors import InputError
     from pipeline.demos.generate import DemoGenConfig, generate_demos
+    from pipeline.demos.perturb import PushConfig
 
     for name in ("per_task", "workers"):
         if getattr(args, name) < 1:
@@ -85,6 +99,7 @@ def main(args: argparse.Namespace) -> int:
         init_offset=args.init_offset,
         max_steps=args.max_steps,
         env=env,
+        push=PushConfig(rate=args.push_rate, magnitude=args.push_magnitude),
     )
     summary = generate_demos(cfg)
     rows = [

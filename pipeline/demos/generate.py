@@ -24,6 +24,7 @@ from tqdm import tqdm
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
 from pipeline.demos import schema
+from pipeline.demos.perturb import ActionPusher, PushConfig
 from pipeline.demos.writer import GENERATION_ATTR, DemoFileWriter, Episode
 
 log = logging.getLogger(__name__)
@@ -53,6 +54,7 @@ class DemoGenConfig:
     max_steps: int | None = None
     max_attempt_factor: float = 2.0
     env: Any = field(default_factory=_default_env_config)
+    push: PushConfig = field(default_factory=PushConfig)
 
     def wanted(self, task_index: int) -> int:
         if task_index >= LIFELONG_START and self.per_task_lifelong is not None:
@@ -71,6 +73,7 @@ class Attempt:
     init_index: int | None  # None: a new placement from LIBERO's samplers, seeded by ``seed``
     seed: int
     max_steps: int
+    push: PushConfig = PushConfig()
 
 
 @dataclass
@@ -104,16 +107,23 @@ def _worker_env(suite: str, task_index: int, env_config: Any) -> Any:
 
 
 def record_episode(
-    env: Any, expert: Any, init_index: int | None, max_steps: int, seed: int = 0
+    env: Any,
+    expert: Any,
+    init_index: int | None,
+    max_steps: int,
+    seed: int = 0,
+    push: PushConfig | None = None,
 ) -> tuple[Episode | None, int, str | None]:
     """Run ``expert`` from fixed init state ``init_index`` (None: a placement sampled with ``seed``); return
-    (episode if it succeeded, steps, failure reason)."""
+    (episode if it succeeded, steps, failure reason). With ``push`` enabled the executed actions are pushed
+    (``pipeline.demos.perturb``) and the expert's own actions are the recorded labels."""
     obs = env.reset(init_index) if init_index is not None else env.reset_sampled(seed)
     expert.reset(env)
+    pusher = ActionPusher(push or PushConfig(), seed)
     frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
-    actions, states, robot_states = [], [], []
+    actions, executed, states, robot_states = [], [], [], []
     model_file = env.model_xml()
-    for _ in range(max_steps):
+    for t in range(max_steps):
         for k, v in obs.items():
             frames[k].append(v)
         states.append(env.sim_state())
@@ -122,7 +132,8 @@ def record_episode(
         if expert.failed:
             return None, len(actions), "expert gave up"
         actions.append(action)
-        obs, success = env.step(action)
+        executed.append(pusher(t, action))
+        obs, success = env.step(executed[-1])
         if success:
             episode = Episode(
                 obs={k: np.stack(v) for k, v in frames.items()},
@@ -130,6 +141,8 @@ def record_episode(
                 states=np.stack(states),
                 robot_states=np.stack(robot_states),
                 model_file=model_file,
+                executed_actions=np.stack(executed) if pusher.pushes else None,
+                meta={"pushes": pusher.pushes, "pushed_steps": pusher.pushed_steps} if pusher.pushes else {},
             )
             return episode, len(actions), None
     return None, len(actions), f"no success within {max_steps} steps"
@@ -142,10 +155,13 @@ def run_attempt(attempt: Attempt, env_config: Any) -> AttemptResult:
     t0 = time.perf_counter()
     env = _worker_env(attempt.suite, attempt.task_index, env_config)
     expert = make_expert(env.task, attempt.seed)
-    episode, steps, reason = record_episode(env, expert, attempt.init_index, attempt.max_steps, attempt.seed)
+    episode, steps, reason = record_episode(
+        env, expert, attempt.init_index, attempt.max_steps, attempt.seed, attempt.push
+    )
     wall = time.perf_counter() - t0
     if episode is not None:
         episode.meta = {
+            **episode.meta,
             "suite": attempt.suite,
             "task_index": attempt.task_index,
             "task": env.task.name,
@@ -297,6 +313,7 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
                     init_index,
                     _attempt_seed(cfg.seed, r.spec.index, a),
                     max_steps,
+                    cfg.push,
                 )
         return None
 

@@ -35,6 +35,8 @@ class Episode:
     states: np.ndarray
     robot_states: np.ndarray
     model_file: str
+    # What was executed where it differs from ``actions`` (pushed demonstrations); None: the same.
+    executed_actions: np.ndarray | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -100,6 +102,8 @@ class DemoFileWriter:
             else:
                 obs.create_dataset(name, data=arr.astype(np.float64))
         g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float64))
+        if ep.executed_actions is not None:
+            g.create_dataset("executed_actions", data=np.asarray(ep.executed_actions, dtype=np.float64))
         g.create_dataset("states", data=np.asarray(ep.states, dtype=np.float64))
         g.create_dataset("robot_states", data=np.asarray(ep.robot_states, dtype=np.float64))
         marks = np.zeros(t, dtype=np.uint8)
