@@ -1,9 +1,11 @@
 """The encode job: demonstrations -> a feature store, each frame through the frozen encoder exactly once.
 
 Plan, then compute, then write:
-1. the driver lists the episodes (tasks in protocol order, demos in file order), hashes the source files,
-   creates or opens the store (refusing another encoder's fingerprint) and *plans* the layout: same inputs,
-   same offsets, so a re-run finds its episodes where it left them and skips the committed ones;
+1. the driver lists the episodes (tasks in protocol order; per task the first N demos in demo-key order, N from
+   ``EncodeConfig.demos``: by default the protocol's, every base demo and 10 per lifelong task), hashes the
+   source files, creates or opens the store (refusing another encoder's fingerprint or other demo counts) and
+   *plans* the layout: same inputs, same offsets, so a re-run finds its episodes where it left them and skips
+   the committed ones;
 2. dask workers (a ``LocalCluster`` of single-threaded processes by default, or the scheduler at
    ``--scheduler``) each read one episode from its HDF5 file and encode it in fixed batches of frames;
 3. the driver alone writes each returned episode, then commits it in the index (no two writers on a chunk).
@@ -35,6 +37,7 @@ import numpy as np
 from featurestore.errors import InputError
 from featurestore.persist import file_sha256, to_dict
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from train.protocols import DemoCounts
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +80,8 @@ class EncodeConfig:
     tasks: tuple[str, ...] = ()
     workers: int = 1
     scheduler: str | None = None
+    # Demonstrations per base / lifelong task, the first N of each file (recorded in the store's ``demos``).
+    demos: DemoCounts = DemoCounts()
 
 
 @dataclass(frozen=True)
@@ -324,18 +329,77 @@ def demo_lengths(path: Path) -> list[tuple[str, int]]:
     return [(k, int(lengths[k])) for k in sorted(lengths, key=_natural_key)]
 
 
+def select_demos(tasks: Sequence[SourceTask], demos: DemoCounts) -> list[list[tuple[str, int]]]:
+    """Per task, (demo key, length) of the demos used: the first ``demos.of(split)`` in natural key order.
+
+    A file holding fewer demos than asked is an InputError naming the option.
+    """
+    selected = []
+    for task in tasks:
+        keys = demo_lengths(task.path)
+        n = demos.of(task.info.split)
+        if n is not None and len(keys) < n:
+            raise InputError(
+                f"--demos-{task.info.split} {n}: {task.path} holds only {len(keys)} demonstrations of task "
+                f"{task.info.name!r}"
+            )
+        selected.append(keys if n is None else keys[:n])
+    return selected
+
+
+def _count(n: int | None) -> str:
+    return "all" if n is None else str(n)
+
+
+def check_demos(
+    store: FeatureStore,
+    demos: DemoCounts,
+    tasks: Sequence[SourceTask],
+    selected: Sequence[Sequence[tuple[str, int]]],
+) -> None:
+    """Refuse (before writing anything) to add demos selected with other counts than the store's.
+
+    The store records its counts in the ``demos`` attribute; a store made before that record is checked by
+    content: a task it holds must hold exactly the demos this job selects.
+    """
+    recorded = store.attrs.get("demos")
+    if recorded is not None and recorded != to_dict(demos):
+        raise InputError(
+            f"--store {store.url}: holds {_count(recorded['base'])} / {_count(recorded['lifelong'])} "
+            f"demonstrations per base / lifelong task, this job selects {_count(demos.base)} / "
+            f"{_count(demos.lifelong)} (--demos-base / --demos-lifelong); use the same counts or a new store"
+        )
+    names = {t.name: i for i, t in enumerate(store.tasks)}
+    episodes = store.episodes(committed_only=False)
+    for task, keys in zip(tasks, selected, strict=True):
+        if task.info.name not in names:
+            continue
+        mine = episodes.task_id == names[task.info.name]
+        held = set(zip(episodes.source_file[mine], episodes.demo_key[mine], strict=True))
+        wanted = {(str(task.path), key) for key, _ in keys}
+        if held and held != wanted:
+            raise InputError(
+                f"--store {store.url}: holds {len(held)} demonstrations of task {task.info.name!r}, "
+                f"--demos-{task.info.split} {_count(demos.of(task.info.split))} selects {len(wanted)} of "
+                f"{task.path}; use the same count or a new store"
+            )
+
+
 # ------------------------------------------------------------------------------------------- the job
 def prepare_store(
     config: EncodeConfig, encoder: StepEncoder, tasks: Sequence[SourceTask]
 ) -> tuple[FeatureStore, list[EpisodeJob]]:
-    """Create/open the store, record sources and tasks, plan every episode; returns the pending jobs."""
+    """Create/open the store, record sources, tasks and demo counts, plan every episode; returns the pending
+    jobs. Bad demo counts are refused before anything is written."""
     fingerprint = encoder.fingerprint
+    selected = select_demos(tasks, config.demos)
     if FeatureStore.exists(config.store):
         store = FeatureStore.open(config.store, mode="a", fingerprint=fingerprint)
         if store.specs != encoder.arrays():
             raise InputError(
                 f"--store {config.store}: holds arrays {store.specs}, this job writes {encoder.arrays()}"
             )
+        check_demos(store, config.demos, tasks, selected)
     else:
         store = FeatureStore.create(
             config.store,
@@ -346,11 +410,12 @@ def prepare_store(
         )
     store.add_sources({str(t.path): file_sha256(t.path) for t in tasks})
     check_render_lod(store, render_lod_of(tasks))
+    store.set_attrs({"demos": to_dict(config.demos)})
     feats, refs = encoder.language([t.info.instruction for t in tasks])
     metas, languages = [], []
-    for task, feat, ref in zip(tasks, feats, refs, strict=True):
+    for task, keys, feat, ref in zip(tasks, selected, feats, refs, strict=True):
         task_id = store.add_task(task.info, ref)
-        for key, length in demo_lengths(task.path):
+        for key, length in keys:
             metas.append(EpisodeMeta(task_id, length, str(task.path), key, success=True))
             languages.append(feat)
     ids = store.plan(metas)

@@ -17,7 +17,7 @@ from typing import Any
 
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
-from train.protocols import Protocol, TaskRef, get_protocol, task_name
+from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
 
 log = logging.getLogger(__name__)
 
@@ -36,9 +36,11 @@ class RunConfig:
     seeds: tuple[int, ...] = (0,)
     out: str = "runs/libero_object"
     data: str | None = None  # official or pre-generated demos; None: generate into OUT/demos
-    # Sized so the cpu default fits an hour on 2 cores (README "Main job: sizes and times").
+    # Generated demos per base task; pretraining and the store use every demo of a base task (the protocol's).
     demos_per_base_task: int = 10
-    demos_per_lifelong_task: int = 5
+    # Demos per lifelong task: generated, and the first N of each file encoded for the lifelong stages.
+    # None: GENERATED_LIFELONG_DEMOS when generating, the protocol's (the paper's 10) with --data.
+    demos_per_lifelong_task: int | None = None
     demo_tasks: str = "all"
     workers: int = 2
     episodes: int | None = None  # eval episodes per (stage, task); None: the preset's (EVAL_EPISODES)
@@ -49,10 +51,22 @@ class RunConfig:
     stages: int | None = None
     eval_base: bool = False
 
+    def __post_init__(self) -> None:
+        DemoCounts(self.demos_per_base_task, self.demos_per_lifelong_task)  # InputError naming a bad count
+
     def eval_episodes(self) -> int:
         return self.episodes if self.episodes is not None else EVAL_EPISODES.get(self.preset, 1)
 
+    def lifelong_demos(self) -> int | None:
+        """Demos per lifelong task (None: every demo of the file)."""
+        if self.demos_per_lifelong_task is not None:
+            return self.demos_per_lifelong_task
+        return GENERATED_LIFELONG_DEMOS if self.data is None else get_protocol(self.suite).demos.lifelong
 
+
+# Generated demos per lifelong task by default: sized so the cpu default fits an hour on 2 cores (README "Main
+# job: sizes and times"), with demos_per_base_task's 10.
+GENERATED_LIFELONG_DEMOS = 5
 # cpu: one episode per cell keeps the default main job within an hour on 2 cores; paper: Sec. 4 (20 episodes).
 EVAL_EPISODES = {"cpu": 1, "paper": 20, "tiny": 1}
 
@@ -71,6 +85,7 @@ def plan_stages(config: RunConfig) -> list[Stage]:
     pretrain_dir = out / "pretrain"
     checkpoint = str(pretrain_dir / "policy.pt")
     store = str(out / "latents.zarr")
+    lifelong_demos = config.lifelong_demos()
     stages = []
     if config.data is None:
         stages.append(
@@ -87,7 +102,7 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                     "--per-task",
                     str(config.demos_per_base_task),
                     "--per-task-lifelong",
-                    str(config.demos_per_lifelong_task),
+                    str(lifelong_demos),
                     "--workers",
                     str(config.workers),
                     "--seed",
@@ -134,6 +149,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                 config.suite,
                 "--workers",
                 str(config.workers),
+                "--demos-lifelong",  # the count generated, or the protocol's from --data
+                "all" if lifelong_demos is None else str(lifelong_demos),
             ],
         )
     )

@@ -246,6 +246,7 @@ def test_killed_run_resumes_at_last_finished_stage_with_identical_weights(tmp_pa
     # simulate a run killed after stage 1: same run dir, now asked for both stages
     meta = json.loads((tmp_path / "part" / "run.json").read_text())
     meta["stages"], meta["lifelong_tasks"] = stages, ["task_a", "task_b"]
+    meta["demo_keys"]["task_b"] = [f"demo_{e}" for e in range(EPISODES_PER_TASK)]
     (tmp_path / "part" / "run.json").write_text(json.dumps(meta))
     policy.back.load_state_dict(pretrained)
     summaries = train_lifelong(store, policy, ckpt, _config("mlr_ifa"), tmp_path / "part", stages, [])
@@ -311,3 +312,6 @@ def test_cli_tasks_limit_the_protocol_to_the_tasks_kept(tmp_path, tiny_policy_ck
     run = LifelongRunDir(out)
     assert run.meta["stages"] == [[t] for t in lifelong] and run.base_tasks == base
     assert [s.new_tasks for s in run.stages] == [[t] for t in lifelong]
+    # what the lifelong tasks trained on: the store's demo counts (none recorded here) and demos per task
+    assert run.meta["demos"] is None
+    assert run.meta["demo_keys"] == {t: [f"demo_{e}" for e in range(EPISODES_PER_TASK)] for t in lifelong}

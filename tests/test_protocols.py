@@ -56,3 +56,13 @@ def test_restricted_by_name_names_the_unknown_task():
     assert [task_name(t) for t in named.lifelong] == ["turn_on_the_stove"]
     with pytest.raises(InputError, match=r"--tasks: \['turn_on_the_oven'\] are not tasks of libero_goal"):
         goal.restricted_by_name(["turn_on_the_oven"])
+
+
+def test_demo_counts_are_the_papers_and_survive_restriction():
+    from train.protocols import DemoCounts
+
+    for proto in PROTOCOLS.values():
+        assert proto.demos == DemoCounts(base=None, lifelong=10)  # every base demo, 10 per lifelong task
+        assert proto.restricted(proto.base + proto.lifelong[:1]).demos == proto.demos
+    with pytest.raises(InputError, match="--demos-base must be >= 1"):
+        DemoCounts(base=0)

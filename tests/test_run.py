@@ -104,3 +104,24 @@ def test_generated_libero50_is_refused_and_points_at_official_data():
 def test_tasks_without_a_lifelong_task_are_refused_by_name():
     with pytest.raises(InputError, match="--tasks 0,1: .*no lifelong task left"):
         plan_stages(RunConfig(demo_tasks="0,1"))
+
+
+def test_lifelong_demo_count_is_generated_and_encoded_alike():
+    """Generated: the count made is the count encoded (default 5); with --data the protocol's (the paper's 10)
+    unless given; a bad count is refused by option name before any stage."""
+    generated = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",)))}
+    assert _option(generated["demos"], "--per-task-lifelong") == "5"
+    assert _option(generated["encode"], "--demos-lifelong") == "5"
+    chosen = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), demos_per_lifelong_task=8))}
+    assert (
+        _option(chosen["demos"], "--per-task-lifelong")
+        == _option(chosen["encode"], "--demos-lifelong")
+        == "8"
+    )
+    official = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), data="official/"))}
+    assert (
+        _option(official["encode"], "--demos-lifelong") == "10" and "--demos-base" not in official["encode"]
+    )
+    cli.build_parser().parse_args(official["encode"])
+    with pytest.raises(InputError, match="--demos-lifelong must be >= 1"):
+        RunConfig(demos_per_lifelong_task=0)

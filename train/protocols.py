@@ -5,6 +5,8 @@ names there, so a reordered package is caught by name checks rather than silentl
 LIBERO-OBJECT / LIBERO-GOAL (LOTUS, the paper): tasks 0-5 are base, 6, 7, 8, 9 arrive one per stage.
 LIBERO-50 (LOTUS's kitchen protocol): indices into LIBERO-100 = libero_90 ++ libero_10 (index 90 + i is
 libero_10 task i); all 50 are the KITCHEN scenes; 25 base tasks then 5 stages of 5.
+Demonstrations per task (all three, the paper Sec. 4 and Supp. 1.1): every demo of a base task (the official
+files hold 50), the first 10 of a lifelong task.
 """
 
 from __future__ import annotations
@@ -28,12 +30,34 @@ class TaskRef:
 
 
 @dataclass(frozen=True)
+class DemoCounts:
+    """Demonstrations used per task of each split: the first N of its file in demo-key order (None: all).
+
+    The selection is a prefix so that it is deterministic and recorded by the demo keys the store holds.
+    """
+
+    base: int | None = None
+    lifelong: int | None = 10
+
+    def __post_init__(self) -> None:
+        for split in ("base", "lifelong"):
+            n = getattr(self, split)
+            if n is not None and n < 1:
+                raise InputError(f"--demos-{split} must be >= 1 (or 'all'), got {n}")
+
+    def of(self, split: str) -> int | None:
+        """The count for ``split`` ("base" or "lifelong")."""
+        return getattr(self, split)
+
+
+@dataclass(frozen=True)
 class Protocol:
-    """Base tasks for pretraining and the lifelong stages, in order."""
+    """Base tasks for pretraining and the lifelong stages, in order, and the demonstrations used per task."""
 
     name: str
     base: tuple[TaskRef, ...]
     stages: tuple[tuple[TaskRef, ...], ...]
+    demos: DemoCounts = DemoCounts()
 
     @property
     def lifelong(self) -> tuple[TaskRef, ...]:
@@ -52,7 +76,7 @@ class Protocol:
         if not base or not stages:
             part = "base task" if not base else "lifelong task"
             raise InputError(f"protocol {self.name}: no {part} left among the {len(keep)} task(s) kept")
-        return Protocol(self.name, base, stages)
+        return Protocol(self.name, base, stages, self.demos)
 
     def restricted_by_name(self, names: Collection[str]) -> Protocol:
         """``restricted`` to the tasks named (LIBERO names); an unknown name is an InputError listing them."""

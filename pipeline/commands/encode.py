@@ -3,11 +3,15 @@
 --kind latents: the M tokens of a pretrained policy's front per step (--checkpoint), for lifelong training.
 --kind backbone: cached backbone features + proprio + actions for pretraining (--preset or --checkpoint).
 Each frame is encoded once; episodes are committed to the index after their data, so a re-run resumes.
+Per task the first N demos in demo-key order are encoded: by default the protocol's counts (every base demo,
+10 per lifelong task: the paper's), recorded in the store; a re-run with other counts is refused.
 """
 
 from __future__ import annotations
 
 import argparse
+
+from train.protocols import DemoCounts
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,12 +32,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", help="dask scheduler address (default: a LocalCluster)")
     parser.add_argument("--batch", type=int, default=32, help="frames per encoder call")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per worker")
+    for split in ("base", "lifelong"):
+        default = DemoCounts().of(split)
+        parser.add_argument(
+            f"--demos-{split}",
+            type=demo_count,
+            help=f"demos per {split} task, the first N of each file, or 'all' (default: the protocol's, "
+            f"{'all' if default is None else default})",
+        )
+
+
+def demo_count(text: str) -> int | str:
+    """A demo count option's value: ``N`` or ``"all"``."""
+    if text == "all":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'all', got {text!r}") from None
+
+
+def resolve_count(value: int | str | None, default: int | None) -> int | None:
+    """A parsed demo count: not given -> ``default``, ``"all"`` -> None (every demo), ``N`` -> N."""
+    if value is None:
+        return default
+    return None if value == "all" else int(value)
 
 
 def main(args: argparse.Namespace) -> int:
     from featurestore.verify import summary
     from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
+    from train.protocols import get_protocol
 
+    protocol = get_protocol(args.suite).demos
+    demos = DemoCounts(
+        base=resolve_count(args.demos_base, protocol.base),
+        lifelong=resolve_count(args.demos_lifelong, protocol.lifelong),
+    )
     config = EncodeConfig(
         encoder=EncoderSpec(args.kind, args.checkpoint, args.preset, args.batch, args.torch_threads),
         data=args.data,
@@ -42,6 +77,7 @@ def main(args: argparse.Namespace) -> int:
         tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
         workers=default_workers() if args.workers is None else args.workers,
         scheduler=args.scheduler,
+        demos=demos,
     )
     store = run_encode(config)
     info = summary(store)

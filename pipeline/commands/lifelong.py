@@ -8,8 +8,12 @@ finished stage when re-run with the same arguments.
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from train.config import LOSS_STEPS
+
+if TYPE_CHECKING:
+    from featurestore.store import FeatureStore
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -88,6 +92,29 @@ def build_config(args: argparse.Namespace):
     return config
 
 
+def _log_demo_counts(store: FeatureStore, protocol_count: int | None, preset: str) -> None:
+    """Say how many demos per lifelong task the store holds (recorded in run.json); warn when a paper-preset
+    run trains on other than the protocol's count."""
+    import logging
+
+    record = store.attrs.get("demos")
+    if record is None:
+        held, text = "?", "an unrecorded number of demos (encoded before the record)"
+    else:
+        held = record["lifelong"]
+        text = "every demo" if held is None else f"{held} demos"
+    log = logging.getLogger(__name__)
+    if preset == "paper" and held != protocol_count:
+        log.warning(
+            "%s holds %s per lifelong task; the paper's protocol uses %s (pipeline encode --demos-lifelong)",
+            store.url,
+            text,
+            protocol_count,
+        )
+    else:
+        log.info("%s holds %s per lifelong task", store.url, text)
+
+
 def main(args: argparse.Namespace) -> int:
     import torch
 
@@ -112,6 +139,7 @@ def main(args: argparse.Namespace) -> int:
         stages = stages[: args.stages]
     policy, _pcfg, _meta = load_checkpoint(args.checkpoint)
     store = FeatureStore.open(args.store)
+    _log_demo_counts(store, protocol.demos.lifelong, args.preset)
     loader = HDF5FrameLoader(args.data) if config.algo == "er" else None
     summaries = train_lifelong(
         store,

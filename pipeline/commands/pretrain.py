@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 
 from train.config import LOSS_STEPS
+from train.protocols import DemoCounts
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,7 +90,8 @@ def main(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, vision=vision)
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)
-    base = [task_name(ref) for ref in get_protocol(args.suite).base]
+    protocol = get_protocol(args.suite)
+    base = [task_name(ref) for ref in protocol.base]
     if args.tasks:
         base = [_base_task(t.strip(), base) for t in args.tasks.split(",") if t.strip()]
     frozen = config.vision.backbone == "efficientnet_lite0" or config.vision.lora_rank == 0
@@ -106,10 +108,11 @@ def main(args: argparse.Namespace) -> int:
                 suite=args.suite,
                 tasks=tuple(base),
                 workers=workers,
+                demos=protocol.demos,
             )
         )
     else:
-        build_frames_store(args.data, args.suite, base, store_path)
+        build_frames_store(args.data, args.suite, base, store_path, protocol.demos)
     store = FeatureStore.open(store_path)
     task_ids = [store.task_id(name) for name in base]
     log.info("training on %d base tasks of %s from %s", len(task_ids), args.suite, store_path)
@@ -139,25 +142,28 @@ def _base_task(wanted: str, base: list[str]) -> str:
     raise InputError(f"--tasks: {wanted!r} is neither a base task name nor a position 0..{len(base) - 1}")
 
 
-def build_frames_store(data: str, suite: str, tasks: list[str], path: str) -> None:
-    """Raw frames + proprio + actions of the tasks' demos in a step store (resumable, like ``pipeline encode``)."""
+def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos: DemoCounts) -> None:
+    """Raw frames + proprio + actions of the tasks' demos (``demos`` per split, as ``pipeline encode`` selects
+    them) in a step store (resumable, like ``pipeline encode``)."""
     import numpy as np
     from tqdm import tqdm
 
-    from featurestore.persist import file_sha256
+    from featurestore.persist import file_sha256, to_dict
     from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore
     from pipeline.encode import (
         IMAGE_KEYS,
         PROPRIO_KEYS,
+        check_demos,
         check_render_lod,
-        demo_lengths,
         read_episode,
         render_lod_of,
         resolve_tasks,
+        select_demos,
     )
 
     sources = resolve_tasks(data, suite, tasks)
-    first_obs, _ = read_episode(str(sources[0].path), demo_lengths(sources[0].path)[0][0])
+    selected = select_demos(sources, demos)
+    first_obs, _ = read_episode(str(sources[0].path), selected[0][0][0])
     frame = tuple(first_obs[IMAGE_KEYS[0]].shape[1:])
     arrays = {
         "frames/agentview": ArraySpec(frame, "uint8"),
@@ -167,18 +173,18 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str) -> No
     }
     if FeatureStore.exists(path):
         store = FeatureStore.open(path, mode="a", fingerprint="raw-frames")
+        check_demos(store, demos, sources, selected)
     else:
         store = FeatureStore.create(
             path, arrays, {"kind": "frames"}, fingerprint="raw-frames", language_dim=1
         )
     store.add_sources({str(t.path): file_sha256(t.path) for t in sources})
     check_render_lod(store, render_lod_of(sources))
+    store.set_attrs({"demos": to_dict(demos)})
     metas = []
-    for task in sources:
+    for task, keys in zip(sources, selected, strict=True):
         task_id = store.add_task(task.info, np.zeros(1, dtype=np.float32))
-        metas += [
-            EpisodeMeta(task_id, n, str(task.path), key, success=True) for key, n in demo_lengths(task.path)
-        ]
+        metas += [EpisodeMeta(task_id, n, str(task.path), key, success=True) for key, n in keys]
     ids = store.plan(metas)
     committed = store.committed
     for episode_id, meta in tqdm(list(zip(ids, metas, strict=True)), desc="frames store"):

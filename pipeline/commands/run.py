@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from pipeline.run import RunConfig
+from pipeline.run import GENERATED_LIFELONG_DEMOS, RunConfig
 
 
 def _csv(kind):
@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--demos-lifelong",
         type=int,
         default=RunConfig.demos_per_lifelong_task,
-        help="generated demos per lifelong task",
+        help="demos per lifelong task: generated, and the first N of each file trained on (default "
+        f"{GENERATED_LIFELONG_DEMOS} generated; with --data the protocol's, the paper's 10)",
     )
     parser.add_argument(
         "--tasks",

@@ -168,6 +168,9 @@ def _write_run_file(
         "stages": stages,
         "lifelong_tasks": [t for s in stages for t in s],
         "base_tasks": base_tasks,
+        # What the lifelong tasks train on: the store's demo counts and, per task, the demos it holds.
+        "demos": store.attrs.get("demos"),
+        "demo_keys": _demo_keys(store, [t for s in stages for t in s]),
     }
     run_file = out / RUN_FILE
     if run_file.is_file():
@@ -179,6 +182,14 @@ def _write_run_file(
             )
         return
     write_json_atomic(run_file, meta)
+
+
+def _demo_keys(store: FeatureStore, names: list[str]) -> dict[str, list[str]]:
+    """Per task name, the demo keys of its committed episodes in the store (in store order)."""
+    episodes = store.episodes()
+    return {
+        name: [str(k) for k in episodes.demo_key[episodes.task_id == store.task_id(name)]] for name in names
+    }
 
 
 def _seed_stage(config: LifelongConfig, stage: int) -> np.random.Generator:

@@ -1,0 +1,139 @@
+"""`pipeline encode` demo counts per split: the first N demos in key order, recorded in the store, a changed
+count refused, a file holding fewer than asked refused by option name before anything is written.
+
+Hand-built demo files in LIBERO's layout (random frames, 2 steps per demo; no simulator): LIBERO-OBJECT base
+task 0 with 3 demos and lifelong task 6 with 11 (demo_10 sorts after demo_9, not after demo_1).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from featurestore.errors import InputError
+from featurestore.store import FeatureStore
+from pipeline.cli import main
+from pipeline.encode import EncodeConfig, EncoderSpec, run_encode
+from train.protocols import DemoCounts, get_protocol, task_name
+
+STEPS = 2
+PROTOCOL = get_protocol("libero_object")
+BASE, LIFELONG = task_name(PROTOCOL.base[0]), task_name(PROTOCOL.lifelong[0])
+
+
+def _write_demo_file(path: Path, demos: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = json.dumps({"language_instruction": f"do {path.stem}"})
+        data.attrs["env_args"] = json.dumps({"env_name": "Libero_Floor_Manipulation", "env_kwargs": {}})
+        data.attrs["bddl_file_name"] = f"{path.stem}.bddl"
+        for i in range(demos):
+            g = data.create_group(f"demo_{i}")
+            g["actions"] = rng.uniform(-1, 1, (STEPS, 7))
+            g["states"] = rng.normal(size=(STEPS, 10))
+            g["robot_states"] = rng.normal(size=(STEPS, 9))
+            g["rewards"] = g["dones"] = np.array([0, 1], dtype=np.uint8)
+            for cam in ("agentview_rgb", "eye_in_hand_rgb"):
+                g[f"obs/{cam}"] = rng.integers(0, 255, (STEPS, 128, 128, 3), dtype=np.uint8)
+            g["obs/joint_states"] = rng.normal(size=(STEPS, 7))
+            g["obs/gripper_states"] = rng.normal(size=(STEPS, 2))
+            for key, width in (("ee_states", 6), ("ee_pos", 3), ("ee_ori", 3)):
+                g[f"obs/{key}"] = rng.normal(size=(STEPS, width))
+            g.attrs["num_samples"] = STEPS
+        data.attrs["num_demos"] = demos
+        data.attrs["total"] = demos * STEPS
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("demos")
+    _write_demo_file(root / "libero_object" / f"{BASE}_demo.hdf5", demos=3, seed=0)
+    _write_demo_file(root / "libero_object" / f"{LIFELONG}_demo.hdf5", demos=11, seed=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    from train.checkpoint import save_checkpoint
+    from train.config import PRESETS
+    from train.policy import Policy
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 0})
+    return path
+
+
+def _config(checkpoint: Path, data: Path, store: Path, demos: DemoCounts) -> EncodeConfig:
+    spec = EncoderSpec("latents", str(checkpoint), batch=16)
+    return EncodeConfig(
+        spec, str(data), str(store), "libero_object", (BASE, LIFELONG), workers=0, demos=demos
+    )
+
+
+def _keys(store: FeatureStore, name: str) -> list[str]:
+    episodes = store.episodes(committed_only=False)
+    return [str(k) for k in episodes.demo_key[episodes.task_id == store.task_id(name)]]
+
+
+def _digest(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_paper_counts_take_every_base_demo_and_the_first_ten_lifelong_ones(checkpoint, data_dir, tmp_path):
+    assert PROTOCOL.demos == DemoCounts(base=None, lifelong=10)
+    path = tmp_path / "latents.zarr"
+    store = run_encode(_config(checkpoint, data_dir, path, PROTOCOL.demos))
+    assert _keys(store, BASE) == ["demo_0", "demo_1", "demo_2"]
+    assert _keys(store, LIFELONG) == [f"demo_{i}" for i in range(10)]  # file order: demo_10 comes last
+    assert store.attrs["demos"] == {"base": None, "lifelong": 10} == store.attrs["encode"]["demos"]
+    before = _digest(path)
+    run_encode(_config(checkpoint, data_dir, path, PROTOCOL.demos))  # same counts: resumes, nothing to do
+    assert _digest(path) == before
+    with pytest.raises(InputError, match="--demos-lifelong"):
+        run_encode(_config(checkpoint, data_dir, path, DemoCounts(lifelong=5)))
+    assert _digest(path) == before
+
+
+def test_a_store_without_the_record_is_checked_by_what_it_holds(checkpoint, data_dir, tmp_path):
+    path = tmp_path / "all.zarr"
+    run_encode(_config(checkpoint, data_dir, path, DemoCounts(lifelong=None)))
+    group = zarr.open_group(str(path), mode="r+")
+    group.attrs.put({k: v for k, v in group.attrs.asdict().items() if k != "demos"})  # as made before
+    with pytest.raises(InputError, match=f"holds 11 demonstrations of task '{LIFELONG}'"):
+        run_encode(_config(checkpoint, data_dir, path, PROTOCOL.demos))
+    assert "demos" not in FeatureStore.open(path).attrs
+    store = run_encode(_config(checkpoint, data_dir, path, DemoCounts(lifelong=None)))
+    assert store.attrs["demos"] == {"base": None, "lifelong": None} and len(_keys(store, LIFELONG)) == 11
+
+
+def test_a_file_with_fewer_demos_than_asked_is_refused_by_option_name(checkpoint, data_dir, tmp_path, capsys):
+    store = tmp_path / "s.zarr"
+    argv = ["encode", "--checkpoint", str(checkpoint), "--data", str(data_dir), "--store", str(store)]
+    argv += ["--tasks", f"{BASE},{LIFELONG}", "--workers", "0"]
+    assert main([*argv, "--demos-lifelong", "12"]) == 2
+    assert "--demos-lifelong 12" in capsys.readouterr().err and not store.exists()
+    assert main([*argv, "--demos-base", "4"]) == 2
+    assert "--demos-base 4" in capsys.readouterr().err and not store.exists()
+    assert main([*argv, "--demos-base", "2", "--demos-lifelong", "all"]) == 0
+    written = FeatureStore.open(store)
+    assert written.attrs["demos"] == {"base": 2, "lifelong": None} and len(_keys(written, BASE)) == 2
+
+
+def test_pretraining_frames_store_selects_and_records_the_same_way(data_dir, tmp_path):
+    from pipeline.commands.pretrain import build_frames_store
+
+    path = tmp_path / "frames.zarr"
+    build_frames_store(str(data_dir), "libero_object", [BASE], str(path), DemoCounts(base=2))
+    store = FeatureStore.open(path)
+    assert _keys(store, BASE) == ["demo_0", "demo_1"] and store.attrs["demos"]["base"] == 2
+    with pytest.raises(InputError, match="--demos-base"):
+        build_frames_store(str(data_dir), "libero_object", [BASE], str(path), PROTOCOL.demos)
