@@ -4,7 +4,7 @@ Same model, same batches, same optimiser; only where the windows come from diffe
 the share of step time spent producing the batch (data), and the ratio.
 
     nice -n 10 .venv/bin/python bench/bench_lifelong.py --store runs/object/latents.zarr \
-        --checkpoint runs/object/pretrain/checkpoint.pt --data data/demos --out bench/results/lifelong.md
+        --checkpoint runs/object/pretrain/policy.pt --data data/demos --out bench/results/lifelong.md
 """
 
 from __future__ import annotations

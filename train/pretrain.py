@@ -4,7 +4,9 @@ Reads a step store (``featurestore.store.FeatureStore``): either a *backbone* st
 features ``backbone/agentview``, ``backbone/eye_in_hand``) or a *frames* store (raw ``frames/agentview``,
 ``frames/eye_in_hand`` uint8, for a backbone with LoRA that trains here), plus ``proprio`` and ``actions``.
 Each batch gathers the windows' unique steps, runs the front on them once, and scatters the tokens into
-[B, L, M, E] windows (padding rule of ``FeatureStore.window_index``); the loss is the GMM NLL of the last step.
+[B, L, M, E] windows (padding rule of ``FeatureStore.window_index``); the loss is the GMM NLL of every valid
+step of each window from its causal prefix (``train.loss_steps = "all"``, the default) or of its last step only
+(``"last"``).
 Checkpoints are written atomically after every epoch and hold what ``--resume`` needs.
 """
 
