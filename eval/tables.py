@@ -1,0 +1,527 @@
+"""Parquet tables of evaluations, training and the feature store: their schemas, writers and readers.
+
+Each table has one explicit ``pyarrow`` schema (``SCHEMAS``; each column's meaning is its field metadata
+``description``, the same text as in docs/tables.md) and is written atomically (a temporary file beside the
+target, then ``os.replace``), so a reader sees the old table or the new one, never half a file.
+
+A run's tables carry its identity as columns (``run``, ``algo``, ``suite``, ``seed``) rather than as Hive
+partition directories: run directories live wherever ``pipeline run`` or ``--out`` put them, and a file that
+names its run stays right when it is copied or globbed (``runs/**/eval/metrics.parquet`` in duckdb or polars).
+
+Where they are, relative to a run (``RUN_TABLES``): ``eval/{episodes,success,metrics}.parquet``, written by
+``pipeline eval`` (episodes also by a failed or interrupted eval, from the complete lines of
+``episodes.jsonl``, which stays the crash-safe log) and again by ``pipeline report``;
+``tables/{losses,similarity,ifa_pairs}.parquet``, written by ``pipeline report`` from the stage files. The
+store's index goes to ``store_episodes.parquet`` and ``store_tasks.parquet`` (``pipeline store
+export-index``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+from eval.metrics import stage_of_task_from_stages
+from eval.records import EpisodeLog, EpisodeRecord
+from featurestore.errors import InputError
+from featurestore.persist import atomic_path
+from featurestore.store import FeatureStore
+
+if TYPE_CHECKING:
+    from train.lifelong.rundir import LifelongRunDir
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = "1"
+
+
+def _field(name: str, type_: pa.DataType, description: str, nullable: bool = False) -> pa.Field:
+    return pa.field(name, type_, nullable=nullable, metadata={"description": description})
+
+
+def _schema(name: str, fields: list[pa.Field]) -> pa.Schema:
+    return pa.schema(fields, metadata={"table": name, "schema_version": SCHEMA_VERSION})
+
+
+_RUN_FIELDS = [
+    _field(
+        "run",
+        pa.string(),
+        "absolute path of the lifelong run directory (a checkpoint eval: of the checkpoint file); "
+        "null from `pipeline similarity --parquet`",
+        nullable=True,
+    ),
+    _field("algo", pa.string(), "the run's lifelong algorithm; null outside a lifelong run", nullable=True),
+    _field(
+        "suite",
+        pa.string(),
+        "the run's protocol (libero_object, libero_goal, libero_50); null outside a lifelong run",
+        nullable=True,
+    ),
+    _field("seed", pa.int64(), "the run's training seed; null outside a lifelong run", nullable=True),
+]
+
+_STAGE_SIM = "lifelong stage (0-based) whose IFA pair selection this is; null from `pipeline similarity`"
+
+SCHEMAS: dict[str, pa.Schema] = {
+    "episodes": _schema(
+        "episodes",
+        [
+            *_RUN_FIELDS,
+            _field("stage", pa.int32(), "stage of the evaluated policy, 0-based; -1 for a checkpoint eval"),
+            _field("task", pa.string(), "task name"),
+            _field("task_suite", pa.string(), "LIBERO suite holding the task (`suite` in episodes.jsonl)"),
+            _field("split", pa.string(), "base or lifelong"),
+            _field("episode", pa.int32(), "episode number k of (stage, task), 0-based"),
+            _field("init_index", pa.int32(), "fixed LIBERO init state the episode started from"),
+            _field("episode_seed", pa.int64(), "the episode's seed (`seed` in episodes.jsonl)"),
+            _field("steps", pa.int32(), "env steps taken"),
+            _field("success", pa.bool_(), "the task was solved within the step limit"),
+            _field("wall_s", pa.float64(), "wall-clock seconds of the episode"),
+            _field("worker", pa.string(), "the worker that ran it"),
+        ],
+    ),
+    "success": _schema(
+        "success",
+        [
+            *_RUN_FIELDS,
+            _field("stage", pa.int32(), "row i of the success matrix: the policy after stage i, 0-based"),
+            _field("task", pa.string(), "lifelong task name"),
+            _field("task_index", pa.int32(), "column j of the success matrix (the order tasks are learned)"),
+            _field("learned_at", pa.int32(), "stage (0-based) that learns the task: its diagonal row"),
+            _field(
+                "successes",
+                pa.int32(),
+                "successful episodes of the cell; null where the file recorded no episode counts",
+                nullable=True,
+            ),
+            _field(
+                "episodes",
+                pa.int32(),
+                "episodes of the cell (0: not evaluated); null where the file recorded no episode counts",
+                nullable=True,
+            ),
+            _field(
+                "rate",
+                pa.float64(),
+                "success rate r[i][j] in [0, 1]; null where not evaluated",
+                nullable=True,
+            ),
+        ],
+    ),
+    "metrics": _schema(
+        "metrics",
+        [
+            *_RUN_FIELDS,
+            _field("complete", pa.bool_(), "every cell the metrics need is evaluated"),
+            _field("fwt", pa.float64(), "FWT as a fraction; null when incomplete", nullable=True),
+            _field(
+                "nbt",
+                pa.float64(),
+                "NBT as a fraction; null when incomplete or undefined (one task)",
+                nullable=True,
+            ),
+            _field("auc", pa.float64(), "AUC as a fraction; null when incomplete", nullable=True),
+        ],
+    ),
+    "losses": _schema(
+        "losses",
+        [
+            *_RUN_FIELDS,
+            _field("phase", pa.string(), "pretrain or lifelong"),
+            _field("stage", pa.int32(), "lifelong stage, 0-based; null for pretraining", nullable=True),
+            _field("epoch", pa.int32(), "epoch of the phase (of the stage), 1-based"),
+            _field(
+                "bc_loss",
+                pa.float64(),
+                "mean BC loss (GMM negative log-likelihood) of the epoch: over windows in pretraining, "
+                "over batches in a lifelong stage",
+            ),
+            _field(
+                "ifa_loss",
+                pa.float64(),
+                "mean IFA loss over the epoch's batches with an IFA term; null without one",
+                nullable=True,
+            ),
+        ],
+    ),
+    "similarity": _schema(
+        "similarity",
+        [
+            *_RUN_FIELDS,
+            _field("stage", pa.int32(), _STAGE_SIM, nullable=True),
+            _field("store", pa.string(), "latent store the similarity was computed from"),
+            _field("modality", pa.string(), "token of the store's layout (agentview, language, ...)"),
+            _field("task_a_id", pa.int32(), "store task id of the row task"),
+            _field("task_a", pa.string(), "row task name"),
+            _field("task_b_id", pa.int32(), "store task id of the column task"),
+            _field("task_b", pa.string(), "column task name"),
+            _field(
+                "similarity",
+                pa.float64(),
+                "mean cosine over all pairs of the two tasks' steps of the token (a run's old tasks, or "
+                "with `--replay`: their replay buffer steps)",
+            ),
+        ],
+    ),
+    "ifa_pairs": _schema(
+        "ifa_pairs",
+        [
+            *_RUN_FIELDS,
+            _field("stage", pa.int32(), _STAGE_SIM, nullable=True),
+            _field("old_task", pa.string(), "old task of the pair"),
+            _field("new_task", pa.string(), "new task of the pair"),
+        ],
+    ),
+    "store_episodes": _schema(
+        "store_episodes",
+        [
+            _field("store", pa.string(), "the store's path or URL"),
+            _field("episode_id", pa.int64(), "row of the store's episode index"),
+            _field("task_id", pa.int32(), "store task id"),
+            _field("task", pa.string(), "task name"),
+            _field("start", pa.int64(), "global step of the episode's first step"),
+            _field("length", pa.int64(), "steps"),
+            _field("success", pa.bool_(), "the demonstration succeeded; null when unknown", nullable=True),
+            _field("source_file", pa.string(), "demonstration file it was encoded from"),
+            _field("demo_key", pa.string(), "demonstration key in that file"),
+        ],
+    ),
+    "store_tasks": _schema(
+        "store_tasks",
+        [
+            _field("store", pa.string(), "the store's path or URL"),
+            _field("task_id", pa.int32(), "store task id"),
+            _field("name", pa.string(), "task name"),
+            _field("suite", pa.string(), "LIBERO suite holding the task"),
+            _field("instruction", pa.string(), "language instruction"),
+            _field("split", pa.string(), "base or lifelong"),
+            _field("episodes", pa.int64(), "committed episodes"),
+            _field("steps", pa.int64(), "steps of the committed episodes"),
+        ],
+    ),
+}
+
+#: Where a run's tables are, relative to the run directory.
+RUN_TABLES = {
+    "episodes": "eval/episodes.parquet",
+    "success": "eval/success.parquet",
+    "metrics": "eval/metrics.parquet",
+    "losses": "tables/losses.parquet",
+    "similarity": "tables/similarity.parquet",
+    "ifa_pairs": "tables/ifa_pairs.parquet",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunKey:
+    """The identity columns of a run's rows (null where unknown, as in a checkpoint eval)."""
+
+    run: str | None
+    algo: str | None = None
+    suite: str | None = None
+    seed: int | None = None
+
+    def row(self, **values: Any) -> dict[str, Any]:
+        """One table row: these columns plus ``values``."""
+        return {**dataclasses.asdict(self), **values}
+
+
+# ---- reading and writing -------------------------------------------------------------------------------------
+
+
+def write_table(path: str | os.PathLike, name: str, rows: Sequence[Mapping[str, Any]]) -> Path:
+    """Write ``rows`` (dicts with exactly the schema's columns) as table ``name`` to ``path``, atomically."""
+    schema = SCHEMAS[name]
+    columns = set(schema.names)
+    for row in rows:
+        if row.keys() != columns:
+            raise ValueError(f"{name} row has columns {sorted(row)}, the schema {sorted(columns)}")
+    table = pa.Table.from_pylist(list(rows), schema=schema)
+    with atomic_path(path, suffix=".parquet") as tmp:
+        pq.write_table(table, tmp)
+    return Path(path)
+
+
+def check_schema(path: str | os.PathLike, name: str) -> None:
+    """InputError naming ``path`` unless it is a Parquet file with table ``name``'s columns and types."""
+    try:
+        found = pq.read_schema(path)
+    except (OSError, pa.ArrowException) as err:
+        raise InputError(f"{path}: not a readable Parquet file ({err})") from None
+    expected = SCHEMAS[name]
+    if not found.equals(expected):
+        raise InputError(
+            f"{path}: columns {_describe(found)} are not those of the {name!r} table {_describe(expected)} "
+            "(docs/tables.md)"
+        )
+
+
+def _describe(schema: pa.Schema) -> str:
+    return "[" + ", ".join(f"{f.name}: {f.type}{'' if f.nullable else ' not null'}" for f in schema) + "]"
+
+
+def read_table(path: str | os.PathLike, name: str) -> pa.Table:
+    """Table ``name`` from ``path``, its schema checked first."""
+    check_schema(path, name)
+    return pq.read_table(path, schema=SCHEMAS[name])
+
+
+def dataset(paths: Iterable[str | os.PathLike], name: str) -> ds.Dataset:
+    """One ``pyarrow.dataset`` of table ``name`` over ``paths`` (each file's schema checked first)."""
+    files = list(dict.fromkeys(str(p) for p in paths))
+    for file in files:
+        check_schema(file, name)
+    return ds.dataset(files, schema=SCHEMAS[name], format="parquet")
+
+
+def run_dataset(runs: Iterable[str | os.PathLike], name: str) -> ds.Dataset:
+    """Table ``name`` of every run in ``runs`` that has it, as one dataset (``RUN_TABLES`` locations)."""
+    return dataset([p for run in runs if (p := Path(run) / RUN_TABLES[name]).is_file()], name)
+
+
+# ---- evaluation ----------------------------------------------------------------------------------------------
+
+
+def episode_rows(records: Iterable[EpisodeRecord], key: RunKey) -> list[dict[str, Any]]:
+    """Rows of ``records``; their ``suite`` and ``seed`` become ``task_suite`` and ``episode_seed``."""
+    return [
+        key.row(
+            stage=r.stage,
+            task=r.task,
+            task_suite=r.suite,
+            split=r.split,
+            episode=r.episode,
+            init_index=r.init_index,
+            episode_seed=r.seed,
+            steps=r.steps,
+            success=r.success,
+            wall_s=r.wall_s,
+            worker=r.worker,
+        )
+        for r in records
+    ]
+
+
+def write_episodes_table(eval_dir: str | os.PathLike, key: RunKey) -> Path | None:
+    """``episodes.parquet`` from the complete lines of ``eval_dir/episodes.jsonl``; None without a log."""
+    episode_log = EpisodeLog(Path(eval_dir) / "episodes.jsonl")
+    if not episode_log.path.is_file():
+        return None
+    return write_table(Path(eval_dir) / "episodes.parquet", "episodes", episode_rows(episode_log.read(), key))
+
+
+def success_rows(key: RunKey, matrix: Mapping[str, Any], where: str) -> list[dict[str, Any]]:
+    """One row per cell of a success-matrix document (``r``, ``tasks``, ``stages``, optional ``episodes``)."""
+    tasks, r = matrix["tasks"], matrix["r"]
+    if not isinstance(r, list) or any(not isinstance(row, list) or len(row) != len(tasks) for row in r):
+        raise InputError(f"{where}: 'r' must be a list of rows of {len(tasks)} entries, one per task")
+    learned_at = stage_of_task_from_stages(matrix["stages"], len(tasks), where)
+    counts = matrix.get("episodes")
+    rows = []
+    for i, row in enumerate(r):
+        for j, (task, rate) in enumerate(zip(tasks, row, strict=True)):
+            if rate is not None and (isinstance(rate, bool) or not isinstance(rate, int | float)):
+                raise InputError(f"{where}: r[{i}][{j}] = {rate!r} is not a success rate")
+            episodes = None if counts is None else int(counts.get(f"{i}/{task}", 0))
+            successes = None if episodes is None else 0 if rate is None else round(rate * episodes)
+            rows.append(
+                key.row(
+                    stage=i,
+                    task=task,
+                    task_index=j,
+                    learned_at=learned_at[j],
+                    successes=successes,
+                    episodes=episodes,
+                    rate=rate,
+                )
+            )
+    return rows
+
+
+def write_matrix_tables(eval_dir: str | os.PathLike, key: RunKey, matrix: Mapping[str, Any]) -> None:
+    """``success.parquet`` and ``metrics.parquet`` of a success-matrix document; its ``metrics`` ({fwt, nbt,
+    auc} or None when incomplete) fill the metrics row."""
+    eval_dir = Path(eval_dir)
+    where = str(eval_dir / "success_matrix.json")
+    metrics = matrix["metrics"]
+    values = {k: None if metrics is None else metrics[k] for k in ("fwt", "nbt", "auc")}
+    write_table(eval_dir / "success.parquet", "success", success_rows(key, matrix, where))
+    write_table(eval_dir / "metrics.parquet", "metrics", [key.row(complete=metrics is not None, **values)])
+
+
+# ---- training ------------------------------------------------------------------------------------------------
+
+
+def write_training_tables(run_dir: str | os.PathLike, key: RunKey) -> None:
+    """``RUN/tables/``: losses (pretraining and every finished stage), the IFA pairs each stage used and, for
+    algorithms with IFA, the similarity matrices their selection ranked (recomputed from the store and the
+    replay buffers, as the trainer computed them; left out when the store is gone)."""
+    from train.lifelong.rundir import LifelongRunDir
+
+    run = LifelongRunDir(run_dir)
+    summaries = _stage_summaries(run)
+    out = run.path / "tables"
+    pairs = [
+        key.row(stage=index, old_task=old, new_task=new)
+        for index, summary in summaries
+        for old, new in summary["ifa_pairs"]
+    ]
+    write_table(out / "losses.parquet", "losses", _loss_rows(run, summaries, key))
+    write_table(out / "ifa_pairs.parquet", "ifa_pairs", pairs)
+    similarity = _stage_similarity_rows(run, summaries, key)
+    if similarity is not None:
+        write_table(out / "similarity.parquet", "similarity", similarity)
+
+
+def _stage_summaries(run: LifelongRunDir) -> list[tuple[int, dict[str, Any]]]:
+    """(stage index, stages/stage_KK.json) of every finished stage that has its summary."""
+    from train.lifelong.rundir import stage_summary_path
+
+    found = []
+    for stage in run.stages:
+        path = stage_summary_path(run.path, stage.index)
+        if not path.is_file():
+            log.warning("%s: missing, stage %d left out of the loss and pair tables", path, stage.index + 1)
+            continue
+        try:
+            found.append((stage.index, json.loads(path.read_text())))
+        except json.JSONDecodeError as err:
+            raise InputError(f"{path}: not valid JSON ({err})") from None
+    return found
+
+
+def _loss_rows(
+    run: LifelongRunDir, summaries: list[tuple[int, dict[str, Any]]], key: RunKey
+) -> list[dict[str, Any]]:
+    """Pretraining epochs (the checkpoint's ``epoch_losses``), then every summarised stage's epochs."""
+    from train.checkpoint import read_checkpoint
+
+    checkpoint = Path(run.meta["pretrain_checkpoint"])
+    pretrain: list[float] = []
+    if checkpoint.is_file():
+        pretrain = read_checkpoint(checkpoint)["meta"].get("epoch_losses", [])
+    else:
+        log.warning("%s: no pretraining checkpoint, its losses are left out", checkpoint)
+    rows = [
+        key.row(phase="pretrain", stage=None, epoch=e, bc_loss=float(loss), ifa_loss=None)
+        for e, loss in enumerate(pretrain, start=1)
+    ]
+    for index, summary in summaries:
+        for e, (bc, ifa) in enumerate(zip(summary["epoch_bc_loss"], summary["epoch_ifa_loss"], strict=True)):
+            rows.append(key.row(phase="lifelong", stage=index, epoch=e + 1, bc_loss=bc, ifa_loss=ifa))
+    return rows
+
+
+def _stage_similarity_rows(
+    run: LifelongRunDir, summaries: list[tuple[int, dict[str, Any]]], key: RunKey
+) -> list[dict[str, Any]] | None:
+    """Similarity rows of the stages that selected IFA pairs (stage >= 1, an old task in the buffer), or None
+    when the algorithm has no IFA, no such stage is finished, or the run's store is not there."""
+    from featurestore.replay import ReplayBuffer
+    from featurestore.similarity import select_ifa_pairs, similarity_matrix
+    from train.lifelong.algorithms import get_algorithm
+
+    buffers = {index: run.path / "stages" / f"buffer_{index - 1:02d}.npz" for index, _ in summaries if index}
+    if not get_algorithm(run.algo).use_ifa or not buffers:
+        return None
+    url = run.meta.get("store")
+    if not url or not FeatureStore.exists(url):
+        log.warning("%s: store %s not found, no similarity table", run.path, url)
+        return None
+    store = FeatureStore.open(url)
+    if store.fingerprint != run.meta.get("store_fingerprint"):
+        log.warning("%s: store %s was rewritten since the run, no similarity table", run.path, url)
+        return None
+    ifa = run.config["ifa"]
+    rows: list[dict[str, Any]] = []
+    for index, summary in summaries:
+        if index not in buffers:
+            continue
+        if not buffers[index].is_file():
+            log.warning("%s: missing, stage %d left out of the similarity table", buffers[index], index + 1)
+            continue
+        buffer = ReplayBuffer.load(buffers[index], store)
+        if not buffer.task_ids:
+            continue
+        new = [store.task_id(name) for name in summary["new_tasks"]]
+        steps = buffer.steps_by_task() | {t: store.steps_of(task_ids=[t]) for t in new}
+        ids = buffer.task_ids + [t for t in new if t not in buffer.task_ids]
+        sims = {m: similarity_matrix(store, m, ids, steps) for m in ifa["modalities"]}
+        selected = select_ifa_pairs(sims, ids, new, ifa["pair_proportion"])
+        if [[store.tasks[o].name, store.tasks[n].name] for o, n in selected] != summary["ifa_pairs"]:
+            log.warning("%s stage %d: recomputed IFA pairs differ from the stage's", run.path, index + 1)
+        rows += similarity_rows(key.row(stage=index, store=store.url), store, ids, sims)
+    return rows
+
+
+def similarity_rows(
+    prefix: Mapping[str, Any], store: FeatureStore, ids: Sequence[int], sims: Mapping[str, Any]
+) -> list[dict[str, Any]]:
+    """Long-form rows of ``sims`` (modality -> [T, T] over store task ``ids``), each starting with ``prefix``
+    (the identity, stage and store columns)."""
+    names = [store.tasks[t].name for t in ids]
+    return [
+        {
+            **prefix,
+            "modality": modality,
+            "task_a_id": a,
+            "task_a": names[i],
+            "task_b_id": b,
+            "task_b": names[j],
+            "similarity": float(sim[i][j]),
+        }
+        for modality, sim in sims.items()
+        for i, a in enumerate(ids)
+        for j, b in enumerate(ids)
+    ]
+
+
+# ---- feature store -------------------------------------------------------------------------------------------
+
+
+def export_store_index(store: FeatureStore, out_dir: str | os.PathLike) -> dict[str, Path]:
+    """``store_episodes.parquet`` (one row per committed episode) and ``store_tasks.parquet`` in ``out_dir``."""
+    eps = store.episodes()
+    tasks = store.tasks
+    episodes = [
+        {
+            "store": store.url,
+            "episode_id": int(eps.id[k]),
+            "task_id": int(eps.task_id[k]),
+            "task": tasks[int(eps.task_id[k])].name,
+            "start": int(eps.start[k]),
+            "length": int(eps.length[k]),
+            "success": None if eps.success[k] < 0 else bool(eps.success[k]),
+            "source_file": str(eps.source_file[k]),
+            "demo_key": str(eps.demo_key[k]),
+        }
+        for k in range(len(eps))
+    ]
+    task_rows = [
+        {
+            "store": store.url,
+            "task_id": i,
+            "name": task.name,
+            "suite": task.suite,
+            "instruction": task.instruction,
+            "split": task.split,
+            "episodes": int((eps.task_id == i).sum()),
+            "steps": int(eps.length[eps.task_id == i].sum()),
+        }
+        for i, task in enumerate(tasks)
+    ]
+    out_dir = Path(out_dir)
+    return {
+        "store_episodes": write_table(out_dir / "store_episodes.parquet", "store_episodes", episodes),
+        "store_tasks": write_table(out_dir / "store_tasks.parquet", "store_tasks", task_rows),
+    }
