@@ -5,7 +5,10 @@ Layout of an eval directory (``RUN/eval`` for a run, ``--out`` for a checkpoint)
 
     eval_config.json     the settings that affect results; a resumed eval must match them
     episodes.jsonl       one record per finished episode (eval.records), append-only
+    episodes.parquet     the log's complete records as a table (eval.tables, docs/tables.md)
     success_matrix.json  (runs) {"r": [[...]], "tasks": [...], "stages": [[...]], "metrics": {...}, ...}
+    success.parquet      (runs) the success matrix, one row per (stage, task) cell
+    metrics.parquet      (runs) FWT, NBT, AUC
     summary.json         success per (stage, task), base and lifelong, with episode counts
 """
 
@@ -31,6 +34,7 @@ from eval.records import (
     success_matrix,
     success_rates,
 )
+from eval.tables import RunKey, write_episodes_table, write_matrix_tables
 from eval.workers import ActorSource, EpisodeJob
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
@@ -159,11 +163,28 @@ class EvalPlan:
         keys = {j.spec.key for j in self.jobs}
         return [r for r in self.episode_log.read() if r.key in keys]
 
+    @property
+    def key(self) -> RunKey:
+        """Identity columns of this eval's tables: the run's, or only the checkpoint's path."""
+        path = self.settings["source"]["path"]
+        if self.run_dir is None:
+            return RunKey(path)
+        from train.lifelong.rundir import LifelongRunDir
+
+        run = LifelongRunDir(self.run_dir)
+        return RunKey(path, run.algo, run.suite, run.seed)
+
+    def write_episodes_table(self) -> None:
+        """``episodes.parquet`` from the log as it is (also after a failed or interrupted eval)."""
+        write_episodes_table(self.out, self.key)
+
     def write_results(self, records: list[EpisodeRecord]) -> dict[str, Any]:
-        """Write ``summary.json`` (and, for a run, ``success_matrix.json``); returns the summary."""
+        """Write ``summary.json`` (and, for a run, ``success_matrix.json`` with its success and metrics
+        tables); returns the summary."""
         summary = write_summary(self.out, records)
         if self.run_dir is not None:
             summary["matrix"] = write_success_matrix(self.run_dir, self.out, records)
+            write_matrix_tables(self.out, self.key, summary["matrix"])
         return summary
 
 

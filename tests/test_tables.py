@@ -14,6 +14,7 @@ import pytest
 
 from eval.records import EpisodeLog, EpisodeRecord
 from eval.tables import (
+    RUN_TABLES,
     SCHEMAS,
     RunKey,
     check_schema,
@@ -118,3 +119,57 @@ def test_torn_episode_log_yields_a_table_of_its_complete_lines(tmp_path):
         (r.task, r.episode, r.steps, r.success) for r in records
     ]
     assert write_episodes_table(tmp_path / "none", key) is None  # no log, no table
+
+
+def test_eval_writes_its_tables_from_the_log_and_the_matrix(tmp_path):
+    """What `pipeline eval --run` writes at its end (and, for the episodes, after a failure too)."""
+    from eval.plan import EvalPlan
+
+    run = tmp_path / "run"
+    (run / "stages").mkdir(parents=True)
+    meta = {
+        "suite": "libero_object",
+        "algo": "mlr",
+        "config": {"seed": 2},
+        "stages": [["task0"], ["task1"]],
+        "lifelong_tasks": ["task0", "task1"],
+        "base_tasks": [],
+        "pretrain_checkpoint": str(tmp_path / "policy.pt"),
+    }
+    (run / "run.json").write_text(json.dumps(meta))
+    for k in range(2):
+        (run / "stages" / f"stage_{k:02d}.pt").write_bytes(b"weights")
+    source = {"kind": "run", "path": str(run.resolve()), "mode": "mean"}
+    plan = EvalPlan(run / "eval", [], {"source": source}, run_dir=run)
+    records = [_record(0, stage=0), _record(0, stage=1), _record(1, stage=1)]
+    for r in records:
+        plan.episode_log.append(r)
+    plan.write_episodes_table()
+    plan.write_results(records)
+    key = (str(run.resolve()), "mlr", "libero_object", 2)
+    for name in ("episodes", "success", "metrics"):
+        table = read_table(run / RUN_TABLES[name], name).to_pylist()
+        assert {(r["run"], r["algo"], r["suite"], r["seed"]) for r in table} == {key}, name
+    success = read_table(run / RUN_TABLES["success"], "success").to_pylist()
+    assert [(c["stage"], c["task"], c["successes"], c["episodes"], c["rate"]) for c in success] == [
+        (0, "task0", 1, 1, 1.0),
+        (0, "task1", 0, 0, None),
+        (1, "task0", 1, 1, 1.0),
+        (1, "task1", 0, 1, 0.0),
+    ]
+    (metrics,) = read_table(run / RUN_TABLES["metrics"], "metrics").to_pylist()
+    assert metrics["complete"] and (metrics["fwt"], metrics["nbt"], metrics["auc"]) == (0.5, 0.0, 0.5)
+
+    checkpoint_eval = EvalPlan(
+        tmp_path / "ckpt_eval", [], {"source": {"kind": "checkpoint", "path": "/p.pt"}}
+    )
+    checkpoint_eval.episode_log.append(_record(0, stage=-1))
+    checkpoint_eval.write_episodes_table()
+    (row,) = read_table(tmp_path / "ckpt_eval" / "episodes.parquet", "episodes").to_pylist()
+    assert (row["run"], row["algo"], row["suite"], row["seed"], row["stage"]) == (
+        "/p.pt",
+        None,
+        None,
+        None,
+        -1,
+    )

@@ -4,6 +4,8 @@
 lifelong task learned so far (`--tasks all` adds the base tasks); writes RUN/eval/{episodes.jsonl,
 success_matrix.json, summary.json, eval_config.json}. `--checkpoint CKPT --suite S`: one policy on the
 protocol's base (default), lifelong or all tasks; writes --out (default CKPT_DIR/eval_<ckpt name>).
+Beside the JSON files, Parquet tables (docs/tables.md): episodes.parquet, and for runs success.parquet and
+metrics.parquet; episodes.parquet is also written when the eval fails or is interrupted.
 Episode k starts from the task's fixed init state k mod 50; an interrupted eval resumes from its records.
 """
 
@@ -86,9 +88,12 @@ def main(args: argparse.Namespace) -> int:
         plan = plan.restricted([t.strip() for t in args.only.split(",") if t.strip()])
     check_settings(plan)
     log.info("%d episodes planned (%s), writing %s", len(plan.jobs), config.tasks, plan.out)
-    run_episodes(
-        plan.jobs, plan.episode_log, workers=args.workers, scheduler=args.scheduler, batch=args.batch
-    )
+    try:
+        run_episodes(
+            plan.jobs, plan.episode_log, workers=args.workers, scheduler=args.scheduler, batch=args.batch
+        )
+    finally:
+        plan.write_episodes_table()
     records = plan.records()
     summary = plan.write_results(records)
     _print(summary)
