@@ -2,7 +2,9 @@
 as mean +- std over seeds in the layout of the paper's Table 1 (methods as rows; per suite FWT, NBT, AUC).
 
 A run is read from ``RUN/eval/success_matrix.json`` (written by ``pipeline eval --run``), which records its
-algorithm, suite and seed. Percentages throughout; std is the population std over seeds (numpy's default).
+algorithm, suite and seed. The report first (re)writes every run's Parquet tables (``eval.tables``) and then
+reads the success matrices and metrics it reports back as one ``pyarrow`` dataset across the runs.
+Percentages throughout; std is the population std over seeds (numpy's default).
 """
 
 from __future__ import annotations
@@ -18,6 +20,14 @@ from typing import Any
 import numpy as np
 
 from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
+from eval.tables import (
+    RUN_TABLES,
+    RunKey,
+    run_dataset,
+    write_episodes_table,
+    write_matrix_tables,
+    write_training_tables,
+)
 from featurestore.errors import InputError
 from featurestore.persist import atomic_path, save_figure_png, write_json_atomic
 
@@ -51,6 +61,11 @@ class RunResult:
 
 def load_run_result(run: str | Path) -> RunResult:
     """Read ``RUN/eval/success_matrix.json``; InputError naming the file when absent or malformed."""
+    return _read_run(run)[1]
+
+
+def _read_run(run: str | Path) -> tuple[dict[str, Any], RunResult]:
+    """The success-matrix document of ``run`` and the result it gives (metrics recomputed from ``r``)."""
     path = Path(run) / "eval" / "success_matrix.json"
     if not path.is_file():
         raise InputError(f"{path}: no success matrix; run `pipeline eval --run {run}` first")
@@ -67,7 +82,7 @@ def load_run_result(run: str | Path) -> RunResult:
         metrics = compute_metrics(doc["r"], stage_of, where=str(path)).summary()
     except MatrixError as err:
         log.warning("%s: metrics left out of the table (%s)", path, err)
-    return RunResult(
+    return doc, RunResult(
         path=Path(run),
         algo=str(doc["algo"]),
         suite=str(doc["suite"]),
@@ -77,6 +92,53 @@ def load_run_result(run: str | Path) -> RunResult:
         stages=doc["stages"],
         metrics=metrics,
     )
+
+
+def write_run_tables(run: str | Path) -> None:
+    """(Re)write a run's Parquet tables from its files: the eval tables from ``RUN/eval`` (episodes from the
+    complete lines of its log), and with a ``run.json`` the loss, IFA pair and similarity tables."""
+    doc, result = _read_run(run)
+    key = RunKey(str(Path(run).resolve()), result.algo, result.suite, result.seed)
+    write_matrix_tables(Path(run) / "eval", key, {**doc, "metrics": result.metrics})
+    write_episodes_table(Path(run) / "eval", key)
+    from train.lifelong.rundir import RUN_FILE
+
+    if (Path(run) / RUN_FILE).is_file():
+        write_training_tables(run, key)
+
+
+def results_from_tables(runs: list[Path]) -> list[RunResult]:
+    """The runs' results, in ``runs`` order, from one dataset of their success tables and one of their
+    metrics tables (``write_run_tables`` first)."""
+    cells: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in run_dataset(runs, "success").to_table().to_pylist():
+        cells[row["run"]].append(row)
+    metrics = {row["run"]: row for row in run_dataset(runs, "metrics").to_table().to_pylist()}
+    results = []
+    for run in runs:
+        key = str(Path(run).resolve())
+        rows, summary = cells[key], metrics[key]
+        n_tasks = 1 + max((c["task_index"] for c in rows), default=-1)
+        n_stages = 1 + max((c["stage"] for c in rows), default=-1)
+        tasks = [""] * n_tasks
+        learned_at = [0] * n_tasks
+        r: list[list[float | None]] = [[None] * n_tasks for _ in range(n_stages)]
+        for c in rows:
+            tasks[c["task_index"]], learned_at[c["task_index"]] = c["task"], c["learned_at"]
+            r[c["stage"]][c["task_index"]] = c["rate"]
+        results.append(
+            RunResult(
+                path=Path(run),
+                algo=summary["algo"],
+                suite=summary["suite"],
+                seed=summary["seed"],
+                tasks=tasks,
+                r=r,
+                stages=[[j for j in range(n_tasks) if learned_at[j] == s] for s in range(n_stages)],
+                metrics={k: summary[k] for k in ("fwt", "nbt", "auc")} if summary["complete"] else None,
+            )
+        )
+    return results
 
 
 def _ordered(values: set[str], order: tuple[str, ...]) -> list[str]:
@@ -262,7 +324,9 @@ def write_report(
     ``umap``: {"run", "stage" (0-based or None), "store" (or None), "per_task", "seed"};
     ``videos``: (stage 0-based, task name or "T<j>", episode) of recorded episodes to re-run and film.
     """
-    results = [load_run_result(r) for r in runs]
+    for run in runs:
+        write_run_tables(run)
+    results = results_from_tables(runs)
     out.mkdir(parents=True, exist_ok=True)
     heatmaps = {}
     for k, res in enumerate(results):
@@ -289,6 +353,10 @@ def write_report(
         "coverage": protocol_coverage(results),
         "units": "percent; std over seeds with ddof=0",
         "mean_heatmap": None if mean_png is None else mean_png.name,
+        "tables": {
+            name: [str(p) for run in runs if (p := Path(run) / rel).is_file()]
+            for name, rel in RUN_TABLES.items()
+        },
     }
     if umap is not None:
         from eval.umap_plot import umap_of_run

@@ -8,21 +8,29 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import torch
 
 from eval.records import EpisodeLog, EpisodeRecord
+from eval.report import aggregate, load_run_result, results_from_tables, write_run_tables
 from eval.tables import (
     RUN_TABLES,
     SCHEMAS,
     RunKey,
     check_schema,
     read_table,
+    run_dataset,
     write_episodes_table,
     write_table,
 )
 from featurestore.errors import InputError
+from featurestore.replay import ReplayBuffer, ReplayConfig
+from featurestore.similarity import ifa_pairs, similarity_matrix
+from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from pipeline.cli import main as cli_main
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "tables.md"
 IDENTITY = ["run", "algo", "suite", "seed"]
@@ -173,3 +181,203 @@ def test_eval_writes_its_tables_from_the_log_and_the_matrix(tmp_path):
         None,
         -1,
     )
+
+
+TASKS = ["butter", "milk", "pudding"]
+
+
+def _matrix(fwt: float, drop: float) -> list[list[float | None]]:
+    return [[None if j > i else max(0.0, fwt - drop * (i - j)) for j in range(3)] for i in range(3)]
+
+
+def _write_eval_run(root: Path, name: str, algo: str, seed: int, r, episodes: int | None = 2) -> Path:
+    run = root / name
+    (run / "eval").mkdir(parents=True)
+    doc = {
+        "r": r,
+        "tasks": TASKS,
+        "stages": [[0], [1], [2]],
+        "algo": algo,
+        "suite": "libero_object",
+        "seed": seed,
+    }
+    if episodes is not None:
+        doc["episodes"] = {
+            f"{i}/{t}": episodes for i in range(3) for j, t in enumerate(TASKS) if r[i][j] is not None
+        }
+    (run / "eval" / "success_matrix.json").write_text(json.dumps(doc))
+    return run
+
+
+def test_report_dataset_over_runs_gives_the_json_routes_metrics(tmp_path):
+    runs = [
+        _write_eval_run(tmp_path, "mlr0", "mlr", 0, _matrix(1.0, 0.5)),
+        _write_eval_run(tmp_path, "mlr1", "mlr", 1, _matrix(0.5, 0.0), episodes=None),
+        _write_eval_run(
+            tmp_path, "seq0", "sequential", 0, _matrix(0.5, 0.5)[:2] + [[None] * 3]
+        ),  # unfinished
+    ]
+    for run in runs:
+        write_run_tables(run)
+    from_json = [load_run_result(r) for r in runs]
+    from_tables = results_from_tables(runs)
+    for a, b in zip(from_json, from_tables, strict=True):
+        assert (b.path, b.algo, b.suite, b.seed, b.tasks, b.r, b.stages) == (
+            a.path,
+            a.algo,
+            a.suite,
+            a.seed,
+            a.tasks,
+            a.r,
+            a.stages,
+        )
+        assert b.metrics == a.metrics
+    assert from_tables[2].metrics is None
+    assert aggregate(from_tables) == aggregate(from_json)
+    assert aggregate(from_tables)["mlr"]["libero_object"]["fwt"]["mean"] == pytest.approx(75.0)
+
+    success = run_dataset(runs, "success").to_table()
+    assert success.num_rows == 27 and set(success.column("run").to_pylist()) == {
+        str(r.resolve()) for r in runs
+    }
+    cell = [
+        c
+        for c in success.to_pylist()
+        if c["run"] == str(runs[0].resolve()) and (c["stage"], c["task"]) == (2, "butter")
+    ]
+    assert cell == [{**cell[0], "task_index": 0, "learned_at": 0, "successes": 0, "episodes": 2, "rate": 0.0}]
+    not_counted = [c for c in success.to_pylist() if c["run"] == str(runs[1].resolve())]
+    assert {c["episodes"] for c in not_counted} == {None}
+    metrics = {m["run"]: m for m in run_dataset(runs, "metrics").to_table().to_pylist()}
+    assert metrics[str(runs[2].resolve())]["complete"] is False
+    assert metrics[str(runs[0].resolve())]["fwt"] == pytest.approx(1.0)
+
+
+def test_report_cli_rewrites_and_lists_the_run_tables(tmp_path):
+    runs = [_write_eval_run(tmp_path, f"mlr{s}", "mlr", s, _matrix(1.0, 0.5)) for s in range(2)]
+    log = EpisodeLog(runs[0] / "eval" / "episodes.jsonl")
+    log.append(_record(0))
+    out = tmp_path / "report"
+    assert cli_main(["report", *map(str, runs), "--out", str(out), "--no-umap"]) == 0
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["tables"]["episodes"] == [str(runs[0] / "eval" / "episodes.parquet")]
+    assert doc["tables"]["metrics"] == [str(r / RUN_TABLES["metrics"]) for r in runs]
+    assert read_table(runs[0] / "eval" / "episodes.parquet", "episodes").column("seed").to_pylist() == [0]
+
+
+# ---- a lifelong run's training tables ------------------------------------------------------------------------
+
+M, E = 4, 8
+
+
+def _store(path: Path) -> FeatureStore:
+    store = FeatureStore.create(
+        path,
+        {"latents": ArraySpec((M, E), "float16"), "actions": ArraySpec((7,), "float32")},
+        {"E": E, "M": M, "token_layout": ["agentview", "eye_in_hand", "state", "language"]},
+        fingerprint="fp-tables",
+        language_dim=E,
+    )
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        task = store.add_task(
+            TaskInfo(f"task{k}", "libero_object", f"do {k}", "base" if k == 0 else "lifelong"),
+            rng.normal(size=E),
+        )
+        for d in range(2):
+            n = 6 + d
+            data = {"latents": rng.normal(size=(n, M, E)), "actions": np.zeros((n, 7))}
+            store.append_episode(EpisodeMeta(task, n, f"task{k}.hdf5", f"demo_{d}", success=d == 0), data)
+    return store
+
+
+def _lifelong_run(
+    tmp_path: Path, store: FeatureStore
+) -> tuple[Path, list[tuple[int, int]], dict[int, np.ndarray]]:
+    """An mlr_ifa run over task1 (stage 0) and task2 (stage 1) with the files the trainer writes."""
+    from train.checkpoint import FORMAT, VERSION
+
+    run = tmp_path / "run"
+    (run / "stages").mkdir(parents=True)
+    checkpoint = tmp_path / "policy.pt"
+    torch.save({"format": FORMAT, "version": VERSION, "meta": {"epoch_losses": [2.0, 1.5]}}, checkpoint)
+    ifa = {"modalities": ["agentview", "language"], "pair_proportion": 0.5}
+    meta = {
+        "suite": "libero_object",
+        "algo": "mlr_ifa",
+        "config": {"seed": 3, "ifa": ifa},
+        "stages": [["task1"], ["task2"]],
+        "lifelong_tasks": ["task1", "task2"],
+        "base_tasks": ["task0"],
+        "pretrain_checkpoint": str(checkpoint),
+        "store": store.url,
+        "store_fingerprint": store.fingerprint,
+    }
+    (run / "run.json").write_text(json.dumps(meta))
+    buffer = ReplayBuffer(ReplayConfig(p=0.5, seed=3), store.fingerprint)
+    buffer.add_task(store, 1)
+    buffer.save(run / "stages" / "buffer_00.npz")
+    steps = buffer.steps_by_task() | {2: store.steps_of(task_ids=[2])}
+    pairs = ifa_pairs(store, [1], [2], proportion=0.5, steps_by_task=steps)
+    summaries = [
+        {
+            "new_tasks": ["task1"],
+            "ifa_pairs": [],
+            "epoch_bc_loss": [1.0, 0.8],
+            "epoch_ifa_loss": [None, None],
+        },
+        {
+            "new_tasks": ["task2"],
+            "ifa_pairs": [[f"task{o}", f"task{n}"] for o, n in pairs],
+            "epoch_bc_loss": [0.9, 0.7],
+            "epoch_ifa_loss": [0.2, 0.1],
+        },
+    ]
+    for k, summary in enumerate(summaries):
+        (run / "stages" / f"stage_{k:02d}.json").write_text(json.dumps(summary))
+        (run / "stages" / f"stage_{k:02d}.pt").write_bytes(b"weights")
+    (run / "eval").mkdir()
+    doc = {
+        "r": [[1.0, None], [0.5, 0.5]],
+        "tasks": ["task1", "task2"],
+        "stages": [[0], [1]],
+        "algo": "mlr_ifa",
+    }
+    (run / "eval" / "success_matrix.json").write_text(
+        json.dumps({**doc, "suite": "libero_object", "seed": 3})
+    )
+    return run, pairs, steps
+
+
+def test_training_tables_of_a_lifelong_run(tmp_path):
+    store = _store(tmp_path / "latents.zarr")
+    run, pairs, steps = _lifelong_run(tmp_path, store)
+    assert pairs == [(1, 2)]
+    write_run_tables(run)
+    key = (str(run.resolve()), "mlr_ifa", "libero_object", 3)
+
+    losses = read_table(run / RUN_TABLES["losses"], "losses").to_pylist()
+    assert {(r["run"], r["algo"], r["suite"], r["seed"]) for r in losses} == {key}
+    assert [(r["phase"], r["stage"], r["epoch"], r["bc_loss"], r["ifa_loss"]) for r in losses] == [
+        ("pretrain", None, 1, 2.0, None),
+        ("pretrain", None, 2, 1.5, None),
+        ("lifelong", 0, 1, 1.0, None),
+        ("lifelong", 0, 2, 0.8, None),
+        ("lifelong", 1, 1, 0.9, 0.2),
+        ("lifelong", 1, 2, 0.7, 0.1),
+    ]
+    pair_rows = read_table(run / RUN_TABLES["ifa_pairs"], "ifa_pairs").to_pylist()
+    assert [(r["stage"], r["old_task"], r["new_task"]) for r in pair_rows] == [(1, "task1", "task2")]
+
+    sims = read_table(run / RUN_TABLES["similarity"], "similarity").to_pylist()
+    assert (
+        len(sims) == 2 * 2 * 2
+        and {r["stage"] for r in sims} == {1}
+        and {r["store"] for r in sims} == {store.url}
+    )
+    for modality in ("agentview", "language"):
+        expected = similarity_matrix(store, modality, [1, 2], steps)
+        got = {(r["task_a_id"], r["task_b_id"]): r["similarity"] for r in sims if r["modality"] == modality}
+        assert got == {
+            (a, b): pytest.approx(expected[i, j]) for i, a in enumerate([1, 2]) for j, b in enumerate([1, 2])
+        }
