@@ -381,3 +381,49 @@ def test_training_tables_of_a_lifelong_run(tmp_path):
         assert got == {
             (a, b): pytest.approx(expected[i, j]) for i, a in enumerate([1, 2]) for j, b in enumerate([1, 2])
         }
+
+
+def test_similarity_cli_writes_its_tables(tmp_path):
+    store = _store(tmp_path / "latents.zarr")
+    out = tmp_path / "sim"
+    assert (
+        cli_main(
+            [
+                "similarity",
+                "--store",
+                store.url,
+                "--new-tasks",
+                "2",
+                "--proportion",
+                "1",
+                "--parquet",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    sims = read_table(out / "similarity.parquet", "similarity").to_pylist()
+    assert len(sims) == 2 * 3 * 3 and {(r["run"], r["stage"]) for r in sims} == {(None, None)}
+    pairs = read_table(out / "ifa_pairs.parquet", "ifa_pairs").to_pylist()
+    assert [(r["old_task"], r["new_task"]) for r in pairs] == [("task0", "task2"), ("task1", "task2")]
+
+
+def test_store_export_has_one_row_per_committed_episode(tmp_path, capsys):
+    store = _store(tmp_path / "latents.zarr")
+    store.plan([EpisodeMeta(1, 5, "task1.hdf5", "demo_9")])  # planned, never written
+    out = tmp_path / "index"
+    assert cli_main(["store", "export-index", store.url, str(out)]) == 0
+    assert "store_episodes.parquet" in capsys.readouterr().out
+    episodes = read_table(out / "store_episodes.parquet", "store_episodes").to_pylist()
+    committed = FeatureStore.open(store.url).episodes()
+    assert len(episodes) == len(committed) == 6
+    assert [e["episode_id"] for e in episodes] == committed.id.tolist()
+    assert [e["start"] for e in episodes] == committed.start.tolist()
+    assert [e["task"] for e in episodes] == [f"task{t}" for t in committed.task_id]
+    assert [e["success"] for e in episodes] == [True, False] * 3
+    tasks = read_table(out / "store_tasks.parquet", "store_tasks").to_pylist()
+    assert [(t["name"], t["split"], t["episodes"], t["steps"]) for t in tasks] == [
+        ("task0", "base", 2, 13),
+        ("task1", "lifelong", 2, 13),
+        ("task2", "lifelong", 2, 13),
+    ]

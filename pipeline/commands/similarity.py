@@ -3,11 +3,19 @@
 Sim_e(T_i, T_j) = mean cosine over all pairs of steps of token e (exact, blockwise). With --new-tasks, also
 the IFA pairs: off-diagonal pairs ranked by similarity (ties by ids), in the top --proportion of EVERY modality,
 with one new and one old task (old: --old-tasks, default every task stored before the first new one).
+--parquet DIR writes DIR/similarity.parquet (and with --new-tasks DIR/ifa_pairs.parquet), docs/tables.md.
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from featurestore.store import FeatureStore
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--replay", help="replay buffer file: old tasks use its steps (as the paper)")
     parser.add_argument("--json", action="store_true", help="print JSON")
     parser.add_argument("--png", help="write heatmaps to this PNG")
+    parser.add_argument("--parquet", metavar="DIR", help="write the similarity (and pair) tables into DIR")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -72,7 +81,33 @@ def main(args: argparse.Namespace) -> int:
         _print(ids, names, sims, new, pairs)
     if args.png:
         _plot(args.png, ids, sims)
+    if args.parquet:
+        _write_tables(Path(args.parquet), store, ids, sims, new, pairs)
     return 0
+
+
+def _write_tables(
+    out: Path,
+    store: FeatureStore,
+    ids: list[int],
+    sims: dict[str, np.ndarray],
+    new: list[int],
+    pairs: list[tuple[int, int]],
+) -> None:
+    """The similarity table (stage and run columns null) and, with new tasks, the pair table."""
+    from eval.tables import RunKey, similarity_rows, write_table
+
+    key = RunKey(None)
+    write_table(
+        out / "similarity.parquet",
+        "similarity",
+        similarity_rows(key.row(stage=None, store=store.url), store, ids, sims),
+    )
+    if new:
+        rows = [
+            key.row(stage=None, old_task=store.tasks[o].name, new_task=store.tasks[n].name) for o, n in pairs
+        ]
+        write_table(out / "ifa_pairs.parquet", "ifa_pairs", rows)
 
 
 def _task_ids(store, text: str) -> list[int]:

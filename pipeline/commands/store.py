@@ -1,7 +1,9 @@
-"""Inspect a feature store: `store info STORE [--json]`, `store verify STORE`.
+"""Inspect a feature store: `store info STORE [--json]`, `store verify STORE`, `store export-index STORE DIR`.
 
 info: episodes, steps, tasks, bytes per step, total bytes. verify: index vs arrays vs attributes consistency
 (and non-finite values, and with --sources the source files' hashes); exits 1 when it finds a problem.
+export-index: the committed episodes and the tasks as DIR/store_episodes.parquet and DIR/store_tasks.parquet
+(docs/tables.md).
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     verify.add_argument("store", help="store path or URL")
     verify.add_argument("--no-data", action="store_true", help="skip the scan for non-finite values")
     verify.add_argument("--sources", action="store_true", help="also re-hash the source files")
+    export = sub.add_parser("export-index", help="episode and task index as Parquet tables")
+    export.add_argument("store", help="store path or URL")
+    export.add_argument("out", help="directory for store_episodes.parquet and store_tasks.parquet")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -27,6 +32,12 @@ def main(args: argparse.Namespace) -> int:
     from featurestore.verify import summary, verify
 
     store = FeatureStore.open(args.store)
+    if args.store_command == "export-index":
+        from eval.tables import export_store_index
+
+        for path in export_store_index(store, args.out).values():
+            print(path)
+        return 0
     if args.store_command == "info":
         info = summary(store)
         if args.json:
