@@ -4,7 +4,8 @@ After a lifelong stage, ``add_task`` keeps each step of the finished task with p
 P, default 0.5). With a ``budget_steps``, allocation is balanced: each task holds at most an equal share
 ``budget_steps // n_tasks`` and older tasks are subsampled down to it when a new task arrives. Selections are
 seeded per task (``seed``, task id), so they do not depend on the order in which tasks were added.
-A kept step t is a training target: its window t-L+1..t is read from the store at train time.
+A kept step t is a training target: its window t-L+1..t is read from the store at train time, and only its own
+action is supervised (the paper's B = {(H_n, a_n)}; the window's other steps are context).
 """
 
 from __future__ import annotations
@@ -109,7 +110,8 @@ class ReplayBuffer:
         window_row_bytes: int | None = None,
     ) -> dict[str, int]:
         """Bytes the buffer references: ``window_arrays`` over the union of the kept steps' windows
-        (what replay must keep to rebuild each window) and ``step_arrays`` at the kept steps only.
+        (what replay must keep to rebuild each window) and ``step_arrays`` at the kept steps only (the actions
+        replay supervises).
 
         ``window_row_bytes`` replaces the per-step size of ``window_arrays`` when replay keeps something else per
         window step (raw replay keeps frames and proprio). Returns ``{"bytes", "steps", "window_steps"}``;

@@ -30,7 +30,7 @@ from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, LatentWindows, RawFrameWindows, raw_step_bytes
 from train.lifelong.ifa import ifa_loss, language_references
 from train.lifelong.rundir import RUN_FILE, stage_checkpoint_path, stage_summary_path
-from train.policy import Policy
+from train.policy import Back, Policy
 
 log = logging.getLogger(__name__)
 
@@ -401,9 +401,7 @@ def bc_targets(
     return groups
 
 
-def batch_bc_loss(
-    back: torch.nn.Module, H: torch.Tensor, targets: list[BCTargets]
-) -> tuple[torch.Tensor, torch.Tensor]:
+def batch_bc_loss(back: Back, H: torch.Tensor, targets: list[BCTargets]) -> tuple[torch.Tensor, torch.Tensor]:
     """(BC loss, g [B, E] in batch order). Each window weighs one sample, as in the paper's expectation over
     D_k and B: the group losses are averaged with the groups' window counts as weights (a current window's
     every-step targets share its weight), so the every-step loss does not shrink replay's share."""
