@@ -45,7 +45,7 @@ class VisionConfig:
 
 @dataclass
 class LanguageConfig:
-    """Frozen sentence encoder; its output is projected to E by the front head."""
+    """Sentence encoder (frozen, or CLIP text with LoRA); its output is projected to E by the front head."""
 
     encoder: str = "minilm"
     # Local directory of the model; None = the packaged all-MiniLM-L6-v2 (minilm) / ``clip_model`` (clip).
@@ -53,6 +53,11 @@ class LanguageConfig:
     max_length: int = 77
     # A tokenizer with fewer entries is refused (offline hub loads can silently give a 2-token vocab).
     min_vocab_size: int = 1000
+    # CLIP only: LoRA on the text tower, trained in pretraining and frozen after (rank 0 = none, tower frozen).
+    lora_rank: int = 0
+    lora_alpha: int = 16
+    lora_dropout: float = 0.0
+    lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
 
 
 @dataclass
@@ -153,6 +158,16 @@ def validate(config: PolicyConfig) -> None:
             config.language.encoder != "clip" or config.language.model_path or config.vision.clip_model,
             "language.model_path (or vision.clip_model) is required for the clip text encoder",
         ),
+        (config.language.lora_rank >= 0, "language.lora_rank must be >= 0"),
+        (
+            config.language.lora_rank == 0 or config.language.encoder == "clip",
+            f"language.lora_rank={config.language.lora_rank}: text LoRA needs language.encoder 'clip' "
+            f"(got {config.language.encoder!r}); use 0 for a frozen encoder",
+        ),
+        (
+            config.language.lora_rank == 0 or len(config.language.lora_targets) > 0,
+            "language.lora_targets must name at least one module when language.lora_rank > 0",
+        ),
     ]
     for ok, message in checks:
         if not ok:
@@ -169,7 +184,8 @@ def _paper() -> PolicyConfig:
         name="paper",
         embed_dim=512,
         vision=VisionConfig(backbone="clip", clip_model="openai/clip-vit-base-patch16", lora_rank=8),
-        language=LanguageConfig(encoder="clip"),
+        # Text LoRA as the vision tower's ("LoRA adapters (with rank-8) in the CLIP backbones"); 0 = ablation.
+        language=LanguageConfig(encoder="clip", lora_rank=8),
         state=StateConfig(hidden=512),
         film=FilmConfig(hidden=512),
         decoder=DecoderConfig(layers=6, heads=8, dropout=0.15),

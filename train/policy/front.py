@@ -1,7 +1,9 @@
 """The front of the policy: observation + instruction -> the M=4 tokens of one step, H_t [M, E].
 
-Two parts: the backbone (frozen pretrained image network and language encoder; cacheable outputs) and the
-head of the front (feature pooling/projections, state MLP, FiLM), trained in pretraining and frozen after.
+Two parts: the backbone (pretrained image network and language encoder; cacheable outputs) and the head of
+the front (feature pooling/projections, state MLP, FiLM), trained in pretraining and frozen after. The
+pretrained weights stay frozen; LoRA adapters on the CLIP towers (``vision.lora_rank``, ``language.lora_rank``)
+train in pretraining and are frozen with the rest of the front after it.
 """
 
 from __future__ import annotations
@@ -26,10 +28,13 @@ PROPRIO_KEYS = ("joint_states", "gripper_states")
 # State-dict prefixes of the pretrained encoders: rebuilt from their packages, not saved in checkpoints
 # (LoRA weights inside them are saved).
 PRETRAINED_PREFIXES = ("backbone.net.", "backbone.tower.", "language.model.")
+# LanguageConfig fields that only matter with text LoRA: left out of the fingerprints when it is off, so fronts
+# without it (the `cpu` preset, checkpoints and stores made before the fields existed) keep their identity.
+TEXT_LORA_FIELDS = ("lora_rank", "lora_alpha", "lora_dropout", "lora_targets")
 
 
 class Front(nn.Module):
-    """Frozen backbone + trainable head of the front. See the module docstring and docs/ARCHITECTURE.md."""
+    """Backbone (frozen, or LoRA-adapted) + trainable head of the front. See the module docstring."""
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
@@ -55,10 +60,16 @@ class Front(nn.Module):
         return self.backbone(images)
 
     def language_features(self, instructions: list[str]) -> torch.Tensor:
-        """Instructions -> frozen encoder output [T, D_lang]."""
+        """Instructions -> encoder output [T, D_lang] (with text LoRA: differentiable in the adapters)."""
         if isinstance(instructions, str) or not all(isinstance(s, str) for s in instructions):
             raise InputError("language_features expects a list of instruction strings")
         return self.language(list(instructions))
+
+    @property
+    def language_trains(self) -> bool:
+        """True while the language encoder has adapters that train (text LoRA before ``freeze_front``): its
+        features must then be recomputed with grad wherever they are used, not cached."""
+        return not self.language.is_frozen and any(p.requires_grad for p in self.language.parameters())
 
     # --- the head of the front ---------------------------------------------------------------------------
 
@@ -104,11 +115,11 @@ class Front(nn.Module):
         """Hash of what a backbone store depends on: vision/language config and the pretrained weights.
 
         Equal for fronts whose cached backbone features and language features are interchangeable, whatever
-        their (trainable) head; LoRA adapters count, since they change the backbone's output.
+        their (trainable) head; LoRA adapters (vision and text towers) count, since they change the outputs.
         """
         vision = to_dict(self.config.vision)
         vision.pop("keypoints")  # a head setting: does not change the backbone's output
-        config = {"vision": vision, "language": to_dict(self.config.language)}
+        config = {"vision": vision, "language": language_identity(self.config)}
         lora = {k: v for k, v in self.state_dict().items() if "lora_" in k}
         digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
         digest.update(self._pretrained_digest.encode())
@@ -119,7 +130,8 @@ class Front(nn.Module):
         """Hash of the front config and all front weights: equal fronts give equal fingerprints."""
         config = {
             "embed_dim": self.config.embed_dim,
-            **{k: to_dict(getattr(self.config, k)) for k in ("vision", "language", "state", "film")},
+            **{k: to_dict(getattr(self.config, k)) for k in ("vision", "state", "film")},
+            "language": language_identity(self.config),
         }
         trained = {k: v for k, v in self.state_dict().items() if not is_pretrained_key(k)}
         digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
@@ -135,6 +147,15 @@ class Front(nn.Module):
             digest.update(f"{key}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
             digest.update(tensor.view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
         return digest.hexdigest()
+
+
+def language_identity(config: PolicyConfig) -> dict:
+    """The language config as the fingerprints hash it: without the text-LoRA fields while LoRA is off."""
+    language = to_dict(config.language)
+    if config.language.lora_rank == 0:
+        for name in TEXT_LORA_FIELDS:
+            language.pop(name)
+    return language
 
 
 def is_pretrained_key(key: str) -> bool:

@@ -1,4 +1,8 @@
-"""Frozen sentence encoders: instruction strings -> language feature [D_lang]."""
+"""Sentence encoders: instruction strings -> language feature [D_lang].
+
+Frozen, except the CLIP text tower with ``language.lora_rank > 0``: its rank-r LoRA adapters train in
+pretraining (with the rest of the front) and are frozen with it afterwards (``Policy.freeze_front``).
+"""
 
 from __future__ import annotations
 
@@ -22,6 +26,8 @@ def _check_vocab(tokenizer, where: str, min_size: int) -> None:
 
 class MiniLMEncoder(nn.Module):
     """all-MiniLM-L6-v2 as sentence-transformers runs it: mean over real tokens, then L2-normalised (384-D)."""
+
+    is_frozen = True
 
     def __init__(self, config: LanguageConfig) -> None:
         super().__init__()
@@ -60,7 +66,11 @@ def _packaged_minilm() -> Path:
 
 
 class ClipTextEncoder(nn.Module):
-    """CLIP text tower + CLIPTokenizer from a local dir; output the pooled (end-of-text) feature."""
+    """CLIP text tower + CLIPTokenizer from a local dir; output the pooled (end-of-text) feature.
+
+    With ``config.lora_rank > 0`` the tower carries peft LoRA adapters on ``config.lora_targets`` (trainable;
+    the base weights stay frozen) and its output keeps the graph to them when grad is enabled.
+    """
 
     def __init__(self, config: LanguageConfig, fallback_path: str | None) -> None:
         super().__init__()
@@ -71,20 +81,33 @@ class ClipTextEncoder(nn.Module):
         path = config.model_path or fallback_path
         self.tokenizer = load_pretrained(CLIPTokenizer, path, "language.model_path")
         _check_vocab(self.tokenizer, f"language.model_path={path!r}", config.min_vocab_size)
-        self.model = load_pretrained(CLIPTextModel, path, "language.model_path").eval()
-        self.model.requires_grad_(False)
-        self.max_length = min(config.max_length, int(self.model.config.max_position_embeddings))
-        self.dim = int(self.model.config.hidden_size)
+        model = load_pretrained(CLIPTextModel, path, "language.model_path").eval()
+        model.requires_grad_(False)
+        self.max_length = min(config.max_length, int(model.config.max_position_embeddings))
+        self.dim = int(model.config.hidden_size)
+        self.is_frozen = config.lora_rank == 0
+        if not self.is_frozen:
+            from peft import LoraConfig, get_peft_model
+
+            lora = LoraConfig(
+                r=config.lora_rank,
+                lora_alpha=config.lora_alpha,
+                lora_dropout=config.lora_dropout,
+                target_modules=list(config.lora_targets),
+            )
+            model = get_peft_model(model, lora)
+        self.model = model
 
     def train(self, mode: bool = True) -> ClipTextEncoder:
-        return super().train(False)
+        """A frozen tower stays in eval mode; one with LoRA follows ``mode`` (LoRA dropout)."""
+        return super().train(mode and not self.is_frozen)
 
-    @torch.no_grad()
     def forward(self, instructions: list[str]) -> torch.Tensor:
         batch = self.tokenizer(
             list(instructions), padding=True, truncation=True, max_length=self.max_length, return_tensors="pt"
         )
-        return self.model(**batch).pooler_output
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.is_frozen):
+            return self.model(**batch).pooler_output
 
 
 def build_language_encoder(config: LanguageConfig, clip_model: str | None) -> nn.Module:
