@@ -6,7 +6,8 @@ features ``backbone/agentview``, ``backbone/eye_in_hand``) or a *frames* store (
 Each batch gathers the windows' unique steps, runs the front on them once, and scatters the tokens into
 [B, L, M, E] windows (padding rule of ``FeatureStore.window_index``); the loss is the GMM NLL of every valid
 step of each window from its causal prefix (``train.loss_steps = "all"``, the default) or of its last step only
-(``"last"``).
+(``"last"``). The instructions' language features are computed once, except with text LoRA
+(``language.lora_rank > 0``): then every batch recomputes them, with grad, for the tasks it holds.
 Checkpoints are written atomically after every epoch and hold what ``--resume`` needs.
 """
 
@@ -87,6 +88,16 @@ def window_tokens(
     return tokens[torch.from_numpy(inverse)].reshape(*windows.shape, NUM_TOKENS, -1)
 
 
+def batch_language(
+    policy: Policy, data: StepData, windows: np.ndarray, instructions: list[str]
+) -> torch.Tensor:
+    """Language features [T, D_lang] of the tasks present in ``windows``, from the live (LoRA) text encoder
+    with grad; rows of the other tasks are zeros (``window_tokens`` never reads them)."""
+    tasks = torch.unique(data.task_of_row[torch.from_numpy(np.unique(windows))])
+    feats = policy.front.language_features([instructions[int(t)] for t in tasks]).float()
+    return feats.new_zeros(len(instructions), feats.shape[1]).index_copy(0, tasks, feats)
+
+
 def lr_lambda(config: TrainConfig, total_steps: int):
     """Linear warm-up, then ``schedule`` (linear or cosine decay to 0, or constant)."""
 
@@ -144,8 +155,10 @@ def pretrain(
     if not state:
         policy.front.state_encoder.set_normalisation(data.proprio[torch.from_numpy(data.steps)])
     instructions = [t.instruction for t in store.tasks]
-    with torch.no_grad():
-        language = policy.front.language_features(instructions).float()
+    language = None  # with text LoRA: recomputed per batch (batch_language)
+    if not policy.front.language_trains:
+        with torch.no_grad():
+            language = policy.front.language_features(instructions).float()
     parameters = policy.trainable_parameters()
     optimizer = torch.optim.AdamW(parameters, lr=tc.lr, weight_decay=tc.weight_decay)
     batches_per_epoch = math.ceil(len(epoch_order(data, tc, 0)) / tc.batch_size)
@@ -177,7 +190,8 @@ def pretrain(
         )
         for lo in bar:
             windows = data.windows[order[lo : lo + tc.batch_size]]
-            H = window_tokens(policy, data, windows, language)
+            lang = batch_language(policy, data, windows, instructions) if language is None else language
+            H = window_tokens(policy, data, windows, lang)
             rows, valid = target_steps(windows, tc.loss_steps)
             loss = policy.back.nll(H, data.actions[rows], valid)
             optimizer.zero_grad(set_to_none=True)

@@ -2,7 +2,9 @@
 
 With a frozen backbone (the `cpu` preset) the demos are first encoded once into a backbone store
 (``pipeline encode --kind backbone``, resumable) and training reads cached features; with LoRA on the backbone
-(the `paper` preset) raw frames are copied into a frames store and the backbone runs in the training loop.
+(the `paper` preset) raw frames are copied into a frames store and the backbone runs in the training loop;
+with LoRA on the CLIP text tower (`paper`; `--text-lora-rank 0` turns it off) the language features are
+recomputed in every batch.
 Writes RUN/policy.pt (atomic, every epoch; config, weights, seed, optimizer/scheduler state) and RUN/loss.png.
 """
 
@@ -36,6 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-windows", type=int, help="at most this many windows per epoch")
     parser.add_argument(
         "--clip", help="CLIP model (local directory or cached hub id) for a CLIP preset such as paper"
+    )
+    parser.add_argument(
+        "--text-lora-rank",
+        type=int,
+        help="LoRA rank on the CLIP text tower (paper preset: 8; 0 = frozen text tower, the ablation)",
     )
     parser.add_argument(
         "--loss-steps", choices=LOSS_STEPS, help="BC loss on the window's last step or on every step"
@@ -83,6 +90,9 @@ def main(args: argparse.Namespace) -> int:
         if config.vision.backbone != "clip":
             raise InputError(f"--clip: preset {args.preset!r} has no CLIP backbone (use --preset paper)")
         config = dataclasses.replace(config, vision=dataclasses.replace(config.vision, clip_model=args.clip))
+    if args.text_lora_rank is not None:  # PolicyConfig validation names language.lora_rank if it cannot apply
+        language = dataclasses.replace(config.language, lora_rank=args.text_lora_rank)
+        config = dataclasses.replace(config, language=language)
     if args.feature_block is not None:
         if config.vision.backbone != "efficientnet_lite0":
             raise InputError(f"--feature-block: preset {args.preset!r} has no EfficientNet backbone")
