@@ -135,3 +135,187 @@ def test_missing_clip_dir_is_a_clear_error(tmp_path):
     config = _config(tmp_path / "nowhere")
     with pytest.raises(InputError, match="vision.clip_model"):
         Policy(config)
+
+
+# --- LoRA on the CLIP text tower (language.lora_rank) ---------------------------------------------------------
+
+INSTRUCTIONS = ["pick up the bowl", "open the top drawer", "turn on the stove"]
+
+
+def _text_lora(policy: Policy) -> dict[str, torch.Tensor]:
+    return {n: p for n, p in policy.named_parameters() if n.startswith("front.language.") and "lora_" in n}
+
+
+def _frames_store(path, episodes_per_task: int = 2, length: int = 6):
+    """A real zarr frames store (32x32 frames, the tiny tower's size) of 3 tasks; actions depend on the task."""
+    import numpy as np
+
+    from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+
+    rng = np.random.default_rng(0)
+    frame = (32, 32, 3)
+    store = FeatureStore.create(
+        path,
+        {
+            "frames/agentview": ArraySpec(frame, "uint8"),
+            "frames/eye_in_hand": ArraySpec(frame, "uint8"),
+            "proprio": ArraySpec((9,), "float32"),
+            "actions": ArraySpec((7,), "float32"),
+        },
+        {"kind": "frames"},
+        fingerprint="raw-frames",
+        language_dim=1,
+    )
+    for t, instruction in enumerate(INSTRUCTIONS):
+        task = store.add_task(TaskInfo(f"task{t}", "libero_object", instruction, "base"), np.zeros(1))
+        for e in range(episodes_per_task):
+            store.append_episode(
+                EpisodeMeta(task, length, f"task{t}.hdf5", f"demo_{e}"),
+                {
+                    "frames/agentview": rng.integers(0, 256, (length, *frame), dtype=np.uint8),
+                    "frames/eye_in_hand": rng.integers(0, 256, (length, *frame), dtype=np.uint8),
+                    "proprio": rng.normal(size=(length, 9)).astype(np.float32),
+                    "actions": np.full((length, 7), (t - 1) * 0.5, dtype=np.float32),
+                },
+            )
+    return store
+
+
+def test_text_lora_switch_and_validation(clip_dir):
+    from train.config import PRESETS
+    from train.policy.front import TEXT_LORA_FIELDS, language_identity
+
+    paper = PRESETS["paper"].language
+    assert paper.encoder == "clip" and paper.lora_rank == 8 and paper.lora_targets == ("q_proj", "v_proj")
+    assert PRESETS["cpu"].language.lora_rank == 0 and PRESETS["tiny"].language.lora_rank == 0
+
+    off = Policy(_config(clip_dir))  # the switch off (language.lora_rank = 0): a frozen text tower
+    assert not any("lora_" in n for n, _ in off.front.language.named_parameters())
+    assert not off.front.language_trains
+    assert not off.front.language_features(INSTRUCTIONS[:1]).requires_grad
+    # ... and the fingerprints hash the language config as before the text-LoRA fields existed
+    assert not set(TEXT_LORA_FIELDS) & set(language_identity(off.config))
+
+    on = Policy(_config(clip_dir, lora_rank=8))
+    trainable = {n for n, p in on.front.language.named_parameters() if p.requires_grad}
+    assert trainable and all("lora_" in n for n in trainable)
+    assert {n.split(".lora_")[0].rsplit(".", 1)[-1] for n in trainable} == {"q_proj", "v_proj"}
+    assert on.front.language_trains and on.front.language_features(INSTRUCTIONS[:1]).requires_grad
+    assert set(TEXT_LORA_FIELDS) <= set(language_identity(on.config))
+    # LoRA starts as the identity (B = 0): the adapted tower begins at the frozen tower's features
+    torch.testing.assert_close(
+        on.front.language_features(INSTRUCTIONS).detach(), off.front.language_features(INSTRUCTIONS)
+    )
+
+    with pytest.raises(InputError, match=r"language\.lora_rank=8: text LoRA needs language\.encoder 'clip'"):
+        dataclasses.replace(preset("cpu"), language=LanguageConfig(lora_rank=8))
+    with pytest.raises(InputError, match=r"language\.lora_rank must be >= 0"):
+        _config(clip_dir, lora_rank=-1)
+    with pytest.raises(InputError, match=r"language\.lora_targets"):
+        _config(clip_dir, lora_rank=8, lora_targets=())
+
+
+def test_pipeline_pretrain_text_lora_rank_flag_is_validated(tmp_path, capsys):
+    from pipeline.cli import main
+
+    args = ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "cpu"]
+    assert main([*args, "--text-lora-rank", "8"]) == 2
+    assert "language.lora_rank=8" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_text_lora_gets_gradients_through_the_pretraining_batch(clip_dir, tmp_path):
+    from train.pretrain import StepData, batch_language, window_tokens
+
+    torch.manual_seed(0)
+    policy = Policy(_config(clip_dir, lora_rank=8)).train()
+    store = _frames_store(tmp_path / "frames.zarr")
+    data = StepData(store, [0, 2], policy.config.window)
+    windows = data.windows[[0, 1, len(data.steps) - 1]]  # task 0 and task 2 windows
+    language = batch_language(policy, data, windows, INSTRUCTIONS)
+    assert language.requires_grad and torch.equal(language[1], torch.zeros_like(language[1]))  # task 1 absent
+    H = window_tokens(policy, data, windows, language)
+    loss = policy.back.nll(H, data.actions[windows[:, -1]])
+    loss.backward()
+    lora = _text_lora(policy)
+    assert lora and all(p.grad is not None for p in lora.values())
+    # B starts at zero, so its gradient is the first to be non-zero (A's is B^T times something)
+    assert all(p.grad.abs().sum() > 0 for n, p in lora.items() if "lora_B" in n)
+
+
+def test_text_lora_trains_in_pretraining_is_checkpointed_and_frozen_after(clip_dir, tmp_path):
+    from pipeline.encode import EncoderSpec, StepEncoder
+    from train.pretrain import pretrain
+
+    base = _config(clip_dir, lora_rank=8)
+    config = dataclasses.replace(
+        base, train=dataclasses.replace(base.train, epochs=2, batch_size=4, max_windows_per_epoch=8, lr=1e-2)
+    )
+    torch.manual_seed(config.train.seed)  # pretrain builds its policy after the same seed: the same init
+    initial = Policy(config)
+    initial_lora = {n: p.detach().clone() for n, p in _text_lora(initial).items()}
+    store = _frames_store(tmp_path / "frames.zarr")
+    result = pretrain(config, store, [0, 1, 2], tmp_path / "run", progress=False)
+
+    # the adapters trained and are saved (base text weights are not); loading them is strict
+    path = result.checkpoint
+    stored = torch.load(path, weights_only=True)["state_dict"]
+    text_keys = {k for k in stored if k.startswith("front.language.")}
+    assert text_keys == set(initial_lora)
+    policy, _, _ = load_checkpoint(path)
+    trained = _text_lora(policy)
+    assert all(not torch.equal(trained[n], v) for n, v in initial_lora.items() if "lora_B" in n)
+    assert any(not torch.equal(trained[n], v) for n, v in initial_lora.items() if "lora_A" in n)
+    with torch.no_grad():
+        features = policy.front.language_features(INSTRUCTIONS)
+        assert not torch.allclose(features, initial.front.language_features(INSTRUCTIONS), atol=1e-4)
+    state = torch.load(path, weights_only=True)
+    del state["state_dict"][next(iter(sorted(text_keys)))]
+    torch.save(state, tmp_path / "no_text_lora.pt")
+    with pytest.raises(InputError, match="missing"):
+        load_checkpoint(tmp_path / "no_text_lora.pt")
+
+    # the latent-store encoder and the rollout use the adapted text tower
+    from eval.rollout import PolicyRunner
+
+    feats, refs = StepEncoder(EncoderSpec("latents", checkpoint=str(path))).language(INSTRUCTIONS)
+    torch.testing.assert_close(torch.from_numpy(feats), features)
+    torch.testing.assert_close(torch.from_numpy(refs), policy.front.language_proj(features).detach())
+    runner = PolicyRunner(policy, policy.config.window)
+    torch.testing.assert_close(runner.language_feature(INSTRUCTIONS[1]), features[1:2])
+
+    # both fingerprints follow the text adapters
+    fingerprint, backbone = policy.front.fingerprint(), policy.front.backbone_fingerprint()
+    name = next(n for n in trained if "lora_A" in n)
+    saved = trained[name].detach().clone()
+    with torch.no_grad():
+        trained[name].add_(0.01)
+    assert policy.front.fingerprint() != fingerprint and policy.front.backbone_fingerprint() != backbone
+    with torch.no_grad():
+        trained[name].copy_(saved)
+    assert policy.front.fingerprint() == fingerprint
+
+    # after freeze_front (every lifelong stage) they are frozen: a lifelong-style step moves only the back
+    policy.train()
+    policy.freeze_front()
+    assert not policy.front.language_trains
+    assert all(not p.requires_grad for p in policy.front.parameters())
+    before = {n: p.detach().clone() for n, p in policy.named_parameters()}
+    optimizer = torch.optim.AdamW(policy.trainable_parameters(), lr=1e-2)
+    L, b = policy.config.window, 2
+    for step in range(2):
+        lang = policy.front.language_features(INSTRUCTIONS[:2])
+        assert not lang.requires_grad
+        av = policy.front.backbone_features(_frames(b * L, step))
+        eih = policy.front.backbone_features(_frames(b * L, step + 10))
+        tokens = policy.front.tokens(av, eih, torch.randn(b * L, 9), lang.repeat_interleave(L, 0))
+        loss = policy.back.nll(tokens.reshape(b, L, NUM_TOKENS, -1), torch.rand(b, 7) * 2 - 1)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    after = dict(policy.named_parameters())
+    assert all(torch.equal(after[n], v) for n, v in before.items() if n.startswith("front."))
+    assert any(not torch.equal(after[n], v) for n, v in before.items() if n.startswith("back."))
+    assert policy.front.fingerprint() == fingerprint
+    with torch.no_grad():
+        torch.testing.assert_close(policy.front.language_features(INSTRUCTIONS), features, rtol=0, atol=0)
