@@ -2,8 +2,9 @@
 that skips recorded episodes, dispatches the rest and appends each record as it arrives.
 
 A job is one episode. Workers keep per-process caches: one env per task (LRU, reused across episodes and
-stages) and one policy per source (a lifelong run's stages share the frozen front, so a stage switch only loads
-that stage's decoder + head). The driver is the only writer of the episode log.
+stages) and one policy per source (a frozen-front run's stages share the front, so a stage switch only loads
+that stage's decoder + head; a run that trains the front also loads the stage's front). The driver is the only
+writer of the episode log.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import dataclasses
 import importlib
 import logging
 import math
-import multiprocessing
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from eval.records import EpisodeLog, EpisodeRecord, EpisodeSpec
 from featurestore.errors import InputError
+from featurestore.processes import process_pool
 
 log = logging.getLogger(__name__)
 
@@ -116,9 +117,9 @@ def _policy_for(source: ActorSource, stage: int) -> tuple[Any, int]:
         _POLICIES[source] = _LoadedPolicy(policy, config.window, None)
     loaded = _POLICIES[source]
     if loaded.stage != stage:
-        log.info("loading decoder + head of stage %d from %s", stage + 1, run.path)
-        loaded.policy.back.load_state_dict(run.stage_state(stage)["back"])
-        loaded.policy.eval()
+        what = "front + decoder + head" if run.trains_front else "decoder + head"
+        log.info("loading %s of stage %d from %s", what, stage + 1, run.path)
+        run.apply_stage(loaded.policy, stage)
         loaded.stage = stage
     return loaded.policy, loaded.window
 
@@ -280,16 +281,12 @@ def run_episodes(
 
 
 def _run_on_pool(tasks: Sequence[tuple[Any, tuple]], workers: int, record: Any) -> None:
-    context = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker) as pool:
+    """Run ``tasks`` on a spawn process pool, recording each result as it arrives; on any exception (a failed
+    episode, SIGTERM/SIGINT) the workers are terminated, not waited for (``featurestore.processes``)."""
+    with process_pool(workers, initializer=init_worker) as pool:
         futures = [pool.submit(fn, *args) for fn, args in tasks]
-        try:
-            for future in cf.as_completed(futures):
-                record(future.result())
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+        for future in cf.as_completed(futures):
+            record(future.result())
 
 
 def _run_on_dask(tasks: Sequence[tuple[Any, tuple]], address: str, record: Any) -> None:

@@ -1,5 +1,6 @@
-"""Lifelong trainer on a tiny store: every algorithm runs two stages, the front stays frozen, MLR touches no
-raw data, replay fractions and stage resume behave."""
+"""Lifelong trainer on a tiny store: every frozen-front algorithm runs two stages, the front stays frozen, MLR
+touches no raw data, replay fractions and stage resume behave. The trainable-front baselines (sequential, er):
+tests/test_lifelong_front.py."""
 
 from __future__ import annotations
 
@@ -80,18 +81,30 @@ def _config(algo: str, **kw):
     return dataclasses.replace(LIFELONG_PRESETS["tiny"], algo=algo, **kw)
 
 
-@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+FROZEN_FRONT = sorted(name for name, cls in ALGORITHMS.items() if not cls.trains_front)
+
+
+def test_algorithm_names_follow_the_papers_table():
+    """sequential and er are the paper's Table 1 baselines (the front trains); the frozen-front ablations keep
+    their own names."""
+    assert {n for n, c in ALGORITHMS.items() if c.trains_front} == {"sequential", "er"}
+    assert FROZEN_FRONT == ["er_frozen", "mlr", "mlr_ifa", "multitask", "sequential_frozen"]
+    assert ALGORITHMS["er"].raw_buffer and ALGORITHMS["er_frozen"].raw_buffer
+    assert not ALGORITHMS["mlr"].raw_buffer
+
+
+@pytest.mark.parametrize("algo", FROZEN_FRONT)
 def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(
     algo, tmp_path, tiny_policy_ckpt, monkeypatch
 ):
     policy, config, ckpt = tiny_policy_ckpt
     store = _make_store(tmp_path / "store.zarr", policy, config)
     front_before = {k: v.clone() for k, v in policy.front.state_dict().items()}
-    if algo != "er":  # latent replay must never open an HDF5 file or decode an image
+    if algo != "er_frozen":  # latent replay must never open an HDF5 file or decode an image
         import h5py
 
         monkeypatch.setattr(h5py, "File", lambda *a, **k: pytest.fail("opened an HDF5 file"))
-    loader = _raw_frames if algo == "er" else (lambda *a: pytest.fail("read raw frames"))
+    loader = _raw_frames if algo == "er_frozen" else (lambda *a: pytest.fail("read raw frames"))
     summaries = train_lifelong(
         store,
         policy,
@@ -108,13 +121,19 @@ def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(
     run = LifelongRunDir(tmp_path / "run")
     assert [s.index for s in run.stages] == [0, 1] and run.tasks_learned_by(1) == ["task_a", "task_b"]
     assert run.load_policy(1).back.state_dict().keys() == policy.back.state_dict().keys()
+    assert not run.trains_front and "front" not in run.stage_state(1)
+    assert sorted(run.trainable) == ["back.decoder", "back.head", "back.input_norm"]
+    assert summaries[1].trainable == run.trainable
+    assert run.meta["parameters"]["trainable"] == sum(
+        p.numel() for p in policy.back.parameters() if p.requires_grad
+    )
     stage2 = summaries[1]
-    if algo in ("er", "mlr", "mlr_ifa"):
+    if algo in ("er_frozen", "mlr", "mlr_ifa"):
         assert 0 < stage2.replay_steps < EPISODES_PER_TASK * LENGTH
         assert stage2.buffer_bytes > 0
     else:
         assert stage2.replay_steps == 0
-    if algo == "er":
+    if algo == "er_frozen":
         assert stage2.frames_encoded > 0
         # raw replay keeps each window step's frames + proprio (as _raw_frames returns them), not its latents
         buffer = ReplayBuffer.load(tmp_path / "run" / "stages" / "buffer_01.npz", store=store)
@@ -147,7 +166,7 @@ def test_every_step_loss_with_replay_and_ifa(tmp_path, tiny_policy_ckpt):
     assert LifelongRunDir(tmp_path / "run").config["loss_steps"] == "all"
 
 
-@pytest.mark.parametrize("algo", ["er", "mlr", "mlr_ifa"])
+@pytest.mark.parametrize("algo", ["er_frozen", "mlr", "mlr_ifa"])
 def test_replayed_windows_supervise_only_the_actions_the_buffer_holds(algo, tmp_path, tiny_policy_ckpt):
     """The buffer is B = {(H_n, a_n)}: an old task's actions outside it are poisoned with NaN in the store and
     stage 2 still trains to finite losses and weights; poisoning one action inside it makes the loss NaN."""
@@ -158,7 +177,7 @@ def test_replayed_windows_supervise_only_the_actions_the_buffer_holds(algo, tmp_
     policy = copy.deepcopy(policy)  # the poisoned run leaves NaN weights behind
     url = tmp_path / "store.zarr"
     store = _make_store(url, policy, config)
-    loader = _raw_frames if algo == "er" else None
+    loader = _raw_frames if algo == "er_frozen" else None
     run_config = _config(algo, loss_steps="all")  # current-task windows keep the every-step loss
     train_lifelong(
         store, policy, ckpt, run_config, tmp_path / "stage1", [["task_a"]], [], frame_loader=loader

@@ -37,9 +37,7 @@ def save_checkpoint(
         "format": FORMAT,
         "version": VERSION,
         "config": to_dict(config),
-        "state_dict": {
-            f"front.{k}": v for k, v in policy.front.state_dict().items() if not is_pretrained_key(k)
-        }
+        "state_dict": {f"front.{k}": v for k, v in trained_front_state(policy.front).items()}
         | {f"back.{k}": v for k, v in policy.back.state_dict().items()},
         "pretrained_digest": policy.front.pretrained_digest,
         "front_fingerprint": policy.front.fingerprint(),
@@ -50,6 +48,24 @@ def save_checkpoint(
         torch.save(state, tmp)
     log.info("saved checkpoint %s", path)
     return path
+
+
+def trained_front_state(front: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The front's state dict without the pretrained encoder weights (those are rebuilt from their packages):
+    the head of the front, the state normalisation and any LoRA adapters."""
+    return {k: v for k, v in front.state_dict().items() if not is_pretrained_key(k)}
+
+
+def load_trained_front_state(front: torch.nn.Module, state: dict[str, torch.Tensor], where: str) -> None:
+    """Load ``trained_front_state`` output into ``front``; ``InputError`` naming ``where`` when it does not fit
+    (a missing trained weight or an unexpected key)."""
+    result = front.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not is_pretrained_key(k)]
+    if missing or result.unexpected_keys:
+        raise InputError(
+            f"{where}: front weights do not fit the policy (missing {missing[:5]}, "
+            f"unexpected {result.unexpected_keys[:5]})"
+        )
 
 
 def trained_render_lod(path: str | os.PathLike) -> str:

@@ -1,8 +1,12 @@
-"""Train the lifelong stages of a protocol from a latent store (decoder + GMM head only).
+"""Train the lifelong stages of a protocol from a latent store.
 
-Algorithms: sequential, er (raw replay through the frozen front; needs --data), mlr (latent replay),
-mlr_ifa (MLR + Incremental Feature Adjustment), multitask (upper reference). A killed run resumes at the last
-finished stage when re-run with the same arguments.
+Algorithms (docs/lifelong.md): the paper's Table 1 baselines ``sequential`` and ``er`` train every part that
+pretraining trains (front head, decoder, GMM head; LoRA adapters with a LoRA preset) on windows their current
+front builds from --input-store (``er`` replays the buffer's raw data; needs --data to size it);
+``mlr`` (latent replay), ``mlr_ifa`` (MLR + Incremental Feature Adjustment), ``multitask`` (upper reference)
+and the ablations ``sequential_frozen`` and ``er_frozen`` (raw frames through the frozen front; needs --data)
+train the decoder and GMM head on store latents. A killed run resumes at the last finished stage when re-run
+with the same arguments.
 """
 
 from __future__ import annotations
@@ -19,14 +23,27 @@ if TYPE_CHECKING:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", required=True, help="latent store written by `pipeline encode`")
     parser.add_argument("--checkpoint", required=True, help="pretrained policy checkpoint")
-    parser.add_argument("--algo", required=True, help="sequential | er | mlr | mlr_ifa | multitask")
+    parser.add_argument(
+        "--algo",
+        required=True,
+        help="sequential | er | mlr | mlr_ifa | multitask | sequential_frozen | er_frozen",
+    )
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument(
         "--suite", default="libero_object", help="protocol: libero_object, libero_goal, libero_50"
     )
     parser.add_argument("--preset", default="cpu", help="optimisation preset: cpu, paper, tiny")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--data", help="demo directory (raw frames for --algo er)")
+    parser.add_argument(
+        "--data",
+        help="demo directory (raw frames: er_frozen's replay, the size of er's and er_frozen's buffer)",
+    )
+    parser.add_argument(
+        "--input-store",
+        help="for sequential and er (the front trains): the front's inputs for the lifelong tasks' demos, a "
+        "backbone store (pipeline encode --kind backbone --checkpoint CKPT), or a frames store with a LoRA "
+        "backbone (--kind frames)",
+    )
     parser.add_argument(
         "--tasks",
         help="comma-separated LIBERO names of the protocol tasks to keep (default all): base and lifelong "
@@ -127,7 +144,7 @@ def main(args: argparse.Namespace) -> int:
     from train.protocols import get_protocol, task_name
 
     config = build_config(args)
-    get_algorithm(config.algo)
+    algorithm = get_algorithm(config.algo)
     torch.set_num_threads(max(1, args.threads))
     protocol = get_protocol(config.suite)
     if args.tasks:
@@ -140,7 +157,8 @@ def main(args: argparse.Namespace) -> int:
     policy, _pcfg, _meta = load_checkpoint(args.checkpoint)
     store = FeatureStore.open(args.store)
     _log_demo_counts(store, protocol.demos.lifelong, args.preset)
-    loader = HDF5FrameLoader(args.data) if config.algo == "er" else None
+    loader = HDF5FrameLoader(args.data) if algorithm.raw_buffer else None
+    input_store = FeatureStore.open(args.input_store) if args.input_store else None
     summaries = train_lifelong(
         store,
         policy,
@@ -150,6 +168,7 @@ def main(args: argparse.Namespace) -> int:
         stages,
         [task_name(t) for t in protocol.base],
         frame_loader=loader,
+        input_store=input_store,
     )
     print(
         f"{'stage':>5}  {'new tasks':<48} {'steps':>6} {'replay':>6} {'buffer MiB':>10} {'BC':>8}  IFA pairs"
@@ -159,6 +178,12 @@ def main(args: argparse.Namespace) -> int:
         print(
             f"{s.stage + 1:>5}  {', '.join(s.new_tasks)[:48]:<48} {s.current_steps:>6} {s.replay_steps:>6} "
             f"{s.buffer_bytes / 2**20:>10.2f} {s.epoch_bc_loss[-1]:>8.3f}  {pairs}"
+        )
+    if summaries:
+        last = summaries[-1]
+        print(
+            f"trainable: {', '.join(last.trainable)} ({last.parameters.get('trainable', 0):,} parameters, "
+            f"{last.parameters.get('frozen', 0):,} frozen)"
         )
     print(f"run directory: {args.out}")
     return 0

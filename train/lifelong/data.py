@@ -1,7 +1,12 @@
-"""Where a lifelong batch's windows come from: the latent store, or raw frames through the frozen front (ER).
+"""Where a lifelong batch's windows come from, for a window index [B, L] of global steps of the run's latent
+store (``FeatureStore.window_index``, which pads windows at episode starts): H [B, L, M, E] float32.
 
-Both give the same thing for a window index [B, L] of global store steps (``FeatureStore.window_index``, which
-pads windows at episode starts): H [B, L, M, E] float32.
+- ``LatentWindows``: slices of the store's ``latents`` (the frozen-front algorithms).
+- ``RawFrameWindows``: raw frames re-read from the demonstration files through the frozen front (``er_frozen``).
+- ``FrontWindows``: the front's inputs (cached frozen-backbone features, or frames with a LoRA backbone, plus
+  proprio and language) read from an input store and run through the current, trainable front with grad
+  (``sequential`` and ``er``). The latent store stays the run's step index (tasks, episodes, actions, replay
+  buffer); its latents are not read, since they are stale once the front trains.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from featurestore.errors import InputError
 from featurestore.store import FeatureStore
 
 # (source demo file, demo key, time indices within the demo) -> observation arrays with dataset keys.
@@ -46,12 +52,15 @@ def raw_step_bytes(store: FeatureStore, frame_loader: FrameLoader, step: int) ->
 
 
 class LatentWindows:
-    """Windows sliced from the store's ``latents`` (held in RAM: CPU-scale stores are a few hundred MB)."""
+    """Windows sliced from the store's ``latents`` (held in RAM: CPU-scale stores are a few hundred MB), and
+    the store's actions. ``latents=False``: only the actions are loaded (an algorithm that never reads latents).
+    """
 
-    def __init__(self, store: FeatureStore, window: int) -> None:
+    def __init__(self, store: FeatureStore, window: int, latents: bool = True) -> None:
         self.store = store
         self.window = window
-        store.load("latents")
+        if latents:
+            store.load("latents")
         store.load("actions")
 
     def actions(self, steps: np.ndarray) -> torch.Tensor:
@@ -96,3 +105,87 @@ class RawFrameWindows:
             tokens[torch.from_numpy(np.flatnonzero(mask))] = encoded.float()
             self.frames_encoded += int(mask.sum())
         return tokens[torch.from_numpy(inverse.reshape(index.shape))]
+
+
+class FrontWindows:
+    """Windows of latent-store steps built by the policy's current front from an input store.
+
+    ``index_store``: the run's latent store, whose global steps the trainer samples; ``input_store``: a backbone
+    store (``pipeline encode --kind backbone``) or a frames store holding the same demonstrations of
+    ``task_names``. Each latent-store episode is matched to the input store's episode of the same task and demo
+    key (equal length and equal actions, checked), so a window index maps row by row, start padding included.
+    The front runs once per distinct step of a batch (``train.pretrain.window_tokens``, as in pretraining).
+    """
+
+    def __init__(
+        self, index_store: FeatureStore, input_store: FeatureStore, task_names: list[str], window: int
+    ) -> None:
+        from train.pretrain import StepData
+
+        self.input_store = input_store
+        missing = [n for n in task_names if n not in {t.name for t in input_store.tasks}]
+        if missing:
+            raise InputError(
+                f"--input-store {input_store.url}: task(s) {missing} not in the store; encode their demos "
+                "(pipeline encode --kind backbone --checkpoint CKPT --tasks ...)"
+            )
+        self.data = StepData(input_store, [input_store.task_id(n) for n in task_names], window)
+        self.row_map = _row_map(index_store, input_store, task_names)
+        self.instructions = [t.instruction for t in input_store.tasks]
+        self._language: torch.Tensor | None = None
+        self.steps_encoded = 0
+
+    @property
+    def kind(self) -> str:
+        """``backbone`` (cached features) or ``frames`` (the backbone runs on every batch)."""
+        return str(self.data.kind)
+
+    def rows(self, index: np.ndarray) -> np.ndarray:
+        """Input-store rows of latent-store steps (same shape)."""
+        rows = self.row_map[index]
+        if (rows < 0).any():
+            raise InputError(f"{self.input_store.url}: a window step has no matching input-store step")
+        return rows
+
+    def windows(self, policy: torch.nn.Module, index: np.ndarray) -> torch.Tensor:
+        """H [*index.shape, M, E] through ``policy.front`` (with grad where the front trains)."""
+        from train.pretrain import batch_language, window_tokens
+
+        rows = self.rows(index)
+        if policy.front.language_trains:  # text LoRA trains: recompute with grad for the batch's tasks
+            language = batch_language(policy, self.data, rows, self.instructions)
+        else:
+            if self._language is None:
+                with torch.no_grad():
+                    self._language = policy.front.language_features(self.instructions).float()
+            language = self._language
+        self.steps_encoded += len(np.unique(rows))
+        return window_tokens(policy, self.data, rows, language)
+
+
+def _row_map(index_store: FeatureStore, input_store: FeatureStore, task_names: list[str]) -> np.ndarray:
+    """[index_store.n_steps] input-store row of each latent-store step of ``task_names`` (-1 elsewhere)."""
+    row_map = np.full(index_store.n_steps, -1, dtype=np.int64)
+    index_eps, input_eps = index_store.episodes(), input_store.episodes()
+    for name in task_names:
+        mine = index_eps.select(index_eps.task_id == index_store.task_id(name))
+        theirs = input_eps.select(input_eps.task_id == input_store.task_id(name))
+        by_key = {
+            str(k): (int(s), int(n))
+            for k, s, n in zip(theirs.demo_key, theirs.start, theirs.length, strict=True)
+        }
+        for key, start, length in zip(mine.demo_key, mine.start, mine.length, strict=True):
+            found = by_key.get(str(key))
+            if found is None or found[1] != int(length):
+                raise InputError(
+                    f"{input_store.url}: no {int(length)}-step episode {key!r} of task {name!r} (the latent store "
+                    f"{index_store.url} holds one); encode the same demonstrations into both stores"
+                )
+            row_map[int(start) : int(start) + int(length)] = np.arange(found[0], found[0] + int(length))
+    mapped = np.flatnonzero(row_map >= 0)
+    if not np.array_equal(index_store.read("actions", mapped), input_store.read("actions", row_map[mapped])):
+        raise InputError(
+            f"{input_store.url}: its actions differ from the latent store's {index_store.url} for the same demo "
+            "keys; the two stores were encoded from different demonstration files"
+        )
+    return row_map

@@ -1,7 +1,9 @@
 """The on-disk layout of a lifelong run, read by the trainer (to resume) and by `pipeline eval`.
 
-    RUN/run.json               settings, protocol task names, pretrain checkpoint and store it was trained from
-    RUN/stages/stage_KK.pt     that stage's decoder + head weights, replay index set, metadata (written atomically)
+    RUN/run.json               settings, protocol task names, pretrain checkpoint and store it was trained from,
+                               the trainable parts (``trainable``) and parameter counts, the input store
+    RUN/stages/stage_KK.pt     that stage's decoder + head weights (and, for an algorithm that trains the front,
+                               the front's trained weights), metadata (written atomically)
     RUN/stages/stage_KK.json   human-readable stage summary (losses, IFA pairs, buffer size, wall time)
 
 Stage indices are 0-based in code (stage k learned ``stages[k]``); reports print them 1-based.
@@ -79,6 +81,18 @@ class LifelongRunDir:
         return self.meta["config"]
 
     @property
+    def trainable(self) -> list[str] | None:
+        """Modules the stages trained (``front.*``, ``back.*``); None for a run made before the record (its
+        algorithm trained the back only)."""
+        names = self.meta.get("trainable")
+        return None if names is None else list(names)
+
+    @property
+    def trains_front(self) -> bool:
+        """True when the stages trained (part of) the front: each stage checkpoint then holds its front."""
+        return any(name.startswith("front.") for name in self.trainable or [])
+
+    @property
     def lifelong_tasks(self) -> list[str]:
         return list(self.meta["lifelong_tasks"])
 
@@ -111,11 +125,27 @@ class LifelongRunDir:
             raise InputError(f"{self.path}: stage {stage + 1} has no checkpoint ({ckpt.name})")
         return torch.load(ckpt, map_location="cpu", weights_only=False)
 
+    def apply_stage(self, policy, stage: int) -> None:
+        """Load ``stage``'s weights into a policy rebuilt from the pretrain checkpoint: its decoder + head and,
+        where the stage trained the front, its front (checked against the fingerprint saved with it)."""
+        from train.checkpoint import load_trained_front_state
+
+        state = self.stage_state(stage)
+        where = str(stage_checkpoint_path(self.path, stage))
+        if self.trains_front and "front" not in state:
+            raise InputError(f"{where}: the run trains the front, but the stage checkpoint holds no front")
+        policy.back.load_state_dict(state["back"])
+        if "front" in state:
+            load_trained_front_state(policy.front, state["front"], where)
+            if policy.front.fingerprint() != state["front_fingerprint"]:
+                raise InputError(f"{where}: front fingerprint mismatch after loading the stage's front")
+        policy.eval()
+
     def load_policy(self, stage: int):
-        """The full policy after ``stage``: the pretrained front and this stage's decoder + head."""
+        """The full policy after ``stage``: the pretrained front (or the stage's, where the run trains it) and
+        this stage's decoder + head."""
         from train.checkpoint import load_checkpoint
 
         policy, _config, _meta = load_checkpoint(self.meta["pretrain_checkpoint"])
-        policy.back.load_state_dict(self.stage_state(stage)["back"])
-        policy.eval()
+        self.apply_stage(policy, stage)
         return policy

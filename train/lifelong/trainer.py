@@ -1,9 +1,12 @@
-"""Walk a protocol's lifelong stages, training only the temporal decoder and GMM head on store latents.
+"""Walk a protocol's lifelong stages: the frozen-front algorithms train the temporal decoder and GMM head on
+store latents; the trainable-front ones (``sequential``, ``er``: the paper's Table 1 baselines) train every part
+that pretraining trains, on windows their current front builds from an input store.
 
 Per stage: the algorithm plans the steps (new task data + replay), IFA pairs are chosen from the store's
-similarity matrices, the back is trained with BC (+ lambda * IFA; a replayed window is supervised only at the
-step the buffer stored), the replay buffer takes the finished tasks' steps with probability P, and the stage checkpoint is written atomically (it is the stage's commit point, so a
-killed run resumes after the last finished stage and, with per-stage seeds, ends where an uninterrupted run ends).
+similarity matrices, the trainable parts are trained with BC (+ lambda * IFA; a replayed window is supervised
+only at the step the buffer stored), the replay buffer takes the finished tasks' steps with probability P, and
+the stage checkpoint is written atomically (it is the stage's commit point, so a killed run resumes after the
+last finished stage and, with per-stage seeds, ends where an uninterrupted run ends).
 """
 
 from __future__ import annotations
@@ -25,12 +28,14 @@ from featurestore.persist import atomic_path, to_dict, write_json_atomic
 from featurestore.replay import ReplayBuffer, ReplayConfig
 from featurestore.similarity import ifa_pairs
 from featurestore.store import FeatureStore, target_steps
+from train.checkpoint import load_trained_front_state, trained_front_state
 from train.lifelong.algorithms import LifelongAlgorithm, StagePlan, get_algorithm
 from train.lifelong.config import LifelongConfig
-from train.lifelong.data import FrameLoader, LatentWindows, RawFrameWindows, raw_step_bytes
+from train.lifelong.data import FrameLoader, FrontWindows, LatentWindows, RawFrameWindows, raw_step_bytes
 from train.lifelong.ifa import ifa_loss, language_references
 from train.lifelong.rundir import RUN_FILE, stage_checkpoint_path, stage_summary_path
 from train.policy import Back, Policy
+from train.policy.front import is_pretrained_key
 
 log = logging.getLogger(__name__)
 
@@ -44,11 +49,17 @@ class StageSummary:
     current_steps: int
     replay_steps: int
     replay_source: str
+    current_source: str = "latent"  # where the new task's windows came from (``front``: the trainable front)
+    # Parts of the policy this stage trained (``front.<module>``, ``back.<module>``) and the parameter counts.
+    trainable: list[str] = field(default_factory=list)
+    parameters: dict[str, Any] = field(default_factory=dict)
     ifa_pairs: list[list[str]] = field(default_factory=list)
     epoch_bc_loss: list[float] = field(default_factory=list)
     epoch_ifa_loss: list[float | None] = field(default_factory=list)
     buffer_steps: int = 0
     buffer_bytes: int = 0
+    # Steps encoded from raw data by the front: er_frozen's re-read frames; trainable-front algorithms: distinct
+    # input-store steps run through the front (summed over batches).
     frames_encoded: int = 0
     optimizer_steps: int = 0
     data_seconds: float = 0.0
@@ -67,6 +78,7 @@ class LifelongContext:
     task_names: list[str]  # store task id -> name
     pretrained_back: dict[str, torch.Tensor]
     frame_loader: FrameLoader | None = None
+    front_windows: FrontWindows | None = None  # the trainable-front algorithms' windows
 
 
 def train_lifelong(
@@ -78,11 +90,20 @@ def train_lifelong(
     stages: list[list[str]],
     base_tasks: list[str],
     frame_loader: FrameLoader | None = None,
+    input_store: FeatureStore | None = None,
 ) -> list[StageSummary]:
-    """Run (or resume) every stage of ``stages`` (task names) and return the stage summaries."""
+    """Run (or resume) every stage of ``stages`` (task names) and return the stage summaries.
+
+    ``store`` is the latent store of ``policy``'s front: the run's step index, and the frozen-front algorithms'
+    windows. ``input_store`` (the trainable-front algorithms only): a backbone or frames store of the same
+    lifelong demonstrations, from which the trainable front builds every window. ``frame_loader``: raw frames
+    of the demonstration files (``er_frozen``'s replay, and the size of a raw buffer's frames).
+    """
     algorithm = get_algorithm(config.algo)
     if algorithm.replay_source == "raw" and frame_loader is None:
-        raise InputError("--algo er replays raw frames: it needs the demonstration files (--data DIR)")
+        raise InputError(
+            f"--algo {config.algo} replays raw frames: it needs the demonstration files (--data DIR)"
+        )
     if store.fingerprint != policy.front.fingerprint():
         raise InputError(
             f"{store.url}: store was encoded by another front (fingerprint {store.fingerprint[:12]} != "
@@ -90,9 +111,27 @@ def train_lifelong(
         )
     out = Path(out)
     stage_tasks = [[_task_id(store, n) for n in stage] for stage in stages]  # before the run file is written
-    _write_run_file(out, config, pretrain_checkpoint, store, stages, base_tasks)
+    front_windows = None
+    if algorithm.trains_front:
+        front_windows = _front_windows(store, input_store, policy, config, [t for s in stages for t in s])
+    elif input_store is not None:
+        log.info(
+            "--algo %s: the front is frozen, the input store %s is not read", config.algo, input_store.url
+        )
+    if (
+        algorithm.raw_buffer
+        and frame_loader is None
+        and (front_windows is None or front_windows.kind != "frames")
+    ):
+        raise InputError(
+            f"--algo {config.algo} keeps raw data in its buffer: its size is read from the demonstration files "
+            "(--data DIR)"
+        )
+    set_trainable(policy, algorithm.trains_front)
+    _write_run_file(
+        out, config, pretrain_checkpoint, store, stages, base_tasks, policy, algorithm, input_store
+    )
     names = [t.name for t in store.tasks]
-    policy.freeze_front()
     ctx = LifelongContext(
         store=store,
         policy=policy,
@@ -102,15 +141,18 @@ def train_lifelong(
         task_names=names,
         pretrained_back=copy.deepcopy(policy.back.state_dict()),
         frame_loader=frame_loader,
+        front_windows=front_windows,
     )
     buffer = ReplayBuffer(ReplayConfig(p=config.replay_probability, seed=config.seed), store.fingerprint)
     summaries = []
-    latent = LatentWindows(store, policy.config.window)
+    latent = LatentWindows(store, policy.config.window, latents=not algorithm.trains_front)
     for stage in range(len(stages)):
         ckpt = stage_checkpoint_path(out, stage)
         if ckpt.is_file():
             state = torch.load(ckpt, map_location="cpu", weights_only=False)
             policy.back.load_state_dict(state["back"])
+            if "front" in state:
+                load_trained_front_state(policy.front, state["front"], str(ckpt))
             buffer = ReplayBuffer.load(_buffer_path(out, stage), store=store)
             summaries.append(StageSummary(**state["summary"]))
             log.info("stage %d/%d already finished: resumed from %s", stage + 1, len(stages), ckpt)
@@ -124,17 +166,80 @@ def train_lifelong(
         )
         summary.buffer_steps, summary.buffer_bytes = int(nbytes["steps"]), int(nbytes["bytes"])
         buffer.save(_buffer_path(out, stage))
-        _save_stage(out, stage, policy, config, summary)
+        _save_stage(out, stage, policy, config, summary, algorithm.trains_front)
         summaries.append(summary)
     return summaries
 
 
+def set_trainable(policy: Policy, trains_front: bool) -> None:
+    """Frozen front (``freeze_front``, as in MLR), or what pretraining trains: every front weight but the
+    pretrained encoders' (the head of the front, and LoRA adapters where the preset has them). The back's
+    trainable set is left as built (its unused token embedding stays frozen)."""
+    policy.freeze_front()
+    if trains_front:
+        for name, param in policy.front.named_parameters():
+            if not is_pretrained_key(name):
+                param.requires_grad_(True)
+
+
+def trainable_parts(policy: Policy) -> tuple[list[str], dict[str, Any]]:
+    """(names of the front / back modules with trainable parameters, parameter counts: totals and per module)."""
+    modules: dict[str, dict[str, int]] = {}
+    for part in ("front", "back"):
+        for name, module in getattr(policy, part).named_children():
+            params = list(module.parameters())
+            if params:
+                modules[f"{part}.{name}"] = {
+                    "trainable": sum(p.numel() for p in params if p.requires_grad),
+                    "total": sum(p.numel() for p in params),
+                }
+    trainable = sum(m["trainable"] for m in modules.values())
+    total = sum(m["total"] for m in modules.values())
+    names = [name for name, m in modules.items() if m["trainable"]]
+    return names, {"trainable": trainable, "frozen": total - trainable, "modules": modules}
+
+
+def _front_windows(
+    store: FeatureStore,
+    input_store: FeatureStore | None,
+    policy: Policy,
+    config: LifelongConfig,
+    tasks: list[str],
+) -> FrontWindows:
+    """The trainable-front algorithms' window source, checked against the policy."""
+    if input_store is None:
+        raise InputError(
+            f"--algo {config.algo} trains the front: it needs --input-store, a backbone store of the lifelong "
+            "tasks' demos (pipeline encode --kind backbone --checkpoint CKPT --tasks ...; a frames store with a "
+            "LoRA backbone)"
+        )
+    windows = FrontWindows(store, input_store, tasks, policy.config.window)
+    backbone_frozen = bool(getattr(policy.front.backbone, "is_frozen", True))
+    if windows.kind == "backbone":
+        if not backbone_frozen:
+            raise InputError(
+                f"--input-store {input_store.url}: cached backbone features, but this policy's backbone trains "
+                "(LoRA), so its features change in every step; use a frames store of the same demos"
+            )
+        if input_store.fingerprint != policy.front.backbone_fingerprint():
+            raise InputError(
+                f"--input-store {input_store.url}: encoded by another backbone (fingerprint "
+                f"{input_store.fingerprint[:12]} != checkpoint {policy.front.backbone_fingerprint()[:12]}); "
+                "encode it with `pipeline encode --kind backbone --checkpoint` of this checkpoint"
+            )
+    return windows
+
+
 def _raw_row_bytes(ctx: LifelongContext, algorithm: LifelongAlgorithm, buffer: ReplayBuffer) -> int | None:
-    """Per window step, what the buffer keeps: raw frames for raw replay (None: the store's latents)."""
+    """Per window step, what the buffer keeps: raw frames + proprio for a raw buffer (None: the store's
+    latents), read from a demonstration file or, failing that, from the frames input store."""
     steps = buffer.steps()
-    if algorithm.replay_source != "raw" or not len(steps):
+    if not algorithm.raw_buffer or not len(steps):
         return None
-    return raw_step_bytes(ctx.store, ctx.frame_loader, int(steps[0]))
+    if ctx.frame_loader is not None:
+        return raw_step_bytes(ctx.store, ctx.frame_loader, int(steps[0]))
+    assert ctx.front_windows is not None and ctx.front_windows.kind == "frames"
+    return ctx.front_windows.input_store.row_bytes(["frames/agentview", "frames/eye_in_hand", "proprio"])
 
 
 def _task_id(store: FeatureStore, name: str) -> int:
@@ -157,7 +262,11 @@ def _write_run_file(
     store: FeatureStore,
     stages: list[list[str]],
     base_tasks: list[str],
+    policy: Policy,
+    algorithm: LifelongAlgorithm,
+    input_store: FeatureStore | None,
 ) -> None:
+    trainable, parameters = trainable_parts(policy)
     meta: dict[str, Any] = {
         "suite": config.suite,
         "algo": config.algo,
@@ -171,10 +280,20 @@ def _write_run_file(
         # What the lifelong tasks train on: the store's demo counts and, per task, the demos it holds.
         "demos": store.attrs.get("demos"),
         "demo_keys": _demo_keys(store, [t for s in stages for t in s]),
+        # What trains in every stage (module names) and the parameter counts.
+        "trainable": trainable,
+        "parameters": parameters,
+        # The trainable-front algorithms' window source (None: the front is frozen, windows are store latents).
+        "input_store": None
+        if not algorithm.trains_front or input_store is None
+        else {"url": str(input_store.url), "fingerprint": input_store.fingerprint},
     }
     run_file = out / RUN_FILE
     if run_file.is_file():
         old = json.loads(run_file.read_text())
+        if not algorithm.trains_front and "trainable" not in old:
+            # a run made before these records: its frozen-front algorithm trained what it trains now
+            meta = {k: v for k, v in meta.items() if k not in ("trainable", "parameters", "input_store")}
         if {k: old.get(k) for k in meta} != meta:
             changed = sorted(k for k in meta if old.get(k) != meta[k])
             raise InputError(
@@ -223,17 +342,26 @@ def _train_stage(
         current_steps=len(plan.current_steps),
         replay_steps=len(plan.replay_steps),
         replay_source=plan.replay_source,
+        current_source=plan.current_source,
         ifa_pairs=[[ctx.task_names[old], ctx.task_names[new]] for new, old in pairs],
     )
-    replay_windows = latent
-    if plan.replay_source == "raw" and len(plan.replay_steps):
+    summary.trainable, summary.parameters = trainable_parts(policy)
+    replay_windows: LatentWindows | RawFrameWindows | FrontWindows = latent
+    if plan.current_source == "front" or plan.replay_source == "front":
+        assert ctx.front_windows is not None and plan.current_source == plan.replay_source == "front"
+        replay_windows = ctx.front_windows
+    elif plan.replay_source == "raw" and len(plan.replay_steps):
         with torch.no_grad():
             language = policy.front.language_features([t.instruction for t in store.tasks])
         replay_windows = RawFrameWindows(store, policy.front, ctx.frame_loader, language)
-    references = _references(ctx, plan, buffer)
+    # IFA only: the language references are read from the latents (a trainable front never reads them)
+    references = _references(ctx, plan, buffer) if plan.use_ifa else torch.zeros(0, 0)
+    encoded_before = ctx.front_windows.steps_encoded if ctx.front_windows is not None else 0
     _fit(ctx, plan, pairs, references, latent, replay_windows, rng, summary)
     if isinstance(replay_windows, RawFrameWindows):
         summary.frames_encoded = replay_windows.frames_encoded
+    if isinstance(replay_windows, FrontWindows):
+        summary.frames_encoded = replay_windows.steps_encoded - encoded_before
     summary.wall_seconds = time.perf_counter() - started
     return summary
 
@@ -304,11 +432,13 @@ def _fit(
     pairs: list[tuple[int, int]],
     references: torch.Tensor,
     latent: LatentWindows,
-    replay_windows: LatentWindows | RawFrameWindows,
+    replay_windows: LatentWindows | RawFrameWindows | FrontWindows,
     rng: np.random.Generator,
     summary: StageSummary,
 ) -> None:
     config, back, store = ctx.config, ctx.policy.back, ctx.store
+    parameters = ctx.policy.trainable_parameters()  # the back, and the front where the algorithm trains it
+    trains_front = isinstance(replay_windows, FrontWindows)
     steps = np.concatenate([plan.current_steps, plan.replay_steps]).astype(np.int64)
     is_replay = np.concatenate(
         [np.zeros(len(plan.current_steps), bool), np.ones(len(plan.replay_steps), bool)]
@@ -320,7 +450,7 @@ def _fit(
     task_of_step = _task_of_steps(store, steps)
     batches_per_epoch = int(np.ceil(len(steps) / config.batch_size))
     total = max(1, batches_per_epoch * config.epochs)
-    optimizer = torch.optim.AdamW(back.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
     warmup = max(0, min(config.warmup_steps, total // 2))
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer,
@@ -330,6 +460,8 @@ def _fit(
     mean_global = config.ifa.reference == "mean-global"
     new_ids = sorted({n for n, _ in pairs})
     back.train()
+    if trains_front:
+        ctx.policy.front.train()  # the frozen encoders keep themselves in eval mode
     progress = tqdm(total=total, desc=f"stage {summary.stage + 1} ({config.algo})", unit="step", leave=False)
     for _epoch in range(config.epochs):
         order = rng.permutation(len(steps))
@@ -339,7 +471,10 @@ def _fit(
             pick = order[b * config.batch_size : (b + 1) * config.batch_size]
             loaded = time.perf_counter()
             index = store.window_index(steps[pick], latent.window)  # [B, L] global steps
-            H = _gather(index, is_replay[pick], latent, replay_windows)
+            if trains_front:  # every window through the current front, with grad
+                H = replay_windows.windows(ctx.policy, index)
+            else:
+                H = _gather(index, is_replay[pick], latent, replay_windows)
             targets = bc_targets(index, is_replay[pick], config.loss_steps, latent)
             tasks = torch.from_numpy(task_of_step[pick])
             summary.data_seconds += time.perf_counter() - loaded
@@ -355,7 +490,7 @@ def _fit(
                     ifa_sum, ifa_n = ifa_sum + float(term.detach()), ifa_n + 1
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(back.parameters(), config.grad_clip)
+            torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
             optimizer.step()
             scheduler.step()
             summary.optimizer_steps += 1
@@ -364,7 +499,7 @@ def _fit(
         summary.epoch_ifa_loss.append(ifa_sum / ifa_n if ifa_n else None)
         progress.set_postfix(bc=f"{summary.epoch_bc_loss[-1]:.3f}")
     progress.close()
-    back.eval()
+    ctx.policy.eval()
     log.info(
         "stage %d: %d steps (%d replayed, %s), final BC %.4f%s",
         summary.stage + 1,
@@ -452,16 +587,21 @@ def _task_of_steps(store: FeatureStore, steps: np.ndarray) -> np.ndarray:
     return episodes.task_id[rows].astype(np.int64)
 
 
-def _save_stage(out: Path, stage: int, policy: Policy, config: LifelongConfig, summary: StageSummary) -> None:
+def _save_stage(
+    out: Path, stage: int, policy: Policy, config: LifelongConfig, summary: StageSummary, trains_front: bool
+) -> None:
+    """stage_KK.json, then stage_KK.pt (the commit point): the back's weights and, where the algorithm trains
+    the front, the front's trained weights (head of the front, LoRA adapters) and its fingerprint."""
     write_json_atomic(stage_summary_path(out, stage), asdict(summary))
+    state: dict[str, Any] = {
+        "back": policy.back.state_dict(),
+        "stage": stage,
+        "config": to_dict(config),
+        "summary": asdict(summary),
+    }
+    if trains_front:
+        state["front"] = trained_front_state(policy.front)
+        state["front_fingerprint"] = policy.front.fingerprint()
     with atomic_path(stage_checkpoint_path(out, stage)) as tmp:
-        torch.save(
-            {
-                "back": policy.back.state_dict(),
-                "stage": stage,
-                "config": to_dict(config),
-                "summary": asdict(summary),
-            },
-            tmp,
-        )
+        torch.save(state, tmp)
     log.info("stage %d checkpoint: %s", stage + 1, stage_checkpoint_path(out, stage))
