@@ -17,6 +17,7 @@ from typing import Any
 
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
+from train.lifelong.algorithms import get_algorithm
 from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
 
 log = logging.getLogger(__name__)
@@ -30,8 +31,8 @@ class RunConfig:
 
     suite: str = "libero_object"
     preset: str = "cpu"
-    # er is opt-in: raw replay re-encodes every replayed frame (36x slower per step than latents, measured in
-    # bench/results/lifelong.md), which alone would exceed the default's one-hour budget on 2 cores.
+    # er is opt-in (it and sequential train the front: docs/lifelong.md); er_frozen re-encodes every replayed
+    # frame (36x slower per step than latents, bench/results/lifelong.md).
     algos: tuple[str, ...] = ("sequential", "mlr", "mlr_ifa")
     seeds: tuple[int, ...] = (0,)
     out: str = "runs/libero_object"
@@ -154,6 +155,9 @@ def plan_stages(config: RunConfig) -> list[Stage]:
             ],
         )
     )
+    inputs = _input_store_stage(config, covered, checkpoint, data, lifelong_demos)
+    if inputs is not None:
+        stages.append(inputs)
     runs = []
     for algo in config.algos:
         for seed in config.seeds:
@@ -178,6 +182,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                 "--data",
                 data,
             ]
+            if inputs is not None and get_algorithm(algo).trains_front:
+                lifelong += ["--input-store", _option(inputs.argv, "--store")]
             if covered != protocol:
                 lifelong += ["--tasks", _names(covered.base + covered.lifelong)]
             if config.lifelong_epochs is not None:
@@ -202,6 +208,28 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         stages.append(Stage(f"eval:{Path(run).name}", evaluate))
     stages.append(Stage("report", ["report", *runs, "--out", str(out / "report")]))
     return stages
+
+
+def _input_store_stage(
+    config: RunConfig, covered: Protocol, checkpoint: str, data: str, lifelong_demos: int | None
+) -> Stage | None:
+    """When an algorithm trains the front (sequential, er): encode the lifelong tasks' demos into the store of
+    the front's inputs, cached backbone features (a frozen backbone) or frames (a LoRA backbone)."""
+    from train.config import preset
+
+    if not any(get_algorithm(algo).trains_front for algo in config.algos):
+        return None
+    vision = preset(config.preset).vision
+    kind = "backbone" if vision.backbone == "efficientnet_lite0" or vision.lora_rank == 0 else "frames"
+    argv = ["encode", "--kind", kind, "--checkpoint", checkpoint, "--data", data]
+    argv += ["--store", str(Path(config.out) / f"lifelong_{kind}.zarr"), "--suite", config.suite]
+    argv += ["--workers", str(config.workers), "--tasks", _names(covered.lifelong)]
+    argv += ["--demos-lifelong", "all" if lifelong_demos is None else str(lifelong_demos)]
+    return Stage(f"encode:{kind}", argv)
+
+
+def _option(argv: list[str], flag: str) -> str:
+    return argv[argv.index(flag) + 1]
 
 
 def _names(refs: tuple[TaskRef, ...]) -> str:

@@ -125,3 +125,25 @@ def test_lifelong_demo_count_is_generated_and_encoded_alike():
     cli.build_parser().parse_args(official["encode"])
     with pytest.raises(InputError, match="--demos-lifelong must be >= 1"):
         RunConfig(demos_per_lifelong_task=0)
+
+
+def test_input_store_is_encoded_only_for_algorithms_that_train_the_front():
+    """sequential and er train the front: one backbone store of the lifelong tasks' demos is encoded for
+    them (the counts the latent store has) and passed as their --input-store; mlr never sees it."""
+    frozen = [s.name for s in plan_stages(RunConfig(algos=("mlr", "sequential_frozen")))]
+    assert not any(name.startswith("encode:") for name in frozen)
+    stages = {s.name: s.argv for s in plan_stages(RunConfig(algos=("sequential", "er", "mlr")))}
+    names = list(stages)
+    assert names.index("encode") < names.index("encode:backbone") < names.index("lifelong:sequential:seed0")
+    encode = stages["encode:backbone"]
+    assert _option(encode, "--kind") == "backbone" and _option(encode, "--checkpoint").endswith("policy.pt")
+    lifelong = [task_name(t) for t in get_protocol("libero_object").lifelong]
+    assert _option(encode, "--tasks") == ",".join(lifelong)
+    assert _option(encode, "--demos-lifelong") == _option(stages["encode"], "--demos-lifelong")
+    for algo in ("sequential", "er"):
+        assert _option(stages[f"lifelong:{algo}:seed0"], "--input-store") == _option(encode, "--store")
+    assert "--input-store" not in stages["lifelong:mlr:seed0"]
+    for argv in stages.values():
+        cli.build_parser().parse_args(argv)
+    with pytest.raises(InputError, match="unknown algorithm 'bogus'"):
+        plan_stages(RunConfig(algos=("bogus",)))

@@ -1,7 +1,9 @@
 """Encode demonstrations into a feature store with the frozen front (dask job, resumable).
 
 --kind latents: the M tokens of a pretrained policy's front per step (--checkpoint), for lifelong training.
---kind backbone: cached backbone features + proprio + actions for pretraining (--preset or --checkpoint).
+--kind backbone: cached backbone features + proprio + actions for pretraining (--preset or --checkpoint), or
+  for the lifelong algorithms that train the front (sequential, er: --input-store of `pipeline lifelong`).
+--kind frames: raw frames + proprio + actions (no encoder), the input store of a LoRA backbone.
 Each frame is encoded once; episodes are committed to the index after their data, so a re-run resumes.
 Per task the first N demos in demo-key order are encoded: by default the protocol's counts (every base demo,
 10 per lifelong task: the paper's), recorded in the store; a re-run with other counts is refused.
@@ -15,7 +17,7 @@ from train.protocols import DemoCounts
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--kind", choices=("latents", "backbone"), default="latents")
+    parser.add_argument("--kind", choices=("latents", "backbone", "frames"), default="latents")
     parser.add_argument("--checkpoint", help="pretrained policy checkpoint (required for --kind latents)")
     parser.add_argument("--preset", help="policy preset for --kind backbone without a checkpoint (e.g. cpu)")
     parser.add_argument("--data", required=True, help="demo directory (DIR/<suite>/<task>_demo.hdf5)")
@@ -61,7 +63,6 @@ def resolve_count(value: int | str | None, default: int | None) -> int | None:
 
 def main(args: argparse.Namespace) -> int:
     from featurestore.verify import summary
-    from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
     from train.protocols import get_protocol
 
     protocol = get_protocol(args.suite).demos
@@ -69,20 +70,34 @@ def main(args: argparse.Namespace) -> int:
         base=resolve_count(args.demos_base, protocol.base),
         lifelong=resolve_count(args.demos_lifelong, protocol.lifelong),
     )
-    config = EncodeConfig(
-        encoder=EncoderSpec(args.kind, args.checkpoint, args.preset, args.batch, args.torch_threads),
-        data=args.data,
-        store=args.store,
-        suite=args.suite,
-        tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
-        workers=default_workers() if args.workers is None else args.workers,
-        scheduler=args.scheduler,
-        demos=demos,
-    )
-    store = run_encode(config)
+    tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    if args.kind == "frames":  # no encoder: the frames store pretraining builds for a LoRA backbone
+        from featurestore.store import FeatureStore
+        from pipeline.commands.pretrain import build_frames_store
+
+        build_frames_store(args.data, args.suite, list(tasks), args.store, demos)
+        store = FeatureStore.open(args.store)
+    else:
+        store = _encode(args, demos, tasks)
     info = summary(store)
     print(
         f"{args.store}: {info['episodes']} episodes, {info['steps']} steps, "
         f"{info['stored_bytes_per_step']:.0f} stored bytes/step, {info['total_stored_bytes'] / 2**20:.1f} MiB"
     )
     return 0
+
+
+def _encode(args: argparse.Namespace, demos: DemoCounts, tasks: tuple[str, ...]):
+    from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
+
+    config = EncodeConfig(
+        encoder=EncoderSpec(args.kind, args.checkpoint, args.preset, args.batch, args.torch_threads),
+        data=args.data,
+        store=args.store,
+        suite=args.suite,
+        tasks=tasks,
+        workers=default_workers() if args.workers is None else args.workers,
+        scheduler=args.scheduler,
+        demos=demos,
+    )
+    return run_encode(config)
