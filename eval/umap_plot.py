@@ -23,6 +23,11 @@ def stage_back(run: Any, stage: int) -> tuple[Any, int]:
     from train.config import policy_config_from_dict
     from train.policy import Back
 
+    if run.trains_front:
+        raise InputError(
+            f"{run.path}: --algo {run.algo} trains the front, so the store's latents are not its stages' "
+            "tokens; the UMAP of store latents is for frozen-front runs (--umap-run)"
+        )
     config = policy_config_from_dict(read_checkpoint(run.meta["pretrain_checkpoint"])["config"])
     back = Back(config)
     back.load_state_dict(run.stage_state(stage)["back"])

@@ -193,3 +193,35 @@ def test_umap_of_global_latents_from_store(tmp_path):
     assert (out / doc["umap"]["png"]).read_bytes()[:4] == b"\x89PNG"
     assert "UMAP" in (out / "report.md").read_text()
     assert cli_main(["report", str(run), "--out", str(out), "--umap-stage", "3"]) == 2
+
+
+def test_umap_skips_runs_that_train_the_front(tmp_path):
+    """A run that trains the front (sequential, er) has no latent store for its stages: the default UMAP run is
+    the first frozen-front one, none when every run trains its front, and asking for it is refused."""
+    from eval.umap_plot import stage_back
+    from featurestore.errors import InputError
+    from pipeline.commands.report import _first_frozen_front_run
+    from train.lifelong.rundir import LifelongRunDir
+
+    def run(name: str, algo: str, trainable: list[str] | None) -> str:
+        meta = {
+            "suite": "libero_object",
+            "algo": algo,
+            "config": {"seed": 0},
+            "stages": [[t] for t in TASKS],
+            "lifelong_tasks": TASKS,
+            "base_tasks": [],
+            "pretrain_checkpoint": str(tmp_path / "none.pt"),
+        }
+        if trainable is not None:
+            meta["trainable"] = trainable
+        return str(_write_run(tmp_path, name, algo, "libero_object", 0, _matrix(0.5, 0.1), meta))
+
+    seq = run("seq", "sequential", ["front.agentview_head", "back.decoder"])
+    mlr = run("mlr", "mlr", ["back.decoder"])
+    legacy = run("old", "mlr", None)  # made before run.json recorded what trains: the back only
+    assert _first_frozen_front_run([seq, mlr]) == mlr
+    assert _first_frozen_front_run([seq, legacy]) == legacy
+    assert _first_frozen_front_run([seq]) is None
+    with pytest.raises(InputError, match="trains the front"):
+        stage_back(LifelongRunDir(seq), 0)

@@ -3,7 +3,8 @@ seeds per algorithm and suite) and a UMAP of the global latents per task.
 
 Each RUN must have been evaluated (`pipeline eval --run RUN`). Writes OUT/report.md, OUT/report.json and PNGs.
 The UMAP uses the store recorded in the run (or --umap-store) and one stage's decoder (default: the last
-finished stage of the first run; --no-umap to skip).
+finished stage of the first run whose front is frozen: a run that trains the front has no latent store for its
+stages; --no-umap to skip).
 """
 
 from __future__ import annotations
@@ -15,7 +16,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs", nargs="+", metavar="RUN", help="evaluated lifelong run directories")
     parser.add_argument("--out", default="report", help="output directory (default ./report)")
     parser.add_argument("--no-umap", action="store_true", help="skip the UMAP plot")
-    parser.add_argument("--umap-run", help="run whose decoder embeds the latents (default: the first RUN)")
+    parser.add_argument(
+        "--umap-run",
+        help="run whose decoder embeds the latents (default: the first RUN whose front is frozen)",
+    )
     parser.add_argument(
         "--umap-stage", type=int, help="stage (1-based) whose decoder is used (default: last)"
     )
@@ -42,9 +46,10 @@ def main(args: argparse.Namespace) -> int:
     if args.umap_stage is not None and args.umap_stage < 1:
         raise InputError(f"--umap-stage is 1-based, got {args.umap_stage}")
     umap = None
-    if not args.no_umap:
+    umap_run = None if args.no_umap else args.umap_run or _first_frozen_front_run(args.runs)
+    if umap_run is not None:
         umap = {
-            "run": args.umap_run or args.runs[0],
+            "run": umap_run,
             "stage": None if args.umap_stage is None else args.umap_stage - 1,
             "store": args.umap_store,
             "per_task": args.umap_per_task,
@@ -55,6 +60,24 @@ def main(args: argparse.Namespace) -> int:
     print(doc["table_markdown"])
     print(f"\nreport written to {Path(args.out) / 'report.md'}")
     return 0
+
+
+def _first_frozen_front_run(runs: list[str]) -> str | None:
+    """The first run whose stages kept the front frozen (their windows are the store's latents); None (no
+    UMAP, said in the log) when every run trains its front."""
+    import logging
+
+    from featurestore.errors import InputError
+    from train.lifelong.rundir import LifelongRunDir
+
+    for run in runs:
+        try:
+            if not LifelongRunDir(run).trains_front:
+                return run
+        except InputError:  # not a run directory: the UMAP says so by name
+            return run
+    logging.getLogger(__name__).info("every run trains its front: no UMAP of store latents (--umap-run)")
+    return None
 
 
 def _parse_video(text: str) -> tuple[int, str, int]:
