@@ -1,16 +1,27 @@
-"""The `pipeline` console command: discovers subcommands in `pipeline.commands`."""
+"""The `pipeline` console command: discovers subcommands in `pipeline.commands`.
+
+Exit codes: 0 done, 1 failure, 2 bad input (``InputError``, printed without a traceback), 128 + N when stopped by
+signal N: 143 for SIGTERM, 130 for SIGINT (``featurestore.processes``: the command's worker processes are
+stopped first and its outputs are left to resume from).
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import pkgutil
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from featurestore.errors import InputError
+from featurestore.processes import exit_code, interrupts, signal_name, stop_children
 from pipeline import commands
+
+#: How many ``run_command`` calls are active in this process (`pipeline run` calls ``main`` for each stage).
+_depth = 0
 
 
 def _command_modules() -> dict[str, object]:
@@ -47,11 +58,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         datefmt="%H:%M:%S",
     )
+    return run_command(args._main, args)
+
+
+def run_command(command: Callable[[Any], int | None], args: Any) -> int:
+    """Run ``command(args)`` and return its exit code: an ``InputError`` gives 2; SIGTERM/SIGINT stop every
+    worker process of the command and give 143/130. A nested call (`pipeline run` runs each stage through
+    ``main``) lets the interrupt through to the outermost one, so the run stops instead of going on."""
+    global _depth
+    outer = _depth == 0
+    _depth += 1
     try:
-        return int(args._main(args) or 0)
+        with interrupts() if outer else contextlib.nullcontext():
+            return int(command(args) or 0)
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as err:
+        if not outer:
+            raise
+        stop_children()  # what the command's own clean-up left (its pools stop their workers themselves)
+        print(
+            f"interrupted by {signal_name(err)}: worker processes stopped; re-run the same command to resume",
+            file=sys.stderr,
+        )
+        return exit_code(err)
+    finally:
+        _depth -= 1
 
 
 if __name__ == "__main__":

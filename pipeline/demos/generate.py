@@ -11,7 +11,6 @@ import concurrent.futures as cf
 import json
 import logging
 import math
-import multiprocessing
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ from tqdm import tqdm
 
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
+from featurestore.processes import process_pool
 from pipeline.demos import schema
 from pipeline.demos.perturb import ActionPusher, PushConfig
 from pipeline.demos.writer import GENERATION_ATTR, DemoFileWriter, Episode
@@ -355,8 +355,8 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
             while (a := next_attempt()) is not None:
                 handle(run_attempt(a, cfg.env))
         else:
-            ctx = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker) as pool:
+            # on an exception (SIGTERM/SIGINT included) the workers are terminated, not waited for
+            with process_pool(cfg.workers, initializer=_init_worker) as pool:
                 pending: set[cf.Future] = set()
                 while True:
                     while len(pending) < cfg.workers and (a := next_attempt()) is not None:
