@@ -450,8 +450,9 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     store, jobs = prepare_store(config, driver_encoder, tasks)
     total = sum(j.length for j in jobs)
     first_done, steps_after_first = None, 0
-    with tqdm(total=total, unit="step", desc="encode", disable=not jobs) as bar:
-        for episode_id, data in _results(config, jobs):
+    results = _results(config, jobs)
+    with tqdm(total=total, unit="step", desc="encode", disable=not jobs) as bar, contextlib.closing(results):
+        for episode_id, data in results:  # closed on any exception: the cluster stops before it propagates
             store.write_episode(episode_id, data)
             bar.update(len(data["actions"]))
             if first_done is None:
@@ -488,6 +489,8 @@ def _results(config: EncodeConfig, jobs: list[EpisodeJob]) -> Iterator[tuple[int
 def _client(config: EncodeConfig) -> Iterator[Any]:
     from distributed import Client, LocalCluster
 
+    from featurestore.processes import die_with_parent
+
     for name in ("distributed", "bokeh", "tornado"):  # cluster chatter stays out of the job's log
         logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLogger(name).getEffectiveLevel()))
     if config.scheduler:
@@ -502,6 +505,8 @@ def _client(config: EncodeConfig) -> Iterator[Any]:
         silence_logs=logging.WARNING,
     )
     with LocalCluster(**cluster_kwargs) as cluster, Client(cluster) as client:
+        # the worker processes die with this one, even if it is SIGKILLed (featurestore.processes)
+        client.run(die_with_parent)
         yield client
 
 
