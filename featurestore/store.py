@@ -12,18 +12,25 @@ Layout (``url`` is a local path or any fsspec URL zarr opens, e.g. ``memory://na
                               the task table; ``language`` is the task's reference embedding
 
 Consistency: episodes are *planned* first (rows appended, arrays grown, ``n_planned`` written last), then
-their data is written, then their ``committed`` flag is set. Every key write is atomic (zarr's LocalStore
+their data is written, then their checksums (``index/checksum``), then their ``committed`` flag is set. Every key write is atomic (zarr's LocalStore
 writes a temporary and renames; object stores put whole objects), so a crash at any point leaves a store
 whose committed episodes are complete; readers see only committed episodes. Re-planning the same episodes
 (same source file and demo key) returns the same ids and offsets, which is what makes re-runs resume.
+
+Integrity (``featurestore.integrity``): chunks carry crc32c, committed episodes a checksum per array, the
+store's attributes a digest each. Readers raise ``StoreDamaged`` (naming the store and the array) on a chunk
+that does not decode, a missing shard, or (``load``) an episode whose data differs from its checksum;
+``featurestore.verify`` lists every damaged episode and ``invalidate`` un-commits them for re-encoding.
+Non-finite values are refused by ``write_episode``: they never enter a store.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +38,7 @@ from typing import Any
 import numpy as np
 import zarr
 
+from featurestore import integrity
 from featurestore.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -49,8 +57,19 @@ class FingerprintMismatch(StoreError):
     """Latents from another encoder would be mixed into the store."""
 
 
+class StoreDamaged(StoreError):
+    """Stored data or metadata is not what the store wrote (a chunk that does not decode, a missing shard, data
+    that differs from its checksum, an edited attribute); the message names the store and the array."""
+
+
 #: Root attributes the store writes itself; creators' attrs may not set them.
-RESERVED_ATTRS = frozenset({"schema_version", "fingerprint", "arrays", "sources", "language_dim"})
+RESERVED_ATTRS = frozenset(
+    {"schema_version", "fingerprint", "arrays", "sources", "language_dim", integrity.ATTR}
+)
+#: Codecs after the serializer of every index and task-table array (checksummed like the data arrays).
+_TABLE_COMPRESSORS = (zarr.codecs.ZstdCodec(level=0), zarr.codecs.Crc32cCodec())
+#: Array path of the per-episode checksums [n_planned, n_arrays] int64 (-1: none recorded).
+_CHECKSUM_PATH = "checksum"
 
 
 @dataclass(frozen=True)
@@ -203,7 +222,11 @@ class FeatureStore:
         chunks_per_shard: int,
     ) -> None:
         group = zarr.open_group(url, mode="w")
-        compressor = zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+        # crc32c after blosc: every inner chunk is checked when it is decoded (the shard index has its own)
+        compressors = (
+            zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),
+            zarr.codecs.Crc32cCodec(),
+        )
         for name, spec in arrays.items():
             rows = _chunk_rows(spec, chunk_bytes)
             group.create_array(
@@ -212,29 +235,35 @@ class FeatureStore:
                 chunks=(rows, *spec.shape_tail),
                 shards=(rows * chunks_per_shard, *spec.shape_tail),
                 dtype=spec.dtype,
-                compressors=compressor,
+                compressors=compressors,
                 fill_value=0,
             )
         index = group.create_group("index")
         for col, dtype in _INDEX_COLUMNS.items():
-            index.create_array(col, shape=(0,), chunks=(_INDEX_CHUNK,), dtype=dtype)
+            index.create_array(
+                col, shape=(0,), chunks=(_INDEX_CHUNK,), dtype=dtype, compressors=_TABLE_COMPRESSORS
+            )
+        _create_checksum_array(index, list(arrays))
         index.attrs["n_planned"] = 0
         tasks = group.create_group("tasks")
         for col in _TASK_COLUMNS:
-            tasks.create_array(col, shape=(0,), chunks=(1024,), dtype=str)
-        tasks.create_array("language", shape=(0, language_dim), chunks=(1024, language_dim), dtype="float32")
-        group.attrs.update(
-            {
-                **dict(attrs),
-                "arrays": {
-                    n: {"shape_tail": list(s.shape_tail), "dtype": s.dtype} for n, s in arrays.items()
-                },
-                "fingerprint": fingerprint,
-                "language_dim": int(language_dim),
-                "sources": {},
-                "schema_version": SCHEMA_VERSION,
-            }
+            tasks.create_array(col, shape=(0,), chunks=(1024,), dtype=str, compressors=_TABLE_COMPRESSORS)
+        tasks.create_array(
+            "language",
+            shape=(0, language_dim),
+            chunks=(1024, language_dim),
+            dtype="float32",
+            compressors=_TABLE_COMPRESSORS,
         )
+        root = {
+            **dict(attrs),
+            "arrays": {n: {"shape_tail": list(s.shape_tail), "dtype": s.dtype} for n, s in arrays.items()},
+            "fingerprint": fingerprint,
+            "language_dim": int(language_dim),
+            "sources": {},
+            "schema_version": SCHEMA_VERSION,
+        }
+        group.attrs.update({**root, integrity.ATTR: integrity.new_record(root, complete=True)})
 
     @classmethod
     def open(cls, url: str | os.PathLike, mode: str = "r", fingerprint: str | None = None) -> FeatureStore:
@@ -257,7 +286,14 @@ class FeatureStore:
         return store
 
     def check_fingerprint(self, fingerprint: str) -> None:
-        """Raise ``FingerprintMismatch`` unless this store was made by the encoder with ``fingerprint``."""
+        """Raise ``FingerprintMismatch`` unless this store was made by the encoder with ``fingerprint``, and
+        ``StoreDamaged`` if the store's fingerprint attribute is not the one it recorded."""
+        digests = (self._group.attrs.get(integrity.ATTR) or {}).get("attrs", {})
+        if "fingerprint" in digests and integrity.attr_digest(self.fingerprint) != digests["fingerprint"]:
+            raise StoreDamaged(
+                f"{self.url}: the fingerprint attribute differs from the one the store recorded (edited by "
+                "hand?); its latents cannot be attributed to an encoder: re-encode into a new store"
+            )
         if fingerprint != self.fingerprint:
             raise FingerprintMismatch(
                 f"{self.url}: encoder fingerprint {fingerprint[:16]}... differs from the store's "
@@ -291,20 +327,29 @@ class FeatureStore:
                     f"(sha256 {digest[:12]} vs {known[path][:12]}); write to a new store"
                 )
             known[path] = digest
-        self._group.attrs["sources"] = known
+        self._write_attrs({"sources": known})
 
     def refresh(self) -> None:
         """Re-read the episode index and the task table (after another process wrote to the store)."""
         index = self._group["index"]
         n = int(index.attrs["n_planned"])
-        self._index = {col: index[col][:n] for col in _INDEX_COLUMNS}
-        self._index["committed"] = self._index["committed"].astype(bool)
+        with self._decoding("the episode index"):
+            self._index = {col: index[col][:n] for col in _INDEX_COLUMNS}
+            self._index["committed"] = self._index["committed"].astype(bool)
+            self._checksums: np.ndarray | None = None
+            if _CHECKSUM_PATH in index:
+                table = index[_CHECKSUM_PATH]
+                order = list(table.attrs["arrays"])
+                sums = table[:n]
+                self._checksums = np.stack([sums[:, order.index(name)] for name in self.specs], axis=1)
         tasks = self._group["tasks"]
         t = tasks["name"].shape[0]
-        columns = [tasks[col][:t] for col in _TASK_COLUMNS]
+        with self._decoding("the task table"):
+            columns = [tasks[col][:t] for col in _TASK_COLUMNS]
+            self._language = tasks["language"][:t]
         self._tasks = [TaskInfo(*(str(v) for v in row)) for row in zip(*columns, strict=True)]
-        self._language = tasks["language"][:t]
         self._cache.clear()
+        self._missing: dict[str, list[int]] = {}
 
     @property
     def n_steps(self) -> int:
@@ -350,6 +395,17 @@ class FeatureStore:
         """Every planned episode is committed."""
         return bool(self._index["committed"].all())
 
+    @property
+    def checksums(self) -> np.ndarray | None:
+        """[n_planned, n_arrays] int64 checksum per planned episode and array (columns in ``specs`` order,
+        -1: none recorded); None for a store made before checksums (until it is written to or rehashed)."""
+        return None if self._checksums is None else self._checksums.copy()
+
+    @property
+    def checksums_complete(self) -> bool:
+        """The store records a checksum for every episode it commits (made with checksums, or rehashed)."""
+        return bool((self._group.attrs.get(integrity.ATTR) or {}).get("complete", False))
+
     # ---------------------------------------------------------------- writing
     def _writable(self) -> None:
         if self.mode != "a":
@@ -360,7 +416,12 @@ class FeatureStore:
         self._writable()
         if reserved := RESERVED_ATTRS & set(values):
             raise StoreError(f"{self.url}: attribute(s) {sorted(reserved)} are kept by the store itself")
-        self._group.attrs.update(dict(values))
+        self._write_attrs(values)
+
+    def _write_attrs(self, values: Mapping[str, Any]) -> None:
+        """Write root attributes together with their digests (one write of the group's metadata)."""
+        record = integrity.resealed(self._group.attrs.get(integrity.ATTR), values)
+        self._group.attrs.update({**dict(values), integrity.ATTR: record})
 
     def add_task(self, task: TaskInfo, language: np.ndarray) -> int:
         """Add a task (or find it: same name, instruction, suite and embedding) and return its id."""
@@ -445,8 +506,22 @@ class FeatureStore:
         for col, values in cols.items():
             index[col].resize((n1,))
             index[col][n0:n1] = values
+        table = self._checksum_table()
+        table.resize((n1, table.shape[1]))
+        table[n0:n1] = integrity.NO_CHECKSUM
         index.attrs["n_planned"] = n1  # the commit point of the plan
         self.refresh()
+
+    def _checksum_table(self) -> zarr.Array:
+        """``index/checksum``; a store made before checksums gets it now (its committed episodes: none)."""
+        index = self._group["index"]
+        if _CHECKSUM_PATH not in index:
+            table = _create_checksum_array(index, list(self.specs))
+            table.resize((len(self._index["start"]), len(self.specs)))
+            self._checksums = np.full(table.shape, integrity.NO_CHECKSUM, dtype=np.int64)
+            self._write_attrs({})  # records that the store keeps checksums from now on (not complete)
+            return table
+        return index[_CHECKSUM_PATH]
 
     def write_episode(self, episode_id: int, data: Mapping[str, np.ndarray]) -> None:
         """Write every array of a planned episode, then mark it committed."""
@@ -469,13 +544,25 @@ class FeatureStore:
                 )
             if not np.can_cast(value.dtype, spec.dtype, casting="same_kind"):
                 raise InputError(f"{where}: array {name!r} has dtype {value.dtype}, store holds {spec.dtype}")
-            checked[name] = value.astype(spec.dtype, copy=False)
+            with np.errstate(over="ignore"):  # a value out of the dtype's range becomes inf: refused below
+                checked[name] = value.astype(spec.dtype, copy=False)
+            if checked[name].dtype.kind == "f" and not (finite := np.isfinite(checked[name])).all():
+                raise InputError(
+                    f"{where}: array {name!r} holds non-finite values ({_first_bad(finite)}; "
+                    f"{int((~finite).sum())} value(s)); refusing to write them into {self.url}"
+                )
+        sums = {name: integrity.checksum(value) for name, value in checked.items()}
         for name, value in checked.items():
-            self._group[name][start : start + length] = value
+            self.array(name)[start : start + length] = value
+        table = self._checksum_table()
+        order = list(table.attrs["arrays"])
+        table[episode_id] = [sums[name] for name in order]
+        self._checksums[episode_id] = [sums[name] for name in self.specs]
         committed = self._group["index"]["committed"]
         committed[episode_id] = True
         self._index["committed"][episode_id] = True
         self._cache.clear()
+        self._missing.clear()
 
     def append_episode(self, meta: EpisodeMeta, data: Mapping[str, np.ndarray]) -> int:
         """Plan one episode and write it; returns its id."""
@@ -535,19 +622,33 @@ class FeatureStore:
         return np.maximum(steps[:, None] + offsets[None, :], first[:, None])
 
     def array(self, name: str) -> zarr.Array:
-        """The underlying zarr array (for chunk-level access)."""
+        """The underlying zarr array (for chunk-level access; writes keep chunks that equal the fill value,
+        so a missing shard is always damage)."""
         if name not in self.specs:
             raise InputError(f"{self.url}: no array {name!r} (has {sorted(self.specs)})")
-        return self._group[name]
+        return self._group[name].with_config({"write_empty_chunks": True})
 
-    def load(self, name: str) -> np.ndarray:
-        """Read a whole array into RAM and serve later ``read`` calls from it (right for CPU-scale stores)."""
+    def load(self, name: str, check: bool = True) -> np.ndarray:
+        """Read a whole array into RAM and serve later ``read`` calls from it (right for CPU-scale stores).
+
+        The array's shards are checked to exist and every committed episode's rows against its checksum
+        (``check``; CRC-32C at several GB/s): a damaged store raises ``StoreDamaged`` naming the episodes.
+        """
         if name not in self._cache:
-            self._cache[name] = self.array(name)[:]
+            self._check_shards(name)
+            with self._decoding(f"array {name!r}"):
+                data = self.array(name)[:]
+            if check:
+                self._check_episodes(name, data)
+            self._cache[name] = data
         return self._cache[name]
 
     def read(self, name: str, index: np.ndarray) -> np.ndarray:
-        """Rows ``index`` (any shape of global step indices) of array ``name``: shape [*index.shape, ...]."""
+        """Rows ``index`` (any shape of global step indices) of array ``name``: shape [*index.shape, ...].
+
+        Uncached reads decode only the chunks they touch: a chunk that does not decode (crc32c) or a missing
+        shard raises ``StoreDamaged``; checksums are checked by ``load`` and ``featurestore.verify``.
+        """
         index = np.asarray(index, dtype=np.int64)
         arr = self.array(name)
         if index.size and (index.min() < 0 or index.max() >= arr.shape[0]):
@@ -557,8 +658,143 @@ class FeatureStore:
             out = self._cache[name][flat]
         else:
             unique, inverse = np.unique(flat, return_inverse=True)
-            out = arr.get_orthogonal_selection((unique,))[inverse] if unique.size else arr[0:0]
+            if not unique.size:
+                out = arr[0:0]
+            else:
+                self._check_shards(name, unique)
+                with self._decoding(f"array {name!r} (steps {unique[0]}..{unique[-1]})"):
+                    out = arr.get_orthogonal_selection((unique,))[inverse]
         return out.reshape(*index.shape, *self.specs[name].shape_tail)
+
+    # ---------------------------------------------------------------- integrity
+    @contextlib.contextmanager
+    def _decoding(self, what: str) -> Iterator[None]:
+        """Turn a codec failure (crc32c mismatch, truncated shard, blosc error) into ``StoreDamaged``."""
+        try:
+            yield
+        except (InputError, MemoryError):
+            raise
+        except Exception as err:
+            hint = (
+                f"`pipeline store verify {self.url}` lists the damaged episodes, `pipeline store repair "
+                f"{self.url}` re-encodes them"
+                if what.startswith("array")
+                else "re-encode into a new store"
+            )
+            raise StoreDamaged(
+                f"{self.url}: {what} cannot be decoded, the store is damaged ({integrity.describe_error(err)}); "
+                + hint
+            ) from err
+
+    def describe(self, episode_id: int) -> str:
+        """``episode ID (task 'NAME', FILE:DEMO)``: how errors and ``verify`` name an episode."""
+        idx = self._index
+        task = int(idx["task_id"][episode_id])
+        name = self._tasks[task].name if 0 <= task < len(self._tasks) else f"#{task}"
+        return f"episode {episode_id} (task {name!r}, {idx['source_file'][episode_id]}:{idx['demo_key'][episode_id]})"
+
+    def missing_shards(self, name: str) -> list[int]:
+        """Shards of array ``name`` that hold rows of committed episodes but are not stored (cached per
+        array until the next write or ``refresh``; one listing of the array's keys)."""
+        if name not in self._missing:
+            arr = self.array(name)
+            eps = self.episodes()
+            needed = integrity.shards_of(eps.start, eps.length, integrity.shard_rows(arr))
+            self._missing[name] = integrity.missing_shards(arr, needed.tolist()) if len(needed) else []
+        return self._missing[name]
+
+    def _check_shards(self, name: str, steps: np.ndarray | None = None) -> None:
+        """``StoreDamaged`` if a shard holding committed rows (of ``steps``, default any) is missing. Only where
+        every shard was written with ``write_empty_chunks`` (stores with complete checksums)."""
+        if not self.checksums_complete:
+            return
+        missing = self.missing_shards(name)
+        if not missing:
+            return
+        rows = integrity.shard_rows(self.array(name))
+        if steps is not None:
+            missing = sorted(set(missing) & set(np.unique(steps // rows).tolist()))
+            if not missing:
+                return
+        eps = self.episodes()
+        hit = [
+            int(i)
+            for i, s, n in zip(eps.id, eps.start, eps.length, strict=True)
+            if any(s < (m + 1) * rows and m * rows < s + n for m in missing)
+        ]
+        raise StoreDamaged(
+            f"{self.url}: array {name!r}: shard(s) {[integrity.shard_key(self.array(name), m) for m in missing[:3]]} "
+            f"are missing (steps {missing[0] * rows}..{(missing[-1] + 1) * rows - 1}); damaged: "
+            + "; ".join(self.describe(i) for i in hit[:3])
+            + (f" and {len(hit) - 3} more" if len(hit) > 3 else "")
+            + f". `pipeline store repair {self.url}` re-encodes them"
+        )
+
+    def _check_episodes(self, name: str, data: np.ndarray) -> None:
+        """``StoreDamaged`` if a committed episode's rows of ``data`` (array ``name``) differ from its checksum."""
+        if self._checksums is None:
+            return
+        column = list(self.specs).index(name)
+        eps = self.episodes()
+        bad = [
+            int(i)
+            for i, s, n in zip(eps.id, eps.start, eps.length, strict=True)
+            if (want := self._checksums[i, column]) != integrity.NO_CHECKSUM
+            and integrity.checksum(data[s : s + n]) != want
+        ]
+        if bad:
+            raise StoreDamaged(
+                f"{self.url}: array {name!r}: the data of {len(bad)} episode(s) differs from the checksum "
+                "recorded at commit: "
+                + "; ".join(self.describe(i) for i in bad[:3])
+                + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+                + f". `pipeline store repair {self.url}` re-encodes them"
+            )
+
+    def invalidate(self, episode_ids: Iterable[int]) -> list[int]:
+        """Un-commit damaged episodes so that re-running the job that wrote them re-writes exactly them.
+
+        Their ``committed`` flags are cleared first (a crash after that leaves them to be re-written), then
+        every shard holding their rows that has chunks which do not decode is rebuilt from its chunks that do
+        (those chunks hold only rows of damaged episodes: reading any row of a chunk decodes it), so that
+        partial writes into it work again. Returns the sorted ids.
+        """
+        self._writable()
+        ids = sorted({int(i) for i in episode_ids})
+        if not ids:
+            return ids
+        index = self._group["index"]
+        index["committed"].set_coordinate_selection((np.array(ids),), np.zeros(len(ids), dtype=bool))
+        self._index["committed"][ids] = False
+        starts, lengths = self._index["start"][ids], self._index["length"][ids]
+        for name in self.specs:
+            arr = self.array(name)
+            for shard in integrity.shards_of(starts, lengths, integrity.shard_rows(arr)).tolist():
+                _rebuild_shard(arr, shard)
+        self.refresh()
+        return ids
+
+    def record_checksums(self, episode_ids: Sequence[int], sums: np.ndarray) -> None:
+        """Record checksums ([len(episode_ids), n_arrays], ``specs`` order) of committed episodes (rehash of a
+        store made before checksums)."""
+        self._writable()
+        table = self._checksum_table()
+        order = [list(self.specs).index(name) for name in table.attrs["arrays"]]
+        sums = np.asarray(sums, dtype=np.int64).reshape(len(episode_ids), len(self.specs))
+        if len(episode_ids):
+            table.set_orthogonal_selection((np.asarray(episode_ids, dtype=np.int64),), sums[:, order])
+        self.refresh()
+
+    def seal_attrs(self, complete: bool) -> None:
+        """Record a digest of every root attribute that has none, as it is now, and whether every committed
+        episode has a checksum (rehash of a store made before checksums). Digests already recorded are kept:
+        an attribute edited since the store wrote it stays reported."""
+        self._writable()
+        record = self._group.attrs.get(integrity.ATTR)
+        known = (record or {}).get("attrs", {})
+        unsealed = {k: v for k, v in self._group.attrs.items() if k != integrity.ATTR and k not in known}
+        record = {**integrity.resealed(record, unsealed), "complete": bool(complete)}
+        self._group.attrs.update({integrity.ATTR: record})
 
     def read_windows(self, name: str, steps: np.ndarray, length: int) -> np.ndarray:
         """[B, L, ...] windows of array ``name`` ending at ``steps`` (padding rule of ``window_index``)."""
@@ -584,6 +820,46 @@ _INDEX_COLUMNS = {
     "demo_key": str,
 }
 _TASK_COLUMNS = ("name", "suite", "instruction", "split")
+
+
+def _create_checksum_array(index: zarr.Group, names: list[str]) -> zarr.Array:
+    table = index.create_array(
+        _CHECKSUM_PATH,
+        shape=(0, len(names)),
+        chunks=(_INDEX_CHUNK, len(names)),
+        dtype="int64",
+        fill_value=integrity.NO_CHECKSUM,
+        compressors=_TABLE_COMPRESSORS,
+    )
+    table.attrs.update({"arrays": list(names), "algorithm": integrity.ALGORITHM})
+    return table
+
+
+def _rebuild_shard(arr: zarr.Array, shard: int) -> None:
+    """If shard ``shard`` of ``arr`` has chunks that do not decode (or an index that does not), delete it and
+    write back the chunks that decode."""
+    per_shard, per_chunk = integrity.shard_rows(arr), integrity.chunk_rows(arr)
+    lo, hi = shard * per_shard, min((shard + 1) * per_shard, arr.shape[0])
+    if lo >= hi or integrity.shard_key(arr, shard) not in integrity.stored_keys(arr):
+        return
+    kept, broken = [], False
+    for c0 in range(lo, hi, per_chunk):
+        try:
+            kept.append((c0, arr[c0 : min(c0 + per_chunk, hi)]))
+        except Exception:  # any codec failure: this chunk (or the shard index) is damaged
+            broken = True
+    if not broken:
+        return
+    log.warning("%s: rebuilding shard %s from its %d readable chunk(s)", arr.store_path, shard, len(kept))
+    integrity.delete_shard(arr, shard)
+    for c0, rows in kept:
+        arr[c0 : c0 + len(rows)] = rows
+
+
+def _first_bad(finite: np.ndarray) -> str:
+    """Where the first False of a finiteness mask [T, ...] is, for an error message."""
+    where = np.argwhere(~finite)[0]
+    return f"first at step {where[0]}" + (f", element {tuple(where[1:].tolist())}" if len(where) > 1 else "")
 
 
 def valid_steps(windows: np.ndarray) -> np.ndarray:

@@ -1,14 +1,132 @@
-"""Summaries and consistency checks of a feature store (``pipeline store info|verify``)."""
+"""Summaries, consistency and integrity checks of a feature store (``pipeline store info|verify|repair``).
+
+``verify`` lists every problem: index vs arrays vs attributes, attributes that differ from the digests the
+store recorded, and (``check_data``) every damaged committed episode, by id, task and source file: a chunk
+that does not decode, a missing shard, data that differs from its checksum, non-finite values. ``scan`` is
+the episode-by-episode pass behind it (it also computes the checksums ``rehash`` records for a store made
+before checksums).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from featurestore import integrity
 from featurestore.persist import file_sha256
 from featurestore.store import SPLITS, FeatureStore
+
+#: Uncompressed bytes read per block of consecutive episodes by ``scan``.
+BLOCK_BYTES = 64 << 20
+
+
+@dataclass(frozen=True)
+class Damage:
+    """One damaged (episode, array): why its rows cannot be trusted."""
+
+    episode_id: int
+    array: str
+    reason: str
+
+
+@dataclass
+class Scan:
+    """What ``scan`` found: the damage, and the checksum of every committed episode it read intact
+    ([n_planned, n_arrays] in ``store.specs`` order, -1 where not computed)."""
+
+    damage: list[Damage]
+    sums: np.ndarray
+
+    @property
+    def episode_ids(self) -> list[int]:
+        return sorted({d.episode_id for d in self.damage})
+
+
+def scan(store: FeatureStore, decode: bool = True, block_bytes: int = BLOCK_BYTES) -> Scan:
+    """Check every committed episode of every array: its shards exist, and (``decode``) its rows decode, are
+    finite and match the checksum recorded at commit. Reads blocks of consecutive episodes, and an episode on
+    its own only where its block does not decode."""
+    eps = store.episodes()
+    recorded = store.checksums
+    sums = np.full((len(store.committed), len(store.specs)), integrity.NO_CHECKSUM, dtype=np.int64)
+    damage: list[Damage] = []
+    order = np.argsort(eps.start, kind="stable")
+    complete = store.checksums_complete
+    for column, (name, spec) in enumerate(store.specs.items()):
+        arr = store.array(name)
+        rows = integrity.shard_rows(arr)
+        missing = set(store.missing_shards(name))
+        for block in _blocks(eps.start[order], eps.length[order], spec.row_bytes, block_bytes):
+            ids, starts, lengths = eps.id[order][block], eps.start[order][block], eps.length[order][block]
+            lo, hi = int(starts[0]), int(starts[-1] + lengths[-1])
+            data = None
+            if decode:
+                try:
+                    data = arr[lo:hi]
+                except Exception:  # some chunk of the block is damaged: read its episodes one by one
+                    data = None
+            for i, s, n in zip(ids.tolist(), starts.tolist(), lengths.tolist(), strict=True):
+                gone = [m for m in range(s // rows, (s + n - 1) // rows + 1) if m in missing]
+                if gone:
+                    key = integrity.shard_key(arr, gone[0])
+                    damage.append(Damage(i, name, f"shard {key} is missing (its rows read back as zeros)"))
+                    continue
+                if not decode:
+                    continue
+                if data is not None:
+                    values = data[s - lo : s - lo + n]
+                else:
+                    try:
+                        values = arr[s : s + n]
+                    except Exception as err:
+                        damage.append(Damage(i, name, f"does not decode ({integrity.describe_error(err)})"))
+                        continue
+                if values.dtype.kind == "f" and not (finite := np.isfinite(values)).all():
+                    step = int(np.argwhere(~finite)[0][0])
+                    damage.append(Damage(i, name, f"holds non-finite values (first at step {step})"))
+                    continue
+                sums[i, column] = integrity.checksum(values)
+                want = integrity.NO_CHECKSUM if recorded is None else recorded[i, column]
+                if want != integrity.NO_CHECKSUM and sums[i, column] != want:
+                    damage.append(Damage(i, name, "differs from the checksum recorded at commit"))
+                elif want == integrity.NO_CHECKSUM and complete:
+                    damage.append(Damage(i, name, "has no checksum (the index's checksum table is damaged?)"))
+    damage.sort(key=lambda d: (d.episode_id, list(store.specs).index(d.array)))
+    return Scan(damage, sums)
+
+
+def _blocks(starts: np.ndarray, lengths: np.ndarray, row_bytes: int, block_bytes: int) -> Iterator[slice]:
+    """Slices of consecutive episodes (sorted by start) spanning at most ``block_bytes`` (one episode at
+    least)."""
+    first = 0
+    for j in range(1, len(starts) + 1):
+        if j == len(starts) or (starts[j] + lengths[j] - starts[first]) * row_bytes > block_bytes:
+            yield slice(first, j)
+            first = j
+
+
+def rehash(store: FeatureStore) -> tuple[int, Scan]:
+    """Record checksums, from the data as it reads now, for committed episodes that have none and read intact
+    (a store made before checksums), then a digest of every attribute. Returns (episodes hashed, the scan):
+    damaged episodes are left without a checksum."""
+    found = scan(store)
+    recorded = store.checksums
+    eps = store.episodes()
+    damaged = set(found.episode_ids)
+    todo = [
+        int(i)
+        for i in eps.id
+        if int(i) not in damaged and (recorded is None or (recorded[i] == integrity.NO_CHECKSUM).any())
+    ]
+    store.record_checksums(todo, found.sums[todo])
+    after = store.checksums
+    complete = bool(len(eps) == 0 or (after[eps.id] != integrity.NO_CHECKSUM).all())
+    store.seal_attrs(complete=complete)
+    return len(todo), found
 
 
 def summary(store: FeatureStore) -> dict[str, Any]:
@@ -50,9 +168,11 @@ def summary(store: FeatureStore) -> dict[str, Any]:
 
 
 def verify(
-    store: FeatureStore, check_data: bool = True, check_sources: bool = False, block: int = 4096
+    store: FeatureStore, check_data: bool = True, check_sources: bool = False, block: int = BLOCK_BYTES
 ) -> list[str]:
-    """Problems found (empty list: consistent): index vs arrays vs attributes, optionally data and sources."""
+    """Problems found (empty list: consistent): index vs arrays vs attributes, attribute digests, checksum
+    coverage, damaged episodes (``check_data``: every episode decoded and hashed; without it, only missing
+    shards), optionally the source files' hashes."""
     problems: list[str] = []
     eps = store.episodes(committed_only=False)
     attrs = store.attrs
@@ -104,19 +224,45 @@ def verify(
                 f"attributes: M/E/token_layout {attrs.get('M')}/{attrs.get('E')}/{attrs['token_layout']} "
                 f"disagree with latents {store.specs['latents'].shape_tail}"
             )
-    if check_data:
-        steps = store.steps_of()
-        for name in store.specs:
-            for lo in range(0, len(steps), block):
-                if not np.isfinite(store.read(name, steps[lo : lo + block])).all():
-                    problems.append(
-                        f"array {name!r}: non-finite values in committed steps {lo}..{lo + block}"
-                    )
-                    break
+    problems += _integrity_problems(store)
+    found = scan(store, decode=check_data, block_bytes=block)
+    for d in found.damage:
+        problems.append(f"{store.describe(d.episode_id)}: array {d.array!r} {d.reason}")
+    if found.damage:
+        ids = found.episode_ids
+        problems.append(
+            f"{len(ids)} damaged episode(s), ids {ids[:20]}{' ...' if len(ids) > 20 else ''}: "
+            f"`pipeline store repair {store.url}` re-encodes exactly them"
+        )
     if check_sources:
         for path, digest in store.sources.items():
             if not Path(path).is_file():
                 problems.append(f"source file {path} is missing")
             elif file_sha256(path) != digest:
                 problems.append(f"source file {path} changed since encoding (sha256 differs)")
+    return problems
+
+
+def _integrity_problems(store: FeatureStore) -> list[str]:
+    """Attributes that differ from their digests, and committed episodes without a checksum."""
+    attrs = store.attrs
+    rehash = f"run `pipeline store repair --rehash {store.url}` to record them from the data as it reads now"
+    if integrity.ATTR not in attrs:
+        return [
+            "no checksums recorded (store made by an older version): damage that still decodes cannot be "
+            f"detected; {rehash}, or re-encode into a new store"
+        ]
+    changed, unsealed = integrity.attr_problems(attrs)
+    problems = [f"attributes: {p}" for p in changed]
+    complete = store.checksums_complete
+    if unsealed:
+        why = "written outside the store" if complete else "store made by an older version"
+        problems.append(f"attributes: no digest recorded for {unsealed} ({why}); {rehash}")
+    sums, eps = store.checksums, store.episodes()
+    lacking = eps.id if sums is None else eps.id[(sums[eps.id] == integrity.NO_CHECKSUM).any(axis=1)]
+    if len(lacking) and not complete:  # in a complete store, ``scan`` reports them as damaged
+        problems.append(
+            f"{len(lacking)} committed episode(s) without a checksum (committed by an older version), ids "
+            f"{lacking[:10].tolist()}: {rehash}"
+        )
     return problems

@@ -5,7 +5,9 @@ Plan, then compute, then write:
    ``EncodeConfig.demos``: by default the protocol's, every base demo and 10 per lifelong task), hashes the
    source files, creates or opens the store (refusing another encoder's fingerprint or other demo counts) and
    *plans* the layout: same inputs, same offsets, so a re-run finds its episodes where it left them and skips
-   the committed ones;
+   the committed ones; the demos' actions and proprio are checked for NaN/inf before anything is written, and
+   an existing store is scanned for damage (``featurestore.verify.scan``): damaged episodes are un-committed,
+   so they are re-encoded like any other pending episode (``pipeline store repair`` runs exactly this);
 2. dask workers (a ``LocalCluster`` of single-threaded processes by default, or the scheduler at
    ``--scheduler``) each read one episode from its HDF5 file and encode it in fixed batches of frames;
 3. the driver alone writes each returned episode, then commits it in the index (no two writers on a chunk).
@@ -387,12 +389,16 @@ def check_demos(
 
 # ------------------------------------------------------------------------------------------- the job
 def prepare_store(
-    config: EncodeConfig, encoder: StepEncoder, tasks: Sequence[SourceTask]
+    config: EncodeConfig,
+    encoder: StepEncoder,
+    tasks: Sequence[SourceTask],
+    selected: Sequence[Sequence[tuple[str, int]]] | None = None,
 ) -> tuple[FeatureStore, list[EpisodeJob]]:
-    """Create/open the store, record sources, tasks and demo counts, plan every episode; returns the pending
-    jobs. Bad demo counts are refused before anything is written."""
+    """Create/open the store, record sources, tasks and demo counts, un-commit damaged episodes, plan every
+    episode; returns the pending jobs. Bad demo counts are refused before anything is written."""
     fingerprint = encoder.fingerprint
-    selected = select_demos(tasks, config.demos)
+    if selected is None:
+        selected = select_demos(tasks, config.demos)
     if FeatureStore.exists(config.store):
         store = FeatureStore.open(config.store, mode="a", fingerprint=fingerprint)
         if store.specs != encoder.arrays():
@@ -411,6 +417,7 @@ def prepare_store(
     store.add_sources({str(t.path): file_sha256(t.path) for t in tasks})
     check_render_lod(store, render_lod_of(tasks))
     store.set_attrs({"demos": to_dict(config.demos)})
+    invalidate_damaged(store)
     feats, refs = encoder.language([t.info.instruction for t in tasks])
     metas, languages = [], []
     for task, keys, feat, ref in zip(tasks, selected, feats, refs, strict=True):
@@ -427,6 +434,35 @@ def prepare_store(
     ]
     log.info("store %s: %d episodes planned, %d to encode", config.store, len(metas), len(jobs))
     return store, jobs
+
+
+def invalidate_damaged(store: FeatureStore) -> list[int]:
+    """Scan an open store for damaged committed episodes and un-commit them (so that they are encoded again);
+    returns their ids."""
+    from featurestore.verify import scan
+
+    found = scan(store)
+    for d in found.damage:
+        log.warning("%s: %s: array %r %s", store.url, store.describe(d.episode_id), d.array, d.reason)
+    ids = store.invalidate(found.episode_ids)
+    if ids:
+        log.warning("%s: %d damaged episode(s) will be re-encoded: ids %s", store.url, len(ids), ids)
+    return ids
+
+
+def config_of_store(store: FeatureStore, workers: int = 0, scheduler: str | None = None) -> EncodeConfig:
+    """The ``EncodeConfig`` that made ``store`` (its ``encode`` attribute), run with ``workers``/``scheduler``;
+    an ``InputError`` for a store that ``pipeline encode`` did not make."""
+    from featurestore.persist import from_dict
+
+    recorded = store.attrs.get("encode")
+    if not isinstance(recorded, dict):
+        raise InputError(f"{store.url}: not made by `pipeline encode` (no 'encode' attribute)")
+    return from_dict(
+        EncodeConfig,
+        {**recorded, "store": store.url, "workers": workers, "scheduler": scheduler},
+        where=f"{store.url} attribute 'encode'",
+    )
 
 
 def _encode_attrs(config: EncodeConfig) -> dict[str, Any]:
