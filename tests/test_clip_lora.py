@@ -319,3 +319,78 @@ def test_text_lora_trains_in_pretraining_is_checkpointed_and_frozen_after(clip_d
     assert policy.front.fingerprint() == fingerprint
     with torch.no_grad():
         torch.testing.assert_close(policy.front.language_features(INSTRUCTIONS), features, rtol=0, atol=0)
+
+
+def test_trainable_front_lifelong_stages_train_and_save_the_lora_adapters(clip_dir, tmp_path):
+    """er with a LoRA preset: its input store is a frames store (the backbone runs in every batch), the vision
+    and text adapters train with the rest of the front in every stage and are saved in the stage checkpoints;
+    the buffer's raw data is sized from the frames store."""
+    import numpy as np
+
+    from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore
+    from train.checkpoint import trained_front_state
+    from train.lifelong.config import LIFELONG_PRESETS
+    from train.lifelong.rundir import LifelongRunDir
+    from train.lifelong.trainer import train_lifelong
+    from train.policy import TOKEN_LAYOUT
+
+    torch.manual_seed(0)
+    config = _config(clip_dir, lora_rank=8)
+    ckpt = save_checkpoint(tmp_path / "policy.pt", Policy(config), config, {})
+    policy = load_checkpoint(ckpt)[0]
+    frames = _frames_store(tmp_path / "frames.zarr")
+    E = config.embed_dim
+    latent = FeatureStore.create(
+        tmp_path / "latents.zarr",
+        {"latents": ArraySpec((NUM_TOKENS, E), "float16"), "actions": ArraySpec((7,), "float32")},
+        {"E": E, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
+        fingerprint=policy.front.fingerprint(),
+        language_dim=E,
+    )
+    episodes = frames.episodes()
+    with torch.no_grad():
+        language = policy.front.language_features(INSTRUCTIONS)
+        for t, task in enumerate(frames.tasks):
+            tid = latent.add_task(task, policy.front.language_proj(language[t]).numpy())
+            for row in np.flatnonzero(episodes.task_id == t):
+                steps = np.arange(episodes.start[row], episodes.start[row] + episodes.length[row])
+                view = {
+                    k: torch.from_numpy(frames.read(f"frames/{k}", steps))
+                    for k in ("agentview", "eye_in_hand")
+                }
+                tokens = policy.front.tokens(
+                    policy.front.backbone_features(view["agentview"]),
+                    policy.front.backbone_features(view["eye_in_hand"]),
+                    torch.from_numpy(frames.read("proprio", steps)),
+                    language[t].expand(len(steps), -1),
+                )
+                meta = EpisodeMeta(tid, len(steps), episodes.source_file[row], episodes.demo_key[row])
+                data = {
+                    "latents": tokens.numpy().astype(np.float16),
+                    "actions": frames.read("actions", steps),
+                }
+                latent.append_episode(meta, data)
+    before = {k: v.clone() for k, v in trained_front_state(policy.front).items() if "lora_" in k}
+    assert any(k.startswith("backbone.") for k in before) and any(k.startswith("language.") for k in before)
+    run_config = dataclasses.replace(LIFELONG_PRESETS["tiny"], algo="er", batch_size=4)
+    summaries = train_lifelong(
+        latent, policy, ckpt, run_config, tmp_path / "run", [["task0"], ["task1"]], [], input_store=frames
+    )
+    after = {k: v for k, v in trained_front_state(policy.front).items() if "lora_" in k}
+    for tower in ("backbone.", "language."):
+        assert any(not torch.equal(after[k], before[k]) for k in before if k.startswith(tower)), tower
+    run = LifelongRunDir(tmp_path / "run")
+    assert {"front.backbone", "front.language"} <= set(run.trainable)
+    modules = run.meta["parameters"]["modules"]
+    for name in ("front.backbone", "front.language"):  # only the adapters of the pretrained towers
+        assert 0 < modules[name]["trainable"] < modules[name]["total"]
+    saved = run.load_policy(1)
+    for key, value in trained_front_state(saved.front).items():
+        assert torch.equal(value, trained_front_state(policy.front)[key]), key
+    from featurestore.replay import ReplayBuffer
+
+    sizes = ReplayBuffer.load(tmp_path / "run" / "stages" / "buffer_01.npz", latent).nbytes(
+        latent, config.window
+    )
+    raw_step = 2 * 32 * 32 * 3 + 9 * 4  # two frames and the proprio, as the frames store holds them
+    assert summaries[1].buffer_bytes == sizes["window_steps"] * raw_step + sizes["steps"] * 7 * 4
