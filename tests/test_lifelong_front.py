@@ -48,11 +48,13 @@ def _policy(ckpt) -> Policy:
 
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory, pretrained):
+    return _stores(tmp_path_factory.mktemp("stores"), *pretrained, TASKS)
+
+
+def _stores(root, config, ckpt, names: list[str]) -> tuple[FeatureStore, FeatureStore]:
     """(latent store, backbone store) of the same demos: the latents are the pretrained front's tokens of the
     backbone store's inputs. The backbone store lists its tasks in the other order and holds one more demo."""
-    config, ckpt = pretrained
     policy = _policy(ckpt)
-    root = tmp_path_factory.mktemp("stores")
     shape = tuple(policy.front.backbone_feature_shape)
     E = config.embed_dim
     latent = FeatureStore.create(
@@ -75,11 +77,11 @@ def stores(tmp_path_factory, pretrained):
         language_dim=policy.front.language_dim,
     )
     rng = np.random.default_rng(0)
-    instructions = [f"pick up the {name}" for name in TASKS]
+    instructions = [f"pick up the {name}" for name in names]
     with torch.no_grad():
         language = policy.front.language_features(instructions).float()
     data = {}
-    for k, name in enumerate(TASKS):
+    for k, name in enumerate(names):
         for e in range(EPISODES + 1):
             av = rng.random((LENGTH, *shape), dtype=np.float32).astype(np.float16)
             av[:, : shape[0] // 2] += k  # task-specific features
@@ -89,12 +91,12 @@ def stores(tmp_path_factory, pretrained):
                 "proprio": rng.normal(size=(LENGTH, 9)).astype(np.float32),
                 "actions": np.tanh(rng.normal(size=(LENGTH, 7)) + k).astype(np.float32),
             }
-    for k in reversed(range(len(TASKS))):  # other task ids than the latent store's
-        tid = backbone.add_task(TaskInfo(TASKS[k], "libero_object", instructions[k], "lifelong"), language[k])
+    for k in reversed(range(len(names))):  # other task ids than the latent store's
+        tid = backbone.add_task(TaskInfo(names[k], "libero_object", instructions[k], "lifelong"), language[k])
         for e in reversed(range(EPISODES + 1)):  # other episode order, one demo more
-            meta = EpisodeMeta(tid, LENGTH, f"/demos/{TASKS[k]}_demo.hdf5", f"demo_{e}", success=True)
-            backbone.append_episode(meta, data[TASKS[k], e])
-    for k, name in enumerate(TASKS):
+            meta = EpisodeMeta(tid, LENGTH, f"/demos/{names[k]}_demo.hdf5", f"demo_{e}", success=True)
+            backbone.append_episode(meta, data[names[k], e])
+    for k, name in enumerate(names):
         with torch.no_grad():
             reference = policy.front.language_proj(language[k]).numpy()
         tid = latent.add_task(TaskInfo(name, "libero_object", instructions[k], "lifelong"), reference)
@@ -352,3 +354,21 @@ def test_trainable_front_inputs_are_checked(stores, pretrained, tmp_path):
         FrontWindows(latent, other, TASKS, 8)
     # nothing was written for the refused runs
     assert not any((tmp_path / d).exists() for d in ("a", "b", "c"))
+
+
+def test_cli_lifelong_trains_the_front_from_the_input_store(pretrained, tmp_path, capsys):
+    from pipeline.cli import main as cli_main
+    from train.protocols import get_protocol, task_name
+
+    config, ckpt = pretrained
+    first = task_name(get_protocol("libero_object").lifelong[0])
+    latent, backbone = _stores(tmp_path, config, ckpt, [first])
+    argv = ["lifelong", "--store", str(latent.url), "--checkpoint", str(ckpt), "--algo", "sequential"]
+    argv += ["--preset", "tiny", "--epochs", "1", "--stages", "1"]
+    assert cli_main([*argv, "--out", str(tmp_path / "refused")]) == 2
+    assert "needs --input-store" in capsys.readouterr().err
+    assert cli_main([*argv, "--out", str(tmp_path / "run"), "--input-store", str(backbone.url)]) == 0
+    assert "trainable: front.agentview_head" in capsys.readouterr().out
+    run = LifelongRunDir(tmp_path / "run")
+    assert run.trains_front and run.meta["input_store"]["url"] == str(backbone.url)
+    assert "front" in run.stage_state(0)
