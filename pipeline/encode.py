@@ -331,6 +331,16 @@ def demo_lengths(path: Path) -> list[tuple[str, int]]:
     return [(k, int(lengths[k])) for k in sorted(lengths, key=_natural_key)]
 
 
+def check_finite_inputs(tasks: Sequence[SourceTask], selected: Sequence[Sequence[tuple[str, int]]]) -> None:
+    """Refuse (``DemoFormatError`` naming file, demo and key) selected demos whose actions or proprio hold NaN
+    or inf: the float inputs that enter a store, checked before anything is written."""
+    from pipeline.demos import open_demo_file
+
+    datasets = ("actions", *(f"obs/{k}" for k in PROPRIO_KEYS))
+    for task, keys in zip(tasks, selected, strict=True):
+        open_demo_file(task.path).check_finite([key for key, _ in keys], datasets)
+
+
 def select_demos(tasks: Sequence[SourceTask], demos: DemoCounts) -> list[list[tuple[str, int]]]:
     """Per task, (demo key, length) of the demos used: the first ``demos.of(split)`` in natural key order.
 
@@ -481,9 +491,11 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     tasks = list(tasks) if tasks is not None else resolve_tasks(config.data, config.suite, config.tasks)
     if not tasks:
         raise InputError(f"--data {config.data}: no tasks to encode")
+    selected = select_demos(tasks, config.demos)
+    check_finite_inputs(tasks, selected)
     driver_encoder = StepEncoder(config.encoder)
     _WORKER_ENCODERS[config.encoder] = driver_encoder
-    store, jobs = prepare_store(config, driver_encoder, tasks)
+    store, jobs = prepare_store(config, driver_encoder, tasks, selected)
     total = sum(j.length for j in jobs)
     first_done, steps_after_first = None, 0
     results = _results(config, jobs)

@@ -1,4 +1,8 @@
-"""Read and validate LIBERO demonstration files (official or generated: same layout, see ``schema``)."""
+"""Read and validate LIBERO demonstration files (official or generated: same layout, see ``schema``).
+
+Float datasets are checked for NaN/inf when read (``DemoFile.demo``, ``DemoFile.check_finite``): a non-finite
+value is a ``DemoFormatError`` naming the file, demo and key, so it never reaches a store or a loss.
+"""
 
 from __future__ import annotations
 
@@ -95,10 +99,19 @@ class DemoFile:
             }
             init = g.attrs.get("init_state")
             model = g.attrs.get("model_file")
+            obs = {k: g["obs"][k][()] for k in names}
+            actions = g["actions"][()]
+            for name, values in {
+                "actions": actions,
+                **{f"obs/{k}": v for k, v in obs.items()},
+                **optional,
+            }.items():
+                if values is not None:
+                    _check_finite(self.path, key, name, values)
             return Demo(
                 key=key,
-                obs={k: g["obs"][k][()] for k in names},
-                actions=g["actions"][()],
+                obs=obs,
+                actions=actions,
                 init_state=None if init is None else np.asarray(init, dtype=np.float64),
                 model_file=None if model is None else _as_str(model),
                 attrs={
@@ -107,9 +120,39 @@ class DemoFile:
                 **optional,
             )
 
+    def check_finite(self, keys: Sequence[str], datasets: Sequence[str]) -> None:
+        """Read ``datasets`` (e.g. ``actions``, ``obs/joint_states``) of demos ``keys`` and raise
+        ``DemoFormatError`` naming file, demo and key at the first NaN or inf (only these datasets are read)."""
+        with _open(self.path) as f:
+            for key in keys:
+                if key not in self.lengths:
+                    raise DemoFormatError(f"{self.path}: no demo {key!r} (have {', '.join(self.demo_keys)})")
+                g = f["data"][key]
+                for name in datasets:
+                    if name in g:
+                        _check_finite(self.path, key, name, g[name][()])
+
     def demos(self, obs_keys: Sequence[str] | None = None) -> Iterator[Demo]:
         for key in self.demo_keys:
             yield self.demo(key, obs_keys)
+
+
+def _check_finite(path: Path, key: str, name: str, values: np.ndarray) -> None:
+    """``DemoFormatError`` if float dataset ``name`` of demo ``key`` holds NaN or inf."""
+    values = np.asarray(values)
+    if values.dtype.kind != "f":
+        return
+    finite = np.isfinite(values)
+    if finite.all():
+        return
+    where = np.argwhere(~finite)[0]
+    value = values[tuple(where)]
+    steps = int((~finite.reshape(len(values), -1)).any(axis=1).sum()) if values.ndim else 1
+    raise DemoFormatError(
+        f"{path}: {key}: dataset {name!r} holds non-finite values ({value} at step {where[0]}"
+        + (f", column {where[1]}" if len(where) > 1 else "")
+        + f"; {steps} of {len(values)} steps); fix or regenerate the file"
+    )
 
 
 def _open(path: Path) -> h5py.File:
