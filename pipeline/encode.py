@@ -5,7 +5,8 @@ Plan, then compute, then write:
    ``EncodeConfig.demos``: by default the protocol's, every base demo and 10 per lifelong task), hashes the
    source files, creates or opens the store (refusing another encoder's fingerprint or other demo counts) and
    *plans* the layout: same inputs, same offsets, so a re-run finds its episodes where it left them and skips
-   the committed ones; the demos' actions and proprio are checked for NaN/inf before anything is written, and
+   the committed ones; the demos' actions and proprio are checked for NaN/inf before anything is written
+   (``select_demos``, which the pretraining frames store uses too), and
    an existing store is scanned for damage (``featurestore.verify.scan``): damaged episodes are un-committed,
    so they are re-encoded like any other pending episode (``pipeline store repair`` runs exactly this);
 2. dask workers (a ``LocalCluster`` of single-threaded processes by default, or the scheduler at
@@ -341,10 +342,14 @@ def check_finite_inputs(tasks: Sequence[SourceTask], selected: Sequence[Sequence
         open_demo_file(task.path).check_finite([key for key, _ in keys], datasets)
 
 
-def select_demos(tasks: Sequence[SourceTask], demos: DemoCounts) -> list[list[tuple[str, int]]]:
+def select_demos(
+    tasks: Sequence[SourceTask], demos: DemoCounts, check_values: bool = True
+) -> list[list[tuple[str, int]]]:
     """Per task, (demo key, length) of the demos used: the first ``demos.of(split)`` in natural key order.
 
-    A file holding fewer demos than asked is an InputError naming the option.
+    A file holding fewer demos than asked is an InputError naming the option; with ``check_values``, a selected
+    demo whose actions or proprio hold NaN/inf is a ``DemoFormatError`` naming file, demo and key
+    (``check_finite_inputs``): every store builder selects its demos here before writing anything.
     """
     selected = []
     for task in tasks:
@@ -356,6 +361,8 @@ def select_demos(tasks: Sequence[SourceTask], demos: DemoCounts) -> list[list[tu
                 f"{task.info.name!r}"
             )
         selected.append(keys if n is None else keys[:n])
+    if check_values:
+        check_finite_inputs(tasks, selected)
     return selected
 
 
@@ -408,7 +415,7 @@ def prepare_store(
     episode; returns the pending jobs. Bad demo counts are refused before anything is written."""
     fingerprint = encoder.fingerprint
     if selected is None:
-        selected = select_demos(tasks, config.demos)
+        selected = select_demos(tasks, config.demos, check_values=False)
     if FeatureStore.exists(config.store):
         store = FeatureStore.open(config.store, mode="a", fingerprint=fingerprint)
         if store.specs != encoder.arrays():
@@ -491,8 +498,7 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     tasks = list(tasks) if tasks is not None else resolve_tasks(config.data, config.suite, config.tasks)
     if not tasks:
         raise InputError(f"--data {config.data}: no tasks to encode")
-    selected = select_demos(tasks, config.demos)
-    check_finite_inputs(tasks, selected)
+    selected = select_demos(tasks, config.demos)  # refuses NaN/inf inputs before anything is written
     driver_encoder = StepEncoder(config.encoder)
     _WORKER_ENCODERS[config.encoder] = driver_encoder
     store, jobs = prepare_store(config, driver_encoder, tasks, selected)

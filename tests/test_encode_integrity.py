@@ -212,3 +212,14 @@ def test_a_frames_store_is_uncommitted_for_the_command_that_made_it(data_dir, tm
     assert "1 damaged episode(s) un-committed, ids [2]" in out and "re-run the command that made it" in out
     build_frames_store(str(data_dir), "libero_object", TASKS[:1], str(path), DemoCounts())
     assert tree(path) == clean and verify(FeatureStore.open(path)) == []
+
+
+def test_the_pretraining_frames_store_refuses_non_finite_demos_before_writing(tmp_path):
+    from pipeline.commands.pretrain import build_frames_store
+
+    data = tmp_path / "demos"
+    bad = write_demo_file(demo_path(data, 0), demos=3, seed=0, bad=("obs/joint_states", 1, np.nan))
+    path = tmp_path / "frames.zarr"
+    with pytest.raises(DemoFormatError, match=rf"{bad}: demo_1: dataset 'obs/joint_states' holds non-finite"):
+        build_frames_store(str(data), "libero_object", TASKS[:1], str(path), DemoCounts())
+    assert not path.exists()

@@ -110,7 +110,8 @@ def _repair(args: argparse.Namespace) -> int:
         print(
             f"{args.store}: {len(ids)} damaged episode(s) un-committed, ids {ids}; this store "
             f"(kind {store.attrs.get('kind')!r}) was not made by `pipeline encode`: re-run the command that made "
-            "it with the same options (`pipeline pretrain` for its frames cache) to rebuild exactly them"
+            "it with the same options (`pipeline pretrain`, or `pipeline encode --kind frames`, for a frames "
+            "store) to rebuild exactly them"
         )
     problems = verify(FeatureStore.open(args.store))
     for problem in problems:
