@@ -36,8 +36,8 @@ log = logging.getLogger(__name__)
 #: Column order of the table (the paper's), then any other suite alphabetically.
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_50")
 SUITE_TITLES = {"libero_object": "LIBERO-OBJECT", "libero_goal": "LIBERO-GOAL", "libero_50": "LIBERO-50"}
-#: Row order of the table, then any other algorithm alphabetically.
-ALGO_ORDER = ("sequential", "er", "mlr", "mlr_ifa")
+#: Row order of the table: the paper's Table 1 rows, the frozen-front ablations, then any other alphabetically.
+ALGO_ORDER = ("sequential", "er", "mlr", "mlr_ifa", "sequential_frozen", "er_frozen")
 METRICS = (("fwt", "FWT ↑"), ("nbt", "NBT ↓"), ("auc", "AUC ↑"))
 
 
