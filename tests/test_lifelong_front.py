@@ -330,6 +330,14 @@ def test_trainable_front_inputs_are_checked(stores, pretrained, tmp_path):
         train_lifelong(
             latent, policy, ckpt, _config("er"), tmp_path / "b", [["task_a"]], [], input_store=backbone
         )
+
+    def missing(source_file, demo_key, t):
+        raise InputError(f"raw replay: demo file {source_file} not found (pass --data DIR holding it)")
+
+    with pytest.raises(InputError, match="not found"):  # before stage 1 trains, not after
+        train_lifelong(
+            latent, policy, ckpt, _config("er"), tmp_path / "d", [["task_a"]], [], missing, backbone
+        )
     # a backbone store of other demonstrations (other actions for the same demo keys) is refused
     other = FeatureStore.create(
         tmp_path / "other.zarr",
@@ -353,7 +361,7 @@ def test_trainable_front_inputs_are_checked(stores, pretrained, tmp_path):
     with pytest.raises(InputError, match=r"task\(s\) \['task_b'\] not in the store"):
         FrontWindows(latent, other, TASKS, 8)
     # nothing was written for the refused runs
-    assert not any((tmp_path / d).exists() for d in ("a", "b", "c"))
+    assert not any((tmp_path / d).exists() for d in ("a", "b", "c", "d"))
 
 
 def test_cli_lifelong_trains_the_front_from_the_input_store(pretrained, tmp_path, capsys):

@@ -26,7 +26,8 @@ class IFAConfig:
 
 @dataclass
 class LifelongConfig:
-    """Optimisation and replay settings of the lifelong stages (the decoder and head are trained)."""
+    """Optimisation and replay settings of the lifelong stages (what trains is the algorithm's: the decoder and
+    head, or for sequential and er everything pretraining trains)."""
 
     suite: str = "libero_object"
     algo: str = "mlr_ifa"

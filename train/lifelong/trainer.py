@@ -127,6 +127,9 @@ def train_lifelong(
             f"--algo {config.algo} keeps raw data in its buffer: its size is read from the demonstration files "
             "(--data DIR)"
         )
+    first = store.steps_of(task_ids=[t for s in stage_tasks for t in s])[:1]
+    if algorithm.raw_buffer and frame_loader is not None and len(first):
+        raw_step_bytes(store, frame_loader, int(first[0]))  # a missing demo file fails now, not after stage 1
     set_trainable(policy, algorithm.trains_front)
     _write_run_file(
         out, config, pretrain_checkpoint, store, stages, base_tasks, policy, algorithm, input_store
