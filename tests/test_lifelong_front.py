@@ -380,3 +380,34 @@ def test_cli_lifelong_trains_the_front_from_the_input_store(pretrained, tmp_path
     run = LifelongRunDir(tmp_path / "run")
     assert run.trains_front and run.meta["input_store"]["url"] == str(backbone.url)
     assert "front" in run.stage_state(0)
+
+
+def test_run_dirs_made_before_the_trainable_records(stores, pretrained, tmp_path):
+    """A frozen-front run made before run.json recorded what trains still resumes; a sequential run of that age
+    (it trained the back only) is refused by name instead of being continued with a training front."""
+    _config_, ckpt = pretrained
+    latent, backbone = stores
+    run_file = tmp_path / "run" / "run.json"
+    train_lifelong(latent, _policy(ckpt), ckpt, _config("mlr"), tmp_path / "run", [["task_a"]], [])
+    meta = json.loads(run_file.read_text())
+    for key in ("trainable", "parameters", "input_store"):
+        del meta[key]
+    run_file.write_text(json.dumps(meta))
+    assert len(
+        train_lifelong(latent, _policy(ckpt), ckpt, _config("mlr"), tmp_path / "run", [["task_a"]], [])
+    )
+    meta["algo"] = meta["config"]["algo"] = "sequential"
+    run_file.write_text(json.dumps(meta))
+    with pytest.raises(
+        InputError, match=r"trained only the decoder and head \(that is sequential_frozen now\)"
+    ):
+        train_lifelong(
+            latent,
+            _policy(ckpt),
+            ckpt,
+            _config("sequential"),
+            tmp_path / "run",
+            [["task_a"]],
+            [],
+            input_store=backbone,
+        )
