@@ -546,7 +546,7 @@ class FeatureStore:
                 raise InputError(f"{where}: array {name!r} has dtype {value.dtype}, store holds {spec.dtype}")
             with np.errstate(over="ignore"):  # a value out of the dtype's range becomes inf: refused below
                 checked[name] = value.astype(spec.dtype, copy=False)
-            if checked[name].dtype.kind == "f" and not (finite := np.isfinite(checked[name])).all():
+            if checked[name].dtype.kind == "f" and not (finite := integrity.finite(checked[name])).all():
                 raise InputError(
                     f"{where}: array {name!r} holds non-finite values ({_first_bad(finite)}; "
                     f"{int((~finite).sum())} value(s)); refusing to write them into {self.url}"

@@ -85,7 +85,7 @@ def scan(store: FeatureStore, decode: bool = True, block_bytes: int = BLOCK_BYTE
                     except Exception as err:
                         damage.append(Damage(i, name, f"does not decode ({integrity.describe_error(err)})"))
                         continue
-                if values.dtype.kind == "f" and not (finite := np.isfinite(values)).all():
+                if values.dtype.kind == "f" and not (finite := integrity.finite(values)).all():
                     step = int(np.argwhere(~finite)[0][0])
                     damage.append(Damage(i, name, f"holds non-finite values (first at step {step})"))
                     continue

@@ -9,6 +9,7 @@ import h5py
 import numpy as np
 
 from featurestore.errors import InputError
+from pipeline.demos.reader import check_finite
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")
 
@@ -54,7 +55,9 @@ class HDF5FrameLoader:
         for key in OBS_KEYS:
             if key not in obs:
                 raise InputError(f"{source}: {demo_key}: missing obs key {key!r}")
-            out[key] = obs[key][unique][np.searchsorted(unique, t)]
+            rows = obs[key][unique]
+            check_finite(source, demo_key, f"obs/{key}", rows, unique)  # NaN/inf never reach a loss
+            out[key] = rows[np.searchsorted(unique, t)]
         self.frames_read += len(t)
         return out
 

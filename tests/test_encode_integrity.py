@@ -223,3 +223,14 @@ def test_the_pretraining_frames_store_refuses_non_finite_demos_before_writing(tm
     with pytest.raises(DemoFormatError, match=rf"{bad}: demo_1: dataset 'obs/joint_states' holds non-finite"):
         build_frames_store(str(data), "libero_object", TASKS[:1], str(path), DemoCounts())
     assert not path.exists()
+
+
+def test_raw_frame_replay_refuses_non_finite_proprio(tmp_path):
+    from pipeline.raw_frames import HDF5FrameLoader
+
+    bad = write_demo_file(tmp_path / "x_demo.hdf5", demos=2, seed=0, bad=("obs/joint_states", 1, np.inf))
+    loader = HDF5FrameLoader()
+    assert loader(str(bad), "demo_0", np.array([0, 2]))["joint_states"].shape == (2, 7)
+    with pytest.raises(DemoFormatError, match=rf"{bad}: demo_1: dataset 'obs/joint_states' .*inf at step 1"):
+        loader(str(bad), "demo_1", np.array([2, 1, 1]))
+    loader.close()

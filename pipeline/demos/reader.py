@@ -107,7 +107,7 @@ class DemoFile:
                 **optional,
             }.items():
                 if values is not None:
-                    _check_finite(self.path, key, name, values)
+                    check_finite(self.path, key, name, values)
             return Demo(
                 key=key,
                 obs=obs,
@@ -130,28 +130,32 @@ class DemoFile:
                 g = f["data"][key]
                 for name in datasets:
                     if name in g:
-                        _check_finite(self.path, key, name, g[name][()])
+                        check_finite(self.path, key, name, g[name][()])
 
     def demos(self, obs_keys: Sequence[str] | None = None) -> Iterator[Demo]:
         for key in self.demo_keys:
             yield self.demo(key, obs_keys)
 
 
-def _check_finite(path: Path, key: str, name: str, values: np.ndarray) -> None:
-    """``DemoFormatError`` if float dataset ``name`` of demo ``key`` holds NaN or inf."""
+def check_finite(
+    path: str | Path, key: str, name: str, values: np.ndarray, steps: np.ndarray | None = None
+) -> None:
+    """``DemoFormatError`` if float dataset ``name`` of demo ``key`` holds NaN or inf; ``values`` are rows
+    ``steps`` of the dataset (default: all of it, from step 0)."""
     values = np.asarray(values)
-    if values.dtype.kind != "f":
+    if values.dtype.kind != "f" or values.ndim == 0:
         return
     finite = np.isfinite(values)
     if finite.all():
         return
     where = np.argwhere(~finite)[0]
     value = values[tuple(where)]
-    steps = int((~finite.reshape(len(values), -1)).any(axis=1).sum()) if values.ndim else 1
+    step = int(where[0] if steps is None else np.asarray(steps)[where[0]])
+    bad = int((~finite.reshape(len(values), -1)).any(axis=1).sum())
     raise DemoFormatError(
-        f"{path}: {key}: dataset {name!r} holds non-finite values ({value} at step {where[0]}"
+        f"{path}: {key}: dataset {name!r} holds non-finite values ({value} at step {step}"
         + (f", column {where[1]}" if len(where) > 1 else "")
-        + f"; {steps} of {len(values)} steps); fix or regenerate the file"
+        + f"; {bad} of {len(values)} {'steps' if steps is None else 'steps read'}); fix or regenerate the file"
     )
 
 
