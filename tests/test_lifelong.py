@@ -166,6 +166,19 @@ def test_every_step_loss_with_replay_and_ifa(tmp_path, tiny_policy_ckpt):
     assert LifelongRunDir(tmp_path / "run").config["loss_steps"] == "all"
 
 
+def _overwrite_actions(url, actions: np.ndarray) -> None:
+    """Write ``actions`` (NaN allowed) around the store's writer, which refuses them, and record their checksums:
+    readers refuse data that differs from what was committed (docs/reliability.md)."""
+    from featurestore import integrity
+
+    store = FeatureStore.open(url, mode="a")
+    store.array("actions")[:] = actions
+    eps, sums, column = store.episodes(), store.checksums, list(store.specs).index("actions")
+    for i, start, n in zip(eps.id, eps.start, eps.length, strict=True):
+        sums[i, column] = integrity.checksum(actions[start : start + n])
+    store.record_checksums(eps.id.tolist(), sums[eps.id])
+
+
 @pytest.mark.parametrize("algo", ["er_frozen", "mlr", "mlr_ifa"])
 def test_replayed_windows_supervise_only_the_actions_the_buffer_holds(algo, tmp_path, tiny_policy_ckpt):
     """The buffer is B = {(H_n, a_n)}: an old task's actions outside it are poisoned with NaN in the store and
@@ -191,7 +204,7 @@ def test_replayed_windows_supervise_only_the_actions_the_buffer_holds(algo, tmp_
     def second_stage(poisoned: np.ndarray, out: str) -> StageSummary:
         actions = clean.copy()
         actions[poisoned] = np.nan
-        FeatureStore.open(url, mode="a").array("actions")[:] = actions
+        _overwrite_actions(url, actions)
         shutil.copytree(tmp_path / "stage1" / "stages", tmp_path / out / "stages")  # stage 1 is resumed
         summaries = train_lifelong(
             FeatureStore.open(url),
