@@ -40,3 +40,18 @@ def tiny_demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     status = next(iter(summary["tasks"].values()))["status"]
     assert status == "done", f"tiny demo generation failed: {summary}"
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained ``tiny``-preset policy saved as a checkpoint (torch seed 0): an encoder for small stores."""
+    import torch
+
+    from train.checkpoint import save_checkpoint
+    from train.config import PRESETS
+    from train.policy import Policy
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 0})
+    return path

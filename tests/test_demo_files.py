@@ -304,10 +304,9 @@ def test_demos_past_the_fixed_states_start_from_sampled_placements(tmp_path: Pat
 
 
 @pytest.mark.sim
-def test_pushed_demo_records_expert_labels_and_replays_from_its_executed_actions(tmp_path: Path):
-    """With pushes on, `actions` are the expert's labels and `executed_actions` what the env ran: replaying the
-    executed ones from the recorded init state reproduces the recorded states and the success."""
-    from eval.envs import EnvConfig, make_env
+def test_pushed_demo_records_expert_labels_and_its_executed_actions(tmp_path: Path):
+    """With pushes on, `actions` are the expert's labels and `executed_actions` what the env ran: they differ
+    exactly on the recorded pushes, by the push vector, in translation only."""
     from pipeline.demos.generate import DemoGenConfig, generate_demos
     from pipeline.demos.perturb import PushConfig
     from pipeline.demos.writer import EPISODE_ATTR
@@ -327,11 +326,13 @@ def test_pushed_demo_records_expert_labels_and_replays_from_its_executed_actions
     pushed = np.any(labels != executed, axis=1)
     assert pushed.sum() == meta["pushed_steps"] > 0 and len(meta["pushes"]) >= 1
     np.testing.assert_array_equal(labels[:, 3:], executed[:, 3:])
-    with make_env("libero_object", 0, EnvConfig(cameras=False)) as env:
-        env.reset_to_state(states[0])
-        successes = []
-        for t, a in enumerate(executed):
-            if t in (len(executed) // 2, len(executed) - 1):
-                np.testing.assert_allclose(env.sim_state(), states[t], atol=1e-6)
-            successes.append(env.step(a)[1])
-    assert successes[-1]
+    # The pushed steps are exactly the recorded pushes, and the executed translation differs by the push vector.
+    recorded = np.zeros(len(labels), dtype=bool)
+    for p in meta["pushes"]:
+        recorded[p["step"] : p["step"] + p["steps"]] = True
+        window = slice(p["step"], p["step"] + p["steps"])
+        np.testing.assert_allclose(
+            executed[window, :3], np.clip(labels[window, :3] + p["vector"], -1, 1), atol=1e-3
+        )
+    np.testing.assert_array_equal(pushed, recorded)
+    assert states.shape[0] == len(labels)

@@ -15,7 +15,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-import torch
 import zarr
 
 import pipeline.encode
@@ -76,15 +75,8 @@ def data_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    from train.checkpoint import save_checkpoint
-    from train.config import PRESETS
-    from train.policy import Policy
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    save_checkpoint(path, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 0})
-    return path
+def checkpoint(tiny_checkpoint: Path) -> Path:
+    return tiny_checkpoint
 
 
 def config(checkpoint: Path, data: Path, store: Path) -> EncodeConfig:

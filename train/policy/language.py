@@ -13,6 +13,7 @@ from torch import nn
 
 from featurestore.errors import InputError
 from train.config import LanguageConfig
+from train.policy.lora import with_lora
 
 
 def _check_vocab(tokenizer, where: str, min_size: int) -> None:
@@ -87,15 +88,7 @@ class ClipTextEncoder(nn.Module):
         self.dim = int(model.config.hidden_size)
         self.is_frozen = config.lora_rank == 0
         if not self.is_frozen:
-            from peft import LoraConfig, get_peft_model
-
-            lora = LoraConfig(
-                r=config.lora_rank,
-                lora_alpha=config.lora_alpha,
-                lora_dropout=config.lora_dropout,
-                target_modules=list(config.lora_targets),
-            )
-            model = get_peft_model(model, lora)
+            model = with_lora(model, config)
         self.model = model
 
     def train(self, mode: bool = True) -> ClipTextEncoder:

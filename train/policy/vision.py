@@ -12,6 +12,7 @@ from featurestore.errors import InputError
 from train.config import VisionConfig
 from train.policy.efficientnet_lite import INPUT_MEAN, INPUT_STD, load_pretrained_lite0
 from train.policy.images import to_upright_float
+from train.policy.lora import with_lora
 
 log = logging.getLogger(__name__)
 
@@ -68,15 +69,7 @@ class ClipBackbone(nn.Module):
         self.feature_shape = (int(tower.config.hidden_size),)
         self.is_frozen = config.lora_rank == 0
         if not self.is_frozen:
-            from peft import LoraConfig, get_peft_model
-
-            lora = LoraConfig(
-                r=config.lora_rank,
-                lora_alpha=config.lora_alpha,
-                lora_dropout=config.lora_dropout,
-                target_modules=list(config.lora_targets),
-            )
-            tower = get_peft_model(tower, lora)
+            tower = with_lora(tower, config)
         self.tower = tower
         self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
         self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
