@@ -7,13 +7,11 @@ task 0 with 3 demos and lifelong task 6 with 11 (demo_10 sorts after demo_9, not
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-import h5py
-import numpy as np
 import pytest
 import zarr
+from synthetic_demos import write_demo_file
 
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore
@@ -26,36 +24,11 @@ PROTOCOL = get_protocol("libero_object")
 BASE, LIFELONG = task_name(PROTOCOL.base[0]), task_name(PROTOCOL.lifelong[0])
 
 
-def _write_demo_file(path: Path, demos: int, seed: int) -> None:
-    rng = np.random.default_rng(seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "w") as f:
-        data = f.create_group("data")
-        data.attrs["problem_info"] = json.dumps({"language_instruction": f"do {path.stem}"})
-        data.attrs["env_args"] = json.dumps({"env_name": "Libero_Floor_Manipulation", "env_kwargs": {}})
-        data.attrs["bddl_file_name"] = f"{path.stem}.bddl"
-        for i in range(demos):
-            g = data.create_group(f"demo_{i}")
-            g["actions"] = rng.uniform(-1, 1, (STEPS, 7))
-            g["states"] = rng.normal(size=(STEPS, 10))
-            g["robot_states"] = rng.normal(size=(STEPS, 9))
-            g["rewards"] = g["dones"] = np.array([0, 1], dtype=np.uint8)
-            for cam in ("agentview_rgb", "eye_in_hand_rgb"):
-                g[f"obs/{cam}"] = rng.integers(0, 255, (STEPS, 128, 128, 3), dtype=np.uint8)
-            g["obs/joint_states"] = rng.normal(size=(STEPS, 7))
-            g["obs/gripper_states"] = rng.normal(size=(STEPS, 2))
-            for key, width in (("ee_states", 6), ("ee_pos", 3), ("ee_ori", 3)):
-                g[f"obs/{key}"] = rng.normal(size=(STEPS, width))
-            g.attrs["num_samples"] = STEPS
-        data.attrs["num_demos"] = demos
-        data.attrs["total"] = demos * STEPS
-
-
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("demos")
-    _write_demo_file(root / "libero_object" / f"{BASE}_demo.hdf5", demos=3, seed=0)
-    _write_demo_file(root / "libero_object" / f"{LIFELONG}_demo.hdf5", demos=11, seed=1)
+    write_demo_file(root / "libero_object" / f"{BASE}_demo.hdf5", demos=3, seed=0, steps=STEPS)
+    write_demo_file(root / "libero_object" / f"{LIFELONG}_demo.hdf5", demos=11, seed=1, steps=STEPS)
     return root
 
 

@@ -9,13 +9,12 @@ damaged episodes, which gives the undamaged store back byte for byte.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import zarr
+from synthetic_demos import write_demo_file as _write
 
 import pipeline.encode
 from featurestore.store import FeatureStore, StoreDamaged
@@ -31,35 +30,7 @@ TASKS = [task_name(PROTOCOL.base[0]), task_name(PROTOCOL.base[1])]
 
 
 def write_demo_file(path: Path, demos: int, seed: int, bad: tuple[str, int, float] | None = None) -> Path:
-    """A demo file; ``bad`` = (dataset, demo index, value) puts ``value`` at step 1, column 0 of it."""
-    rng = np.random.default_rng(seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "w") as f:
-        data = f.create_group("data")
-        data.attrs["problem_info"] = json.dumps({"language_instruction": f"do {path.stem}"})
-        data.attrs["env_args"] = json.dumps({"env_name": "Libero_Floor_Manipulation", "env_kwargs": {}})
-        data.attrs["bddl_file_name"] = f"{path.stem}.bddl"
-        for i in range(demos):
-            arrays = {
-                "actions": rng.uniform(-1, 1, (STEPS, 7)),
-                "states": rng.normal(size=(STEPS, 10)),
-                "robot_states": rng.normal(size=(STEPS, 9)),
-                "obs/joint_states": rng.normal(size=(STEPS, 7)),
-                "obs/gripper_states": rng.normal(size=(STEPS, 2)),
-                "obs/ee_states": rng.normal(size=(STEPS, 6)),
-            }
-            if bad is not None and bad[1] == i:
-                arrays[bad[0]][1, 0] = bad[2]
-            g = data.create_group(f"demo_{i}")
-            for key, value in arrays.items():
-                g[key] = value
-            g["rewards"] = g["dones"] = np.array([0, 0, 1], dtype=np.uint8)
-            for cam in ("agentview_rgb", "eye_in_hand_rgb"):
-                g[f"obs/{cam}"] = rng.integers(0, 255, (STEPS, 128, 128, 3), dtype=np.uint8)
-            g.attrs["num_samples"] = STEPS
-        data.attrs["num_demos"] = demos
-        data.attrs["total"] = demos * STEPS
-    return path
+    return _write(path, demos, seed, STEPS, bad)
 
 
 def demo_path(root: Path, task: int) -> Path:
