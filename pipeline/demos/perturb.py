@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from featurestore.errors import InputError
-from pipeline.experts.motion import GRIP_OPEN, POS_SCALE
+from pipeline.experts.motion import GRIP_OPEN
 
 # Separates the push stream from the expert's own perturbation stream drawn from the same attempt seed.
 PUSH_STREAM = 0x5055_5348
@@ -45,11 +45,6 @@ class PushConfig:
     @property
     def enabled(self) -> bool:
         return self.rate > 0.0
-
-    @property
-    def offset_m(self) -> float:
-        """Approximate steady offset from the expert's target during a push, metres."""
-        return self.magnitude * POS_SCALE
 
 
 class ActionPusher:
