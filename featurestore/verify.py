@@ -70,7 +70,7 @@ def scan(store: FeatureStore, decode: bool = True, block_bytes: int = BLOCK_BYTE
                 except Exception:  # some chunk of the block is damaged: read its episodes one by one
                     data = None
             for i, s, n in zip(ids.tolist(), starts.tolist(), lengths.tolist(), strict=True):
-                gone = [m for m in range(s // rows, (s + n - 1) // rows + 1) if m in missing]
+                gone = [m for m in integrity.shards_of([s], [n], rows).tolist() if m in missing]
                 if gone:
                     key = integrity.shard_key(arr, gone[0])
                     damage.append(Damage(i, name, f"shard {key} is missing (its rows read back as zeros)"))
