@@ -98,6 +98,23 @@ def batch_language(
     return feats.new_zeros(len(instructions), feats.shape[1]).index_copy(0, tasks, feats)
 
 
+class TaskLanguage:
+    """Language features [T, D_lang] of a store's instructions for a batch of windows: computed once, without
+    grad, while the text tower is frozen; per batch with grad (``batch_language``) while text LoRA trains."""
+
+    def __init__(self, instructions: list[str]) -> None:
+        self.instructions = instructions
+        self._frozen: torch.Tensor | None = None
+
+    def __call__(self, policy: Policy, data: StepData, windows: np.ndarray) -> torch.Tensor:
+        if policy.front.language_trains:
+            return batch_language(policy, data, windows, self.instructions)
+        if self._frozen is None:
+            with torch.no_grad():
+                self._frozen = policy.front.language_features(self.instructions).float()
+        return self._frozen
+
+
 def lr_lambda(config: TrainConfig, total_steps: int):
     """Linear warm-up, then ``schedule`` (linear or cosine decay to 0, or constant)."""
 
@@ -154,11 +171,7 @@ def pretrain(
     data = StepData(store, task_ids, config.window)
     if not state:
         policy.front.state_encoder.set_normalisation(data.proprio[torch.from_numpy(data.steps)])
-    instructions = [t.instruction for t in store.tasks]
-    language = None  # with text LoRA: recomputed per batch (batch_language)
-    if not policy.front.language_trains:
-        with torch.no_grad():
-            language = policy.front.language_features(instructions).float()
+    language = TaskLanguage([t.instruction for t in store.tasks])
     parameters = policy.trainable_parameters()
     optimizer = torch.optim.AdamW(parameters, lr=tc.lr, weight_decay=tc.weight_decay)
     batches_per_epoch = math.ceil(len(epoch_order(data, tc, 0)) / tc.batch_size)
@@ -190,8 +203,7 @@ def pretrain(
         )
         for lo in bar:
             windows = data.windows[order[lo : lo + tc.batch_size]]
-            lang = batch_language(policy, data, windows, instructions) if language is None else language
-            H = window_tokens(policy, data, windows, lang)
+            H = window_tokens(policy, data, windows, language(policy, data, windows))
             rows, valid = target_steps(windows, tc.loss_steps)
             loss = policy.back.nll(H, data.actions[rows], valid)
             optimizer.zero_grad(set_to_none=True)

@@ -120,7 +120,7 @@ class FrontWindows:
     def __init__(
         self, index_store: FeatureStore, input_store: FeatureStore, task_names: list[str], window: int
     ) -> None:
-        from train.pretrain import StepData
+        from train.pretrain import StepData, TaskLanguage
 
         self.input_store = input_store
         missing = [n for n in task_names if n not in {t.name for t in input_store.tasks}]
@@ -131,8 +131,7 @@ class FrontWindows:
             )
         self.data = StepData(input_store, [input_store.task_id(n) for n in task_names], window)
         self.row_map = _row_map(index_store, input_store, task_names)
-        self.instructions = [t.instruction for t in input_store.tasks]
-        self._language: torch.Tensor | None = None
+        self.language = TaskLanguage([t.instruction for t in input_store.tasks])
         self.steps_encoded = 0
 
     @property
@@ -149,18 +148,11 @@ class FrontWindows:
 
     def windows(self, policy: torch.nn.Module, index: np.ndarray) -> torch.Tensor:
         """H [*index.shape, M, E] through ``policy.front`` (with grad where the front trains)."""
-        from train.pretrain import batch_language, window_tokens
+        from train.pretrain import window_tokens
 
         rows = self.rows(index)
-        if policy.front.language_trains:  # text LoRA trains: recompute with grad for the batch's tasks
-            language = batch_language(policy, self.data, rows, self.instructions)
-        else:
-            if self._language is None:
-                with torch.no_grad():
-                    self._language = policy.front.language_features(self.instructions).float()
-            language = self._language
         self.steps_encoded += len(np.unique(rows))
-        return window_tokens(policy, self.data, rows, language)
+        return window_tokens(policy, self.data, rows, self.language(policy, self.data, rows))
 
 
 def _row_map(index_store: FeatureStore, input_store: FeatureStore, task_names: list[str]) -> np.ndarray:
