@@ -7,6 +7,7 @@ import json
 
 import pytest
 import torch
+from synthetic_stores import empty_latent_store
 
 from featurestore.errors import InputError
 from train.checkpoint import load_checkpoint, save_checkpoint
@@ -327,26 +328,18 @@ def test_trainable_front_lifelong_stages_train_and_save_the_lora_adapters(clip_d
     the buffer's raw data is sized from the frames store."""
     import numpy as np
 
-    from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore
+    from featurestore.store import EpisodeMeta
     from train.checkpoint import trained_front_state
     from train.lifelong.config import LIFELONG_PRESETS
     from train.lifelong.rundir import LifelongRunDir
     from train.lifelong.trainer import train_lifelong
-    from train.policy import TOKEN_LAYOUT
 
     torch.manual_seed(0)
     config = _config(clip_dir, lora_rank=8)
     ckpt = save_checkpoint(tmp_path / "policy.pt", Policy(config), config, {})
     policy = load_checkpoint(ckpt)[0]
     frames = _frames_store(tmp_path / "frames.zarr")
-    E = config.embed_dim
-    latent = FeatureStore.create(
-        tmp_path / "latents.zarr",
-        {"latents": ArraySpec((NUM_TOKENS, E), "float16"), "actions": ArraySpec((7,), "float32")},
-        {"E": E, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
-        fingerprint=policy.front.fingerprint(),
-        language_dim=E,
-    )
+    latent = empty_latent_store(tmp_path / "latents.zarr", policy)
     episodes = frames.episodes()
     with torch.no_grad():
         language = policy.front.language_features(INSTRUCTIONS)

@@ -10,9 +10,10 @@ import json
 import numpy as np
 import pytest
 import torch
+from synthetic_stores import empty_latent_store
 
 from featurestore.replay import ReplayBuffer
-from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, valid_steps
+from featurestore.store import EpisodeMeta, FeatureStore, TaskInfo, valid_steps
 from pipeline.cli import main as cli_main
 from train.checkpoint import save_checkpoint
 from train.config import preset
@@ -20,7 +21,7 @@ from train.lifelong.algorithms import ALGORITHMS
 from train.lifelong.config import LIFELONG_PRESETS
 from train.lifelong.rundir import LifelongRunDir
 from train.lifelong.trainer import StageSummary, train_lifelong
-from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
+from train.policy import NUM_TOKENS, Policy
 from train.protocols import get_protocol, task_name
 
 TASKS = ["task_a", "task_b", "task_c"]
@@ -37,20 +38,9 @@ def tiny_policy_ckpt(tmp_path_factory):
     return policy, config, path
 
 
-def _empty_store(url, policy, config) -> FeatureStore:
-    E = config.embed_dim
-    return FeatureStore.create(
-        url,
-        {"latents": ArraySpec((NUM_TOKENS, E), "float16"), "actions": ArraySpec((7,), "float32")},
-        {"E": E, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
-        fingerprint=policy.front.fingerprint(),
-        language_dim=E,
-    )
-
-
 def _make_store(url, policy, config, tasks=TASKS, suite="libero_object") -> FeatureStore:
     E = config.embed_dim
-    store = _empty_store(url, policy, config)
+    store = empty_latent_store(url, policy)
     rng = np.random.default_rng(0)
     for k, name in enumerate(tasks):
         language = rng.normal(size=E).astype(np.float32)
@@ -302,7 +292,7 @@ def test_raw_replay_rebuilds_the_stored_latent_windows(tmp_path, tiny_policy_ckp
     from train.lifelong.data import LatentWindows, RawFrameWindows
 
     policy, config, _ = tiny_policy_ckpt
-    store = _empty_store(tmp_path / "store.zarr", policy, config)
+    store = empty_latent_store(tmp_path / "store.zarr", policy)
     with torch.no_grad():
         language = policy.front.language_features([f"do {name}" for name in TASKS[:2]])
         for tid, name in enumerate(TASKS[:2]):

@@ -11,6 +11,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from synthetic_stores import empty_latent_store
 
 from featurestore.errors import InputError
 from featurestore.replay import ReplayBuffer, ReplayConfig
@@ -21,7 +22,7 @@ from train.lifelong.config import LIFELONG_PRESETS
 from train.lifelong.data import FrontWindows, LatentWindows
 from train.lifelong.rundir import LifelongRunDir
 from train.lifelong.trainer import train_lifelong
-from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
+from train.policy import Policy
 from train.policy.front import is_pretrained_key
 
 TASKS = ["task_a", "task_b"]
@@ -56,14 +57,7 @@ def _stores(root, config, ckpt, names: list[str]) -> tuple[FeatureStore, Feature
     backbone store's inputs. The backbone store lists its tasks in the other order and holds one more demo."""
     policy = _policy(ckpt)
     shape = tuple(policy.front.backbone_feature_shape)
-    E = config.embed_dim
-    latent = FeatureStore.create(
-        root / "latents.zarr",
-        {"latents": ArraySpec((NUM_TOKENS, E), "float16"), "actions": ArraySpec((7,), "float32")},
-        {"E": E, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
-        fingerprint=policy.front.fingerprint(),
-        language_dim=E,
-    )
+    latent = empty_latent_store(root / "latents.zarr", policy)
     backbone = FeatureStore.create(
         root / "backbone.zarr",
         {
