@@ -34,6 +34,7 @@ from eval.records import (
     success_matrix,
     success_rates,
 )
+from eval.render_lod import lod_identity
 from eval.tables import RunKey, write_episodes_table, write_matrix_tables
 from eval.workers import ActorSource, EpisodeJob
 from featurestore.errors import InputError
@@ -204,6 +205,9 @@ def make_plan(
         "max_steps_per_suite": {s: config.steps_for(s) for s in sorted({j.spec.suite for j in jobs})},
         "env": to_dict(env_config) if dataclasses.is_dataclass(env_config) else repr(env_config),
     }
+    render = getattr(env_config, "render", None)
+    if render is not None:  # the level and its revision: a resumed eval must render as its records did
+        settings["render_lod"] = lod_identity(render.lod)
     return EvalPlan(Path(out), jobs, settings)
 
 

@@ -4,8 +4,9 @@ A LIBERO scene draws ~300k triangles into 16k pixels, and render time is linear 
 rewrites a scene's MJCF before it is compiled:
 
 - every mesh asset whose geoms are all visual-only (``contype = conaffinity = 0``) and that has more than
-  ``RenderLod.mesh_max_faces`` faces is replaced by a quadric-decimated copy (``fast-simplification``),
-  written once to an on-disk cache keyed by the source file's hash, its scale and the LOD settings;
+  ``RenderLod.mesh_max_faces`` faces is replaced by a copy decimated with MeshLab's texture-aware quadric
+  edge collapse (``pymeshlab``), written once to an on-disk cache keyed by the source file's hash, its scale
+  and the LOD settings;
 - every file texture larger than ``RenderLod.texture_max_size`` is replaced by a downscaled PNG (same cache).
 
 Physics is untouched: collision geoms keep their meshes, and because visual meshes with a density add mass
@@ -32,7 +33,7 @@ from featurestore.errors import InputError
 log = logging.getLogger(__name__)
 
 #: Bump when the decimation or the file format changes, so stale cache entries are never reused.
-LOD_CACHE_VERSION = 8
+LOD_CACHE_VERSION = 9
 
 #: Where decimated meshes and downscaled textures are kept (override with ``MLR_IFA_CACHE``).
 DEFAULT_CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "mlr_ifa" / "render_lod"
@@ -69,6 +70,33 @@ LOD_LEVELS: dict[str, RenderLod] = {
     "full": RenderLod(),
     "fast": RenderLod(mesh_max_faces=1500, texture_max_size=512),
 }
+
+
+#: Revision of what the named levels other than ``full`` build. Artefacts record ``lod_identity``, so frames
+#: made by an older revision are never taken for today's (revision 1: decimation without texture awareness).
+LOD_REVISION = 2
+
+
+def lod_identity(name: str) -> str:
+    """What demo files, stores and checkpoints record for frames rendered at level ``name``: ``full`` (the
+    assets as shipped, which never change) or ``fast@2`` (the level and its revision)."""
+    lod_level(name)
+    return name if name == "full" else f"{name}@{LOD_REVISION}"
+
+
+def level_of_identity(recorded: str) -> str:
+    """The level to render at for frames recorded as ``recorded`` (an ``lod_identity``); frames of an older
+    revision are refused (a bare ``fast`` is revision 1, recorded before revisions were)."""
+    name, _, revision = recorded.partition("@")
+    if name in LOD_LEVELS and lod_identity(name) == recorded:
+        return name
+    if name in LOD_LEVELS:
+        raise InputError(
+            f"frames rendered at render LOD {recorded!r}, revision {revision or 1} of {name!r}; this version "
+            f"renders {lod_identity(name)!r}: regenerate the demonstrations, or pass --render-lod to evaluate "
+            "at another level knowingly"
+        )
+    raise InputError(f"unknown recorded render LOD {recorded!r}; expected one of {', '.join(LOD_LEVELS)}")
 
 
 def lod_level(name: str) -> RenderLod:
@@ -113,29 +141,23 @@ class MeshData:
     normals: np.ndarray | None = None  # [V, 3]
     texcoords: np.ndarray | None = None  # [V, 2]
 
-    def attributes(self) -> np.ndarray:
-        return np.concatenate(
-            [a for a in (self.normals, self.texcoords) if a is not None]
-            or [np.zeros((len(self.vertices), 0))],
-            axis=1,
-        )
 
-    def with_attributes(self, vertices: np.ndarray, faces: np.ndarray, attributes: np.ndarray) -> MeshData:
-        nn = 0 if self.normals is None else 3
-        normals = attributes[:, :nn] if nn else None
-        if normals is not None:
-            normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        texcoords = attributes[:, nn : nn + 2] if self.texcoords is not None else None
-        return MeshData(vertices, faces, normals, texcoords)
+@dataclass
+class Surface:
+    """A mesh as one connected surface for the decimator: vertices welded by position, the texture
+    coordinates kept per face corner (a seam is then two corners of one vertex, not a cut in the surface)."""
+
+    vertices: np.ndarray  # [V, 3]
+    faces: np.ndarray  # [F, 3]
+    corner_uv: np.ndarray | None  # [F, 3, 2]
+    flat: bool  # shaded with its face normals (MuJoCo's own when a file has none)
 
 
-def mesh_data(model: object, mesh_id: int) -> MeshData:
-    """A compiled mesh's corners welded into a connected surface, in the asset's scaled frame.
+def mesh_surface(model: object, mesh_id: int) -> Surface:
+    """A compiled mesh as a ``Surface`` in the asset's scaled frame.
 
     MuJoCo recentres and rotates a mesh into its inertial frame at compile time; ``mesh_pos``/``mesh_quat``
-    undo that, so the written mesh compiles back to the same place. Corners are welded where position,
-    texcoord and normal agree, so texture seams and sharp edges stay. Meshes whose normals are the flat face
-    normals (MuJoCo's own, when a file has none) keep no normals, and MuJoCo recomputes them the same way.
+    undo that, so the written mesh compiles back to the same place.
     """
     m = model
     va, nv = m.mesh_vertadr[mesh_id], m.mesh_vertnum[mesh_id]
@@ -143,57 +165,101 @@ def mesh_data(model: object, mesh_id: int) -> MeshData:
     rot = _quat_to_mat(m.mesh_quat[mesh_id])
     vert = np.asarray(m.mesh_vert[va : va + nv], dtype=np.float64) @ rot.T + np.asarray(m.mesh_pos[mesh_id])
     face = np.asarray(m.mesh_face[fa : fa + nf], dtype=np.int64)
-    corners = {"pos": vert[face].reshape(-1, 3)}
     na, nn = m.mesh_normaladr[mesh_id], m.mesh_normalnum[mesh_id]
     normal = np.asarray(m.mesh_normal[na : na + nn], dtype=np.float64) @ rot.T
     corner_normals = normal[np.asarray(m.mesh_facenormal[fa : fa + nf], dtype=np.int64)]  # [F, 3, 3]
-    tri = vert[face]
-    face_normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    face_normal /= np.maximum(np.linalg.norm(face_normal, axis=1, keepdims=True), 1e-12)
-    flat = np.mean(np.einsum("fk,fck->fc", face_normal, corner_normals) > 0.999) > 0.99
-    if not flat:
-        # Rounded for the weld (smooth normals differ in the last bits between a vertex's corners); the
-        # welded vertex gets its corners' mean normal below.
-        corners["normal"] = np.round(corner_normals.reshape(-1, 3), 2)
+    flat = bool(np.mean(np.einsum("fk,fck->fc", face_normals(vert, face), corner_normals) > 0.999) > 0.99)
+    corner_uv = None
     ta, nt = m.mesh_texcoordadr[mesh_id], m.mesh_texcoordnum[mesh_id]
     if ta >= 0 and nt > 0:
         uv = np.asarray(m.mesh_texcoord[ta : ta + nt], dtype=np.float64)
-        corners["uv"] = uv[np.asarray(m.mesh_facetexcoord[fa : fa + nf], dtype=np.int64)].reshape(-1, 2)
-    unique, inverse = np.unique(np.concatenate(list(corners.values()), axis=1), axis=0, return_inverse=True)
-    faces = inverse.reshape(-1, 3)
-    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+        corner_uv = uv[np.asarray(m.mesh_facetexcoord[fa : fa + nf], dtype=np.int64)]
+    return Surface(vert, face, corner_uv, flat)
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> np.ndarray:
+    """Per-face normals (``unit=False``: scaled by twice the face area)."""
+    tri = vertices[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-15) if unit else n
+
+
+def crease_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: float = 40.0) -> np.ndarray:
+    """Per-corner normals [F, 3, 3]: the area-weighted mean of the normals of the faces around the corner's
+    vertex that lie within ``crease_deg`` of the corner's own face, so curved surfaces shade smoothly and
+    sharp edges stay sharp."""
+    weighted = face_normals(vertices, faces, unit=False)
+    unit = face_normals(vertices, faces)
+    corner_vertex = faces.reshape(-1)
+    corner_face = np.repeat(np.arange(len(faces)), 3)
+    # Every (corner, face sharing the corner's vertex) pair, through the faces sorted by vertex.
+    order = np.argsort(corner_vertex, kind="stable")
+    starts = np.searchsorted(corner_vertex[order], np.arange(len(vertices)))
+    counts = np.bincount(corner_vertex, minlength=len(vertices))
+    reps = counts[corner_vertex]
+    pair_corner = np.repeat(np.arange(len(corner_vertex)), reps)
+    offsets = np.arange(len(pair_corner)) - np.repeat(np.cumsum(reps) - reps, reps)
+    pair_face = corner_face[order[starts[corner_vertex[pair_corner]] + offsets]]
+    agrees = np.einsum("pk,pk->p", unit[corner_face[pair_corner]], unit[pair_face]) >= np.cos(
+        np.deg2rad(crease_deg)
+    )
+    out = np.zeros((len(corner_vertex), 3))
+    np.add.at(out, pair_corner[agrees], weighted[pair_face[agrees]])
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-15)
+    return out.reshape(-1, 3, 3)
+
+
+def decimate(surface: Surface, max_faces: int) -> MeshData:
+    """Quadric edge-collapse decimation (MeshLab's, through ``pymeshlab``) to at most ``max_faces`` faces.
+
+    A textured surface goes through MeshLab's texture-aware variant, which weighs each collapse by the
+    texture-coordinate error as well as the geometric one and keeps every face corner's coordinate, so
+    seams stay where they were. The result's normals are recomputed with a crease angle (none for a
+    flat-shaded mesh: MuJoCo recomputes those the same way), and vertices are split wherever their
+    corners differ in normal or texcoord (MSH stores attributes per vertex).
+    """
+    import pymeshlab
+
+    faces = surface.faces.astype(np.int32)
+    meshes = pymeshlab.MeshSet()
+    if surface.corner_uv is None:
+        meshes.add_mesh(pymeshlab.Mesh(vertex_matrix=surface.vertices, face_matrix=faces))
+    else:
+        # pymeshlab takes per-wedge texcoords only from a mesh whose faces name a texture; per-vertex ones,
+        # transferred, do: so split the vertices at the seams, transfer, and weld them back.
+        corners = np.concatenate([surface.vertices[surface.faces], surface.corner_uv], axis=2).reshape(-1, 5)
+        unique, inverse = np.unique(corners, axis=0, return_inverse=True)
+        meshes.add_mesh(
+            pymeshlab.Mesh(
+                vertex_matrix=unique[:, :3],
+                face_matrix=inverse.reshape(-1, 3).astype(np.int32),
+                v_tex_coords_matrix=unique[:, 3:],
+            )
+        )
+        meshes.compute_texcoord_transfer_vertex_to_wedge()
+    meshes.meshing_merge_close_vertices(threshold=pymeshlab.PureValue(1e-9))
+    meshes.meshing_remove_null_faces()
+    decimation = dict(targetfacenum=max_faces, preservenormal=True, qualitythr=0.3)
+    if surface.corner_uv is None:
+        meshes.meshing_decimation_quadric_edge_collapse(**decimation)
+    else:
+        meshes.meshing_decimation_quadric_edge_collapse_with_texture(**decimation)
+    meshes.meshing_remove_unreferenced_vertices()
+    out = meshes.current_mesh()
+    vertices, faces = out.vertex_matrix(), out.face_matrix().astype(np.int64)
+    parts = [vertices[faces]]  # [F, 3, 3]
+    if not surface.flat:
+        parts.append(np.round(crease_normals(vertices, faces), 5))
+    if surface.corner_uv is not None:
+        parts.append(out.wedge_tex_coord_matrix().reshape(-1, 3, 2))
+    unique, inverse = np.unique(
+        np.concatenate(parts, axis=2).reshape(len(faces) * 3, -1), axis=0, return_inverse=True
+    )
     normals = None
-    if "normal" in corners:
-        normals = np.zeros((len(unique), 3))
-        np.add.at(normals, inverse, corner_normals.reshape(-1, 3))
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    nn = 0 if normals is None else 3
-    return MeshData(unique[:, :3], faces, normals, unique[:, 3 + nn : 5 + nn] if "uv" in corners else None)
-
-
-def decimate(mesh: MeshData, max_faces: int, neighbours: int = 8) -> MeshData:
-    """Quadric decimation to about ``max_faces`` faces. Each new vertex takes the normal and texcoord of the
-    nearest original vertex, among its ``neighbours`` nearest, whose normal agrees with the new faces around
-    it (so a vertex on one wall of a thin shell never gets the other wall's normal)."""
-    import fast_simplification
-    from scipy.spatial import cKDTree
-
-    points, tris = fast_simplification.simplify(mesh.vertices, mesh.faces, target_count=max_faces)
-    points, tris = np.asarray(points, dtype=np.float64), np.asarray(tris, dtype=np.int64)
-    attributes = mesh.attributes()
-    k = min(neighbours, len(mesh.vertices))
-    _, near = cKDTree(mesh.vertices).query(points, k=k)
-    near = near.reshape(len(points), k)
-    choice = near[:, 0]
-    if mesh.normals is not None:
-        corner = points[tris]
-        side = np.zeros((len(points), 3))
-        for c in range(3):  # area-weighted normal of the new faces at each vertex
-            np.add.at(side, tris[:, c], np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]))
-        agrees = np.einsum("vkd,vd->vk", mesh.normals[near], side) > 0
-        first = np.where(agrees.any(axis=1), agrees.argmax(axis=1), 0)
-        choice = near[np.arange(len(points)), first]
-    return mesh.with_attributes(points, tris, attributes[choice])
+    if not surface.flat:
+        normals = unique[:, 3:6] / np.maximum(np.linalg.norm(unique[:, 3:6], axis=1, keepdims=True), 1e-12)
+    texcoords = unique[:, -2:] if surface.corner_uv is not None else None
+    return MeshData(unique[:, :3], inverse.reshape(-1, 3), normals, texcoords)
 
 
 def write_msh(path: Path, mesh: MeshData) -> None:
@@ -281,7 +347,7 @@ def apply_lod(xml: str, full_model: object, lod: RenderLod, out_dir: Path | None
             scale = mesh.get("scale", "1 1 1")
             target = out_dir / f"{Path(file).stem}-{_source_key(Path(file), scale, lod.mesh_max_faces)}.msh"
             if not target.exists():
-                write_msh(target, decimate(mesh_data(full_model, mesh_id), lod.mesh_max_faces))
+                write_msh(target, decimate(mesh_surface(full_model, mesh_id), lod.mesh_max_faces))
             mesh.set("file", str(target))
             mesh.attrib.pop("scale", None)  # the decimated vertices are already scaled
             replaced["meshes"] += 1

@@ -9,6 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
+from featurestore.errors import InputError
 from pipeline.demos import DemoFileWriter, DemoFormatError, Episode, find_demo_files, open_demo_file
 from pipeline.demos.writer import partial_path
 
@@ -208,6 +209,31 @@ def test_writer_resumes_partial_and_publishes_atomically(tmp_path: Path):
     np.testing.assert_array_equal(demo.obs["agentview_rgb"], _episode(3, 1).obs["agentview_rgb"])
     np.testing.assert_array_equal(demo.rewards, [0, 0, 1])
     assert demo.rewards.dtype == np.uint8 and demo.actions.dtype == np.float64
+
+
+def test_writer_refuses_to_resume_a_partial_made_with_other_data_settings(tmp_path: Path):
+    from pipeline.demos.writer import GENERATION_ATTR
+
+    final = tmp_path / "libero_object" / f"{TASK}_demo.hdf5"
+
+    def header(lod: str, workers: int) -> dict:
+        generation = {"render_lod": lod, "config": {"env": {"camera_size": 128}, "workers": workers}}
+        return {GENERATION_ATTR: json.dumps(generation)}
+
+    w = DemoFileWriter(final, header("fast@1", workers=1))
+    w.append(_episode(4, 0))
+    w.close()
+    w = DemoFileWriter(final, header("fast@1", workers=2))  # settings that do not change a demo: resumed
+    assert w.num_demos == 1
+    w.close()
+    with pytest.raises(InputError, match=r"\.partial: its demos were generated with other render_lod"):
+        DemoFileWriter(final, header("fast@2", workers=1))
+    assert json.loads(_partial_attrs(partial_path(final))[GENERATION_ATTR])["render_lod"] == "fast@1"
+
+
+def _partial_attrs(path: Path) -> dict:
+    with h5py.File(path, "r") as f:
+        return dict(f["data"].attrs)
 
 
 def _layout(path: Path) -> tuple[set[str], set[str], dict[str, tuple]]:

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
+from eval.render_lod import LOD_REVISION, level_of_identity, lod_identity
 from featurestore.errors import InputError
 
 
@@ -76,15 +80,37 @@ def test_texture_factor_keeps_grid_cells_whole():
 
 
 def test_decimate_keeps_shape_and_texcoords():
-    from eval.render_lod import MeshData, decimate
+    from eval.render_lod import Surface, decimate
 
     verts, faces, uv = _sphere()
-    out = decimate(MeshData(verts, faces, None, uv), 500)
-    assert len(out.faces) <= 510 and out.faces.max() < len(out.vertices)
+    out = decimate(Surface(verts, faces, uv[faces], flat=False), 500)
+    assert len(out.faces) <= 500 and out.faces.max() < len(out.vertices)
     radius = np.linalg.norm(out.vertices, axis=1)
     assert np.abs(radius - 0.05).max() < 0.004  # still the sphere
     assert out.texcoords is not None and out.texcoords.shape == (len(out.vertices), 2)
-    assert out.texcoords.min() >= 0 and out.texcoords.max() <= 1
+    assert out.texcoords.min() >= -0.01 and out.texcoords.max() <= 1.01
+    # Smooth shading survives: every normal points outwards, along the radius.
+    assert out.normals is not None
+    assert np.einsum("vk,vk->v", out.normals, out.vertices / radius[:, None]).min() > 0.9
+    # Texture-aware: where the sphere's texture is continuous (away from the u = 0/1 seam and the poles),
+    # a decimated vertex keeps the texcoord of the point it sits on.
+    theta = np.arccos(np.clip(out.vertices[:, 2] / radius, -1, 1))
+    phi = np.mod(np.arctan2(out.vertices[:, 1], out.vertices[:, 0]), 2 * np.pi)
+    inner = (theta > 0.3) & (theta < np.pi - 0.3) & (phi > 0.3) & (phi < 2 * np.pi - 0.3)
+    np.testing.assert_allclose(
+        out.texcoords[inner], np.c_[phi / (2 * np.pi), theta / np.pi][inner], atol=0.02
+    )
+
+
+def test_crease_normals_keep_a_cube_sharp():
+    from eval.render_lod import crease_normals
+
+    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    faces = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    normals = crease_normals(corners, faces)
+    face = np.cross(corners[faces[:, 1]] - corners[faces[:, 0]], corners[faces[:, 2]] - corners[faces[:, 0]])
+    np.testing.assert_allclose(normals, np.repeat(face[:, None], 3, axis=1), atol=1e-12)  # one per side
 
 
 def test_lod_model_has_fewer_faces_and_identical_physics(tmp_path: Path):
@@ -138,16 +164,36 @@ def test_demo_files_record_render_lod_and_mixes_are_refused(tiny_demo_dir: Path,
     from eval.envs import suite_tasks
     from featurestore.store import TaskInfo
     from pipeline.demos.reader import find_demo_files, open_demo_file
+    from pipeline.demos.writer import GENERATION_ATTR
     from pipeline.encode import SourceTask, render_lod_of
 
     generated = find_demo_files(tiny_demo_dir, "libero_object")[suite_tasks("libero_object")[0].name]
     official = write_official_file(tmp_path / "official_demo.hdf5")
-    assert open_demo_file(generated).render_lod == "fast"
+    assert open_demo_file(generated).render_lod == lod_identity("fast") == f"fast@{LOD_REVISION}"
     assert open_demo_file(official).render_lod == "full"
     info = TaskInfo(name="t", instruction="i", suite="libero_object", split="base")
-    assert render_lod_of([SourceTask(info, generated)]) == "fast"
+    assert render_lod_of([SourceTask(info, generated)]) == lod_identity("fast")
     with pytest.raises(InputError, match="different levels of detail"):
         render_lod_of([SourceTask(info, generated), SourceTask(info, official)])
+    # A file generated before revisions were recorded names only the level: revision 1, another LOD.
+    legacy = shutil.copy(generated, tmp_path / "legacy_demo.hdf5")
+    with h5py.File(legacy, "a") as f:
+        generation = json.loads(f["data"].attrs[GENERATION_ATTR])
+        del generation["render_lod"]
+        f["data"].attrs[GENERATION_ATTR] = json.dumps(generation)
+    assert open_demo_file(legacy).render_lod == "fast@1"
+    with pytest.raises(InputError, match=r"fast@1 \(.*legacy_demo.hdf5\), fast@\d+ \("):
+        render_lod_of([SourceTask(info, legacy), SourceTask(info, generated)])
+
+
+def test_recorded_lod_identity_names_the_revision():
+    assert lod_identity("full") == "full" and level_of_identity("full") == "full"
+    assert level_of_identity(lod_identity("fast")) == "fast"
+    for old in ("fast", "fast@1"):  # frames of an older fast LOD are not today's
+        with pytest.raises(InputError, match=r"revision 1 of 'fast'.*regenerate"):
+            level_of_identity(old)
+    with pytest.raises(InputError, match="unknown recorded render LOD 'medium'"):
+        level_of_identity("medium")
 
 
 @pytest.mark.sim

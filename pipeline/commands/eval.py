@@ -103,6 +103,7 @@ def main(args: argparse.Namespace) -> int:
 def _render_lod(args: argparse.Namespace) -> str:
     """``--render-lod``, else the LOD of the frames the policy was trained on; a mismatch is logged, since
     data rendered one way must never be evaluated the other way without saying so."""
+    from eval.render_lod import level_of_identity, lod_identity
     from featurestore.errors import InputError
     from train.checkpoint import trained_render_lod
     from train.lifelong.rundir import LifelongRunDir
@@ -115,8 +116,8 @@ def _render_lod(args: argparse.Namespace) -> str:
                 f"no checkpoint {checkpoint} to read the training frames' LOD from: pass --render-lod"
             )
         log.info("rendering at LOD %r, the policy's training frames' (%s)", trained, checkpoint)
-        return trained
-    if trained is not None and args.render_lod != trained:
+        return level_of_identity(trained)
+    if trained is not None and lod_identity(args.render_lod) != trained:
         log.warning(
             "--render-lod %s: the policy was trained on frames rendered at %s", args.render_lod, trained
         )

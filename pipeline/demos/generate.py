@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from eval.render_lod import lod_identity
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
 from featurestore.processes import process_pool
@@ -241,6 +242,7 @@ def _header(env_spec: Any, cfg: DemoGenConfig) -> dict[str, Any]:
         "generator": "mlr-ifa pipeline demos (scripted experts)",
         "config": {k: v for k, v in to_dict(cfg).items() if k not in ("tasks",)},
         "max_steps": cfg.max_steps or DEFAULT_MAX_STEPS[cfg.suite],
+        "render_lod": lod_identity(cfg.env.render.lod),
     }
     return {
         "problem_info": json.dumps(problem_info),

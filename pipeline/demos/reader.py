@@ -65,20 +65,24 @@ class DemoFile:
 
     @property
     def render_lod(self) -> str:
-        """The render level of detail the frames were made at: generated files record it, and anything else
-        (LIBERO's official files, files generated before the setting existed) was rendered at ``full``."""
+        """The ``lod_identity`` of the frames: generated files record it, files generated before it was
+        recorded hold the level's name (revision 1 of a non-full level), anything else (LIBERO's official
+        files) was rendered at ``full``."""
         from pipeline.demos.writer import GENERATION_ATTR
 
         raw = self.attrs.get(GENERATION_ATTR)
         if raw is None:
             return "full"
         try:
-            render = json.loads(raw)["config"]["env"]["render"]
-        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            generation = json.loads(raw)
+            if "render_lod" in generation:
+                return str(generation["render_lod"])
+            lod = str(generation["config"]["env"]["render"].get("lod", "full"))
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as err:
             raise DemoFormatError(
                 f"{self.path}: data attribute {GENERATION_ATTR!r} is malformed ({err})"
             ) from None
-        return str(render.get("lod", "full"))
+        return lod if lod == "full" else f"{lod}@1"
 
     @property
     def total(self) -> int:

@@ -17,6 +17,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from featurestore.errors import InputError
 from pipeline.demos import schema
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,30 @@ def partial_path(final: Path) -> Path:
     return final.parent / f".{final.name}.partial"
 
 
+#: Generation settings that change what a demo holds: a partial file made with others is not resumed.
+DATA_SETTINGS = ("render_lod", "env", "push")
+
+
+def _data_settings(raw: Any) -> dict[str, Any]:
+    generation = json.loads(raw) if isinstance(raw, str | bytes) else dict(raw or {})
+    config = generation.get("config", {})
+    return {"render_lod": generation.get("render_lod"), "env": config.get("env"), "push": config.get("push")}
+
+
+def _check_resumable(partial: Path, recorded: Any, wanted: Any) -> None:
+    """Refuse to append demos made one way to a partial file whose demos were made another way."""
+    if recorded is None or wanted is None:
+        return
+    old, new = _data_settings(recorded), _data_settings(wanted)
+    differ = [k for k in DATA_SETTINGS if old[k] != new[k]]
+    if differ:
+        raise InputError(
+            f"{partial}: its demos were generated with other {', '.join(differ)} settings "
+            f"({', '.join(f'{k}={old[k]!r}' for k in differ)}; now {', '.join(f'{k}={new[k]!r}' for k in differ)}): "
+            "delete it, or generate into another --out"
+        )
+
+
 class DemoFileWriter:
     """Appends episodes to a demo file of one task; ``finish()`` publishes it."""
 
@@ -56,6 +81,12 @@ class DemoFileWriter:
         self.final.parent.mkdir(parents=True, exist_ok=True)
         self._file = self._open_partial()
         data = self._file.require_group("data")
+        if len(data):
+            try:
+                _check_resumable(self.partial, data.attrs.get(GENERATION_ATTR), header.get(GENERATION_ATTR))
+            except InputError:
+                self._file.close()
+                raise
         for name, value in header.items():
             data.attrs[name] = value if not isinstance(value, dict) else json.dumps(value)
         self._data = data
