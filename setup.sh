@@ -16,4 +16,8 @@ command -v "$PY" >/dev/null 2>&1 || PY=python3
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q torch==2.13.0
 .venv/bin/pip install -q -e ".[dev]"
+# robosuite warns in every process that imports it until it has a private macros file; its set-up script
+# (robosuite/scripts/setup_macros.py) makes one by copying the shipped defaults, unchanged, as this does.
+RS=$(.venv/bin/python -c "import os, robosuite; print(os.path.dirname(robosuite.__file__))" 2>/dev/null)
+[ -f "$RS/macros_private.py" ] || cp "$RS/macros.py" "$RS/macros_private.py"
 .venv/bin/python -c "import torch, zarr, libero.libero; print('set-up ok: torch', torch.__version__, 'zarr', zarr.__version__)"

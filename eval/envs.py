@@ -390,5 +390,5 @@ class TaskEnv:
 def make_env(suite: str, task: int | str, config: EnvConfig | None = None) -> TaskEnv:
     """Build the environment of ``task`` (index or name) of ``suite``."""
     spec = resolve_task(suite, task)
-    log.info("building env %s/%s", suite, spec.name)
+    log.debug("building env %s/%s", suite, spec.name)
     return TaskEnv(spec, config or EnvConfig())

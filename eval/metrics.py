@@ -144,7 +144,7 @@ def stage_of_task_from_stages(stages: Sequence[Sequence[int]], n_tasks: int, whe
 
 
 def load_matrix(path: str | Path) -> tuple[list[list[Any]], list[int] | None, dict[str, Any]]:
-    """Read a success-matrix JSON ``{"r": [[...]], "tasks"?: [...], "stages"?: [[...]]}``.
+    """Read a success-matrix JSON ``{"r": [[...]], "tasks"?: [...], "stages"?: [[...]]}`` of rates in [0, 1].
 
     Returns (rows, stage_of_task or None, the whole document). Raises ``MatrixError`` naming the file.
     """
@@ -158,6 +158,10 @@ def load_matrix(path: str | Path) -> tuple[list[list[Any]], list[int] | None, di
     if not isinstance(doc, dict) or "r" not in doc:
         raise MatrixError(f"{path}: missing key 'r' (expected {{\"r\": [[...], ...]}})")
     rows = _as_rows(doc["r"], str(path))
+    for i, row in enumerate(rows):  # a success-matrix file holds rates
+        for j, value in enumerate(row):
+            if isinstance(value, int | float) and not isinstance(value, bool) and not 0.0 <= value <= 1.0:
+                raise MatrixError(f"{path}: r[{i}][{j}] = {value!r} is not a success rate in [0, 1]")
     stage_of_task = None
     if doc.get("stages") is not None:
         stage_of_task = stage_of_task_from_stages(doc["stages"], len(rows[0]), str(path))

@@ -187,7 +187,7 @@ def table_markdown(table: dict[str, Any]) -> str:
         for suite in suites:
             cell = table[algo].get(suite)
             for key, _ in METRICS:
-                row.append(_fmt_cell(cell[key]) if cell else "NA")
+                row.append(_fmt_cell(cell[key]) if cell else "n/a")
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -227,7 +227,7 @@ def coverage_markdown(coverage: dict[str, dict[str, Any]]) -> list[str]:
 
 def _fmt_cell(c: dict[str, Any]) -> str:
     if c["mean"] is None:
-        return "NA"
+        return "n/a"
     return f"{c['mean']:.1f} ± {c['std']:.1f} (n={c['n']})"
 
 

@@ -238,7 +238,9 @@ def run_episodes(
     written: list[EpisodeRecord] = []
     if not todo:
         return written
-    bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=len(todo), desc="episodes", unit="ep", disable=None if progress else True, dynamic_ncols=True
+    )
 
     def record(rec: EpisodeRecord) -> None:
         episode_log.append(rec)

@@ -34,21 +34,43 @@ def _command_modules() -> dict[str, object]:
     return found
 
 
+def summary(doc: str | None) -> str:
+    """A module docstring's first sentence, however many lines it spans (the subcommand's one-line help)."""
+    paragraph = " ".join((doc or "").strip().split("\n\n")[0].split())
+    end = paragraph.find(". ")
+    return paragraph if end < 0 else paragraph[: end + 1]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pipeline",
         description="Lifelong imitation learning with Multimodal Latent Replay (MLR) and "
         "Incremental Feature Adjustment (IFA) on LIBERO.",
     )
+    parser.add_argument("-V", "--version", action="version", version=f"%(prog)s {_version()}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    # -v also after the subcommand; SUPPRESS keeps a subparser from resetting a -v given before it.
+    verbose = argparse.ArgumentParser(add_help=False)
+    verbose.add_argument(
+        "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module in _command_modules().items():
-        doc = (module.__doc__ or "").strip().splitlines()
-        help_text = doc[0] if doc else ""
-        p = sub.add_parser(name, help=help_text, description=(module.__doc__ or "").strip())
+        p = sub.add_parser(
+            name, help=summary(module.__doc__), description=(module.__doc__ or "").strip(), parents=[verbose]
+        )
         module.add_arguments(p)
         p.set_defaults(_main=module.main)
     return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mlr-ifa")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown (not installed)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

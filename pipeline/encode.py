@@ -505,7 +505,10 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     total = sum(j.length for j in jobs)
     first_done, steps_after_first = None, 0
     results = _results(config, jobs)
-    with tqdm(total=total, unit="step", desc="encode", disable=not jobs) as bar, contextlib.closing(results):
+    with (
+        tqdm(total=total, unit="step", desc="encode", disable=None if jobs else True) as bar,
+        contextlib.closing(results),
+    ):
         for episode_id, data in results:  # closed on any exception: the cluster stops before it propagates
             store.write_episode(episode_id, data)
             bar.update(len(data["actions"]))

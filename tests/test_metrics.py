@@ -113,7 +113,8 @@ def test_cli_json_and_table(tmp_path, capsys):
     assert out == {"fwt": pytest.approx(0.9), "nbt": pytest.approx(0.25), "auc": pytest.approx(0.8)}
     assert cli_main(["metrics", path]) == 0
     table = capsys.readouterr().out
-    assert "milk" in table and "mean" in table and "0.25" in table
+    assert "milk" in table and "mean" in table and "NBT %" in table
+    assert "25.0" in table.splitlines()[-1]  # the mean NBT, in percent as eval and report print it
 
 
 def test_cli_single_task_prints_null(tmp_path, capsys):
@@ -135,6 +136,8 @@ def test_cli_stages_key(tmp_path, capsys):
         ("{not json", "not valid JSON"),
         ({"r": [[1.0, None], [0.5, 1.0]], "tasks": ["a"]}, "'tasks'"),
         ({"r": [[1.0, None], [0.5, 1.0]], "stages": [[0], [0]]}, "repeated"),
+        ({"r": [[1.0, None], [-0.4, 1.0]]}, "r[1][0] = -0.4 is not a success rate in [0, 1]"),
+        ({"r": [[1.5]]}, "r[0][0] = 1.5 is not a success rate"),
     ],
 )
 def test_cli_bad_input_names_file(tmp_path, capsys, doc, message):

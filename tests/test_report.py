@@ -77,7 +77,7 @@ def test_aggregate_mean_std_over_seeds(runs):
     assert lines[0].startswith("| Method | LIBERO-OBJECT FWT")
     assert "LIBERO-GOAL AUC" in lines[0]
     assert lines[2].startswith("| er | 70.0 ± 10.0 (n=2)")
-    assert lines[2].endswith("NA | NA | NA |")  # er has no LIBERO-GOAL runs
+    assert lines[2].endswith("n/a | n/a | n/a |")  # er has no LIBERO-GOAL runs
     assert lines[3].startswith("| mlr_ifa | 90.0 ± 0.0 (n=1) | 0.0 ± 0.0 (n=1)")
 
 

@@ -199,7 +199,9 @@ def pretrain(
         order = epoch_order(data, tc, epoch)
         total, count = 0.0, 0
         bar = tqdm(
-            range(0, len(order), tc.batch_size), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress
+            range(0, len(order), tc.batch_size),
+            desc=f"epoch {epoch + 1}/{tc.epochs}",
+            disable=None if progress else True,
         )
         for lo in bar:
             windows = data.windows[order[lo : lo + tc.batch_size]]

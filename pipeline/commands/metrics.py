@@ -1,9 +1,9 @@
 """Compute FWT / NBT / AUC from a success-matrix JSON file.
 
 MATRIX.json is {"r": [[...], ...]} with r[i][j] the success rate on lifelong task j after stage i (entries
-j > i ignored; may be null). Optional keys: "tasks" (column names) and "stages" (list, per stage, of the task
-columns it learns, for stages with several new tasks). Output is in the input's units; NBT is null when
-undefined (a single task).
+j > i ignored; may be null), a success rate in [0, 1]. Optional keys: "tasks" (column names) and "stages"
+(list, per stage, of the task columns it learns, for stages with several new tasks). The table is in percent,
+as eval and report print it; --json gives fractions. NBT is n/a (null in JSON) when undefined (a single task).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def main(args: argparse.Namespace) -> int:
     _, _, doc = load_matrix(args.matrix)
     names = doc.get("tasks") or [f"task {j}" for j in range(len(metrics.fwt_per_task))]
     width = max(len(n) for n in [*names, "mean"])
-    print(f"{'task':<{width}}  {'FWT':>8}  {'NBT':>8}  {'AUC':>8}")
+    print(f"{'task':<{width}}  {'FWT %':>8}  {'NBT %':>8}  {'AUC %':>8}")
     for name, f, n, a in zip(
         names, metrics.fwt_per_task, metrics.nbt_per_task, metrics.auc_per_task, strict=True
     ):
@@ -40,4 +40,4 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _fmt(x: float | None) -> str:
-    return f"{'n/a':>8}" if x is None or math.isnan(x) else f"{x:8.4g}"
+    return f"{'n/a':>8}" if x is None or math.isnan(x) else f"{100 * x:8.1f}"

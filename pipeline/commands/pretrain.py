@@ -197,7 +197,7 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos
         metas += [EpisodeMeta(task_id, n, str(task.path), key, success=True) for key, n in keys]
     ids = store.plan(metas)
     committed = store.committed
-    for episode_id, meta in tqdm(list(zip(ids, metas, strict=True)), desc="frames store"):
+    for episode_id, meta in tqdm(list(zip(ids, metas, strict=True)), desc="frames store", disable=None):
         if committed[episode_id]:
             continue
         obs, actions = read_episode(meta.source_file, meta.demo_key)

@@ -321,7 +321,7 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
 
     by_index = {r.spec.index: r for r in runs}
     total_needed = sum(max(r.wanted - r.kept, 0) for r in runs if r.status == "running")
-    bar = tqdm(total=total_needed, desc=f"demos {cfg.suite}", unit="demo")
+    bar = tqdm(total=total_needed, desc=f"demos {cfg.suite}", unit="demo", disable=None)
     t_start = time.perf_counter()
 
     def handle(res: AttemptResult) -> None:

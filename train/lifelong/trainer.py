@@ -469,7 +469,9 @@ def _fit(
     back.train()
     if trains_front:
         ctx.policy.front.train()  # the frozen encoders keep themselves in eval mode
-    progress = tqdm(total=total, desc=f"stage {summary.stage + 1} ({config.algo})", unit="step", leave=False)
+    progress = tqdm(
+        total=total, desc=f"stage {summary.stage + 1} ({config.algo})", unit="step", leave=False, disable=None
+    )
     for _epoch in range(config.epochs):
         order = rng.permutation(len(steps))
         bc_sum, ifa_sum, ifa_n = 0.0, 0.0, 0
