@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from eval.labels import short_task_names, wrapped
 from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
 from eval.tables import (
     RUN_TABLES,
@@ -247,13 +248,15 @@ def _matrix_percent(r: list[list[float | None]]) -> np.ndarray:
     return np.array([[np.nan if x is None else 100 * x for x in row] for row in r], dtype=float)
 
 
-def _draw_matrix(ax: Any, r: np.ndarray, title: str) -> Any:
-    """Success-matrix heatmap (percent, blank where not evaluated) on ``ax``; returns the image."""
+def _draw_matrix(ax: Any, r: np.ndarray, title: str, tasks: list[str]) -> Any:
+    """Success-matrix heatmap (percent, blank where not evaluated) on ``ax``, its columns labelled with the
+    tasks' short names; returns the image."""
     image = ax.imshow(r, vmin=0, vmax=100, cmap="viridis")
     for (i, j), value in np.ndenumerate(r):
         if not np.isnan(value):
             ax.text(j, i, f"{value:.0f}", ha="center", va="center", color="white" if value < 60 else "black")
-    ax.set_xticks(range(r.shape[1]), [f"T{j + 1}" for j in range(r.shape[1])])
+    labels = [f"T{j + 1}\n{wrapped(name)}" for j, name in enumerate(short_task_names(tasks))]
+    ax.set_xticks(range(r.shape[1]), labels, fontsize=7)
     ax.set_yticks(range(r.shape[0]), [f"stage {i + 1}" for i in range(r.shape[0])])
     ax.set_xlabel("lifelong task")
     ax.set_title(title, fontsize=9)
@@ -268,8 +271,8 @@ def plot_heatmap(res: RunResult, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     r = _matrix_percent(res.r)
-    fig, ax = plt.subplots(figsize=(1.2 + 0.9 * r.shape[1], 1.0 + 0.7 * r.shape[0]))
-    fig.colorbar(_draw_matrix(ax, r, res.label), ax=ax, label="success %")
+    fig, ax = plt.subplots(figsize=(1.6 + 1.0 * r.shape[1], 1.6 + 0.7 * r.shape[0]), layout="constrained")
+    fig.colorbar(_draw_matrix(ax, r, res.label, res.tasks), ax=ax, label="success %")
     return save_figure_png(fig, path)
 
 
@@ -295,11 +298,13 @@ def plot_mean_heatmaps(results: list[RunResult], path: Path) -> Path | None:
     if sum(n for _, n in means.values()) < 2:
         return None
     rows, cols = next(iter(means.values()))[0].shape
-    size = (0.4 + (0.9 * cols + 0.6) * len(means), 1.2 + 0.7 * rows)
+    size = (0.4 + (1.0 * cols + 0.8) * len(means), 1.8 + 0.7 * rows)
     fig, axes = plt.subplots(1, len(means), figsize=size, layout="constrained")
     axes = np.atleast_1d(axes)
+    groups = _complete_runs_by_method(results)
     for ax, ((algo, suite), (r, n)) in zip(axes, means.items(), strict=True):
-        image = _draw_matrix(ax, r, f"{algo} ({SUITE_TITLES.get(suite, suite)}), {n} seed{'s' * (n > 1)}")
+        title = f"{algo} ({SUITE_TITLES.get(suite, suite)}), {n} seed{'s' * (n > 1)}"
+        image = _draw_matrix(ax, r, title, groups[algo, suite][0].tasks)
     fig.colorbar(image, ax=list(axes), label="mean success %")
     return save_figure_png(fig, path)
 

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from eval.labels import distinct_colours, short_task_names
 from featurestore.errors import InputError
 from featurestore.persist import atomic_path, save_figure_png
 
@@ -76,18 +77,21 @@ def plot_umap(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 6.5))
-    colours = plt.get_cmap("tab20")
-    for k, task_id in enumerate(np.unique(labels)):
+    fig, ax = plt.subplots(figsize=(9, 6.5), layout="constrained")
+    present = np.unique(labels)
+    colours = distinct_colours(len(present))
+    short = short_task_names(names)
+    for k, task_id in enumerate(present):
         sel = labels == task_id
-        marker = "x" if splits[task_id] == "lifelong" else "."
+        lifelong = splits[task_id] == "lifelong"
+        label = f"{short[task_id]} ({'lifelong' if lifelong else 'base'})"
         ax.scatter(
-            xy[sel, 0], xy[sel, 1], s=10, marker=marker, color=colours(k % 20), label=names[task_id][:48]
+            xy[sel, 0], xy[sel, 1], s=10, marker="x" if lifelong else ".", color=colours[k], label=label
         )
     ax.set_title(title, fontsize=9)
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5), markerscale=2)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5), markerscale=2)
     return save_figure_png(fig, path)
 
 

@@ -225,3 +225,18 @@ def test_umap_skips_runs_that_train_the_front(tmp_path):
     assert _first_frozen_front_run([seq]) is None
     with pytest.raises(InputError, match="trains the front"):
         stage_back(LifelongRunDir(seq), 0)
+
+
+def test_short_task_labels_keep_what_tells_tasks_apart():
+    from eval.labels import distinct_colours, short_task_names, wrapped
+    from train.protocols import get_protocol, task_name
+
+    objects = [task_name(ref) for ref in get_protocol("libero_object").lifelong]
+    assert short_task_names(objects) == ["butter", "milk", "chocolate pudding", "orange juice"]
+    goal = short_task_names([task_name(ref) for ref in get_protocol("libero_goal").lifelong])
+    assert goal[1] == "turn on stove" and len(set(goal)) == len(goal)
+    assert short_task_names(["put_the_bowl_on_the_stove"]) == ["put bowl on stove"]  # alone: fillers only
+    assert short_task_names(["a_b", "a_b"]) == ["b", "b"]  # never emptied
+    assert wrapped("put wine bottle on rack") == "put wine\nbottle on rack"
+    colours = distinct_colours(12)
+    assert len(set(colours)) == 12 and colours[0] != colours[1]
