@@ -12,7 +12,7 @@ from featurestore.errors import InputError
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, valid_steps
 from train.checkpoint import load_checkpoint
 from train.config import preset
-from train.policy import NUM_TOKENS, Policy
+from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
 from train.pretrain import StepData, pretrain, window_tokens
 
 torch.set_num_threads(1)
@@ -85,6 +85,26 @@ def test_window_tokens_match_per_step_tokens_with_start_padding(store):
                 assert torch.allclose(H[b, i], expected, atol=1e-5)
     assert H.shape == (3, L, NUM_TOKENS, policy.config.embed_dim)
     assert torch.equal(H[0, 0], H[0, -1])  # window at the episode start: first step repeated
+
+
+def test_proprio_noise_perturbs_only_the_state_token(store):
+    torch.manual_seed(0)
+    policy = Policy(preset("tiny")).eval()
+    data = StepData(store, [0, 1], policy.config.window)
+    policy.front.state_encoder.set_normalisation(data.proprio)
+    language = policy.front.language_features([t.instruction for t in store.tasks])
+    windows = data.windows[:4]
+    with torch.no_grad():
+        clean = window_tokens(policy, data, windows, language)
+        noisy = window_tokens(policy, data, windows, language, proprio_noise=0.5)
+    state = TOKEN_LAYOUT.index("state")
+    others = [i for i in range(NUM_TOKENS) if i != state]
+    assert torch.equal(noisy[:, :, others], clean[:, :, others])
+    assert not torch.allclose(noisy[:, :, state], clean[:, :, state])
+    with pytest.raises(InputError, match="train.proprio_noise"):
+        dataclasses.replace(
+            preset("tiny"), train=dataclasses.replace(preset("tiny").train, proprio_noise=-1.0)
+        )
 
 
 def _with_dropout(config):

@@ -113,6 +113,9 @@ class TrainConfig:
     # Which steps of a window the BC loss covers: the last (the acting position) or every step, each from its
     # causal prefix (LIBERO's BC-Transformer loss; L targets per window at the same decoder cost).
     loss_steps: str = "all"
+    # Std of Gaussian noise added to each standardised proprio input while pretraining (0 = none): a policy
+    # that can read the step of a trajectory off the arm's joints need not look; noise makes it look.
+    proprio_noise: float = 0.0
 
 
 @dataclass
@@ -145,6 +148,7 @@ def validate(config: PolicyConfig) -> None:
         (config.vision.orientation in ORIENTATIONS, f"vision.orientation must be one of {ORIENTATIONS}"),
         (config.train.schedule in SCHEDULES, f"train.schedule must be one of {SCHEDULES}"),
         (config.train.loss_steps in LOSS_STEPS, f"train.loss_steps must be one of {LOSS_STEPS}"),
+        (config.train.proprio_noise >= 0, "train.proprio_noise must be >= 0"),
         (0 <= config.vision.feature_block <= 16, "vision.feature_block must be in 0..16"),
         (config.embed_dim % config.decoder.heads == 0, "embed_dim must be divisible by decoder.heads"),
         (config.window >= 1, "window must be >= 1"),

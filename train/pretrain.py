@@ -79,12 +79,19 @@ class StepData:
 
 
 def window_tokens(
-    policy: Policy, data: StepData, windows: np.ndarray, language: torch.Tensor
+    policy: Policy, data: StepData, windows: np.ndarray, language: torch.Tensor, proprio_noise: float = 0.0
 ) -> torch.Tensor:
-    """Tokens of [B, L] windows of global rows -> H [B, L, M, E], the front run once per distinct step."""
+    """Tokens of [B, L] windows of global rows -> H [B, L, M, E], the front run once per distinct step.
+
+    ``proprio_noise`` > 0 adds Gaussian noise of that many standard deviations (per dimension, the state
+    encoder's) to each step's proprio input: training augmentation, one draw per distinct step."""
     rows, inverse = np.unique(windows.reshape(-1), return_inverse=True)
     av, eih = data.front_inputs(policy, rows)
-    tokens = policy.front.tokens(av, eih, data.proprio[rows], language[data.task_of_row[rows]])
+    proprio = data.proprio[rows]
+    if proprio_noise > 0:
+        std = policy.front.state_encoder.std
+        proprio = proprio.float() + proprio_noise * std * torch.randn(proprio.shape)
+    tokens = policy.front.tokens(av, eih, proprio, language[data.task_of_row[rows]])
     return tokens[torch.from_numpy(inverse)].reshape(*windows.shape, NUM_TOKENS, -1)
 
 
@@ -205,7 +212,7 @@ def pretrain(
         )
         for lo in bar:
             windows = data.windows[order[lo : lo + tc.batch_size]]
-            H = window_tokens(policy, data, windows, language(policy, data, windows))
+            H = window_tokens(policy, data, windows, language(policy, data, windows), tc.proprio_noise)
             rows, valid = target_steps(windows, tc.loss_steps)
             loss = policy.back.nll(H, data.actions[rows], valid)
             optimizer.zero_grad(set_to_none=True)

@@ -48,6 +48,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--loss-steps", choices=LOSS_STEPS, help="BC loss on the window's last step or on every step"
     )
     parser.add_argument(
+        "--proprio-noise",
+        type=float,
+        help="std (in standard deviations of each dimension) of Gaussian noise on the proprio inputs while"
+        " training (default 0: none)",
+    )
+    parser.add_argument(
         "--feature-block",
         type=int,
         help="EfficientNet-Lite0 block whose spatial map the front pools (0..15; cpu preset: 10, 8x8 at 128 px;"
@@ -85,6 +91,8 @@ def main(args: argparse.Namespace) -> int:
     train = dataclasses.replace(config.train, **{k: v for k, v in overrides.items() if v is not None})
     if args.loss_steps:
         train = dataclasses.replace(train, loss_steps=args.loss_steps)
+    if args.proprio_noise is not None:  # PolicyConfig validation names train.proprio_noise if negative
+        train = dataclasses.replace(train, proprio_noise=args.proprio_noise)
     config = dataclasses.replace(config, train=train)
     if args.clip:
         if config.vision.backbone != "clip":
