@@ -45,10 +45,19 @@ class RenderLod:
 
     mesh_max_faces: int | None = None
     texture_max_size: int | None = None
+    # A lower budget for the arm's links (meshes named ``robot0_*``; the gripper's are ``gripper0_*`` and
+    # keep ``mesh_max_faces``): large, smooth, untextured, ~40 of the scene's ~60 meshes. None: mesh_max_faces.
+    arm_max_faces: int | None = None
 
     def __post_init__(self) -> None:
-        if self.mesh_max_faces is not None and self.mesh_max_faces < 4:
-            raise InputError(f"RenderLod.mesh_max_faces must be >= 4 or None, got {self.mesh_max_faces}")
+        for name in ("mesh_max_faces", "arm_max_faces"):
+            value = getattr(self, name)
+            if value is not None and value < 4:
+                raise InputError(f"RenderLod.{name} must be >= 4 or None, got {value}")
+        if self.arm_max_faces is not None and self.mesh_max_faces is None:
+            raise InputError(
+                "RenderLod.arm_max_faces needs mesh_max_faces (the arm is decimated with the rest)"
+            )
         if self.texture_max_size is not None and self.texture_max_size < 8:
             raise InputError(f"RenderLod.texture_max_size must be >= 8 or None, got {self.texture_max_size}")
 
@@ -62,13 +71,22 @@ class RenderLod:
         for name, lod in LOD_LEVELS.items():
             if lod == self:
                 return name
-        return f"mesh_max_faces={self.mesh_max_faces},texture_max_size={self.texture_max_size}"
+        return (
+            f"mesh_max_faces={self.mesh_max_faces},arm_max_faces={self.arm_max_faces},"
+            f"texture_max_size={self.texture_max_size}"
+        )
+
+    def max_faces(self, mesh: str) -> int | None:
+        """The face budget of mesh asset ``mesh`` (None: kept as shipped)."""
+        if self.arm_max_faces is not None and mesh.startswith("robot0_"):
+            return self.arm_max_faces
+        return self.mesh_max_faces
 
 
 #: Named levels. ``full``: the assets as shipped (how LIBERO's official files were rendered).
 LOD_LEVELS: dict[str, RenderLod] = {
     "full": RenderLod(),
-    "fast": RenderLod(mesh_max_faces=1500, texture_max_size=512),
+    "fast": RenderLod(mesh_max_faces=1500, texture_max_size=512, arm_max_faces=400),
 }
 
 
@@ -342,12 +360,13 @@ def apply_lod(xml: str, full_model: object, lod: RenderLod, out_dir: Path | None
                 continue
             mesh_id = mujoco.mj_name2id(full_model, mujoco.mjtObj.mjOBJ_MESH, name)
             nf = int(full_model.mesh_facenum[mesh_id])
-            if nf <= lod.mesh_max_faces:
+            budget = lod.max_faces(name)
+            if budget is None or nf <= budget:
                 continue
             scale = mesh.get("scale", "1 1 1")
-            target = out_dir / f"{Path(file).stem}-{_source_key(Path(file), scale, lod.mesh_max_faces)}.msh"
+            target = out_dir / f"{Path(file).stem}-{_source_key(Path(file), scale, budget)}.msh"
             if not target.exists():
-                write_msh(target, decimate(mesh_surface(full_model, mesh_id), lod.mesh_max_faces))
+                write_msh(target, decimate(mesh_surface(full_model, mesh_id), budget))
             mesh.set("file", str(target))
             mesh.attrib.pop("scale", None)  # the decimated vertices are already scaled
             replaced["meshes"] += 1

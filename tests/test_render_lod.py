@@ -61,6 +61,10 @@ def test_render_lod_settings_are_validated():
         lod_level("medium")
     with pytest.raises(ValueError, match="mesh_max_faces"):
         RenderLod(mesh_max_faces=2)
+    with pytest.raises(ValueError, match="arm_max_faces needs mesh_max_faces"):
+        RenderLod(arm_max_faces=100)
+    fast = lod_level("fast")
+    assert fast.max_faces("robot0_link3_vis") == fast.arm_max_faces < fast.max_faces("gripper0_finger_vis")
     from eval.envs import RenderConfig
 
     with pytest.raises(ValueError, match="unknown render LOD"):
