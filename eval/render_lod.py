@@ -102,9 +102,16 @@ def lod_identity(name: str) -> str:
     return name if name == "full" else f"{name}@{LOD_REVISION}"
 
 
+def recorded_identity(recorded: str) -> str:
+    """A recorded LOD as an identity: a bare level name other than ``full`` (written before revisions were
+    recorded) is revision 1."""
+    return recorded if "@" in recorded or recorded == "full" else f"{recorded}@1"
+
+
 def level_of_identity(recorded: str) -> str:
     """The level to render at for frames recorded as ``recorded`` (an ``lod_identity``); frames of an older
     revision are refused (a bare ``fast`` is revision 1, recorded before revisions were)."""
+    recorded = recorded_identity(recorded)
     name, _, revision = recorded.partition("@")
     if name in LOD_LEVELS and lod_identity(name) == recorded:
         return name

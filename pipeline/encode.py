@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from eval.render_lod import recorded_identity
 from featurestore.errors import InputError
 from featurestore.persist import file_sha256, to_dict
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
@@ -275,6 +276,8 @@ def render_lod_of(tasks: Sequence[SourceTask]) -> str:
 def check_render_lod(store: FeatureStore, lod: str) -> None:
     """Record ``lod`` in a new store's attributes; refuse to add data of another LOD to an existing one."""
     recorded = store.attrs.get("render_lod")
+    if recorded is not None:
+        recorded = recorded_identity(recorded)  # a store written before revisions were recorded
     if recorded is None:
         store.set_attrs({"render_lod": lod})
     elif recorded != lod:

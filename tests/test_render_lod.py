@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from eval.render_lod import LOD_REVISION, level_of_identity, lod_identity
+from eval.render_lod import LOD_REVISION, level_of_identity, lod_identity, recorded_identity
 from featurestore.errors import InputError
 
 
@@ -192,6 +192,9 @@ def test_demo_files_record_render_lod_and_mixes_are_refused(tiny_demo_dir: Path,
 
 def test_recorded_lod_identity_names_the_revision():
     assert lod_identity("full") == "full" and level_of_identity("full") == "full"
+    assert recorded_identity("fast") == "fast@1" and recorded_identity(lod_identity("fast")) == lod_identity(
+        "fast"
+    )
     assert level_of_identity(lod_identity("fast")) == "fast"
     for old in ("fast", "fast@1"):  # frames of an older fast LOD are not today's
         with pytest.raises(InputError, match=r"revision 1 of 'fast'.*regenerate"):
