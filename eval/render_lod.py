@@ -111,13 +111,13 @@ def recorded_identity(recorded: str) -> str:
 def level_of_identity(recorded: str) -> str:
     """The level to render at for frames recorded as ``recorded`` (an ``lod_identity``); frames of an older
     revision are refused (a bare ``fast`` is revision 1, recorded before revisions were)."""
-    recorded = recorded_identity(recorded)
-    name, _, revision = recorded.partition("@")
-    if name in LOD_LEVELS and lod_identity(name) == recorded:
+    identity = recorded_identity(recorded)
+    name, _, revision = identity.partition("@")
+    if name in LOD_LEVELS and lod_identity(name) == identity:
         return name
     if name in LOD_LEVELS:
         raise InputError(
-            f"frames rendered at render LOD {recorded!r}, revision {revision or 1} of {name!r}; this version "
+            f"frames rendered at render LOD {identity!r}, revision {revision} of {name!r}; this version "
             f"renders {lod_identity(name)!r}: regenerate the demonstrations, or pass --render-lod to evaluate "
             "at another level knowingly"
         )
