@@ -458,7 +458,9 @@ class FeatureStore:
         """
         self._writable()
         idx = self._index
-        known = {(f, k): i for i, (f, k) in enumerate(zip(idx["source_file"], idx["demo_key"], strict=True))}
+        # Source files compared resolved: a data dir given relative once and absolute once holds the same files.
+        pairs = zip(idx["source_file"], idx["demo_key"], strict=True)
+        known = {(os.path.realpath(f), k): i for i, (f, k) in enumerate(pairs)}
         ids = np.empty(len(episodes), dtype=np.int64)
         new: list[EpisodeMeta] = []
         for j, ep in enumerate(episodes):
@@ -466,7 +468,7 @@ class FeatureStore:
                 raise InputError(f"{ep.source_file}:{ep.demo_key}: empty episode (length {ep.length})")
             if not 0 <= ep.task_id < len(self._tasks):
                 raise InputError(f"{ep.source_file}:{ep.demo_key}: unknown task id {ep.task_id}")
-            key = (ep.source_file, ep.demo_key)
+            key = (os.path.realpath(ep.source_file), ep.demo_key)
             if key in known:
                 i = known[key]
                 if idx["length"][i] != ep.length or idx["task_id"][i] != ep.task_id:

@@ -397,13 +397,17 @@ def check_demos(
         if task.info.name not in names:
             continue
         mine = episodes.task_id == names[task.info.name]
-        held = set(zip(episodes.source_file[mine], episodes.demo_key[mine], strict=True))
-        wanted = {(str(task.path), key) for key, _ in keys}
+        # Paths compared resolved: the same file given relative once and absolute once is the same file.
+        sources = zip(episodes.source_file[mine], episodes.demo_key[mine], strict=True)
+        held = {(os.path.realpath(f), k) for f, k in sources}
+        wanted = {(os.path.realpath(task.path), key) for key, _ in keys}
         if held and held != wanted:
+            other = sorted({f for f, _ in held} - {f for f, _ in wanted})
             raise InputError(
-                f"--store {store.url}: holds {len(held)} demonstrations of task {task.info.name!r}, "
-                f"--demos-{task.info.split} {_count(demos.of(task.info.split))} selects {len(wanted)} of "
-                f"{task.path}; use the same count or a new store"
+                f"--store {store.url}: holds {len(held)} demonstrations of task {task.info.name!r}"
+                + (f" from {', '.join(other)}" if other else "")
+                + f", --demos-{task.info.split} {_count(demos.of(task.info.split))} selects {len(wanted)} of "
+                f"{task.path}; use the same count and files or a new store"
             )
 
 

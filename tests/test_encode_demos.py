@@ -80,6 +80,18 @@ def test_a_store_without_the_record_is_checked_by_what_it_holds(checkpoint, data
     assert store.attrs["demos"] == {"base": None, "lifelong": None} and len(_keys(store, LIFELONG)) == 11
 
 
+def test_the_same_demo_files_given_by_a_relative_path_are_the_same_files(
+    checkpoint, data_dir, tmp_path, monkeypatch
+):
+    path = tmp_path / "rel.zarr"
+    run_encode(_config(checkpoint, data_dir, path, DemoCounts(lifelong=None)))
+    group = zarr.open_group(str(path), mode="r+")
+    group.attrs.put({k: v for k, v in group.attrs.asdict().items() if k != "demos"})  # checked by content
+    monkeypatch.chdir(data_dir.parent)
+    store = run_encode(_config(checkpoint, Path(data_dir.name), path, DemoCounts(lifelong=None)))
+    assert len(_keys(store, LIFELONG)) == 11
+
+
 def test_a_file_with_fewer_demos_than_asked_is_refused_by_option_name(checkpoint, data_dir, tmp_path, capsys):
     store = tmp_path / "s.zarr"
     argv = ["encode", "--checkpoint", str(checkpoint), "--data", str(data_dir), "--store", str(store)]
