@@ -217,11 +217,12 @@ def test_killed_twice_then_resumed_ends_where_the_uninterrupted_run_ends(finishe
     assert table == json.loads((reference / "report" / "report.json").read_text())["table"]
 
 
-def test_generated_goal_protocol_runs_the_tasks_with_an_expert(tmp_path):
-    """`pipeline run --suite libero_goal` with generated demos: the three base and three lifelong tasks with a
-    scripted expert, so three stages (the stove task has none), and the report names the task left out."""
+def test_generated_goal_protocol_runs_the_chosen_tasks_and_names_the_one_left_out(tmp_path):
+    """`pipeline run --suite libero_goal --tasks 1,2,4,6,8,9` with generated demos: three base and three
+    lifelong tasks, so three stages, and the report names the lifelong task left out (turning on the stove)."""
     out = tmp_path / "goal"
     argv = ["run", "--suite", "libero_goal", "--preset", "tiny", "--demos-base", "1", "--demos-lifelong", "1"]
+    argv += ["--tasks", "1,2,4,6,8,9"]
     argv += ["--algos", "mlr", "--episodes", "1", "--max-steps", str(MAX_STEPS), "--workers", "2"]
     proc = subprocess.run(
         [sys.executable, "-m", "pipeline.cli", *argv, "--out", str(out)],
