@@ -65,6 +65,10 @@ def test_unsupported_task_raises():
     from pipeline.experts import UnsupportedTaskError, make_expert, supported_tasks
 
     assert supported_tasks("libero_object") == list(range(10))
+    # LIBERO-GOAL 3 (drawer, then the bowl into it) and 5 (push the plate) have no reliable expert yet
+    assert supported_tasks("libero_goal") == [0, 1, 2, 4, 6, 7, 8, 9]
+    with pytest.raises(UnsupportedTaskError, match="no reliable scripted expert"):
+        make_expert(resolve_task("libero_goal", 5), seed=0)
     with pytest.raises(UnsupportedTaskError, match="no reliable scripted expert"):
         make_expert(resolve_task("libero_10", 0), seed=0)
 
@@ -82,3 +86,29 @@ def test_expert_succeeds_closed_loop():
         while not success and env.steps < env.max_steps and not expert.failed:
             _, success = env.step(expert.act(env))
         assert success, f"expert failed after {env.steps} steps (params {expert.params})"
+
+
+def _run_expert(suite: str, task: int, init: int, seed: int) -> None:
+    from eval.envs import EnvConfig, make_env
+    from pipeline.experts import make_expert
+
+    with make_env(suite, task, EnvConfig(cameras=False)) as env:
+        expert = make_expert(env.task, seed=seed)
+        env.reset(init)
+        expert.reset(env)
+        success = False
+        while not success and env.steps < env.max_steps and not expert.failed:
+            _, success = env.step(expert.act(env))
+        assert success, f"{env.task.name}: expert failed after {env.steps} steps (params {expert.params})"
+
+
+@pytest.mark.sim
+def test_drawer_expert_opens_the_middle_drawer():
+    """LIBERO-GOAL 0: grasp the handle, pull until LIBERO's Open predicate holds."""
+    _run_expert("libero_goal", 0, init=20, seed=1)
+
+
+@pytest.mark.sim
+def test_knob_expert_turns_on_the_stove():
+    """LIBERO-GOAL 7: grip the knob's fin, twist until LIBERO's Turnon predicate holds."""
+    _run_expert("libero_goal", 7, init=20, seed=1)

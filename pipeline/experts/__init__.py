@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from pipeline.experts.articulated import DrawerOpenExpert, KnobTurnExpert
 from pipeline.experts.base import Expert, UnsupportedTaskError
 from pipeline.experts.pick_place import PickPlaceExpert, PlaceTarget
 
@@ -56,6 +57,16 @@ _GOAL_PICK_PLACE = {
 }
 
 
+# Articulated fixtures: LIBERO's own joint thresholds (``default_open_ranges``, ``default_turnon_ranges``) decide
+# when the drawer counts as open and the stove as on.
+_GOAL_ARTICULATED: dict[str, Callable[[int], Expert]] = {
+    "open_the_middle_drawer_of_the_cabinet": lambda seed: DrawerOpenExpert(
+        "wooden_cabinet_1", "wooden_cabinet_1_middle_level", seed
+    ),
+    "turn_on_the_stove": lambda seed: KnobTurnExpert("flat_stove_1", "flat_stove_1_button", seed),
+}
+
+
 def _pick_place(obj: str, target: PlaceTarget) -> Callable[[int], Expert]:
     return lambda seed: PickPlaceExpert(obj, target, seed)
 
@@ -63,6 +74,7 @@ def _pick_place(obj: str, target: PlaceTarget) -> Callable[[int], Expert]:
 _REGISTRY: dict[tuple[str, str], Callable[[int], Expert]] = {
     **{("libero_object", name): _pick_place(obj, _BASKET) for name, obj in _OBJECT_TASKS.items()},
     **{("libero_goal", name): _pick_place(obj, target) for name, (obj, target) in _GOAL_PICK_PLACE.items()},
+    **{("libero_goal", name): factory for name, factory in _GOAL_ARTICULATED.items()},
 }
 
 

@@ -1,0 +1,387 @@
+"""Experts for articulated fixtures, from privileged joint state: pull a drawer open, turn a stove knob.
+
+Both read the fixture's joint (``qpos``, world axis, anchor) and the collision geoms of the moving part, and
+close the loop on the joint: a drawer is pulled by its handle until its slide joint is past LIBERO's "open"
+threshold, a knob is gripped by its fin and twisted until its hinge is past the "turned on" threshold. A grasp
+that slips (the hand no longer where the grasped part is) is retried from the approach a bounded number of
+times; then the expert gives up (``failed``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.experts import motion
+from pipeline.experts.base import Expert, Waypoint, WaypointFollower
+from pipeline.experts.scene import eef_pose
+
+PAD_BACK = 0.004  # finger pads' centres behind the grip site, towards the hand, metres
+
+# -- privileged joint / geometry queries ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointState:
+    """One hinge or slide joint in world terms."""
+
+    qpos: float
+    axis: np.ndarray  # (3,) world unit axis
+    anchor: np.ndarray  # (3,) world point on the axis
+    body: int  # MuJoCo id of the body the joint moves
+
+
+def _model_data(env: Any) -> tuple[Any, Any]:
+    return env.sim.model._model, env.sim.data._data
+
+
+def joint_state(env: Any, joint: str) -> JointState:
+    import mujoco
+
+    model, data = _model_data(env)
+    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)
+    if j < 0:
+        raise KeyError(f"no joint {joint!r} in the scene")
+    return JointState(
+        float(data.qpos[model.jnt_qposadr[j]]),
+        data.xaxis[j].copy(),
+        data.xanchor[j].copy(),
+        int(model.jnt_bodyid[j]),
+    )
+
+
+@dataclass(frozen=True)
+class Box:
+    """A collision box in world terms: centre, rotation (columns: the box's axes) and half sizes."""
+
+    center: np.ndarray
+    rot: np.ndarray
+    half: np.ndarray
+
+    @property
+    def world_half(self) -> np.ndarray:
+        """Half sizes of the box's world-axis-aligned bounding box."""
+        return np.abs(self.rot) @ self.half
+
+    def longest_horizontal_axis(self) -> np.ndarray:
+        """Unit xy direction of the box axis with the largest horizontal extent."""
+        best, best_len = np.array([1.0, 0.0]), -1.0
+        for k in range(3):
+            a = self.rot[:, k]
+            length = self.half[k] * float(np.linalg.norm(a[:2]))
+            if length > best_len:
+                best, best_len = a[:2] / (np.linalg.norm(a[:2]) + 1e-12), length
+        return best
+
+
+def body_boxes(env: Any, body: int) -> list[Box]:
+    """The collision boxes attached directly to ``body``."""
+    import mujoco
+
+    model, data = _model_data(env)
+    out = []
+    for g in range(model.ngeom):
+        if int(model.geom_bodyid[g]) != body or model.geom_type[g] != mujoco.mjtGeom.mjGEOM_BOX:
+            continue
+        if model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0:
+            continue
+        out.append(
+            Box(data.geom_xpos[g].copy(), data.geom_xmat[g].reshape(3, 3).copy(), model.geom_size[g].copy())
+        )
+    return out
+
+
+def articulation_ranges(env: Any, fixture: str) -> dict[str, list[float]]:
+    """LIBERO's articulation ranges of a fixture (``default_open_ranges``, ``default_turnon_ranges`` ...)."""
+    return dict(env.robosuite_env.get_object(fixture).object_properties["articulation"])
+
+
+def _horizontal_quat(pull_xy: np.ndarray) -> np.ndarray:
+    """Gripper pointing horizontally against ``pull_xy`` (into the fixture), fingers closing along world z."""
+    pointing_neg_y = np.array([math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4)])  # 90 deg about x
+    phi = math.atan2(pull_xy[1], pull_xy[0]) - math.pi / 2
+    return motion.quat_mul(motion.yaw_quat(phi), pointing_neg_y)
+
+
+def _gripper_closed_on_something(env: Any) -> bool:
+    return float(np.abs(np.asarray(env.raw_obs["robot0_gripper_qpos"])).sum()) > 0.004
+
+
+# -- drawer ---------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DrawerParams:
+    speed: float
+    standoff: float  # how far in front of the handle the gripper turns horizontal, metres
+    grasp_shift: float  # along the handle bar, metres
+    grasp_depth: float  # how far past the bar's centre line the finger pads' centres go, metres
+    pull_lead: float  # how far ahead of the handle the pull servo aims, metres
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> DrawerParams:
+        return DrawerParams(
+            speed=float(rng.uniform(0.7, 1.0)),
+            standoff=float(rng.uniform(0.07, 0.1)),
+            grasp_shift=float(rng.uniform(-0.01, 0.01)),
+            grasp_depth=float(rng.uniform(-0.002, 0.002)),
+            pull_lead=float(rng.uniform(0.02, 0.03)),
+        )
+
+
+class DrawerOpenExpert(Expert):
+    """Grasp a drawer's handle from the front (gripper horizontal, fingers closing vertically) and pull it along
+    its slide joint until ``open_margin`` past LIBERO's open threshold.
+
+    The handle is the drawer's collision box that stands out furthest along the pull direction; the pull
+    direction is the way the slide joint's ``qpos`` moves when it opens. A handle that slips out of the grip
+    is grasped again (``max_retries``).
+    """
+
+    def __init__(
+        self,
+        fixture: str,
+        joint: str,
+        seed: int,
+        open_margin: float = 0.012,
+        max_retries: int = 2,
+    ) -> None:
+        super().__init__(seed)
+        self.fixture = fixture
+        self.joint = joint
+        self.open_margin = open_margin
+        self.max_retries = max_retries
+        self.p = DrawerParams.sample(self.rng)
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {"expert": "drawer_open", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+
+    def reset(self, env: Any) -> None:
+        self.failed = False
+        self.retries = 0
+        ranges = articulation_ranges(env, self.fixture)
+        opened, closed = ranges["default_open_ranges"], ranges["default_close_ranges"]
+        self.sign = 1.0 if np.mean(opened) > np.mean(closed) else -1.0  # qpos direction that opens
+        threshold = min(opened) if self.sign > 0 else max(opened)
+        self.target_q = threshold + self.sign * self.open_margin
+        self._plan_grasp(env)
+
+    def is_open(self, env: Any) -> bool:
+        return self.sign * (joint_state(env, self.joint).qpos - self.target_q) >= 0
+
+    # -- geometry -----------------------------------------------------------------------------------------
+    def _pull_dir(self, env: Any) -> np.ndarray:
+        js = joint_state(env, self.joint)
+        u = self.sign * js.axis
+        u = u[:2] / (np.linalg.norm(u[:2]) + 1e-12)
+        return np.array([*u, 0.0])
+
+    def _handle(self, env: Any) -> Box:
+        u = self._pull_dir(env)
+        boxes = body_boxes(env, joint_state(env, self.joint).body)
+        return max(boxes, key=lambda b: float(b.center @ u))
+
+    def _grasp_point(self, env: Any) -> np.ndarray:
+        u = self._pull_dir(env)
+        h = self._handle(env)
+        along = np.array([-u[1], u[0], 0.0])
+        # the pads' centres sit PAD_BACK behind the grip site (towards the hand)
+        return h.center + along * self.p.grasp_shift - u * (self.p.grasp_depth + PAD_BACK)
+
+    # -- phases -------------------------------------------------------------------------------------------
+    def _plan_grasp(self, env: Any) -> None:
+        self.stage = "grasp"
+        u = self._pull_dir(env)
+        grasp = self._grasp_point(env)
+        quat = _horizontal_quat(u[:2])
+        pre = grasp + u * self.p.standoff
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        plan = []
+        if self.retries > 0:  # back off from the fixture before turning again
+            plan.append(Waypoint("back_off", pos + u * 0.06, quat, motion.GRIP_OPEN, s, tol=0.02, timeout=30))
+        plan += [
+            Waypoint("pre_grasp", pre, quat, motion.GRIP_OPEN, s, tol=0.015, rot_tol=0.1, timeout=90),
+            # the horizontal hand sags a few mm under the OSC's steady-state error: the fingers span 8 cm
+            Waypoint("reach", grasp, quat, motion.GRIP_OPEN, 0.6 * s, tol=0.012, rot_tol=0.1, timeout=45),
+            Waypoint("settle", grasp, quat, motion.GRIP_OPEN, 0.3, tol=0.01, rot_tol=0.1, hold=4, timeout=12),
+            Waypoint("close", grasp, quat, motion.GRIP_CLOSE, 0.5, tol=0.02, hold=10, timeout=15),
+        ]
+        self.quat = quat
+        self.follower = WaypointFollower(plan)
+
+    def _start_pull(self, env: Any) -> None:
+        self.stage = "pull"
+        self.pull_steps = 0
+        self.offset = eef_pose(env)[0] - self._handle(env).center  # hand relative to the handle at grasp
+
+    def _retry(self, env: Any) -> None:
+        self.retries += 1
+        if self.retries > self.max_retries:
+            self.failed = True
+            return
+        self._plan_grasp(env)
+
+    def act(self, env: Any) -> np.ndarray:
+        if self.stage == "grasp" and self.follower.done:
+            self._start_pull(env)
+        if self.stage == "pull":
+            return self._pull_action(env)
+        return self.follower.step(env)
+
+    def _pull_action(self, env: Any) -> np.ndarray:
+        if self.is_open(env):  # LIBERO's predicate normally ended the episode before: hold
+            pos, quat = eef_pose(env)
+            return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
+        self.pull_steps += 1
+        pos, quat = eef_pose(env)
+        u = self._pull_dir(env)
+        held_at = self._handle(env).center + self.offset
+        slipped = np.linalg.norm(pos - held_at) > 0.03 or not _gripper_closed_on_something(env)
+        if slipped or self.pull_steps > 120:
+            self._retry(env)
+            if self.failed:
+                return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
+            return self.follower.step(env)
+        target = held_at + u * self.p.pull_lead
+        return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
+
+
+# -- knob ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class KnobParams:
+    speed: float
+    hover: float
+    grasp_depth: float  # below the fin's top, metres
+    grasp_shift: float  # along the fin from the hinge axis, metres
+    twist_margin: float  # radians past LIBERO's "turned on" threshold
+    twist_lead: float  # radians the wrist leads the knob by while twisting
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> KnobParams:
+        return KnobParams(
+            speed=float(rng.uniform(0.6, 1.0)),
+            hover=float(rng.uniform(0.05, 0.09)),
+            grasp_depth=float(rng.uniform(0.012, 0.02)),
+            grasp_shift=float(rng.uniform(-0.006, 0.006)),
+            twist_margin=float(rng.uniform(0.15, 0.3)),
+            twist_lead=float(rng.uniform(0.25, 0.35)),
+        )
+
+
+class KnobTurnExpert(Expert):
+    """Grip a stove knob's fin from above (fingers closing across the fin, at the hinge axis) and twist the
+    wrist about the hinge until the joint is ``twist_margin`` past LIBERO's "turned on" threshold.
+
+    The fin is the knob's tallest collision box; the wrist leads the knob's measured angle by ``twist_lead``,
+    so the twist follows the knob. A grip that slips (wrist and knob angles drift apart) is retried.
+    """
+
+    def __init__(self, fixture: str, joint: str, seed: int, max_retries: int = 2) -> None:
+        super().__init__(seed)
+        self.fixture = fixture
+        self.joint = joint
+        self.max_retries = max_retries
+        self.p = KnobParams.sample(self.rng)
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {"expert": "knob_turn", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+
+    def reset(self, env: Any) -> None:
+        self.failed = False
+        self.retries = 0
+        ranges = articulation_ranges(env, self.fixture)
+        on, off = ranges["default_turnon_ranges"], ranges["default_turnoff_ranges"]
+        self.sign = 1.0 if np.mean(on) > np.mean(off) else -1.0
+        threshold = min(on) if self.sign > 0 else max(on)
+        self.target_q = threshold + self.sign * self.p.twist_margin
+        self._plan_grasp(env)
+
+    def _fin(self, env: Any) -> Box:
+        boxes = body_boxes(env, joint_state(env, self.joint).body)
+        return max(boxes, key=lambda b: float(b.center[2] + b.world_half[2]))
+
+    def _plan_grasp(self, env: Any) -> None:
+        self.stage = "grasp"
+        js = joint_state(env, self.joint)
+        fin = self._fin(env)
+        axis = fin.longest_horizontal_axis()
+        # the point of the fin's centre line nearest the hinge axis, shifted along the fin
+        rel = js.anchor[:2] - fin.center[:2]
+        xy = fin.center[:2] + axis * (float(rel @ axis) + self.p.grasp_shift)
+        top = float(fin.center[2] + fin.world_half[2])
+        yaw = motion.yaw_for_axis(np.array([-axis[1], axis[0]]))  # fingers close across the fin
+        quat = motion.down_quat(yaw)
+        grasp = np.array([*xy, top - self.p.grasp_depth])
+        hover = np.array([*xy, top + self.p.hover])
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        plan = []
+        if pos[2] < hover[2] - 0.02:
+            plan.append(Waypoint("rise", np.array([*pos[:2], hover[2]]), quat, motion.GRIP_OPEN, s, tol=0.03))
+        plan += [
+            Waypoint("approach", hover, quat, motion.GRIP_OPEN, s, tol=0.01, timeout=100),
+            Waypoint("descend", grasp, quat, motion.GRIP_OPEN, 0.5 * s, tol=0.006, timeout=60),
+            Waypoint("close", grasp, quat, motion.GRIP_CLOSE, 0.5, tol=0.02, hold=10, timeout=15),
+        ]
+        self.follower = WaypointFollower(plan)
+        self.yaw0 = yaw
+
+    def _start_twist(self, env: Any) -> None:
+        self.stage = "twist"
+        self.twist_steps = 0
+        js = joint_state(env, self.joint)
+        self.q0 = js.qpos
+        self.spin = 1.0 if js.axis[2] >= 0 else -1.0  # world yaw per unit of qpos
+        self.grip_rel = eef_pose(env)[0] - js.anchor  # hand relative to the hinge at grasp
+
+    def _retry(self, env: Any) -> None:
+        self.retries += 1
+        if self.retries > self.max_retries:
+            self.failed = True
+            return
+        self._plan_grasp(env)
+
+    def act(self, env: Any) -> np.ndarray:
+        if self.stage == "grasp" and self.follower.done:
+            self._start_twist(env)
+        if self.stage == "twist":
+            return self._twist_action(env)
+        return self.follower.step(env)
+
+    def _twist_action(self, env: Any) -> np.ndarray:
+        js = joint_state(env, self.joint)
+        pos, quat = eef_pose(env)
+        turned = self.spin * (js.qpos - self.q0)  # knob rotation about world +z since the grasp
+        wrist = _yaw_of(quat) - self.yaw0
+        self.twist_steps += 1
+        lost = abs(_wrap(wrist - turned)) > 0.45 or not _gripper_closed_on_something(env)
+        if (lost or self.twist_steps > 100) and self.sign * (js.qpos - self.target_q) < 0:
+            self._retry(env)
+            if self.failed:
+                return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
+            return self.follower.step(env)
+        remaining = self.sign * (self.target_q - js.qpos)
+        lead = self.spin * self.sign * min(self.p.twist_lead, max(remaining, 0.0) + 0.05)
+        angle = turned + lead
+        c, s = math.cos(angle), math.sin(angle)
+        rel = self.grip_rel
+        target = js.anchor + np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1], rel[2]])
+        target_quat = motion.down_quat(self.yaw0 + angle)
+        return motion.servo_action(pos, quat, target, target_quat, motion.GRIP_CLOSE, self.p.speed)
+
+
+def _yaw_of(quat: np.ndarray) -> float:
+    rel = motion.quat_mul(quat, motion.quat_conj(motion.DOWN_QUAT))
+    return 2.0 * math.atan2(rel[2], rel[3])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
