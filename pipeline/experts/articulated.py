@@ -9,6 +9,7 @@ times; then the expert gives up (``failed``).
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -132,7 +133,38 @@ class DrawerParams:
         )
 
 
-class DrawerOpenExpert(Expert):
+class GraspThenMove(Expert):
+    """Grasp a fixture's part with a waypoint plan (``_plan_grasp`` sets ``stage = "grasp"``), then drive
+    it closed loop (``_start_motion`` once the plan is done, ``_motion_action`` every step after); a lost grip
+    calls ``_retry``, which grasps again at most ``max_retries`` times before giving up."""
+
+    max_retries: int
+
+    @abc.abstractmethod
+    def _plan_grasp(self, env: Any) -> None: ...
+
+    @abc.abstractmethod
+    def _start_motion(self, env: Any) -> None: ...
+
+    @abc.abstractmethod
+    def _motion_action(self, env: Any) -> np.ndarray: ...
+
+    def _retry(self, env: Any) -> None:
+        self.retries += 1
+        if self.retries > self.max_retries:
+            self.failed = True
+            return
+        self._plan_grasp(env)
+
+    def act(self, env: Any) -> np.ndarray:
+        if self.stage == "grasp" and self.follower.done:
+            self._start_motion(env)
+        if self.stage != "grasp":
+            return self._motion_action(env)
+        return self.follower.step(env)
+
+
+class DrawerOpenExpert(GraspThenMove):
     """Grasp a drawer's handle from the front (gripper horizontal, fingers closing vertically) and pull it along
     its slide joint until ``open_margin`` past LIBERO's open threshold.
 
@@ -214,26 +246,12 @@ class DrawerOpenExpert(Expert):
         self.quat = quat
         self.follower = WaypointFollower(plan)
 
-    def _start_pull(self, env: Any) -> None:
+    def _start_motion(self, env: Any) -> None:
         self.stage = "pull"
         self.pull_steps = 0
         self.offset = eef_pose(env)[0] - self._handle(env).center  # hand relative to the handle at grasp
 
-    def _retry(self, env: Any) -> None:
-        self.retries += 1
-        if self.retries > self.max_retries:
-            self.failed = True
-            return
-        self._plan_grasp(env)
-
-    def act(self, env: Any) -> np.ndarray:
-        if self.stage == "grasp" and self.follower.done:
-            self._start_pull(env)
-        if self.stage == "pull":
-            return self._pull_action(env)
-        return self.follower.step(env)
-
-    def _pull_action(self, env: Any) -> np.ndarray:
+    def _motion_action(self, env: Any) -> np.ndarray:
         if self.is_open(env):  # LIBERO's predicate normally ended the episode before: hold
             pos, quat = eef_pose(env)
             return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
@@ -275,7 +293,7 @@ class KnobParams:
         )
 
 
-class KnobTurnExpert(Expert):
+class KnobTurnExpert(GraspThenMove):
     """Grip a stove knob's fin from above (fingers closing across the fin, at the hinge axis) and twist the
     wrist about the hinge until the joint is ``twist_margin`` past LIBERO's "turned on" threshold.
 
@@ -334,7 +352,7 @@ class KnobTurnExpert(Expert):
         self.follower = WaypointFollower(plan)
         self.yaw0 = yaw
 
-    def _start_twist(self, env: Any) -> None:
+    def _start_motion(self, env: Any) -> None:
         self.stage = "twist"
         self.twist_steps = 0
         js = joint_state(env, self.joint)
@@ -342,21 +360,7 @@ class KnobTurnExpert(Expert):
         self.spin = 1.0 if js.axis[2] >= 0 else -1.0  # world yaw per unit of qpos
         self.grip_rel = eef_pose(env)[0] - js.anchor  # hand relative to the hinge at grasp
 
-    def _retry(self, env: Any) -> None:
-        self.retries += 1
-        if self.retries > self.max_retries:
-            self.failed = True
-            return
-        self._plan_grasp(env)
-
-    def act(self, env: Any) -> np.ndarray:
-        if self.stage == "grasp" and self.follower.done:
-            self._start_twist(env)
-        if self.stage == "twist":
-            return self._twist_action(env)
-        return self.follower.step(env)
-
-    def _twist_action(self, env: Any) -> np.ndarray:
+    def _motion_action(self, env: Any) -> np.ndarray:
         js = joint_state(env, self.joint)
         pos, quat = eef_pose(env)
         turned = self.spin * (js.qpos - self.q0)  # knob rotation about world +z since the grasp
