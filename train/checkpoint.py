@@ -69,11 +69,9 @@ def load_trained_front_state(front: torch.nn.Module, state: dict[str, torch.Tens
 
 
 def trained_render_lod(path: str | os.PathLike) -> str:
-    """The render LOD of the frames the checkpoint's front was trained on (``full`` for checkpoints made
-    before it was recorded: all their data was rendered at full detail)."""
-    from eval.render_lod import recorded_identity
-
-    return recorded_identity(str(read_checkpoint(path)["meta"].get("render_lod", "full")))
+    """The render LOD of the frames the checkpoint's front was trained on, as recorded (``full`` for
+    checkpoints made before it was recorded: all their data was rendered at full detail)."""
+    return str(read_checkpoint(path)["meta"].get("render_lod", "full"))
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

@@ -103,13 +103,13 @@ def main(args: argparse.Namespace) -> int:
 def _render_lod(args: argparse.Namespace) -> str:
     """``--render-lod``, else the LOD of the frames the policy was trained on; a mismatch is logged, since
     data rendered one way must never be evaluated the other way without saying so."""
-    from eval.render_lod import level_of_identity, lod_identity
+    from eval.render_lod import level_of_identity, lod_identity, recorded_identity
     from featurestore.errors import InputError
     from train.checkpoint import trained_render_lod
     from train.lifelong.rundir import LifelongRunDir
 
     checkpoint = args.checkpoint or LifelongRunDir(args.run).meta["pretrain_checkpoint"]
-    trained = trained_render_lod(checkpoint) if Path(checkpoint).is_file() else None
+    trained = recorded_identity(trained_render_lod(checkpoint)) if Path(checkpoint).is_file() else None
     if args.render_lod is None:
         if trained is None:
             raise InputError(
