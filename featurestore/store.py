@@ -151,6 +151,12 @@ def _chunk_rows(spec: ArraySpec, chunk_bytes: int) -> int:
     return max(1, chunk_bytes // max(1, spec.row_bytes))
 
 
+def source_key(source_file: str, demo_key: str) -> tuple[str, str]:
+    """What identifies an episode's source demo: its file, resolved (a data dir given relative once and
+    absolute once holds the same files), and its key in that file."""
+    return os.path.realpath(source_file), demo_key
+
+
 class FeatureStore:
     """A store of per-step arrays with an episode index and a task table. Build with ``create`` or ``open``."""
 
@@ -458,9 +464,8 @@ class FeatureStore:
         """
         self._writable()
         idx = self._index
-        # Source files compared resolved: a data dir given relative once and absolute once holds the same files.
         pairs = zip(idx["source_file"], idx["demo_key"], strict=True)
-        known = {(os.path.realpath(f), k): i for i, (f, k) in enumerate(pairs)}
+        known = {source_key(f, k): i for i, (f, k) in enumerate(pairs)}
         ids = np.empty(len(episodes), dtype=np.int64)
         new: list[EpisodeMeta] = []
         for j, ep in enumerate(episodes):
@@ -468,7 +473,7 @@ class FeatureStore:
                 raise InputError(f"{ep.source_file}:{ep.demo_key}: empty episode (length {ep.length})")
             if not 0 <= ep.task_id < len(self._tasks):
                 raise InputError(f"{ep.source_file}:{ep.demo_key}: unknown task id {ep.task_id}")
-            key = (os.path.realpath(ep.source_file), ep.demo_key)
+            key = source_key(ep.source_file, ep.demo_key)
             if key in known:
                 i = known[key]
                 if idx["length"][i] != ep.length or idx["task_id"][i] != ep.task_id:

@@ -18,7 +18,7 @@ import numpy as np
 
 from featurestore import integrity
 from featurestore.persist import file_sha256
-from featurestore.store import SPLITS, FeatureStore
+from featurestore.store import SPLITS, FeatureStore, source_key
 
 #: Uncompressed bytes read per block of consecutive episodes by ``scan``.
 BLOCK_BYTES = 64 << 20
@@ -189,7 +189,9 @@ def verify(
             problems.append(
                 f"episode index: unknown task ids at episodes {np.flatnonzero(bad_tasks)[:5].tolist()}"
             )
-        keys = list(zip(eps.source_file.tolist(), eps.demo_key.tolist(), strict=True))
+        keys = [
+            source_key(f, k) for f, k in zip(eps.source_file.tolist(), eps.demo_key.tolist(), strict=True)
+        ]
         if len(set(keys)) != len(keys):
             problems.append("episode index: duplicate (source file, demo key) rows")
         if missing := set(eps.source_file.tolist()) - set(store.sources):

@@ -40,7 +40,7 @@ import numpy as np
 from eval.render_lod import recorded_identity
 from featurestore.errors import InputError
 from featurestore.persist import file_sha256, to_dict
-from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, source_key
 from train.protocols import DemoCounts
 
 log = logging.getLogger(__name__)
@@ -276,11 +276,9 @@ def render_lod_of(tasks: Sequence[SourceTask]) -> str:
 def check_render_lod(store: FeatureStore, lod: str) -> None:
     """Record ``lod`` in a new store's attributes; refuse to add data of another LOD to an existing one."""
     recorded = store.attrs.get("render_lod")
-    if recorded is not None:
-        recorded = recorded_identity(recorded)  # a store written before revisions were recorded
     if recorded is None:
         store.set_attrs({"render_lod": lod})
-    elif recorded != lod:
+    elif recorded_identity(recorded) != lod:  # a bare name: a store written before revisions were recorded
         raise InputError(f"{store.url}: holds frames rendered at LOD {recorded!r}, these demos at {lod!r}")
 
 
@@ -397,10 +395,9 @@ def check_demos(
         if task.info.name not in names:
             continue
         mine = episodes.task_id == names[task.info.name]
-        # Paths compared resolved: the same file given relative once and absolute once is the same file.
         sources = zip(episodes.source_file[mine], episodes.demo_key[mine], strict=True)
-        held = {(os.path.realpath(f), k) for f, k in sources}
-        wanted = {(os.path.realpath(task.path), key) for key, _ in keys}
+        held = {source_key(f, k) for f, k in sources}
+        wanted = {source_key(str(task.path), key) for key, _ in keys}
         if held and held != wanted:
             other = sorted({f for f, _ in held} - {f for f, _ in wanted})
             raise InputError(

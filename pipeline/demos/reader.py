@@ -68,6 +68,7 @@ class DemoFile:
         """The ``lod_identity`` of the frames: generated files record it, files generated before it was
         recorded hold the level's name (revision 1 of a non-full level), anything else (LIBERO's official
         files) was rendered at ``full``."""
+        from eval.render_lod import recorded_identity
         from pipeline.demos.writer import GENERATION_ATTR
 
         raw = self.attrs.get(GENERATION_ATTR)
@@ -82,7 +83,7 @@ class DemoFile:
             raise DemoFormatError(
                 f"{self.path}: data attribute {GENERATION_ATTR!r} is malformed ({err})"
             ) from None
-        return lod if lod == "full" else f"{lod}@1"
+        return recorded_identity(lod)
 
     @property
     def total(self) -> int:
