@@ -60,6 +60,20 @@ def test_footprint_axes_and_yaw_choice():
     assert abs(axis[0]) < 0.5
 
 
+def test_yaw_jitter_perturbs_the_chosen_grasp_and_never_flips_the_turn():
+    # neighbours all round but clear along x: a quarter turn. +90 and -90 degrees are the same grasp; a
+    # small jitter either way must not pick the other one (the demos of one scene would turn both ways)
+    can = footprint_of_points(_box_points((0.0, 0.0), (0.06, 0.06), 0.0))
+    others = [
+        footprint_of_points(_box_points((0.07 * math.cos(a), 0.07 * math.sin(a)), (0.03, 0.03), 0.0))
+        for a in np.deg2rad([90, -90, 45, 135, -45, -135])
+    ]
+    chosen = choose_yaw(can, others)
+    assert abs(abs(chosen) - math.pi / 2) < 0.01
+    for jitter in (-0.15, -0.05, 0.05, 0.15):
+        assert choose_yaw(can, others, jitter) == pytest.approx(chosen + jitter)
+
+
 def test_unsupported_task_raises():
     from eval.envs import resolve_task
     from pipeline.experts import UnsupportedTaskError, make_expert, supported_tasks

@@ -71,15 +71,18 @@ def choose_yaw(target: Footprint, neighbours: list[Footprint], jitter: float = 0
     """Gripper yaw whose open fingers stay clearest of neighbouring objects.
 
     A long object is grasped across its short axis; a round one at whichever angle leaves most room.
-    Ties go to the smallest wrist turn.
+    Ties go to the smallest wrist turn. The yaw is chosen on a fixed grid wrapped into [-pi/2, pi/2) and
+    only then perturbed by ``jitter``: the gripper is symmetric, so +85 and -95 degrees are the same grasp,
+    and scoring jittered candidates turned the wrist either way round at random across the demonstrations of
+    one scene (about +-90 degrees on bbq sauce and ketchup), an action mode no policy can infer from what it
+    sees.
     """
     if target.is_round:
         candidates = np.deg2rad(np.arange(-90, 90, 10))
     else:
-        base = motion.yaw_for_axis(target.axes[1])
-        candidates = base + np.deg2rad([-10, 0, 10])
+        candidates = motion.yaw_for_axis(target.axes[1]) + np.deg2rad([-10, 0, 10])
     best, best_score = 0.0, -math.inf
-    for yaw in candidates + jitter:
+    for yaw in (candidates + math.pi / 2) % math.pi - math.pi / 2:
         axis = motion.closing_axis(float(yaw))
         fingers = [target.center + s * FINGER_REACH * axis for s in (-1.0, 1.0)]
         clearance = min(
@@ -91,11 +94,10 @@ def choose_yaw(target: Footprint, neighbours: list[Footprint], jitter: float = 0
             ),
             default=1.0,
         )
-        wrapped = (yaw + math.pi / 2) % math.pi - math.pi / 2
-        score = min(clearance, 0.05) - 0.01 * abs(wrapped)
+        score = min(clearance, 0.05) - 0.01 * abs(yaw)
         if score > best_score:
-            best, best_score = float(wrapped), score
-    return best
+            best, best_score = float(yaw), score
+    return best + jitter
 
 
 class PickPlaceExpert(Expert):
