@@ -21,6 +21,8 @@ from pipeline.experts.scene import (
 
 FINGER_REACH = 0.055  # half distance between the open fingers' outer faces, metres
 MAX_GRASP_WIDTH = 0.075  # widest object section the open Panda gripper fits around
+EITHER_SIDE_WIDTH = 0.06  # a footprint no longer than this fits the open gripper across either side
+FINGER_TIP_DEPTH = 0.03  # how far below the grip site the finger tips reach, with a margin
 RIM_INSET = 0.012  # rim grasps: how far inside the outer edge the fingers close, metres
 RIM_DEPTH = 0.02  # rim grasps: how far below the rim top
 
@@ -70,8 +72,10 @@ class PickPlaceParams:
 def choose_yaw(target: Footprint, neighbours: list[Footprint], jitter: float = 0.0) -> float:
     """Gripper yaw whose open fingers stay clearest of neighbouring objects.
 
-    A long object is grasped across its short axis; a round one at whichever angle leaves most room.
-    Ties go to the smallest wrist turn. The yaw is chosen on a fixed grid wrapped into [-pi/2, pi/2) and
+    A long object is grasped across its short axis, a small one (both sides within ``EITHER_SIDE_WIDTH``,
+    the bottles) across either; a round one at whichever angle leaves most room. ``neighbours`` are the
+    objects the fingers could touch (``reachable_neighbours``). Ties go to the smallest wrist turn, so that
+    a grasp turns the wrist only for a reason a policy can see. The yaw is chosen on a fixed grid wrapped into [-pi/2, pi/2) and
     only then perturbed by ``jitter``: the gripper is symmetric, so +85 and -95 degrees are the same grasp,
     and scoring jittered candidates turned the wrist either way round at random across the demonstrations of
     one scene (about +-90 degrees on bbq sauce and ketchup), an action mode no policy can infer from what it
@@ -80,7 +84,10 @@ def choose_yaw(target: Footprint, neighbours: list[Footprint], jitter: float = 0
     if target.is_round:
         candidates = np.deg2rad(np.arange(-90, 90, 10))
     else:
-        candidates = motion.yaw_for_axis(target.axes[1]) + np.deg2rad([-10, 0, 10])
+        sides = [0.0] if 2 * target.half_extents[0] > EITHER_SIDE_WIDTH else [0.0, math.pi / 2]
+        candidates = (
+            motion.yaw_for_axis(target.axes[1]) + np.add.outer(sides, np.deg2rad([-10, 0, 10]))
+        ).ravel()
     best, best_score = 0.0, -math.inf
     for yaw in (candidates + math.pi / 2) % math.pi - math.pi / 2:
         axis = motion.closing_axis(float(yaw))
@@ -98,6 +105,12 @@ def choose_yaw(target: Footprint, neighbours: list[Footprint], jitter: float = 0
         if score > best_score:
             best, best_score = float(yaw), score
     return best + jitter
+
+
+def reachable_neighbours(neighbours: list[Footprint], grasp_z: float) -> list[Footprint]:
+    """The neighbours tall enough to meet the open fingers: a low box beside a tall bottle is not in the way
+    of a grasp at the bottle's neck."""
+    return [n for n in neighbours if n.z_max > grasp_z - FINGER_TIP_DEPTH]
 
 
 class PickPlaceExpert(Expert):
@@ -137,9 +150,9 @@ class PickPlaceExpert(Expert):
             yaw = motion.yaw_for_axis(direction) + 0.3 * self.p.yaw_jitter
             z = fp.z_max - RIM_DEPTH
         else:
-            yaw = choose_yaw(fp, others, self.p.yaw_jitter)
             xy = fp.center + np.asarray(self.p.grasp_offset)
             z = max(fp.z_max - min(self.p.grasp_depth, 0.5 * fp.height), fp.z_min + 0.01)
+            yaw = choose_yaw(fp, reachable_neighbours(others, z), self.p.yaw_jitter)
         quat = motion.down_quat(yaw)
         hover = np.array([*xy, fp.z_max + self.p.hover])
         pos, _ = eef_pose(env)
