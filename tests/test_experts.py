@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.experts import motion
-from pipeline.experts.pick_place import choose_yaw
+from pipeline.experts.pick_place import choose_yaw, reachable_neighbours
 from pipeline.experts.scene import footprint_of_points
 
 
@@ -58,6 +58,23 @@ def test_footprint_axes_and_yaw_choice():
     other = footprint_of_points(_box_points((0.09, 0.0), (0.05, 0.05), 0.0))
     axis = motion.closing_axis(choose_yaw(can, [other]))
     assert abs(axis[0]) < 0.5
+
+
+def test_small_objects_are_grasped_across_either_side_and_low_neighbours_are_ignored():
+    # a bottle-sized footprint (5 x 3.6 cm) whose short side lies along y: fingers closing along y (yaw 0)
+    # span its long side, which still fits, so the wrist does not turn a quarter round
+    bottle = footprint_of_points(_box_points((0.0, 0.0), (0.036, 0.05), 0.0, z=(0.0, 0.16)))
+    assert not bottle.is_round
+    assert abs(choose_yaw(bottle, [])) < 1e-9
+    # a long box must still be grasped across its short side, however far the wrist has to turn
+    box = footprint_of_points(_box_points((0.0, 0.0), (0.04, 0.08), 0.0))
+    assert (
+        abs(abs(choose_yaw(box, [])) - math.pi / 2) <= math.radians(10) + 1e-9
+    )  # the grid allows 10 degrees off
+    # a low box beside the bottle cannot meet fingers closing at the bottle's neck; a tall one can
+    low = footprint_of_points(_box_points((0.0, 0.08), (0.05, 0.05), 0.0, z=(0.0, 0.02)))
+    tall = footprint_of_points(_box_points((0.0, 0.08), (0.05, 0.05), 0.0, z=(0.0, 0.15)))
+    assert reachable_neighbours([low, tall], grasp_z=0.13) == [tall]
 
 
 def test_yaw_jitter_perturbs_the_chosen_grasp_and_never_flips_the_turn():
