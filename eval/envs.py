@@ -86,6 +86,8 @@ class RenderConfig:
 
     def __post_init__(self) -> None:
         lod_level(self.lod)  # refuses an unknown level by name
+        if self.multisamples < 0:
+            raise InputError(f"--multisamples must be >= 0, got {self.multisamples}")
 
     @staticmethod
     def libero_default() -> RenderConfig:
@@ -142,7 +144,7 @@ def _package_index(folder: str, name: str) -> int:
 def suite_tasks(suite: str) -> list[TaskSpec]:
     """The tasks of ``suite`` in the package's default order, checked against the installed files."""
     if suite not in SUITES:
-        raise InputError(f"unknown suite {suite!r}; expected one of {', '.join(SUITES)}")
+        raise InputError(f"--suite: unknown suite {suite!r}; expected one of {', '.join(SUITES)}")
     if suite == "libero_100":
         parts = suite_tasks("libero_90") + suite_tasks("libero_10")
         return [dataclasses.replace(t, suite=suite, index=i) for i, t in enumerate(parts)]

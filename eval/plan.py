@@ -37,7 +37,7 @@ from eval.records import (
 from eval.render_lod import lod_identity
 from eval.tables import RunKey, write_episodes_table, write_matrix_tables
 from eval.workers import ActorSource, EpisodeJob
-from featurestore.errors import InputError
+from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -60,16 +60,18 @@ class EvalConfig:
     tasks: str = "lifelong"
     workers: int = 1
     env_cache: int = 4
+    batch: int = 1  # envs per worker in lockstep (how episodes run, not what they record: not a setting)
 
     def __post_init__(self) -> None:
-        if self.episodes < 1:
-            raise InputError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise InputError(f"--max-steps must be >= 1, got {self.max_steps}")
-        if self.tasks not in TASK_CHOICES:
-            raise InputError(f"--tasks must be one of {TASK_CHOICES}, got {self.tasks!r}")
-        if self.mode not in ("mean", "sample"):
-            raise InputError(f"--mode must be 'mean' or 'sample', got {self.mode!r}")
+        """The range checks, naming the `pipeline eval` option that sets each field."""
+        require(self.episodes >= 1, "--episodes", ">= 1", self.episodes)
+        require(self.max_steps is None or self.max_steps >= 1, "--max-steps", ">= 1", self.max_steps)
+        require(self.seed >= 0, "--seed", ">= 0", self.seed)
+        require(self.tasks in TASK_CHOICES, "--tasks", f"one of {TASK_CHOICES}", self.tasks)
+        require(self.mode in ("mean", "sample"), "--mode", "'mean' or 'sample'", self.mode)
+        require(self.workers >= 1, "--workers", ">= 1", self.workers)
+        require(self.env_cache >= 1, "--env-cache", ">= 1", self.env_cache)
+        require(self.batch >= 1, "--batch", ">= 1", self.batch)
 
     def steps_for(self, suite: str) -> int:
         if self.max_steps is not None:

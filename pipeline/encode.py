@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from eval.render_lod import recorded_identity
-from featurestore.errors import InputError
+from featurestore.errors import InputError, require
 from featurestore.persist import file_sha256, to_dict
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, source_key
 from train.protocols import DemoCounts
@@ -69,8 +69,8 @@ class EncoderSpec:
             raise InputError("--kind latents needs --checkpoint (a pretrained policy)")
         if not self.checkpoint and not self.preset:
             raise InputError("--kind backbone needs --preset or --checkpoint")
-        if self.batch < 1:
-            raise InputError(f"--batch must be >= 1, got {self.batch}")
+        require(self.batch >= 1, "--batch", ">= 1", self.batch)
+        require(self.torch_threads >= 1, "--torch-threads", ">= 1", self.torch_threads)
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,9 @@ class EncodeConfig:
     scheduler: str | None = None
     # Demonstrations per base / lifelong task, the first N of each file (recorded in the store's ``demos``).
     demos: DemoCounts = DemoCounts()
+
+    def __post_init__(self) -> None:
+        require(self.workers >= 0, "--workers", ">= 0", self.workers)
 
 
 @dataclass(frozen=True)
@@ -497,8 +500,6 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     """Run the whole job (resumable); returns the finished store."""
     from tqdm import tqdm
 
-    if config.workers < 0:
-        raise InputError(f"--workers must be >= 0, got {config.workers}")
     tasks = list(tasks) if tasks is not None else resolve_tasks(config.data, config.suite, config.tasks)
     if not tasks:
         raise InputError(f"--data {config.data}: no tasks to encode")

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from featurestore.errors import InputError
+from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
-from train.lifelong.algorithms import get_algorithm
+from train.lifelong.algorithms import ALGORITHMS, get_algorithm
 from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
 
 log = logging.getLogger(__name__)
@@ -53,7 +53,33 @@ class RunConfig:
     eval_base: bool = False
 
     def __post_init__(self) -> None:
+        """Every option checked, naming it, before anything is written (a stage would refuse it later)."""
+        from train.config import PRESETS, preset
+        from train.lifelong.config import LIFELONG_PRESETS
+
+        get_protocol(self.suite)  # InputError naming --suite
+        if self.preset not in PRESETS or self.preset not in LIFELONG_PRESETS:
+            choices = sorted(set(PRESETS) & set(LIFELONG_PRESETS))
+            raise InputError(f"--preset: unknown preset {self.preset!r}; choose one of {choices}")
+        require(len(self.algos) > 0, "--algos", "a comma list of algorithms", ",".join(self.algos))
+        for algo in self.algos:
+            if algo not in ALGORITHMS:
+                raise InputError(f"--algos: unknown algorithm {algo!r}; choose from {sorted(ALGORITHMS)}")
+        require(len(self.seeds) > 0, "--seeds", "a comma list of seeds", ",".join(map(str, self.seeds)))
+        for seed in self.seeds:
+            require(seed >= 0, "--seeds", ">= 0", seed)
         DemoCounts(self.demos_per_base_task, self.demos_per_lifelong_task)  # InputError naming a bad count
+        require(self.workers >= 1, "--workers", ">= 1", self.workers)
+        for option, value in (
+            ("--episodes", self.episodes),
+            ("--max-steps", self.max_steps),
+            ("--pretrain-epochs", self.pretrain_epochs),
+            ("--lifelong-epochs", self.lifelong_epochs),
+            ("--stages", self.stages),
+        ):
+            require(value is None or value >= 1, option, ">= 1", value)
+        if self.clip is not None and preset(self.preset).vision.backbone != "clip":
+            raise InputError(f"--clip: preset {self.preset!r} has no CLIP backbone (use --preset paper)")
 
     def eval_episodes(self) -> int:
         return self.episodes if self.episodes is not None else EVAL_EPISODES.get(self.preset, 1)
@@ -286,15 +312,21 @@ def run_pipeline(config: RunConfig) -> Path:
     from pipeline.cli import main as cli_main
 
     out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
+    # The whole plan is checked before the first write: a refused command leaves OUT as it was (no
+    # run_config.json with settings that were never run, which would refuse the corrected command).
+    if config.data is not None and not Path(config.data).is_dir():
+        raise InputError(f"--data {config.data}: no such directory")
+    stages = plan_stages(config)
+    protocol, covered = covered_protocol(config)
+    if config.stages is not None and config.stages > len(covered.stages):
+        raise InputError(f"--stages must be in 1..{len(covered.stages)}, got {config.stages}")
     saved = out / "run_config.json"
     if saved.is_file():
         _check_same_settings(saved, json.loads(saved.read_text()), to_dict(config))
+    out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(saved, to_dict(config))
     progress_file = out / PROGRESS_FILE
     progress: dict[str, Any] = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
-    stages = plan_stages(config)
-    protocol, covered = covered_protocol(config)
     if covered != protocol:
         left_out = [
             task_name(t)

@@ -82,12 +82,23 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise InputError(f"checkpoint {path} cannot be read: {err}") from err
+        raise InputError(f"{path}: not a policy checkpoint ({_load_failure(err)})") from err
     if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise InputError(f"{path} is not a {FORMAT} checkpoint")
+        raise InputError(f"{path}: not a policy checkpoint (no format {FORMAT!r} record)")
     if state.get("version") != VERSION:
         raise InputError(f"checkpoint {path}: version {state.get('version')} (expected {VERSION})")
     return state
+
+
+def _load_failure(err: Exception) -> str:
+    """One line saying why ``torch.load`` refused a file, without torch's advice on ``weights_only`` (which
+    does not apply: a checkpoint of ours always loads with ``weights_only=True``)."""
+    text = str(err)
+    marker = "WeightsUnpickler error:"
+    if marker in text:  # "Weights only load failed. ... WeightsUnpickler error: <reason> ... Check the docs"
+        text = text.split(marker, 1)[1]
+    reason = next((line.strip() for line in text.splitlines() if line.strip()), "")
+    return f"torch.load: {type(err).__name__}" + (f": {reason[:160]}" if reason else "")
 
 
 def load_checkpoint(path: str | os.PathLike) -> tuple[Policy, PolicyConfig, dict[str, Any]]:

@@ -138,8 +138,20 @@ class PolicyConfig:
 
 
 def validate(config: PolicyConfig) -> None:
-    """Raise ``InputError`` naming the first inconsistent option."""
+    """Raise ``InputError`` naming the first inconsistent option (and the `pipeline pretrain` option that sets
+    it, where one does)."""
+    train = config.train
     checks = [
+        (train.epochs >= 1, f"train.epochs must be >= 1 (--epochs), got {train.epochs}"),
+        (train.batch_size >= 1, f"train.batch_size must be >= 1 (--batch-size), got {train.batch_size}"),
+        (train.seed >= 0, f"train.seed must be >= 0 (--seed), got {train.seed}"),
+        (
+            train.max_windows_per_epoch >= 0,
+            f"train.max_windows_per_epoch must be >= 0 (--max-windows), got {train.max_windows_per_epoch}",
+        ),
+        (train.lr > 0, f"train.lr must be > 0, got {train.lr}"),
+        (train.weight_decay >= 0, f"train.weight_decay must be >= 0, got {train.weight_decay}"),
+        (train.warmup_steps >= 0, f"train.warmup_steps must be >= 0, got {train.warmup_steps}"),
         (config.vision.backbone in BACKBONES, f"vision.backbone must be one of {BACKBONES}"),
         (
             config.language.encoder in LANGUAGE_ENCODERS,
@@ -148,8 +160,14 @@ def validate(config: PolicyConfig) -> None:
         (config.vision.orientation in ORIENTATIONS, f"vision.orientation must be one of {ORIENTATIONS}"),
         (config.train.schedule in SCHEDULES, f"train.schedule must be one of {SCHEDULES}"),
         (config.train.loss_steps in LOSS_STEPS, f"train.loss_steps must be one of {LOSS_STEPS}"),
-        (config.train.proprio_noise >= 0, "train.proprio_noise must be >= 0"),
-        (0 <= config.vision.feature_block <= 16, "vision.feature_block must be in 0..16"),
+        (
+            config.train.proprio_noise >= 0,
+            f"train.proprio_noise must be >= 0 (--proprio-noise), got {train.proprio_noise}",
+        ),
+        (
+            0 <= config.vision.feature_block <= 16,
+            f"vision.feature_block must be in 0..16 (--feature-block), got {config.vision.feature_block}",
+        ),
         (config.embed_dim % config.decoder.heads == 0, "embed_dim must be divisible by decoder.heads"),
         (config.window >= 1, "window must be >= 1"),
         (config.head.modes >= 1, "head.modes must be >= 1"),
@@ -162,7 +180,10 @@ def validate(config: PolicyConfig) -> None:
             config.language.encoder != "clip" or config.language.model_path or config.vision.clip_model,
             "language.model_path (or vision.clip_model) is required for the clip text encoder",
         ),
-        (config.language.lora_rank >= 0, "language.lora_rank must be >= 0"),
+        (
+            config.language.lora_rank >= 0,
+            f"language.lora_rank must be >= 0 (--text-lora-rank), got {config.language.lora_rank}",
+        ),
         (
             config.language.lora_rank == 0 or config.language.encoder == "clip",
             f"language.lora_rank={config.language.lora_rank}: text LoRA needs language.encoder 'clip' "
@@ -239,5 +260,5 @@ PRESETS: dict[str, PolicyConfig] = {"cpu": _cpu(), "paper": _paper(), "tiny": _t
 def preset(name: str) -> PolicyConfig:
     """A fresh copy of the named preset; ``InputError`` for an unknown name."""
     if name not in PRESETS:
-        raise InputError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+        raise InputError(f"--preset: unknown preset {name!r}; choose from {sorted(PRESETS)}")
     return copy.deepcopy(PRESETS[name])

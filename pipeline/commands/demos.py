@@ -77,20 +77,18 @@ def main(args: argparse.Namespace) -> int:
     import dataclasses
 
     from eval.envs import EnvConfig, RenderConfig
-    from featurestore.errors import InputError
     from pipeline.demos.generate import DemoGenConfig, generate_demos
     from pipeline.demos.perturb import PushConfig
 
-    for name in ("per_task", "workers"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name.replace('_', '-')} must be >= 1")
     render = RenderConfig(lod=args.render_lod)
     if args.multisamples is not None:
         render = dataclasses.replace(render, multisamples=args.multisamples)
     env = EnvConfig(render=render)
+    # Every option range-checked (DemoGenConfig, PushConfig, RenderConfig) before the tasks are looked up in
+    # LIBERO and anything is written; then the tasks.
     cfg = DemoGenConfig(
         suite=args.suite,
-        tasks=_parse_tasks(args.suite, args.tasks),
+        tasks=(),
         out_dir=args.out,
         per_task=args.per_task,
         per_task_lifelong=args.per_task_lifelong,
@@ -101,6 +99,7 @@ def main(args: argparse.Namespace) -> int:
         env=env,
         push=PushConfig(rate=args.push_rate, magnitude=args.push_magnitude),
     )
+    cfg = dataclasses.replace(cfg, tasks=_parse_tasks(args.suite, args.tasks))
     summary = generate_demos(cfg)
     rows = [
         f"{e['index']:>2} {name[:60]:60s} {e['status']:18s} kept {e['kept']:>3}/{e['wanted']:<3}"

@@ -61,10 +61,9 @@ def main(args: argparse.Namespace) -> int:
     from eval.plan import EvalConfig, check_settings, checkpoint_plan, run_plan
     from eval.workers import run_episodes
     from featurestore.errors import InputError
+    from train.protocols import get_protocol
 
-    if args.workers < 1:
-        raise InputError(f"--workers must be >= 1, got {args.workers}")
-    config = EvalConfig(
+    config = EvalConfig(  # every option range-checked, before any file is read or written
         episodes=args.episodes,
         max_steps=args.max_steps,
         seed=args.seed,
@@ -72,15 +71,20 @@ def main(args: argparse.Namespace) -> int:
         tasks=args.tasks or ("lifelong" if args.run else "base"),
         workers=args.workers,
         env_cache=args.env_cache,
+        batch=args.batch,
     )
-    env_config = EnvConfig(render=RenderConfig(lod=_render_lod(args)))
-    if args.run:
-        if args.suite:
-            raise InputError("--suite is for --checkpoint; a run directory records its own suite")
-        plan = run_plan(args.run, config, env_config, args.out)
-    else:
+    if args.run and args.suite:
+        raise InputError("--suite is for --checkpoint; a run directory records its own suite")
+    if args.checkpoint:
         if not args.suite:
             raise InputError("--checkpoint needs --suite (libero_object, libero_goal or libero_50)")
+        get_protocol(args.suite)  # InputError naming --suite
+        if not Path(args.checkpoint).is_file():
+            raise InputError(f"--checkpoint: no such file {args.checkpoint}")
+    env_config = EnvConfig(render=RenderConfig(lod=_render_lod(args)))
+    if args.run:
+        plan = run_plan(args.run, config, env_config, args.out)
+    else:
         ckpt = Path(args.checkpoint)
         out = args.out or ckpt.parent / f"eval_{ckpt.stem}"
         plan = checkpoint_plan(ckpt, args.suite, config, env_config, out)
@@ -90,7 +94,7 @@ def main(args: argparse.Namespace) -> int:
     log.info("%d episodes planned (%s), writing %s", len(plan.jobs), config.tasks, plan.out)
     try:
         run_episodes(
-            plan.jobs, plan.episode_log, workers=args.workers, scheduler=args.scheduler, batch=args.batch
+            plan.jobs, plan.episode_log, workers=config.workers, scheduler=args.scheduler, batch=config.batch
         )
     finally:
         plan.write_episodes_table()

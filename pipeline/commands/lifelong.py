@@ -68,11 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace):
-    """The run's LifelongConfig: the preset, then every option given on the command line."""
+    """The run's LifelongConfig: the preset, then every option given on the command line; every option is
+    range-checked here (``LifelongConfig`` and ``IFAConfig``), before anything is read or written."""
     import copy
     import dataclasses
 
-    from featurestore.errors import InputError
+    from featurestore.errors import InputError, require
     from train.lifelong.config import LIFELONG_PRESETS
 
     if args.preset not in LIFELONG_PRESETS:
@@ -104,8 +105,8 @@ def build_config(args: argparse.Namespace):
         "modalities": modalities,
     }
     config.ifa = dataclasses.replace(config.ifa, **{k: v for k, v in ifa.items() if v is not None})
-    if not 0.0 < config.replay_probability <= 1.0:
-        raise InputError(f"--replay-p must be in (0, 1], got {config.replay_probability}")
+    require(args.threads >= 1, "--threads", ">= 1", args.threads)
+    require(args.stages is None or args.stages >= 1, "--stages", ">= 1", args.stages)
     return config
 
 
@@ -133,6 +134,8 @@ def _log_demo_counts(store: FeatureStore, protocol_count: int | None, preset: st
 
 
 def main(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     import torch
 
     from featurestore.errors import InputError
@@ -145,14 +148,19 @@ def main(args: argparse.Namespace) -> int:
 
     config = build_config(args)
     algorithm = get_algorithm(config.algo)
-    torch.set_num_threads(max(1, args.threads))
+    # The inputs, before the (slow) policy is built and anything is written.
+    if args.data is not None and not Path(args.data).is_dir():
+        raise InputError(f"--data {args.data}: no such directory")
+    if not Path(args.checkpoint).is_file():
+        raise InputError(f"--checkpoint: no such file {args.checkpoint}")
+    torch.set_num_threads(args.threads)
     protocol = get_protocol(config.suite)
     if args.tasks:
         protocol = protocol.restricted_by_name([t.strip() for t in args.tasks.split(",") if t.strip()])
     stages = [[task_name(t) for t in stage] for stage in protocol.stages]
     if args.stages is not None:
         if not 1 <= args.stages <= len(stages):
-            raise InputError(f"--stages must be in 1..{len(stages)}")
+            raise InputError(f"--stages must be in 1..{len(stages)}, got {args.stages}")
         stages = stages[: args.stages]
     policy, _pcfg, _meta = load_checkpoint(args.checkpoint)
     store = FeatureStore.open(args.store)

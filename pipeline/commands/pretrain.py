@@ -71,10 +71,10 @@ def main(args: argparse.Namespace) -> int:
 
     import torch
 
-    from featurestore.errors import InputError
+    from featurestore.errors import InputError, require
     from featurestore.store import FeatureStore
     from train.config import preset
-    from train.pretrain import pretrain
+    from train.pretrain import CHECKPOINT_NAME, pretrain
     from train.protocols import get_protocol, task_name
 
     log = logging.getLogger(__name__)
@@ -85,9 +85,8 @@ def main(args: argparse.Namespace) -> int:
         "batch_size": args.batch_size,
         "max_windows_per_epoch": args.max_windows,
     }
-    for key, value in overrides.items():
-        if value is not None and value < (0 if key in ("seed", "max_windows_per_epoch") else 1):
-            raise InputError(f"--{key.replace('_', '-')} must be positive, got {value}")
+    require(args.threads >= 1, "--threads", ">= 1", args.threads)
+    # The options' range checks are PolicyConfig's (train.config.validate, naming each option).
     train = dataclasses.replace(config.train, **{k: v for k, v in overrides.items() if v is not None})
     if args.loss_steps:
         train = dataclasses.replace(train, loss_steps=args.loss_steps)
@@ -106,12 +105,16 @@ def main(args: argparse.Namespace) -> int:
             raise InputError(f"--feature-block: preset {args.preset!r} has no EfficientNet backbone")
         vision = dataclasses.replace(config.vision, feature_block=args.feature_block)
         config = dataclasses.replace(config, vision=vision)
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(args.threads)
     out = Path(args.out)
     protocol = get_protocol(args.suite)
     base = [task_name(ref) for ref in protocol.base]
     if args.tasks:
         base = [_base_task(t.strip(), base) for t in args.tasks.split(",") if t.strip()]
+    if (out / CHECKPOINT_NAME).exists() and not args.resume:  # refused now, not after encoding the demos
+        raise InputError(
+            f"{out / CHECKPOINT_NAME} exists: pass --resume to continue it or choose another --out"
+        )
     frozen = config.vision.backbone == "efficientnet_lite0" or config.vision.lora_rank == 0
     store_path = args.store or str(out / ("backbone.zarr" if frozen else "frames.zarr"))
     if frozen:

@@ -41,10 +41,12 @@ def main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from eval.report import write_report
-    from featurestore.errors import InputError
+    from featurestore.errors import InputError, require
 
     if args.umap_stage is not None and args.umap_stage < 1:
         raise InputError(f"--umap-stage is 1-based, got {args.umap_stage}")
+    require(args.umap_per_task >= 1, "--umap-per-task", ">= 1", args.umap_per_task)
+    require(args.seed >= 0, "--seed", ">= 0", args.seed)
     umap = None
     umap_run = None if args.no_umap else args.umap_run or _first_frozen_front_run(args.runs)
     if umap_run is not None:

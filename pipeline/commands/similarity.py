@@ -38,10 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import json
 
-    from featurestore.errors import InputError
+    from featurestore.errors import InputError, require
     from featurestore.similarity import select_ifa_pairs, similarity_matrix
     from featurestore.store import FeatureStore
 
+    # Before the store is read (select_ifa_pairs checks it too, for its other callers).
+    require(0.0 < args.proportion <= 1.0, "--proportion", "in (0, 1]", args.proportion)
     store = FeatureStore.open(args.store)
     modalities = [m for m in args.modalities.split(",") if m]
     new = _task_ids(store, args.new_tasks)

@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from eval.render_lod import lod_identity
-from featurestore.errors import InputError
+from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
 from featurestore.processes import process_pool
 from pipeline.demos import schema
@@ -56,6 +56,24 @@ class DemoGenConfig:
     max_attempt_factor: float = 2.0
     env: Any = field(default_factory=_default_env_config)
     push: PushConfig = field(default_factory=PushConfig)
+
+    def __post_init__(self) -> None:
+        """The range checks, naming the `pipeline demos` option that sets each field."""
+        from eval.envs import SUITES
+
+        require(self.suite in SUITES, "--suite", f"one of {', '.join(SUITES)}", self.suite)
+        require(self.per_task >= 1, "--per-task", ">= 1", self.per_task)
+        require(
+            self.per_task_lifelong is None or self.per_task_lifelong >= 1,
+            "--per-task-lifelong",
+            ">= 1",
+            self.per_task_lifelong,
+        )
+        require(self.workers >= 1, "--workers", ">= 1", self.workers)
+        require(self.seed >= 0, "--seed", ">= 0", self.seed)
+        require(self.init_offset >= 0, "--init-offset", ">= 0", self.init_offset)
+        require(self.max_steps is None or self.max_steps >= 1, "--max-steps", ">= 1", self.max_steps)
+        require(self.max_attempt_factor >= 1, "max_attempt_factor", ">= 1", self.max_attempt_factor)
 
     def wanted(self, task_index: int) -> int:
         if task_index >= LIFELONG_START and self.per_task_lifelong is not None:
@@ -275,13 +293,13 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
     specs = suite_tasks(cfg.suite)
     max_steps = cfg.max_steps or DEFAULT_MAX_STEPS[cfg.suite]
     folder = Path(cfg.out_dir) / cfg.suite
-    folder.mkdir(parents=True, exist_ok=True)
     runs: list[_TaskRun] = []
     for i in cfg.tasks:
         if not 0 <= i < len(specs):
             raise InputError(f"--tasks: index {i} out of range for {cfg.suite} (0..{len(specs) - 1})")
         make_expert(specs[i], 0)  # raises UnsupportedTaskError before any work starts
         runs.append(_TaskRun(specs[i], cfg.wanted(i), folder / schema.demo_file_name(specs[i].name)))
+    folder.mkdir(parents=True, exist_ok=True)  # only once every task is known good
 
     n_init = {r.spec.index: len(r.spec.init_states()) for r in runs}
     for r in runs:

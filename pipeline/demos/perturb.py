@@ -36,11 +36,11 @@ class PushConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.rate <= 1.0:
-            raise InputError(f"push rate must be in [0, 1], got {self.rate}")
+            raise InputError(f"--push-rate must be in [0, 1], got {self.rate}")
         if not 1 <= self.min_steps <= self.max_steps:
             raise InputError(f"push steps need 1 <= min ({self.min_steps}) <= max ({self.max_steps})")
         if not 0.0 < self.magnitude <= 1.0:
-            raise InputError(f"push magnitude must be in (0, 1], got {self.magnitude}")
+            raise InputError(f"--push-magnitude must be in (0, 1], got {self.magnitude}")
 
     @property
     def enabled(self) -> bool:

@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from featurestore.errors import require
+from train.protocols import get_protocol
+
 # Paper, supplementary "Influence of the Angular Scaling Parameter": best alpha per suite.
 DEFAULT_ALPHA = {"libero_object": 0.3, "libero_goal": 0.7, "libero_50": 0.1}
 
@@ -19,6 +22,25 @@ class IFAConfig:
     reference: Literal["language", "mean-global"] = "language"
     pair_proportion: float = 0.5
     modalities: tuple[str, ...] = ("agentview", "language")
+
+    def __post_init__(self) -> None:
+        """The range checks, naming the `pipeline lifelong` option that sets each field."""
+        require(self.alpha is None or self.alpha >= 0, "--alpha", ">= 0", self.alpha)
+        require(self.lam >= 0, "--lam", ">= 0", self.lam)
+        require(self.distance in ("angle", "cosine"), "--distance", "angle or cosine", self.distance)
+        require(
+            self.reference in ("language", "mean-global"),
+            "--reference",
+            "language or mean-global",
+            self.reference,
+        )
+        require(0.0 < self.pair_proportion <= 1.0, "--pair-proportion", "in (0, 1]", self.pair_proportion)
+        require(
+            len(self.modalities) > 0 and all(self.modalities),
+            "--modalities",
+            "a comma list of token names",
+            self.modalities,
+        )
 
     def resolved_alpha(self, suite: str) -> float:
         return self.alpha if self.alpha is not None else DEFAULT_ALPHA.get(suite, 0.3)
@@ -44,6 +66,19 @@ class LifelongConfig:
     # action per stored step.
     loss_steps: Literal["last", "all"] = "all"
     ifa: IFAConfig = field(default_factory=IFAConfig)
+
+    def __post_init__(self) -> None:
+        """The range checks, naming the `pipeline lifelong` option that sets each field."""
+        get_protocol(self.suite)  # InputError naming --suite
+        require(self.seed >= 0, "--seed", ">= 0", self.seed)
+        require(self.epochs >= 1, "--epochs", ">= 1", self.epochs)
+        require(self.batch_size >= 1, "--batch-size", ">= 1", self.batch_size)
+        require(self.lr > 0, "--lr", "> 0", self.lr)
+        require(0.0 < self.replay_probability <= 1.0, "--replay-p", "in (0, 1]", self.replay_probability)
+        require(self.loss_steps in ("last", "all"), "--loss-steps", "last or all", self.loss_steps)
+        require(self.weight_decay >= 0, "lifelong weight_decay", ">= 0", self.weight_decay)
+        require(self.warmup_steps >= 0, "lifelong warmup_steps", ">= 0", self.warmup_steps)
+        require(self.grad_clip > 0, "lifelong grad_clip", "> 0", self.grad_clip)
 
 
 # `paper`: batch 10, 100 epochs, AdamW 1e-4 with a linear schedule (paper Sec. 4 "Setup") and the paper's
