@@ -1,4 +1,10 @@
-"""Errors raised for bad input; the CLI prints them without a traceback."""
+"""Errors raised for bad input, and OSErrors re-raised naming the path a user gave; the CLI prints both as one
+line without a traceback (``pipeline.cli.run_command``)."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator
 
 
 class InputError(ValueError):
@@ -10,3 +16,21 @@ def require(ok: bool, option: str, rule: str, value: object) -> None:
     which name the command-line option a user sets (``--episodes``), so the CLI can print them as they are."""
     if not ok:
         raise InputError(f"{option} must be {rule}, got {value!r}")
+
+
+@contextlib.contextmanager
+def naming(
+    path: object, doing: str | None = None, only: Callable[[OSError], bool] | None = None
+) -> Iterator[None]:
+    """Re-raise an ``OSError`` of the block (same kind: ``OSError(errno, ...)`` picks the subclass) naming
+    ``path`` instead of the file the system call failed on: the store, checkpoint or output file a user named,
+    not a chunk or a temporary file inside or beside it; ``doing`` (``"writing episode 3 ..."``) is added to the
+    reason. The CLI prints it as ``error: PATH: REASON; what to do`` (exit 1). An error without an errno, one
+    already naming ``path`` (a nested write) or one ``only`` rejects propagates unchanged."""
+    try:
+        yield
+    except OSError as err:
+        if err.errno is None or err.filename == str(path) or (only is not None and not only(err)):
+            raise
+        reason = err.strerror or str(err)
+        raise OSError(err.errno, f"{reason} ({doing})" if doing else reason, str(path)) from err

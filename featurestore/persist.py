@@ -23,24 +23,36 @@ def atomic_path(final: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path beside ``final``; rename it onto ``final`` only if the block succeeds.
 
     Works for a file or a directory written at the yielded path. On error the temporary is removed,
-    so ``final`` is either absent, its old self, or complete.
+    so ``final`` is either absent, its old self, or complete. An ``OSError`` about the temporary (disk full,
+    no permission to create it, ...) is re-raised naming ``final`` (``featurestore.errors.naming``).
     """
+    from featurestore.errors import naming
+
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=f"{suffix}.tmp", dir=final.parent)
+    final.parent.mkdir(parents=True, exist_ok=True)  # fails naming the part of the path in the way
+    with naming(final, "creating a temporary file beside it"):
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=f"{suffix}.tmp", dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     tmp.unlink()
     try:
-        yield tmp
-        if final.is_dir() and not final.is_symlink():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        with naming(final, "writing it", only=lambda err: _about(err, tmp)):
+            yield tmp
+            if final.is_dir() and not final.is_symlink():
+                shutil.rmtree(final)
+            os.replace(tmp, final)
     finally:
         if tmp.is_dir():
             shutil.rmtree(tmp, ignore_errors=True)
         elif tmp.exists():
             tmp.unlink()
+
+
+def _about(err: OSError, tmp: Path) -> bool:
+    """``err`` concerns the temporary ``tmp`` (or a file inside it), or names no file (a failed write: zarr,
+    pyarrow and torch's writers raise ENOSPC without one)."""
+    names = [n for n in (err.filename, err.filename2) if n is not None]
+    return not names or any(str(n) == str(tmp) or str(n).startswith(f"{tmp}{os.sep}") for n in names)
 
 
 def write_lines_atomic(path: str | os.PathLike, lines: list[str]) -> None:

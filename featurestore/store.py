@@ -39,7 +39,7 @@ import numpy as np
 import zarr
 
 from featurestore import integrity
-from featurestore.errors import InputError
+from featurestore.errors import InputError, naming
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +147,14 @@ def _exists(url: str | os.PathLike) -> bool:
     return (Path(url) / "zarr.json").exists()
 
 
+def _file_in_the_way(path: Path) -> Path | None:
+    """``path`` or the first of its parents that exists and is not a directory (a store cannot be there)."""
+    for p in (path, *path.parents):
+        if p.exists():
+            return None if p.is_dir() else p
+    return None
+
+
 def _chunk_rows(spec: ArraySpec, chunk_bytes: int) -> int:
     return max(1, chunk_bytes // max(1, spec.row_bytes))
 
@@ -205,6 +213,11 @@ class FeatureStore:
             raise InputError(f"{url_s}: a store needs at least one array")
         if _exists(url_s) and not overwrite:
             raise StoreError(f"{url_s}: a store already exists there (open it with mode='a' to append)")
+        if not _is_url(url_s) and (blocker := _file_in_the_way(Path(url_s))) is not None:
+            raise StoreError(
+                f"{blocker}: a regular file, not a directory: a store is a directory; remove the file or "
+                "choose another store path"
+            )
         if clash := RESERVED_ATTRS & set(attrs):
             raise InputError(f"{url_s}: attrs may not set reserved key(s) {sorted(clash)}")
         if _is_url(url_s):
@@ -281,7 +294,16 @@ class FeatureStore:
         if mode not in ("r", "a"):
             raise InputError(f"mode must be 'r' or 'a', got {mode!r}")
         if not _exists(url_s):
-            raise StoreError(f"{url_s}: no feature store there")
+            if _is_url(url_s):
+                what = "no zarr group at that URL"
+            elif (blocker := _file_in_the_way(Path(url_s))) is not None:
+                what = "a regular file" if blocker == Path(url_s) else f"{blocker} is a regular file"
+            else:
+                what = "a directory without zarr.json" if Path(url_s).is_dir() else "no such directory"
+            raise StoreError(
+                f"{url_s}: no feature store there ({what}); pass the store directory `pipeline encode --store` "
+                "wrote"
+            )
         try:
             group = zarr.open_group(url_s, mode="r" if mode == "r" else "r+")
         except Exception as err:  # zarr raises several types for malformed metadata
@@ -427,7 +449,8 @@ class FeatureStore:
     def _write_attrs(self, values: Mapping[str, Any]) -> None:
         """Write root attributes together with their digests (one write of the group's metadata)."""
         record = integrity.resealed(self._group.attrs.get(integrity.ATTR), values)
-        self._group.attrs.update({**dict(values), integrity.ATTR: record})
+        with self._writing("writing its attributes"):
+            self._group.attrs.update({**dict(values), integrity.ATTR: record})
 
     def add_task(self, task: TaskInfo, language: np.ndarray) -> int:
         """Add a task (or find it: same name, instruction, suite and embedding) and return its id."""
@@ -447,12 +470,13 @@ class FeatureStore:
                 return i
         tasks = self._group["tasks"]
         t = len(self._tasks)
-        tasks["language"].resize((t + 1, dim))
-        tasks["language"][t] = language
-        for col in (*_TASK_COLUMNS[1:], _TASK_COLUMNS[0]):  # name last: a task exists once it is written
-            arr = tasks[col]
-            arr.resize((t + 1,))
-            arr[t] = getattr(task, col)
+        with self._writing(f"adding task {task.name!r}"):
+            tasks["language"].resize((t + 1, dim))
+            tasks["language"][t] = language
+            for col in (*_TASK_COLUMNS[1:], _TASK_COLUMNS[0]):  # name last: a task exists once it is written
+                arr = tasks[col]
+                arr.resize((t + 1,))
+                arr[t] = getattr(task, col)
         self.refresh()
         return t
 
@@ -487,7 +511,8 @@ class FeatureStore:
                 ids[j] = known[key]
                 new.append(ep)
         if new:
-            self._append_rows(new)
+            with self._writing(f"planning {len(new)} episode(s) in the index"):
+                self._append_rows(new)
         return ids
 
     def _append_rows(self, new: list[EpisodeMeta]) -> None:
@@ -559,14 +584,15 @@ class FeatureStore:
                     f"{int((~finite).sum())} value(s)); refusing to write them into {self.url}"
                 )
         sums = {name: integrity.checksum(value) for name, value in checked.items()}
-        for name, value in checked.items():
-            self.array(name)[start : start + length] = value
-        table = self._checksum_table()
-        order = list(table.attrs["arrays"])
-        table[episode_id] = [sums[name] for name in order]
-        self._checksums[episode_id] = [sums[name] for name in self.specs]
-        committed = self._group["index"]["committed"]
-        committed[episode_id] = True
+        with self._writing(f"writing {self.describe(episode_id)}; the episodes committed before it are kept"):
+            for name, value in checked.items():
+                self.array(name)[start : start + length] = value
+            table = self._checksum_table()
+            order = list(table.attrs["arrays"])
+            table[episode_id] = [sums[name] for name in order]
+            self._checksums[episode_id] = [sums[name] for name in self.specs]
+            committed = self._group["index"]["committed"]
+            committed[episode_id] = True
         self._index["committed"][episode_id] = True
         self._cache.clear()
         self._missing.clear()
@@ -673,6 +699,25 @@ class FeatureStore:
                     out = arr.get_orthogonal_selection((unique,))[inverse]
         return out.reshape(*index.shape, *self.specs[name].shape_tail)
 
+    @contextlib.contextmanager
+    def _writing(self, what: str) -> Iterator[None]:
+        """Re-raise an ``OSError`` of a write (disk full, permissions, a read-only file system) naming the store,
+        not the chunk or metadata file inside it, and what was being written."""
+        with naming(self.url, what):
+            yield
+
+    def check_complete(self) -> None:
+        """``StoreError`` unless every planned episode is committed: a store whose ``pipeline encode`` (or the
+        ``pipeline pretrain`` that built it) was stopped before it finished holds only part of its demos."""
+        missing = np.flatnonzero(~self._index["committed"])
+        if len(missing):
+            raise StoreError(
+                f"{self.url}: incomplete store: {len(missing)} of {len(self._index['committed'])} planned "
+                f"episode(s) are not committed (ids {missing[:5].tolist()}{' ...' if len(missing) > 5 else ''}; "
+                "an interrupted encode?); re-run the `pipeline encode` that made it to finish it "
+                f"(`pipeline store verify {self.url}` lists them)"
+            )
+
     # ---------------------------------------------------------------- integrity
     @contextlib.contextmanager
     def _decoding(self, what: str) -> Iterator[None]:
@@ -771,13 +816,14 @@ class FeatureStore:
         if not ids:
             return ids
         index = self._group["index"]
-        index["committed"].set_coordinate_selection((np.array(ids),), np.zeros(len(ids), dtype=bool))
-        self._index["committed"][ids] = False
-        starts, lengths = self._index["start"][ids], self._index["length"][ids]
-        for name in self.specs:
-            arr = self.array(name)
-            for shard in integrity.shards_of(starts, lengths, integrity.shard_rows(arr)).tolist():
-                _rebuild_shard(arr, shard)
+        with self._writing(f"un-committing damaged episode(s) {ids}"):
+            index["committed"].set_coordinate_selection((np.array(ids),), np.zeros(len(ids), dtype=bool))
+            self._index["committed"][ids] = False
+            starts, lengths = self._index["start"][ids], self._index["length"][ids]
+            for name in self.specs:
+                arr = self.array(name)
+                for shard in integrity.shards_of(starts, lengths, integrity.shard_rows(arr)).tolist():
+                    _rebuild_shard(arr, shard)
         self.refresh()
         return ids
 
@@ -789,7 +835,8 @@ class FeatureStore:
         order = [list(self.specs).index(name) for name in table.attrs["arrays"]]
         sums = np.asarray(sums, dtype=np.int64).reshape(len(episode_ids), len(self.specs))
         if len(episode_ids):
-            table.set_orthogonal_selection((np.asarray(episode_ids, dtype=np.int64),), sums[:, order])
+            with self._writing("recording checksums"):
+                table.set_orthogonal_selection((np.asarray(episode_ids, dtype=np.int64),), sums[:, order])
         self.refresh()
 
     def seal_attrs(self, complete: bool) -> None:
@@ -801,7 +848,8 @@ class FeatureStore:
         known = (record or {}).get("attrs", {})
         unsealed = {k: v for k, v in self._group.attrs.items() if k != integrity.ATTR and k not in known}
         record = {**integrity.resealed(record, unsealed), "complete": bool(complete)}
-        self._group.attrs.update({integrity.ATTR: record})
+        with self._writing("writing its attributes"):
+            self._group.attrs.update({integrity.ATTR: record})
 
     def read_windows(self, name: str, steps: np.ndarray, length: int) -> np.ndarray:
         """[B, L, ...] windows of array ``name`` ending at ``steps`` (padding rule of ``window_index``)."""

@@ -2,18 +2,24 @@
 
 Exit codes: 0 done, 1 failure, 2 bad input (``InputError``, printed without a traceback), 128 + N when stopped by
 signal N: 143 for SIGTERM, 130 for SIGINT (``featurestore.processes``: the command's worker processes are
-stopped first and its outputs are left to resume from).
+stopped first and its outputs are left to resume from). A failed file operation (an ``OSError`` naming its
+path: no space left, no permission, a file where a directory is needed) is printed as one line, ``error: PATH:
+REASON; what to do``, without a traceback, and gives 1 (writers re-raise them naming the store, checkpoint or
+output file, not a chunk or temporary file: ``featurestore.errors.naming``).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import importlib
 import logging
+import os
 import pkgutil
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from featurestore.errors import InputError
@@ -96,6 +102,11 @@ def run_command(command: Callable[[Any], int | None], args: Any) -> int:
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:
+        if err.filename is None and err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise  # not a file operation a user can act on (a full disk is one, named or not): a bug to report
+        print(f"error: {os_error_line(err)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as err:
         if not outer:
             raise
@@ -107,6 +118,33 @@ def run_command(command: Callable[[Any], int | None], args: Any) -> int:
         return exit_code(err)
     finally:
         _depth -= 1
+
+
+#: What to do about a failed file operation, by errno (the errors a user can fix in the file system).
+_HINTS = {
+    errno.ENOSPC: "free disk space or choose another location, then re-run the same command",
+    errno.EDQUOT: "free space or choose another location, then re-run the same command",
+    errno.EACCES: "check the directory's permissions or choose another output path",
+    errno.EPERM: "check the directory's permissions or choose another output path",
+    errno.EROFS: "choose another output path",
+}
+
+
+def os_error_line(err: OSError) -> str:
+    """``PATH: REASON; what to do``: what the CLI prints for a failed file operation. A path blocked by a
+    regular file (``mkdir`` onto a file gives EEXIST, a file as a parent ENOTDIR) names that file."""
+    name = err.filename2 if err.errno == errno.ENOTDIR and err.filename2 is not None else err.filename
+    path = None if name is None else os.fsdecode(name) if isinstance(name, bytes | os.PathLike) else str(name)
+    reason = err.strerror or str(err)
+    if err.errno in (errno.EEXIST, errno.ENOTDIR) and path is not None:
+        blocker = next((p for p in (Path(path), *Path(path).parents) if p.exists()), None)
+        if blocker is not None and not blocker.is_dir():
+            return (
+                f"{blocker}: a regular file is where a directory is needed ({reason}): remove it or choose "
+                "another path"
+            )
+    hint = _HINTS.get(err.errno)
+    return ("" if path is None else f"{path}: ") + reason + (f"; {hint}" if hint else "")
 
 
 if __name__ == "__main__":

@@ -285,6 +285,25 @@ def check_render_lod(store: FeatureStore, lod: str) -> None:
         raise InputError(f"{store.url}: holds frames rendered at LOD {recorded!r}, these demos at {lod!r}")
 
 
+def _refuse_unknown_tasks(suite: str, found: dict[str, Path]) -> None:
+    """``InputError`` naming the demo files of ``DIR/<suite>/`` whose task the suite does not have (a misnamed
+    file, or one of another suite), which would otherwise be left out without a word."""
+    from eval.envs import suite_tasks
+    from pipeline.demos.schema import DEMO_FILE_SUFFIX
+
+    known = [t.name for t in suite_tasks(suite)]
+    unknown = [(name, path) for name, path in found.items() if name not in known]
+    if not unknown:
+        return
+    name, path = unknown[0]
+    others = f" (and {', '.join(p.name for _, p in unknown[1:])})" if len(unknown) > 1 else ""
+    shown = ", ".join(known[:10]) + (f", ... ({len(known)} in all)" if len(known) > 10 else "")
+    raise InputError(
+        f"{path}{others}: {suite} has no task {name!r}; its tasks are {shown}. Rename the file to "
+        f"<task>{DEMO_FILE_SUFFIX} or move it out of {path.parent}"
+    )
+
+
 def resolve_tasks(data_dir: str, suite: str, wanted: Sequence[str]) -> list[SourceTask]:
     """Tasks of protocol ``suite`` that have demo files under ``data_dir``, in protocol order (base first).
 
@@ -299,6 +318,8 @@ def resolve_tasks(data_dir: str, suite: str, wanted: Sequence[str]) -> list[Sour
     for s in protocol.suites:
         with contextlib.suppress(FileNotFoundError, InputError):
             files[s] = {name: Path(p) for name, p in find_demo_files(data_dir, s).items()}
+    for s, found in files.items():
+        _refuse_unknown_tasks(s, found)
     if not any(files.values()):
         raise InputError(f"--data {data_dir}: no demo files for suite(s) {list(protocol.suites)}")
     named = [(task_name(ref), ref, split) for ref, split in refs]

@@ -44,8 +44,9 @@ def save_checkpoint(
         "meta": dict(meta or {}),
     }
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(state, f)  # through a Python file: a full disk is an OSError naming the path, not
+        # torch's RuntimeError("unexpected pos ...")
     log.info("saved checkpoint %s", path)
     return path
 

@@ -162,11 +162,14 @@ def main(args: argparse.Namespace) -> int:
         if not 1 <= args.stages <= len(stages):
             raise InputError(f"--stages must be in 1..{len(stages)}, got {args.stages}")
         stages = stages[: args.stages]
-    policy, _pcfg, _meta = load_checkpoint(args.checkpoint)
     store = FeatureStore.open(args.store)
+    input_store = FeatureStore.open(args.input_store) if args.input_store else None
+    for given in (store, input_store):  # before the policy is built (train_lifelong checks it too)
+        if given is not None:
+            given.check_complete()
+    policy, _pcfg, _meta = load_checkpoint(args.checkpoint)
     _log_demo_counts(store, protocol.demos.lifelong, args.preset)
     loader = HDF5FrameLoader(args.data) if algorithm.raw_buffer else None
-    input_store = FeatureStore.open(args.input_store) if args.input_store else None
     summaries = train_lifelong(
         store,
         policy,

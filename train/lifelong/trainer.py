@@ -104,6 +104,9 @@ def train_lifelong(
         raise InputError(
             f"--algo {config.algo} replays raw frames: it needs the demonstration files (--data DIR)"
         )
+    for given in (store, input_store):  # a store an interrupted encode left holds only part of the demos
+        if given is not None:
+            given.check_complete()
     if store.fingerprint != policy.front.fingerprint():
         raise InputError(
             f"{store.url}: store was encoded by another front (fingerprint {store.fingerprint[:12]} != "
@@ -611,6 +614,6 @@ def _save_stage(
     if trains_front:
         state["front"] = trained_front_state(policy.front)
         state["front_fingerprint"] = policy.front.fingerprint()
-    with atomic_path(stage_checkpoint_path(out, stage)) as tmp:
-        torch.save(state, tmp)
+    with atomic_path(stage_checkpoint_path(out, stage)) as tmp, open(tmp, "wb") as f:
+        torch.save(state, f)  # a Python file: a full disk is an OSError naming the checkpoint
     log.info("stage %d checkpoint: %s", stage + 1, stage_checkpoint_path(out, stage))
