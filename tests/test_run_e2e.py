@@ -1,10 +1,9 @@
-"""`pipeline run` end to end on tiny LIBERO-OBJECT and LIBERO-GOAL protocols, as the console command in
-subprocesses.
+"""`pipeline run` end to end on a tiny LIBERO-OBJECT protocol, as the console command in subprocesses.
 
-Real scenes and scripted-expert demos made by the run (LIBERO-OBJECT: task 0 as the base task, task 6 as the
-one lifelong stage, one demo each; LIBERO-GOAL: every task with an expert), the ``tiny`` presets, one 40-step
-eval episode per stage. The uninterrupted OBJECT run happens once per module; the kill test compares its
-results with a run killed twice.
+Real scenes and scripted-expert demos made by the run (task 0 as the base task, task 6 as the one lifelong
+stage, one demo each), the ``tiny`` preset, one 40-step eval episode per stage. The uninterrupted run happens
+once per module; the kill test compares its results with a run killed twice. LIBERO-GOAL's end-to-end run is
+in ``test_run_e2e_goal.py`` so that pytest-xdist can run it beside this module.
 """
 
 from __future__ import annotations
@@ -16,26 +15,23 @@ import re
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import torch
+from e2e_common import ENV, MAX_STEPS, REPO, TIMEOUT_S, cli_command, pretrained_checkpoint, run_cli
 
 from eval.metrics import compute_metrics
 from featurestore.persist import from_dict
 from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages
-from train.protocols import get_protocol, task_name
 
 pytestmark = pytest.mark.sim
 
-REPO = Path(__file__).resolve().parents[1]
 ALGOS = ("sequential", "mlr")
 BASE_TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"  # LIBERO-OBJECT task 0
 LIFELONG_TASK = "pick_up_the_butter_and_place_it_in_the_basket"  # task 6, lifelong stage 1
-MAX_STEPS = 40
 TINY_RUN = [
     "run",
     "--suite",
@@ -61,20 +57,16 @@ TINY_RUN = [
     "--workers",
     "1",
 ]
-TIMEOUT_S = 1800  # a hang guard: a run took 2.7 min un-niced here, 11 min at nice 10 beside other jobs
-ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # conftest sets the headless MUJOCO_GL for the children too
 STAGE_START = re.compile(r"\[\d+/\d+\] (\S+): pipeline ")
 STAGE_SKIPPED = re.compile(r"\[\d+/\d+\] (\S+): finished earlier \(\d+ s\), skipped")
 
 
 def _command(out: Path) -> list[str]:
-    return [sys.executable, "-m", "pipeline.cli", *TINY_RUN, "--out", str(out)]
+    return cli_command(TINY_RUN, out)
 
 
 def _run(out: Path) -> subprocess.CompletedProcess:
-    proc = subprocess.run(_command(out), cwd=REPO, env=ENV, capture_output=True, text=True, timeout=TIMEOUT_S)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
+    return run_cli(TINY_RUN, out)
 
 
 def _kill_when(out: Path, log: Path, ready: Callable[[], bool]) -> None:
@@ -114,10 +106,6 @@ def _back_weights(run: Path) -> dict[str, torch.Tensor]:
     return torch.load(run / "stages" / "stage_00.pt", map_location="cpu", weights_only=False)["back"]
 
 
-def _pretrained(out: Path) -> dict:
-    return torch.load(out / "pretrain" / "policy.pt", map_location="cpu", weights_only=False)
-
-
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess.CompletedProcess]:
     """The uninterrupted tiny run: its OUT and its process (stdout, stderr)."""
@@ -135,7 +123,7 @@ def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
     progress = _progress(out)
     assert sorted(progress) == sorted(names)
     assert all(progress[s.name]["argv"] == s.argv for s in planned)
-    assert _pretrained(out)["meta"]["task_names"] == [BASE_TASK]  # the base task that has demos
+    assert pretrained_checkpoint(out)["meta"]["task_names"] == [BASE_TASK]  # the base task that has demos
 
     report = out / "report" / "report.md"
     assert first.stdout.rstrip().endswith(f"report: {report}")
@@ -187,7 +175,7 @@ def test_killed_twice_then_resumed_ends_where_the_uninterrupted_run_ends(finishe
     policy = out / "pretrain" / "policy.pt"
 
     _kill_when(out, tmp_path / "kill1.log", policy.is_file)
-    meta = _pretrained(out)["meta"]
+    meta = pretrained_checkpoint(out)["meta"]
     assert meta["epoch"] == 1 and not meta["complete"], "not killed mid-pretraining"
     assert sorted(_progress(out)) == ["demos"]
 
@@ -202,7 +190,7 @@ def test_killed_twice_then_resumed_ends_where_the_uninterrupted_run_ends(finishe
     assert "resuming from" not in resumed.stderr  # pretraining had been resumed by the second run
     assert "resuming from" in (tmp_path / "kill2.log").read_text()
 
-    expected, got = _pretrained(reference), _pretrained(out)
+    expected, got = pretrained_checkpoint(reference), pretrained_checkpoint(out)
     assert got["meta"]["epoch_losses"] == expected["meta"]["epoch_losses"]
     assert expected["state_dict"].keys() == got["state_dict"].keys()
     assert all(torch.equal(v, got["state_dict"][k]) for k, v in expected["state_dict"].items())
@@ -215,34 +203,3 @@ def test_killed_twice_then_resumed_ends_where_the_uninterrupted_run_ends(finishe
         assert matrix == json.loads((ref / "eval" / "success_matrix.json").read_text())
     table = json.loads((out / "report" / "report.json").read_text())["table"]
     assert table == json.loads((reference / "report" / "report.json").read_text())["table"]
-
-
-def test_generated_goal_protocol_runs_the_chosen_tasks_and_names_the_one_left_out(tmp_path):
-    """`pipeline run --suite libero_goal --tasks 1,2,4,6,8,9` with generated demos: three base and three
-    lifelong tasks, so three stages, and the report names the lifelong task left out (turning on the stove)."""
-    out = tmp_path / "goal"
-    argv = ["run", "--suite", "libero_goal", "--preset", "tiny", "--demos-base", "1", "--demos-lifelong", "1"]
-    argv += ["--tasks", "1,2,4,6,8,9"]
-    argv += ["--algos", "mlr", "--episodes", "1", "--max-steps", str(MAX_STEPS), "--workers", "2"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "pipeline.cli", *argv, "--out", str(out)],
-        cwd=REPO,
-        env=ENV,
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT_S,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    goal = get_protocol("libero_goal")
-    names = {t.index: task_name(t) for t in goal.base + goal.lifelong}
-    assert _pretrained(out)["meta"]["task_names"] == [names[i] for i in (1, 2, 4)]
-    run = out / "lifelong" / "mlr_seed0"
-    lifelong = [names[i] for i in (6, 8, 9)]
-    assert json.loads((run / "run.json").read_text())["stages"] == [[t] for t in lifelong]
-    matrix = json.loads((run / "eval" / "success_matrix.json").read_text())
-    assert matrix["tasks"] == lifelong and len(matrix["r"]) == 3 and matrix["metrics"] is not None
-    report = (out / "report" / "report.md").read_text()
-    assert (
-        "LIBERO-GOAL: these runs cover 3 of the protocol's 4 lifelong tasks; not covered: turn_on_the_stove"
-        in report
-    )
