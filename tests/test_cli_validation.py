@@ -70,6 +70,7 @@ CASES = [
     (PRETRAIN + ["--max-windows", "-1"], "--max-windows"),
     (PRETRAIN + ["--proprio-noise", "-0.5"], "--proprio-noise"),
     (PRETRAIN + ["--feature-block", "99"], "--feature-block"),
+    (PRETRAIN + ["--state-inputs", "joints"], "--state-inputs"),
     (PRETRAIN + ["--text-lora-rank", "-1"], "--text-lora-rank"),
     (PRETRAIN + ["--threads", "0"], "--threads"),
     (PRETRAIN + ["--workers", "-1"], "--workers"),

@@ -233,6 +233,25 @@ def test_fingerprints(tiny):
     assert other.front.backbone_fingerprint() == tiny.front.backbone_fingerprint()
 
 
+def test_gripper_only_state_ignores_the_joint_angles():
+    base = preset("tiny")
+    gripper_only = dataclasses.replace(
+        base, state=dataclasses.replace(base.state, inputs=("gripper_states",))
+    )
+    proprio = torch.randn(4, 9)
+    moved = proprio.clone()
+    moved[:, :7] += 1.0  # other joint angles, same fingers
+    for config, reads_joints in ((base, True), (gripper_only, False)):
+        torch.manual_seed(0)
+        encoder = Policy(config).front.state_encoder
+        encoder.set_normalisation(torch.randn(50, 9))
+        assert encoder.mlp[0].in_features == (9 if reads_joints else 2)
+        changed = not torch.allclose(encoder(proprio), encoder(moved))
+        assert changed == reads_joints
+    with pytest.raises(InputError, match="--state-inputs"):
+        Policy(dataclasses.replace(base, state=dataclasses.replace(base.state, inputs=("joints",))))
+
+
 def test_presets_round_trip_and_validation():
     from featurestore.persist import to_dict
 

@@ -60,12 +60,26 @@ class LanguageConfig:
     lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
 
 
+#: The proprio vector every store and rollout carries, in order, and the width of each part.
+PROPRIO_PARTS = {"joint_states": 7, "gripper_states": 2}
+
+
 @dataclass
 class StateConfig:
-    """2-layer MLP over joint_states ++ gripper_states."""
+    """2-layer MLP over the ``inputs`` parts of joint_states ++ gripper_states."""
 
-    input_dim: int = 9
+    input_dim: int = 9  # width of the whole proprio vector (PROPRIO_PARTS)
     hidden: int = 128
+    # Which parts feed the state token. ("gripper_states",) leaves the arm's joint angles out, which say where
+    # along a scripted trajectory the arm is, so that the policy has to find the object in its frames.
+    inputs: tuple[str, ...] = ("joint_states", "gripper_states")
+
+    def dims(self) -> list[int]:
+        """Indices of the ``inputs`` parts in the proprio vector."""
+        starts, at = {}, 0
+        for name, width in PROPRIO_PARTS.items():
+            starts[name], at = range(at, at + width), at + width
+        return [i for name in PROPRIO_PARTS if name in self.inputs for i in starts[name]]
 
 
 @dataclass
@@ -167,6 +181,11 @@ def validate(config: PolicyConfig) -> None:
         (
             0 <= config.vision.feature_block <= 16,
             f"vision.feature_block must be in 0..16 (--feature-block), got {config.vision.feature_block}",
+        ),
+        (
+            len(config.state.inputs) > 0 and set(config.state.inputs) <= set(PROPRIO_PARTS),
+            f"state.inputs must be a non-empty subset of {list(PROPRIO_PARTS)} (--state-inputs), "
+            f"got {list(config.state.inputs)}",
         ),
         (config.embed_dim % config.decoder.heads == 0, "embed_dim must be divisible by decoder.heads"),
         (config.window >= 1, "window must be >= 1"),

@@ -54,6 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " training (default 0: none)",
     )
     parser.add_argument(
+        "--state-inputs",
+        help="comma list of the proprio parts the state token reads: joint_states, gripper_states (default"
+        " both; gripper_states alone leaves the arm's joint angles out)",
+    )
+    parser.add_argument(
         "--feature-block",
         type=int,
         help="EfficientNet-Lite0 block whose spatial map the front pools (0..15; cpu preset: 10, 8x8 at 128 px;"
@@ -100,6 +105,9 @@ def main(args: argparse.Namespace) -> int:
     if args.text_lora_rank is not None:  # PolicyConfig validation names language.lora_rank if it cannot apply
         language = dataclasses.replace(config.language, lora_rank=args.text_lora_rank)
         config = dataclasses.replace(config, language=language)
+    if args.state_inputs is not None:  # PolicyConfig validation names state.inputs if unknown
+        inputs = tuple(part.strip() for part in args.state_inputs.split(",") if part.strip())
+        config = dataclasses.replace(config, state=dataclasses.replace(config.state, inputs=inputs))
     if args.feature_block is not None:
         if config.vision.backbone != "efficientnet_lite0":
             raise InputError(f"--feature-block: preset {args.preset!r} has no EfficientNet backbone")

@@ -16,7 +16,7 @@ from torch import nn
 
 from featurestore.errors import InputError
 from featurestore.persist import to_dict
-from train.config import PolicyConfig
+from train.config import PROPRIO_PARTS, PolicyConfig
 from train.policy.language import build_language_encoder
 from train.policy.modulation import FiLM, StateEncoder
 from train.policy.vision import build_backbone, build_feature_head
@@ -46,7 +46,7 @@ class Front(nn.Module):
         self.language_dim: int = self.language.dim
         self.agentview_head = build_feature_head(self.backbone_feature_shape, config.vision, e)
         self.eye_in_hand_head = build_feature_head(self.backbone_feature_shape, config.vision, e)
-        self.state_encoder = StateEncoder(config.state.input_dim, config.state.hidden, e)
+        self.state_encoder = StateEncoder(config.state.input_dim, config.state.hidden, e, config.state.dims())
         self.language_proj = nn.Linear(self.language_dim, e)
         self.film_agentview = FiLM(self.language_dim, config.film.hidden, e)
         self.film_eye_in_hand = FiLM(self.language_dim, config.film.hidden, e)
@@ -128,9 +128,15 @@ class Front(nn.Module):
 
     def fingerprint(self) -> str:
         """Hash of the front config and all front weights: equal fronts give equal fingerprints."""
+        state = to_dict(self.config.state)
+        if list(state["inputs"]) == list(
+            PROPRIO_PARTS
+        ):  # every part: identified as before the option existed,
+            del state["inputs"]  # so older checkpoints and the latent stores they made keep their identity
         config = {
             "embed_dim": self.config.embed_dim,
-            **{k: to_dict(getattr(self.config, k)) for k in ("vision", "state", "film")},
+            **{k: to_dict(getattr(self.config, k)) for k in ("vision", "film")},
+            "state": state,
             "language": language_identity(self.config),
         }
         trained = {k: v for k, v in self.state_dict().items() if not is_pretrained_key(k)}
