@@ -20,6 +20,16 @@ def _one_torch_thread() -> None:
     torch.set_num_threads(1)
 
 
+# The slowest modules (several minutes each) are collected first: with --no-loadscope-reorder (pyproject.toml)
+# pytest-xdist's loadfile scheduling hands out modules in collection order. Its default order, most tests per
+# module first, started these one- and two-test modules last, and one of them ran alone at the end of the suite.
+SLOWEST_MODULES = ("test_run_e2e.py", "test_run_e2e_goal.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    items.sort(key=lambda item: item.path.name not in SLOWEST_MODULES)  # stable: each module keeps its order
+
+
 TINY_SUITE = "libero_object"
 TINY_TASK = 0
 TINY_DEMOS = 2
