@@ -25,6 +25,14 @@ log = logging.getLogger(__name__)
 PROGRESS_FILE = "progress.json"
 
 
+class StageFailed(Exception):
+    """A stage's command exited non-zero (it has printed why); `pipeline run` exits with the same code."""
+
+    def __init__(self, stage: str, code: int) -> None:
+        super().__init__(f"stage {stage} failed (exit {code}); fix the cause and re-run to resume")
+        self.code = code
+
+
 @dataclass
 class RunConfig:
     """Everything `pipeline run` needs; saved to OUT/run_config.json."""
@@ -358,7 +366,7 @@ def run_pipeline(config: RunConfig) -> Path:
         started = time.perf_counter()
         code = cli_main(stage.argv)
         if code != 0:
-            raise InputError(f"stage {stage.name} failed (exit {code}); fix the cause and re-run to resume")
+            raise StageFailed(stage.name, code)
         progress[stage.name] = {"argv": stage.argv, "seconds": round(time.perf_counter() - started, 1)}
         write_json_atomic(progress_file, progress)
     report = out / "report" / "report.md"

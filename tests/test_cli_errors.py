@@ -398,3 +398,19 @@ def test_a_demo_file_of_an_unknown_task_is_refused_naming_it_and_the_suites_task
     )
     assert line.count("unicorn") == 2  # the file and the task, not listed among the suite's
     assert not path.exists()
+
+
+# ------------------------------------------------------------------ pipeline run keeps a failed stage's exit code
+@pytest.mark.parametrize("stage_code", [1, 2])
+def test_pipeline_run_exits_with_the_failed_stages_code(capsys, monkeypatch, tmp_path, data, stage_code):
+    # the stage command prints its own error; run adds one line naming the stage and keeps the stage's code
+    monkeypatch.setattr(cli, "main", lambda argv: stage_code)
+    from pipeline.commands import run as run_command
+
+    out = tmp_path / "run"
+    args = cli.build_parser().parse_args(
+        ["run", "--suite", "libero_object", "--data", str(data), "--out", str(out)]
+    )
+    assert cli.run_command(run_command.main, args) == stage_code
+    err = capsys.readouterr().err
+    assert f"failed (exit {stage_code}); fix the cause and re-run" in err and "Traceback" not in err, err

@@ -6,8 +6,9 @@ Re-running with the same options skips every finished stage and resumes an inter
 from __future__ import annotations
 
 import argparse
+import sys
 
-from pipeline.run import GENERATED_LIFELONG_DEMOS, RunConfig
+from pipeline.run import GENERATED_LIFELONG_DEMOS, RunConfig, StageFailed, run_pipeline
 
 
 def _csv(kind):
@@ -63,9 +64,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from pipeline.run import run_pipeline
-
-    report = run_pipeline(run_config(args))
+    try:
+        report = run_pipeline(run_config(args))
+    except (
+        StageFailed
+    ) as failed:  # the stage printed its own error; keep its exit code (2 bad input, 1 failure)
+        print(f"error: {failed}", file=sys.stderr)
+        return failed.code
     print(f"report: {report}")
     return 0
 
