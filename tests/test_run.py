@@ -4,7 +4,7 @@ import pytest
 
 from featurestore.errors import InputError
 from pipeline import cli
-from pipeline.run import RunConfig, plan_stages, run_pipeline
+from pipeline.run import RunConfig, StageFailed, plan_stages, run_pipeline
 from train.protocols import get_protocol, task_name
 
 
@@ -49,8 +49,9 @@ def test_rerun_with_more_algorithms_and_seeds_runs_only_the_new_ones(tmp_path, m
 
 def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "main", lambda argv: 1 if argv[0] == "encode" else 0)
-    with pytest.raises(InputError, match="stage encode failed"):
+    with pytest.raises(StageFailed, match="stage encode failed") as failed:
         run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)))
+    assert failed.value.code == 1
     assert '"encode"' not in (tmp_path / "progress.json").read_text()
 
 
