@@ -76,10 +76,12 @@ class StateConfig:
 
     def dims(self) -> list[int]:
         """Indices of the ``inputs`` parts in the proprio vector."""
-        starts, at = {}, 0
+        dims, start = [], 0
         for name, width in PROPRIO_PARTS.items():
-            starts[name], at = range(at, at + width), at + width
-        return [i for name in PROPRIO_PARTS if name in self.inputs for i in starts[name]]
+            if name in self.inputs:
+                dims += range(start, start + width)
+            start += width
+        return dims
 
 
 @dataclass

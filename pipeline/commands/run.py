@@ -66,9 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     try:
         report = run_pipeline(run_config(args))
-    except (
-        StageFailed
-    ) as failed:  # the stage printed its own error; keep its exit code (2 bad input, 1 failure)
+    except StageFailed as failed:
+        # the stage printed its own error; keep its exit code (2 bad input, 1 failure)
         print(f"error: {failed}", file=sys.stderr)
         return failed.code
     print(f"report: {report}")

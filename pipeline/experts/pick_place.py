@@ -75,11 +75,11 @@ def choose_yaw(target: Footprint, neighbours: list[Footprint], jitter: float = 0
     A long object is grasped across its short axis, a small one (both sides within ``EITHER_SIDE_WIDTH``,
     the bottles) across either; a round one at whichever angle leaves most room. ``neighbours`` are the
     objects the fingers could touch (``reachable_neighbours``). Ties go to the smallest wrist turn, so that
-    a grasp turns the wrist only for a reason a policy can see. The yaw is chosen on a fixed grid wrapped into [-pi/2, pi/2) and
-    only then perturbed by ``jitter``: the gripper is symmetric, so +85 and -95 degrees are the same grasp,
-    and scoring jittered candidates turned the wrist either way round at random across the demonstrations of
-    one scene (about +-90 degrees on bbq sauce and ketchup), an action mode no policy can infer from what it
-    sees.
+    a grasp turns the wrist only for a reason a policy can see. The yaw is chosen on a fixed grid wrapped
+    into [-pi/2, pi/2) and only then perturbed by ``jitter``: the gripper is symmetric, so +85 and -95
+    degrees are the same grasp, and scoring jittered candidates turned the wrist either way round at random
+    across the demonstrations of one scene (about +-90 degrees on bbq sauce and ketchup), an action mode no
+    policy can infer from what it sees.
     """
     if target.is_round:
         candidates = np.deg2rad(np.arange(-90, 90, 10))

@@ -24,7 +24,7 @@ from train.policy.vision import build_backbone, build_feature_head
 TOKEN_LAYOUT = ("agentview", "eye_in_hand", "state", "language")
 LANGUAGE_TOKEN = TOKEN_LAYOUT.index("language")
 NUM_TOKENS = len(TOKEN_LAYOUT)
-PROPRIO_KEYS = ("joint_states", "gripper_states")
+PROPRIO_KEYS = tuple(PROPRIO_PARTS)
 # State-dict prefixes of the pretrained encoders: rebuilt from their packages, not saved in checkpoints
 # (LoRA weights inside them are saved).
 PRETRAINED_PREFIXES = ("backbone.net.", "backbone.tower.", "language.model.")
