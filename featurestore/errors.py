@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 
 class InputError(ValueError):
@@ -16,6 +17,14 @@ def require(ok: bool, option: str, rule: str, value: object) -> None:
     which name the command-line option a user sets (``--episodes``), so the CLI can print them as they are."""
     if not ok:
         raise InputError(f"{option} must be {rule}, got {value!r}")
+
+
+def file_in_the_way(path: Path) -> Path | None:
+    """``path`` or the first of its parents that exists, if that is not a directory (nothing can be made there)."""
+    for p in (path, *path.parents):
+        if p.exists():
+            return None if p.is_dir() else p
+    return None
 
 
 @contextlib.contextmanager

@@ -39,7 +39,7 @@ import numpy as np
 import zarr
 
 from featurestore import integrity
-from featurestore.errors import InputError, naming
+from featurestore.errors import InputError, file_in_the_way, naming
 
 log = logging.getLogger(__name__)
 
@@ -147,14 +147,6 @@ def _exists(url: str | os.PathLike) -> bool:
     return (Path(url) / "zarr.json").exists()
 
 
-def _file_in_the_way(path: Path) -> Path | None:
-    """``path`` or the first of its parents that exists and is not a directory (a store cannot be there)."""
-    for p in (path, *path.parents):
-        if p.exists():
-            return None if p.is_dir() else p
-    return None
-
-
 def _chunk_rows(spec: ArraySpec, chunk_bytes: int) -> int:
     return max(1, chunk_bytes // max(1, spec.row_bytes))
 
@@ -213,7 +205,7 @@ class FeatureStore:
             raise InputError(f"{url_s}: a store needs at least one array")
         if _exists(url_s) and not overwrite:
             raise StoreError(f"{url_s}: a store already exists there (open it with mode='a' to append)")
-        if not _is_url(url_s) and (blocker := _file_in_the_way(Path(url_s))) is not None:
+        if not _is_url(url_s) and (blocker := file_in_the_way(Path(url_s))) is not None:
             raise StoreError(
                 f"{blocker}: a regular file, not a directory: a store is a directory; remove the file or "
                 "choose another store path"
@@ -296,7 +288,7 @@ class FeatureStore:
         if not _exists(url_s):
             if _is_url(url_s):
                 what = "no zarr group at that URL"
-            elif (blocker := _file_in_the_way(Path(url_s))) is not None:
+            elif (blocker := file_in_the_way(Path(url_s))) is not None:
                 what = "a regular file" if blocker == Path(url_s) else f"{blocker} is a regular file"
             else:
                 what = "a directory without zarr.json" if Path(url_s).is_dir() else "no such directory"

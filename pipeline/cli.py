@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from featurestore.errors import InputError
+from featurestore.errors import InputError, file_in_the_way
 from featurestore.processes import exit_code, interrupts, signal_name, stop_children
 from pipeline import commands
 
@@ -137,8 +137,8 @@ def os_error_line(err: OSError) -> str:
     path = None if name is None else os.fsdecode(name) if isinstance(name, bytes | os.PathLike) else str(name)
     reason = err.strerror or str(err)
     if err.errno in (errno.EEXIST, errno.ENOTDIR) and path is not None:
-        blocker = next((p for p in (Path(path), *Path(path).parents) if p.exists()), None)
-        if blocker is not None and not blocker.is_dir():
+        blocker = file_in_the_way(Path(path))
+        if blocker is not None:
             return (
                 f"{blocker}: a regular file is where a directory is needed ({reason}): remove it or choose "
                 "another path"
