@@ -40,11 +40,12 @@ def _frames(n: int) -> tuple[list[dict[str, np.ndarray]], str]:
 def _reencode_act(policy, history: list[dict[str, np.ndarray]], lang: torch.Tensor, L: int) -> np.ndarray:
     """The authors' way: keep the last L raw observations and encode all of them at every step."""
     from eval.rollout import obs_batch
+    from train.config import PROPRIO_PARTS
 
     window = [history[max(0, len(history) - L + i)] for i in range(L)]  # first step repeated before the start
     batch = {
         k: torch.cat([obs_batch(o)[k] for o in window])
-        for k in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")
+        for k in ("agentview_rgb", "eye_in_hand_rgb", *PROPRIO_PARTS)
     }
     H = policy.front.encode_step(batch, lang.expand(L, -1))  # [L, M, E]
     return policy.back.act(H.unsqueeze(0))[0].numpy()

@@ -34,6 +34,7 @@ from featurestore.persist import write_lines_atomic  # noqa: E402
 from featurestore.replay import ReplayBuffer, ReplayConfig  # noqa: E402
 from featurestore.store import FeatureStore  # noqa: E402
 from pipeline.encode import EncodeConfig, EncoderSpec, StepEncoder, read_episode, resolve_tasks, run_encode  # noqa: E402
+from train.config import PROPRIO_PARTS  # noqa: E402
 
 
 def parse() -> argparse.Namespace:
@@ -167,7 +168,7 @@ def per_window(encoder: StepEncoder, store: FeatureStore, n_windows: int, window
                     torch.from_numpy(np.ascontiguousarray(obs["eye_in_hand_rgb"][j : j + 1]))
                 )
                 proprio = torch.from_numpy(
-                    np.concatenate([obs["joint_states"][j : j + 1], obs["gripper_states"][j : j + 1]], 1)
+                    np.concatenate([obs[k][j : j + 1] for k in PROPRIO_PARTS], 1)
                 ).float()
                 encoder.front.tokens(av, eih, proprio, lang)
         elapsed += time.perf_counter() - t0

@@ -18,8 +18,8 @@ killed at any point and re-run yields the same bytes as an uninterrupted run.
 
 Kinds: ``latents`` (tokens of a pretrained front: ``latents`` [N, M, E] float16, ``actions`` [N, 7] float32;
 task language = the language token, the IFA reference) and ``backbone`` (pretraining cache:
-``backbone/agentview``, ``backbone/eye_in_hand`` float16, ``proprio`` [N, 9] float32, ``actions``; task language
-= the frozen language encoder's output).
+``backbone/agentview``, ``backbone/eye_in_hand`` float16, ``proprio`` [N, PROPRIO_WIDTH] float32 (the parts of
+``train.config.PROPRIO_PARTS``), ``actions``; task language = the frozen language encoder's output).
 """
 
 from __future__ import annotations
@@ -41,13 +41,14 @@ from eval.render_lod import recorded_identity
 from featurestore.errors import InputError, require
 from featurestore.persist import file_sha256, to_dict
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, source_key
+from train.config import PROPRIO_PARTS, PROPRIO_WIDTH
 from train.protocols import DemoCounts
 
 log = logging.getLogger(__name__)
 
 KINDS = ("latents", "backbone")
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
-PROPRIO_KEYS = ("joint_states", "gripper_states")
+PROPRIO_KEYS = tuple(PROPRIO_PARTS)
 
 
 @dataclass(frozen=True)
@@ -147,7 +148,7 @@ class StepEncoder:
         return {
             "backbone/agentview": ArraySpec(shape, "float16"),
             "backbone/eye_in_hand": ArraySpec(shape, "float16"),
-            "proprio": ArraySpec((9,), "float32"),
+            "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
             "actions": ArraySpec((7,), "float32"),
         }
 

@@ -10,8 +10,9 @@ import numpy as np
 
 from featurestore.errors import InputError
 from pipeline.demos.reader import check_finite
+from train.config import PROPRIO_PARTS
 
-OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")
+OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", *PROPRIO_PARTS)
 
 
 class HDF5FrameLoader:

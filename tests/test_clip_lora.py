@@ -11,7 +11,7 @@ from synthetic_stores import empty_latent_store
 
 from featurestore.errors import InputError
 from train.checkpoint import load_checkpoint, save_checkpoint
-from train.config import LanguageConfig, VisionConfig, preset
+from train.config import PROPRIO_WIDTH, LanguageConfig, VisionConfig, preset
 from train.policy import NUM_TOKENS, Policy
 
 torch.set_num_threads(1)
@@ -160,7 +160,7 @@ def _frames_store(path, episodes_per_task: int = 2, length: int = 6):
         {
             "frames/agentview": ArraySpec(frame, "uint8"),
             "frames/eye_in_hand": ArraySpec(frame, "uint8"),
-            "proprio": ArraySpec((9,), "float32"),
+            "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
             "actions": ArraySpec((7,), "float32"),
         },
         {"kind": "frames"},
@@ -175,7 +175,7 @@ def _frames_store(path, episodes_per_task: int = 2, length: int = 6):
                 {
                     "frames/agentview": rng.integers(0, 256, (length, *frame), dtype=np.uint8),
                     "frames/eye_in_hand": rng.integers(0, 256, (length, *frame), dtype=np.uint8),
-                    "proprio": rng.normal(size=(length, 9)).astype(np.float32),
+                    "proprio": rng.normal(size=(length, PROPRIO_WIDTH)).astype(np.float32),
                     "actions": np.full((length, 7), (t - 1) * 0.5, dtype=np.float32),
                 },
             )
@@ -385,5 +385,7 @@ def test_trainable_front_lifelong_stages_train_and_save_the_lora_adapters(clip_d
     sizes = ReplayBuffer.load(tmp_path / "run" / "stages" / "buffer_01.npz", latent).nbytes(
         latent, config.window
     )
-    raw_step = 2 * 32 * 32 * 3 + 9 * 4  # two frames and the proprio, as the frames store holds them
+    raw_step = (
+        2 * 32 * 32 * 3 + PROPRIO_WIDTH * 4
+    )  # two frames and the proprio, as the frames store holds them
     assert summaries[1].buffer_bytes == sizes["window_steps"] * raw_step + sizes["steps"] * 7 * 4

@@ -108,7 +108,7 @@ def test_latents_equal_online_front(latent_store, checkpoint, short_demo_dir):
         demo = open_demo_file(eps.source_file[i]).demo(eps.demo_key[i])
         obs = {
             k: torch.as_tensor(np.asarray(demo.obs[k]))
-            for k in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")
+            for k in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_pos")
         }
         with torch.no_grad():
             lang = policy.front.language_features([store.tasks[0].instruction])
@@ -246,7 +246,7 @@ def test_backbone_store_matches_backbone(checkpoint, short_demo_dir, tmp_path):
     np.testing.assert_allclose(
         store.read("backbone/eye_in_hand", steps).astype(np.float32), online, rtol=2e-3, atol=2e-3
     )
-    proprio = np.concatenate([demo.obs["joint_states"][:8], demo.obs["gripper_states"][:8]], axis=1)
+    proprio = np.concatenate([demo.obs[k][:8] for k in ("joint_states", "gripper_states", "ee_pos")], axis=1)
     np.testing.assert_allclose(store.read("proprio", steps), proprio, rtol=1e-6)
     assert store.task_language.shape == (1, policy.front.language_dim)
 

@@ -16,7 +16,7 @@ from featurestore.replay import ReplayBuffer
 from featurestore.store import EpisodeMeta, FeatureStore, TaskInfo, valid_steps
 from pipeline.cli import main as cli_main
 from train.checkpoint import save_checkpoint
-from train.config import preset
+from train.config import PROPRIO_WIDTH, preset
 from train.lifelong.algorithms import ALGORITHMS
 from train.lifelong.config import LIFELONG_PRESETS
 from train.lifelong.rundir import LifelongRunDir
@@ -57,13 +57,14 @@ def _make_store(url, policy, config, tasks=TASKS, suite="libero_object") -> Feat
 
 def _raw_frames(source_file: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
     """Deterministic raw frames: the same (file, demo, t) always gives the same observation."""
-    out = {"agentview_rgb": [], "eye_in_hand_rgb": [], "joint_states": [], "gripper_states": []}
+    out = {"agentview_rgb": [], "eye_in_hand_rgb": [], "joint_states": [], "gripper_states": [], "ee_pos": []}
     for step in t:
         rng = np.random.default_rng([len(source_file), int(demo_key.split("_")[1]), int(step)])
         out["agentview_rgb"].append(rng.integers(0, 255, (128, 128, 3), dtype=np.uint8))
         out["eye_in_hand_rgb"].append(rng.integers(0, 255, (128, 128, 3), dtype=np.uint8))
         out["joint_states"].append(rng.normal(size=7))
         out["gripper_states"].append(rng.normal(size=2))
+        out["ee_pos"].append(rng.normal(size=3))
     return {k: np.stack(v) for k, v in out.items()}
 
 
@@ -128,7 +129,7 @@ def test_two_stage_run_writes_checkpoints_and_keeps_front_frozen(
         # raw replay keeps each window step's frames + proprio (as _raw_frames returns them), not its latents
         buffer = ReplayBuffer.load(tmp_path / "run" / "stages" / "buffer_01.npz", store=store)
         sizes = buffer.nbytes(store, window=config.window)
-        raw_step = 2 * 128 * 128 * 3 + (7 + 2) * 8
+        raw_step = 2 * 128 * 128 * 3 + PROPRIO_WIDTH * 8
         assert stage2.buffer_bytes == sizes["window_steps"] * raw_step + sizes["steps"] * 7 * 4
         assert stage2.buffer_bytes > sizes["bytes"]
     if algo == "mlr_ifa":

@@ -17,7 +17,7 @@ from featurestore.errors import InputError
 from featurestore.replay import ReplayBuffer, ReplayConfig
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
 from train.checkpoint import load_checkpoint, save_checkpoint, trained_front_state
-from train.config import preset
+from train.config import PROPRIO_WIDTH, preset
 from train.lifelong.config import LIFELONG_PRESETS
 from train.lifelong.data import FrontWindows, LatentWindows
 from train.lifelong.rundir import LifelongRunDir
@@ -63,7 +63,7 @@ def _stores(root, config, ckpt, names: list[str]) -> tuple[FeatureStore, Feature
         {
             "backbone/agentview": ArraySpec(shape, "float16"),
             "backbone/eye_in_hand": ArraySpec(shape, "float16"),
-            "proprio": ArraySpec((9,), "float32"),
+            "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
             "actions": ArraySpec((7,), "float32"),
         },
         {"kind": "backbone"},
@@ -82,7 +82,7 @@ def _stores(root, config, ckpt, names: list[str]) -> tuple[FeatureStore, Feature
             data[name, e] = {
                 "backbone/agentview": av,
                 "backbone/eye_in_hand": rng.random((LENGTH, *shape), dtype=np.float32).astype(np.float16),
-                "proprio": rng.normal(size=(LENGTH, 9)).astype(np.float32),
+                "proprio": rng.normal(size=(LENGTH, PROPRIO_WIDTH)).astype(np.float32),
                 "actions": np.tanh(rng.normal(size=(LENGTH, 7)) + k).astype(np.float32),
             }
     for k in reversed(range(len(names))):  # other task ids than the latent store's
@@ -118,10 +118,11 @@ def _raw_frames(source_file: str, demo_key: str, t: np.ndarray) -> dict[str, np.
         "eye_in_hand_rgb": np.zeros((n, 128, 128, 3), np.uint8),
         "joint_states": np.zeros((n, 7)),
         "gripper_states": np.zeros((n, 2)),
+        "ee_pos": np.zeros((n, 3)),
     }
 
 
-RAW_STEP = 2 * 128 * 128 * 3 + (7 + 2) * 8
+RAW_STEP = 2 * 128 * 128 * 3 + PROPRIO_WIDTH * 8
 
 
 def _config(algo: str, **kw):

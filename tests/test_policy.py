@@ -11,7 +11,7 @@ import torch
 
 from featurestore.errors import InputError
 from train.checkpoint import load_checkpoint, save_checkpoint
-from train.config import PRESETS, policy_config_from_dict, preset
+from train.config import PRESETS, PROPRIO_PARTS, policy_config_from_dict, preset
 from train.policy import LANGUAGE_TOKEN, NUM_TOKENS, TOKEN_LAYOUT, GMMParams, Policy
 from train.policy.efficientnet_lite import INPUT_MEAN, INPUT_STD, load_pretrained_lite0
 from train.policy.images import to_upright_float
@@ -35,6 +35,7 @@ def _obs(batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
         "eye_in_hand_rgb": torch.randint(0, 256, (batch, 128, 128, 3), dtype=torch.uint8, generator=g),
         "joint_states": torch.randn(batch, 7, generator=g),
         "gripper_states": torch.randn(batch, 2, generator=g),
+        "ee_pos": torch.randn(batch, 3, generator=g),
     }
 
 
@@ -233,23 +234,49 @@ def test_fingerprints(tiny):
     assert other.front.backbone_fingerprint() == tiny.front.backbone_fingerprint()
 
 
-def test_gripper_only_state_ignores_the_joint_angles():
-    base = preset("tiny")
-    gripper_only = dataclasses.replace(
-        base, state=dataclasses.replace(base.state, inputs=("gripper_states",))
-    )
-    proprio = torch.randn(4, 9)
-    moved = proprio.clone()
-    moved[:, :7] += 1.0  # other joint angles, same fingers
-    for config, reads_joints in ((base, True), (gripper_only, False)):
-        torch.manual_seed(0)
-        encoder = Policy(config).front.state_encoder
-        encoder.set_normalisation(torch.randn(50, 9))
-        assert encoder.mlp[0].in_features == (9 if reads_joints else 2)
-        changed = not torch.allclose(encoder(proprio), encoder(moved))
-        assert changed == reads_joints
+def _with_state(config, **state):
+    return dataclasses.replace(config, state=dataclasses.replace(config.state, **state))
+
+
+@pytest.mark.parametrize(
+    "inputs, reads",
+    [
+        (("joint_states", "gripper_states"), {"joint_states", "gripper_states"}),
+        (("gripper_states",), {"gripper_states"}),
+        (("joint_states", "gripper_states", "ee_pos"), {"joint_states", "gripper_states", "ee_pos"}),
+    ],
+)
+def test_state_token_reads_only_its_inputs(inputs, reads):
+    columns = {"joint_states": slice(0, 7), "gripper_states": slice(7, 9), "ee_pos": slice(9, 12)}
+    config = _with_state(preset("tiny"), inputs=inputs)
+    torch.manual_seed(0)
+    encoder = Policy(config).front.state_encoder
+    encoder.set_normalisation(torch.randn(50, 12))
+    assert encoder.mlp[0].in_features == sum(PROPRIO_PARTS[p] for p in inputs)
+    proprio = torch.randn(4, 12)
+    for part, cols in columns.items():
+        moved = proprio.clone()
+        moved[:, cols] += 1.0
+        assert (not torch.allclose(encoder(proprio), encoder(moved))) == (part in reads), part
+
+
+def test_a_front_trained_on_9_wide_proprio_reads_the_first_9_columns():
+    """Stores and checkpoints made before ee_pos joined the proprio vector held joint ++ gripper (9)."""
+    legacy = _with_state(preset("tiny"), input_dim=9)
+    torch.manual_seed(0)
+    encoder = Policy(legacy).front.state_encoder
+    encoder.set_normalisation(torch.randn(50, 9))
+    proprio = torch.randn(4, 12)  # what a rollout now builds
+    torch.testing.assert_close(encoder(proprio), encoder(proprio[:, :9]))
+    with pytest.raises(InputError, match="state.input_dim"):
+        _with_state(preset("tiny"), input_dim=9, inputs=("ee_pos",))
+
+
+def test_state_inputs_are_validated():
     with pytest.raises(InputError, match="--state-inputs"):
-        Policy(dataclasses.replace(base, state=dataclasses.replace(base.state, inputs=("joints",))))
+        Policy(_with_state(preset("tiny"), inputs=("joints",)))
+    with pytest.raises(InputError, match="--state-inputs"):
+        Policy(_with_state(preset("tiny"), inputs=()))
 
 
 def test_presets_round_trip_and_validation():

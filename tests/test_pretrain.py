@@ -11,7 +11,7 @@ import torch
 from featurestore.errors import InputError
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, valid_steps
 from train.checkpoint import load_checkpoint
-from train.config import preset
+from train.config import PROPRIO_WIDTH, preset
 from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
 from train.pretrain import StepData, pretrain, window_tokens
 
@@ -24,7 +24,9 @@ def _config(epochs: int = 2):
     return dataclasses.replace(config, train=dataclasses.replace(config.train, epochs=epochs, batch_size=16))
 
 
-def _backbone_store(path, episodes_per_task: int = 2, length: int = 12) -> FeatureStore:
+def _backbone_store(
+    path, episodes_per_task: int = 2, length: int = 12, proprio_width: int = PROPRIO_WIDTH
+) -> FeatureStore:
     """A real zarr backbone store with 3 tasks whose actions depend on the features (learnable)."""
     rng = np.random.default_rng(0)
     store = FeatureStore.create(
@@ -32,7 +34,7 @@ def _backbone_store(path, episodes_per_task: int = 2, length: int = 12) -> Featu
         {
             "backbone/agentview": ArraySpec(FEATURE, "float16"),
             "backbone/eye_in_hand": ArraySpec(FEATURE, "float16"),
-            "proprio": ArraySpec((9,), "float32"),
+            "proprio": ArraySpec((proprio_width,), "float32"),
             "actions": ArraySpec((7,), "float32"),
         },
         {"kind": "backbone"},
@@ -53,7 +55,7 @@ def _backbone_store(path, episodes_per_task: int = 2, length: int = 12) -> Featu
                     "backbone/eye_in_hand": rng.random((length, *FEATURE), dtype=np.float32).astype(
                         np.float16
                     ),
-                    "proprio": rng.normal(size=(length, 9)).astype(np.float32),
+                    "proprio": rng.normal(size=(length, proprio_width)).astype(np.float32),
                     "actions": actions,
                 },
             )
@@ -159,6 +161,13 @@ def test_bad_store_is_a_clear_error(tmp_path):
     )
     with pytest.raises(InputError, match="needs proprio"):
         StepData(other, [0], 4)
+
+
+def test_a_store_from_before_ee_pos_is_refused_before_training(tmp_path):
+    old = _backbone_store(tmp_path / "backbone.zarr", episodes_per_task=1, proprio_width=9)
+    with pytest.raises(InputError, match=r"backbone.zarr: its proprio vector is 9 wide.*delete it"):
+        pretrain(_config(epochs=1), old, [0], tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "policy.pt").exists()
 
 
 @pytest.mark.sim

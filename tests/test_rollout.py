@@ -146,6 +146,7 @@ def _fake_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:
         "eye_in_hand_rgb": rng.integers(0, 255, (128, 128, 3), dtype=np.uint8),
         "joint_states": rng.normal(size=7),
         "gripper_states": rng.normal(size=2),
+        "ee_pos": rng.normal(size=3),
     }
 
 

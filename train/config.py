@@ -60,19 +60,24 @@ class LanguageConfig:
     lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
 
 
-#: The proprio vector every store and rollout carries, in order, and the width of each part.
-PROPRIO_PARTS = {"joint_states": 7, "gripper_states": 2}
+#: The proprio vector every store and rollout carries, in order, and the width of each part. ee_pos (the
+#: gripper's position in the world frame) came last, so the first 9 columns are those of older stores.
+PROPRIO_PARTS = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3}
+PROPRIO_WIDTH = sum(PROPRIO_PARTS.values())
+#: The state token's parts before ``state.inputs`` existed (fingerprints omit ``inputs`` when it is this).
+JOINTS_AND_GRIPPER = ("joint_states", "gripper_states")
 
 
 @dataclass
 class StateConfig:
-    """2-layer MLP over the ``inputs`` parts of joint_states ++ gripper_states."""
+    """2-layer MLP over the ``inputs`` parts of the proprio vector (``PROPRIO_PARTS``)."""
 
-    input_dim: int = 9  # width of the whole proprio vector (PROPRIO_PARTS)
+    input_dim: int = PROPRIO_WIDTH  # width of the proprio vector trained on (9 in stores without ee_pos)
     hidden: int = 128
     # Which parts feed the state token. ("gripper_states",) leaves the arm's joint angles out, which say where
-    # along a scripted trajectory the arm is, so that the policy has to find the object in its frames.
-    inputs: tuple[str, ...] = ("joint_states", "gripper_states")
+    # along a scripted trajectory the arm is, so that the policy has to find the object in its frames; ee_pos
+    # gives the gripper's height directly (the joints encode it only through the arm's kinematics).
+    inputs: tuple[str, ...] = JOINTS_AND_GRIPPER
 
     def dims(self) -> list[int]:
         """Indices of the ``inputs`` parts in the proprio vector."""
@@ -188,6 +193,11 @@ def validate(config: PolicyConfig) -> None:
             len(config.state.inputs) > 0 and set(config.state.inputs) <= set(PROPRIO_PARTS),
             f"state.inputs must be a non-empty subset of {list(PROPRIO_PARTS)} (--state-inputs), "
             f"got {list(config.state.inputs)}",
+        ),
+        (
+            max(config.state.dims(), default=-1) < config.state.input_dim <= PROPRIO_WIDTH,
+            f"state.input_dim {config.state.input_dim} (the proprio width trained on) must hold every part of "
+            f"state.inputs {list(config.state.inputs)} and be at most {PROPRIO_WIDTH}",
         ),
         (config.embed_dim % config.decoder.heads == 0, "embed_dim must be divisible by decoder.heads"),
         (config.window >= 1, "window must be >= 1"),

@@ -25,7 +25,7 @@ import torch
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore, target_steps
 from train.checkpoint import load_checkpoint, save_checkpoint
-from train.config import PolicyConfig, TrainConfig
+from train.config import PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig
 from train.policy import NUM_TOKENS, Policy
 
 log = logging.getLogger(__name__)
@@ -89,8 +89,9 @@ def window_tokens(
     av, eih = data.front_inputs(policy, rows)
     proprio = data.proprio[rows]
     if proprio_noise > 0:
-        std = policy.front.state_encoder.std
-        proprio = proprio.float() + proprio_noise * std * torch.randn(proprio.shape)
+        encoder = policy.front.state_encoder  # its std covers the columns it reads
+        proprio = proprio.float().clone()
+        proprio[:, encoder.dims] += proprio_noise * encoder.std * torch.randn(len(rows), len(encoder.dims))
     tokens = policy.front.tokens(av, eih, proprio, language[data.task_of_row[rows]])
     return tokens[torch.from_numpy(inverse)].reshape(*windows.shape, NUM_TOKENS, -1)
 
@@ -147,6 +148,16 @@ def epoch_order(data: StepData, config: TrainConfig, epoch: int) -> np.ndarray:
     return order
 
 
+def check_proprio_width(store: FeatureStore, width: int, input_dim: int) -> None:
+    """Refuse a store whose proprio vector is not the one the state encoder is built for (``InputError``)."""
+    if width != input_dim:
+        raise InputError(
+            f"store {store.url}: its proprio vector is {width} wide, the policy's state.input_dim is {input_dim}"
+            f" ({' ++ '.join(PROPRIO_PARTS)} = {PROPRIO_WIDTH}); a store built before ee_pos joined the proprio"
+            " vector holds 9: delete it so that it is rebuilt"
+        )
+
+
 def pretrain(
     config: PolicyConfig,
     store: FeatureStore,
@@ -176,6 +187,7 @@ def pretrain(
         policy = Policy(config)
     policy.train()
     data = StepData(store, task_ids, config.window)
+    check_proprio_width(store, data.proprio.shape[1], config.state.input_dim)
     if not state:
         policy.front.state_encoder.set_normalisation(data.proprio[torch.from_numpy(data.steps)])
     language = TaskLanguage([t.instruction for t in store.tasks])

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from train.config import LOSS_STEPS
+from train.config import LOSS_STEPS, PROPRIO_WIDTH
 from train.protocols import DemoCounts
 
 
@@ -55,8 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--state-inputs",
-        help="comma list of the proprio parts the state token reads: joint_states, gripper_states (default"
-        " both; gripper_states alone leaves the arm's joint angles out)",
+        help="comma list of the proprio parts the state token reads: joint_states, gripper_states, ee_pos"
+        " (default joint_states,gripper_states; gripper_states alone leaves the arm's joint angles out)",
     )
     parser.add_argument(
         "--feature-block",
@@ -197,7 +197,7 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos
     arrays = {
         "frames/agentview": ArraySpec(frame, "uint8"),
         "frames/eye_in_hand": ArraySpec(frame, "uint8"),
-        "proprio": ArraySpec((9,), "float32"),
+        "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
         "actions": ArraySpec((7,), "float32"),
     }
     if FeatureStore.exists(path):

@@ -16,7 +16,7 @@ from torch import nn
 
 from featurestore.errors import InputError
 from featurestore.persist import to_dict
-from train.config import PROPRIO_PARTS, PolicyConfig
+from train.config import JOINTS_AND_GRIPPER, PROPRIO_PARTS, PolicyConfig
 from train.policy.language import build_language_encoder
 from train.policy.modulation import FiLM, StateEncoder
 from train.policy.vision import build_backbone, build_feature_head
@@ -80,7 +80,7 @@ class Front(nn.Module):
         proprio: torch.Tensor,
         language_feat: torch.Tensor,
     ) -> torch.Tensor:
-        """Backbone features [B, *shape] x2, proprio [B, 9], language [B, D_lang] -> tokens [B, M, E]."""
+        """Backbone features [B, *shape] x2, proprio [B, PROPRIO_WIDTH], language [B, D_lang] -> tokens [B, M, E]."""
         language_feat = language_feat.float()
         agentview = self.film_agentview(self.agentview_head(agentview_feat), language_feat)
         eye_in_hand = self.film_eye_in_hand(self.eye_in_hand_head(eye_in_hand_feat), language_feat)
@@ -129,10 +129,8 @@ class Front(nn.Module):
     def fingerprint(self) -> str:
         """Hash of the front config and all front weights: equal fronts give equal fingerprints."""
         state = to_dict(self.config.state)
-        if list(state["inputs"]) == list(
-            PROPRIO_PARTS
-        ):  # every part: identified as before the option existed,
-            del state["inputs"]  # so older checkpoints and the latent stores they made keep their identity
+        if tuple(state["inputs"]) == JOINTS_AND_GRIPPER:  # identified as before the option existed, so older
+            del state["inputs"]  # checkpoints and the latent stores they made keep their identity
         config = {
             "embed_dim": self.config.embed_dim,
             **{k: to_dict(getattr(self.config, k)) for k in ("vision", "film")},
@@ -170,5 +168,5 @@ def is_pretrained_key(key: str) -> bool:
 
 
 def proprio_from_obs(obs: dict[str, torch.Tensor]) -> torch.Tensor:
-    """joint_states ++ gripper_states -> [B, 9] float32."""
+    """The ``PROPRIO_PARTS`` of an observation, concatenated in order -> [B, PROPRIO_WIDTH] float32."""
     return torch.cat([torch.as_tensor(obs[k]).float() for k in PROPRIO_KEYS], dim=-1)
