@@ -96,8 +96,8 @@ def test_unsupported_task_raises():
     from pipeline.experts import UnsupportedTaskError, make_expert, supported_tasks
 
     assert supported_tasks("libero_object") == list(range(10))
-    # LIBERO-GOAL 3 (drawer, then the bowl into it) and 5 (push the plate) have no reliable expert yet
-    assert supported_tasks("libero_goal") == [0, 1, 2, 4, 6, 7, 8, 9]
+    # LIBERO-GOAL 5 (push the plate) has no reliable expert yet
+    assert supported_tasks("libero_goal") == [0, 1, 2, 3, 4, 6, 7, 8, 9]
     with pytest.raises(UnsupportedTaskError, match="no reliable scripted expert"):
         make_expert(resolve_task("libero_goal", 5), seed=0)
     with pytest.raises(UnsupportedTaskError, match="no reliable scripted expert"):
@@ -143,3 +143,10 @@ def test_drawer_expert_opens_the_middle_drawer():
 def test_knob_expert_turns_on_the_stove():
     """LIBERO-GOAL 7: grip the knob's fin, twist until LIBERO's Turnon predicate holds."""
     _run_expert("libero_goal", 7, init=20, seed=1)
+
+
+@pytest.mark.sim
+def test_drawer_place_expert_puts_the_bowl_in_the_top_drawer():
+    """LIBERO-GOAL 3: pull the top drawer partly open, let go, pick the bowl by its rim, lower it into the
+    drawer until LIBERO's In predicate holds."""
+    _run_expert("libero_goal", 3, init=20, seed=1)

@@ -16,6 +16,7 @@ from typing import Any
 
 from pipeline.experts.articulated import DrawerOpenExpert, KnobTurnExpert
 from pipeline.experts.base import Expert, UnsupportedTaskError
+from pipeline.experts.drawer_place import DrawerPlaceExpert
 from pipeline.experts.pick_place import PickPlaceExpert, PlaceTarget
 
 __all__ = ["Expert", "UnsupportedTaskError", "make_expert", "supported_tasks", "is_supported"]
@@ -58,12 +59,19 @@ _GOAL_PICK_PLACE = {
 
 
 # Articulated fixtures: LIBERO's own joint thresholds (``default_open_ranges``, ``default_turnon_ranges``) decide
-# when the drawer counts as open and the stove as on.
+# when the drawer counts as open and the stove as on; the top drawer is opened only partly, for the bowl.
 _GOAL_ARTICULATED: dict[str, Callable[[int], Expert]] = {
     "open_the_middle_drawer_of_the_cabinet": lambda seed: DrawerOpenExpert(
         "wooden_cabinet_1", "wooden_cabinet_1_middle_level", seed
     ),
     "turn_on_the_stove": lambda seed: KnobTurnExpert("flat_stove_1", "flat_stove_1_button", seed),
+    "open_the_top_drawer_and_put_the_bowl_inside": lambda seed: DrawerPlaceExpert(
+        "wooden_cabinet_1",
+        "wooden_cabinet_1_top_level",
+        "akita_black_bowl_1",
+        "wooden_cabinet_1_top_region",
+        seed,
+    ),
 }
 
 

@@ -206,19 +206,20 @@ class DrawerOpenExpert(GraspThenMove):
         return self.sign * (joint_state(env, self.joint).qpos - self.target_q) >= 0
 
     # -- geometry -----------------------------------------------------------------------------------------
-    def _pull_dir(self, env: Any) -> np.ndarray:
+    def pull_dir(self, env: Any) -> np.ndarray:
+        """Horizontal world unit vector (3-D, z = 0) the drawer moves in as it opens."""
         js = joint_state(env, self.joint)
         u = self.sign * js.axis
         u = u[:2] / (np.linalg.norm(u[:2]) + 1e-12)
         return np.array([*u, 0.0])
 
     def _handle(self, env: Any) -> Box:
-        u = self._pull_dir(env)
+        u = self.pull_dir(env)
         boxes = body_boxes(env, joint_state(env, self.joint).body)
         return max(boxes, key=lambda b: float(b.center @ u))
 
     def _grasp_point(self, env: Any) -> np.ndarray:
-        u = self._pull_dir(env)
+        u = self.pull_dir(env)
         h = self._handle(env)
         along = np.array([-u[1], u[0], 0.0])
         # the pads' centres sit PAD_BACK behind the grip site (towards the hand)
@@ -227,7 +228,7 @@ class DrawerOpenExpert(GraspThenMove):
     # -- phases -------------------------------------------------------------------------------------------
     def _plan_grasp(self, env: Any) -> None:
         self.stage = "grasp"
-        u = self._pull_dir(env)
+        u = self.pull_dir(env)
         grasp = self._grasp_point(env)
         quat = _horizontal_quat(u[:2])
         pre = grasp + u * self.p.standoff
@@ -257,7 +258,7 @@ class DrawerOpenExpert(GraspThenMove):
             return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
         self.pull_steps += 1
         pos, quat = eef_pose(env)
-        u = self._pull_dir(env)
+        u = self.pull_dir(env)
         held_at = self._handle(env).center + self.offset
         slipped = np.linalg.norm(pos - held_at) > 0.03 or not _gripper_closed_on_something(env)
         if slipped or self.pull_steps > 120:

@@ -119,6 +119,8 @@ class PickPlaceExpert(Expert):
     A failed grasp (object not lifted) is retried from the approach up to ``max_retries`` times.
     """
 
+    rim_out = 0.0  # rim grasps: come down this far outside the grasp point, then reach in (metres)
+
     def __init__(self, obj: str, target: PlaceTarget, seed: int, max_retries: int = 2) -> None:
         super().__init__(seed)
         self.obj = obj
@@ -145,24 +147,30 @@ class PickPlaceExpert(Expert):
         others = self._others(env)
         if 2 * fp.half_extents[1] > MAX_GRASP_WIDTH:
             # Too wide to straddle (a bowl): pinch the rim on the side facing the robot, fingers radial.
-            direction = _rim_direction(env, fp)
+            direction = rim_direction(env, fp)
             xy = fp.center + direction * (fp.half_extents[1] - RIM_INSET) + np.asarray(self.p.grasp_offset)
             yaw = motion.yaw_for_axis(direction) + 0.3 * self.p.yaw_jitter
             z = fp.z_max - RIM_DEPTH
+            out = xy + direction * self.rim_out if self.rim_out > 0 else None
         else:
             xy = fp.center + np.asarray(self.p.grasp_offset)
             z = max(fp.z_max - min(self.p.grasp_depth, 0.5 * fp.height), fp.z_min + 0.01)
             yaw = choose_yaw(fp, reachable_neighbours(others, z), self.p.yaw_jitter)
+            out = None
         quat = motion.down_quat(yaw)
-        hover = np.array([*xy, fp.z_max + self.p.hover])
+        hover = np.array([*(xy if out is None else out), fp.z_max + self.p.hover])
         pos, _ = eef_pose(env)
         s = self.p.speed
         self._obj_z0 = float(body_pos(env, self.obj)[2])
         plan = []
         if pos[2] < hover[2] - 0.02:
             plan.append(Waypoint("rise", np.array([*pos[:2], hover[2]]), quat, motion.GRIP_OPEN, s, tol=0.03))
+        plan.append(Waypoint("approach", hover, quat, motion.GRIP_OPEN, s, tol=0.01, timeout=100))
+        if out is not None:
+            plan.append(
+                Waypoint("descend_out", np.array([*out, z]), quat, motion.GRIP_OPEN, 0.5 * s, tol=0.008)
+            )
         plan += [
-            Waypoint("approach", hover, quat, motion.GRIP_OPEN, s, tol=0.01, timeout=100),
             Waypoint("descend", np.array([*xy, z]), quat, motion.GRIP_OPEN, 0.5 * s, tol=0.006, timeout=60),
             Waypoint(
                 "close", np.array([*xy, z]), quat, motion.GRIP_CLOSE, 0.5, tol=0.02, hold=12, timeout=20
@@ -235,7 +243,7 @@ class PickPlaceExpert(Expert):
         self.follower = WaypointFollower(self._grasp_plan(env))
 
 
-def _rim_direction(env: Any, fp: Footprint) -> np.ndarray:
+def rim_direction(env: Any, fp: Footprint) -> np.ndarray:
     """Unit xy direction from a wide object's centre towards the robot base (the rim side to pinch)."""
     base = np.asarray(env.robosuite_env.robots[0].base_pos)[:2]
     d = base - fp.center
