@@ -69,6 +69,7 @@ CASES = [
     (PRETRAIN + ["--seed", "-1"], "--seed"),
     (PRETRAIN + ["--max-windows", "-1"], "--max-windows"),
     (PRETRAIN + ["--proprio-noise", "-0.5"], "--proprio-noise"),
+    (PRETRAIN + ["--gripper-switch-weight", "0"], "--gripper-switch-weight"),
     (PRETRAIN + ["--feature-block", "99"], "--feature-block"),
     (PRETRAIN + ["--state-inputs", "joints"], "--state-inputs"),
     (PRETRAIN + ["--text-lora-rank", "-1"], "--text-lora-rank"),

@@ -13,7 +13,7 @@ from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, v
 from train.checkpoint import load_checkpoint
 from train.config import PROPRIO_WIDTH, preset
 from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
-from train.pretrain import StepData, pretrain, window_tokens
+from train.pretrain import StepData, gripper_switches, pretrain, window_tokens
 
 torch.set_num_threads(1)
 FEATURE = (112, 8, 8)  # EfficientNet-Lite0 after block 10 at 128x128
@@ -161,6 +161,38 @@ def test_bad_store_is_a_clear_error(tmp_path):
     )
     with pytest.raises(InputError, match="needs proprio"):
         StepData(other, [0], 4)
+
+
+def test_gripper_switches_mark_each_flip_inside_an_episode():
+    gripper = np.array([-1, -1, 1, 1, -1, 1, 1, -1], dtype=np.float32)  # episodes start at rows 0 and 5
+    actions = np.zeros((8, 7), np.float32)
+    actions[:, 6] = gripper
+    flips = gripper_switches(actions, np.array([0, 5]))
+    assert flips.tolist() == [False, False, True, False, True, False, False, True]
+
+
+def test_switch_weight_reweights_only_the_flip_steps(store):
+    torch.manual_seed(0)
+    policy = Policy(preset("tiny")).eval()
+    data = StepData(store, [0, 1], policy.config.window)
+    data.gripper_switch[:] = False
+    data.gripper_switch[data.windows[0, -1]] = True
+    windows = data.windows[:3]
+    language = policy.front.language_features([t.instruction for t in store.tasks])
+    with torch.no_grad():
+        H = window_tokens(policy, data, windows, language)
+        latents = policy.back.step_latents(H).flatten(0, 1)
+        targets = data.actions[windows.reshape(-1)].float()
+        nll = -policy.back.head(latents).log_prob(targets).reshape(windows.shape)
+    valid = torch.from_numpy(valid_steps(windows))
+    assert data.loss_weights(windows, 1.0) is None
+    weights = data.loss_weights(windows, 10.0)
+    assert weights[0, -1] == 10.0 and int((weights == 10.0).sum()) == int((windows == windows[0, -1]).sum())
+    expected = (nll * weights)[valid].sum() / weights[valid].sum()
+    with torch.no_grad():
+        got = policy.back.nll(H, data.actions[windows], valid, weights)
+    torch.testing.assert_close(got, expected)
+    assert not torch.allclose(got, nll[valid].mean())
 
 
 def test_a_store_from_before_ee_pos_is_refused_before_training(tmp_path):

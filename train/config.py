@@ -137,6 +137,10 @@ class TrainConfig:
     # Std of Gaussian noise added to each standardised proprio input while pretraining (0 = none): a policy
     # that can read the step of a trajectory off the arm's joints need not look; noise makes it look.
     proprio_noise: float = 0.0
+    # Loss weight of the steps where the demonstrated gripper command flips (each close and open; 1 = plain
+    # mean). The fingers' motion shows the previous command, so a policy can copy it everywhere else and
+    # learn the flips from nothing; weighting them makes it find what in the scene calls for the grasp.
+    gripper_switch_weight: float = 1.0
 
 
 @dataclass
@@ -181,6 +185,11 @@ def validate(config: PolicyConfig) -> None:
         (config.vision.orientation in ORIENTATIONS, f"vision.orientation must be one of {ORIENTATIONS}"),
         (config.train.schedule in SCHEDULES, f"train.schedule must be one of {SCHEDULES}"),
         (config.train.loss_steps in LOSS_STEPS, f"train.loss_steps must be one of {LOSS_STEPS}"),
+        (
+            config.train.gripper_switch_weight > 0,
+            "train.gripper_switch_weight must be > 0 (--gripper-switch-weight), got "
+            f"{config.train.gripper_switch_weight}",
+        ),
         (
             config.train.proprio_noise >= 0,
             f"train.proprio_noise must be >= 0 (--proprio-noise), got {train.proprio_noise}",

@@ -68,6 +68,14 @@ class StepData:
         self.agentview, self.eye_in_hand = (store.load(n) for n in names)
         self.proprio = torch.from_numpy(store.load("proprio"))
         self.actions = torch.from_numpy(store.load("actions"))
+        self.gripper_switch = torch.from_numpy(gripper_switches(self.actions.numpy(), episodes.start))
+
+    def loss_weights(self, rows: np.ndarray, switch_weight: float) -> torch.Tensor | None:
+        """Per-target loss weights of ``rows``: ``switch_weight`` where the gripper command flips, else 1."""
+        if switch_weight == 1.0:
+            return None
+        flips = self.gripper_switch[torch.from_numpy(np.asarray(rows))]
+        return torch.where(flips, switch_weight, 1.0)
 
     def front_inputs(self, policy: Policy, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(agent-view, eye-in-hand) backbone features of global rows, from the cache or the live backbone."""
@@ -76,6 +84,16 @@ class StepData:
         if self.kind == "frames":
             return policy.front.backbone_features(av), policy.front.backbone_features(eih)
         return av.float(), eih.float()
+
+
+def gripper_switches(actions: np.ndarray, episode_starts: np.ndarray) -> np.ndarray:
+    """[N] bool: the demonstrated gripper command (sign of action 6) differs from the step before's in the
+    same episode."""
+    closing = actions[:, 6] > 0
+    flips = np.zeros(len(actions), dtype=bool)
+    flips[1:] = closing[1:] != closing[:-1]
+    flips[np.asarray(episode_starts, dtype=np.int64)] = False
+    return flips
 
 
 def window_tokens(
@@ -226,7 +244,9 @@ def pretrain(
             windows = data.windows[order[lo : lo + tc.batch_size]]
             H = window_tokens(policy, data, windows, language(policy, data, windows), tc.proprio_noise)
             rows, valid = target_steps(windows, tc.loss_steps)
-            loss = policy.back.nll(H, data.actions[rows], valid)
+            loss = policy.back.nll(
+                H, data.actions[rows], valid, data.loss_weights(rows, tc.gripper_switch_weight)
+            )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(parameters, tc.grad_clip)

@@ -54,6 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " training (default 0: none)",
     )
     parser.add_argument(
+        "--gripper-switch-weight",
+        type=float,
+        help="loss weight of the steps where the demonstrated gripper command flips (default 1: plain mean)",
+    )
+    parser.add_argument(
         "--state-inputs",
         help="comma list of the proprio parts the state token reads: joint_states, gripper_states, ee_pos"
         " (default joint_states,gripper_states; gripper_states alone leaves the arm's joint angles out)",
@@ -97,6 +102,8 @@ def main(args: argparse.Namespace) -> int:
         train = dataclasses.replace(train, loss_steps=args.loss_steps)
     if args.proprio_noise is not None:  # PolicyConfig validation names train.proprio_noise if negative
         train = dataclasses.replace(train, proprio_noise=args.proprio_noise)
+    if args.gripper_switch_weight is not None:
+        train = dataclasses.replace(train, gripper_switch_weight=args.gripper_switch_weight)
     config = dataclasses.replace(config, train=train)
     if args.clip:
         if config.vision.backbone != "clip":

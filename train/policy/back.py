@@ -95,14 +95,25 @@ class Back(nn.Module):
         hidden = self.decoder(inputs_embeds=tokens).last_hidden_state
         return hidden[:, LANGUAGE_TOKEN::NUM_TOKENS]
 
-    def nll(self, H: torch.Tensor, actions: torch.Tensor, valid: ArrayLike | None = None) -> torch.Tensor:
+    def nll(
+        self,
+        H: torch.Tensor,
+        actions: torch.Tensor,
+        valid: ArrayLike | None = None,
+        weights: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Mean negative log-likelihood of the actions (see ``bc_loss``)."""
-        return self.bc_loss(H, actions, valid)[0]
+        return self.bc_loss(H, actions, valid, weights)[0]
 
     def bc_loss(
-        self, H: torch.Tensor, actions: torch.Tensor, valid: ArrayLike | None = None
+        self,
+        H: torch.Tensor,
+        actions: torch.Tensor,
+        valid: ArrayLike | None = None,
+        weights: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mean NLL, g [B, E]) from one decoder pass.
+        """(mean NLL, g [B, E]) from one decoder pass; ``weights`` (shaped as ``actions`` without its last axis)
+        make it the weighted mean.
 
         ``actions`` [B, 7]: the last step's action only. ``actions`` [B, L, 7] with ``valid`` [B, L] (bool tensor or
         array, e.g. from ``featurestore.store.target_steps``): every
@@ -112,13 +123,14 @@ class Back(nn.Module):
         latents = self.step_latents(H)
         g = latents[:, -1]
         if actions.ndim == 2:
-            return -self.head(g).log_prob(actions.float()).mean(), g
+            return _mean(-self.head(g).log_prob(actions.float()), weights), g
         valid = None if valid is None else torch.as_tensor(valid, dtype=torch.bool)
         if valid is None or valid.shape != actions.shape[:2] or actions.shape[1] != H.shape[1]:
             raise InputError(
                 f"every-step nll needs actions [B, L, 7] and valid [B, L]; got {tuple(actions.shape)}"
             )
-        return -self.head(latents[valid]).log_prob(actions[valid].float()).mean(), g
+        nll = -self.head(latents[valid]).log_prob(actions[valid].float())
+        return _mean(nll, None if weights is None else weights[valid]), g
 
     @torch.no_grad()
     def act(
@@ -131,3 +143,10 @@ class Back(nn.Module):
         if mode == "sample":
             return gmm.sample(generator)
         raise InputError(f"act mode must be 'mean' or 'sample', got {mode!r}")
+
+
+def _mean(values: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    if weights is None:
+        return values.mean()
+    weights = weights.to(values.dtype)
+    return (values * weights).sum() / weights.sum()
