@@ -85,10 +85,10 @@ def test_generated_goal_protocol_covers_the_tasks_with_a_scripted_expert():
     stages = {s.name: s.argv for s in plan_stages(RunConfig(suite="libero_goal", algos=("mlr",)))}
     protocol = get_protocol("libero_goal")
     names = {t.index: task_name(t) for t in protocol.base + protocol.lifelong}
-    # Tasks 3 (top drawer, then the bowl) and 5 (pushing the plate) have no scripted expert.
-    assert _option(stages["pretrain"], "--tasks") == ",".join(names[i] for i in (0, 1, 2, 4))
+    # Task 5 (pushing the plate) has no scripted expert.
+    assert _option(stages["pretrain"], "--tasks") == ",".join(names[i] for i in (0, 1, 2, 3, 4))
     kept = _option(stages["lifelong:mlr:seed0"], "--tasks").split(",")
-    assert kept == [names[i] for i in (0, 1, 2, 4, 6, 7, 8, 9)]
+    assert kept == [names[i] for i in (0, 1, 2, 3, 4, 6, 7, 8, 9)]
     for argv in stages.values():
         cli.build_parser().parse_args(argv)
     official = {s.name: s.argv for s in plan_stages(RunConfig(suite="libero_goal", data="official/"))}
