@@ -39,6 +39,7 @@ from eval.tables import RunKey, write_episodes_table, write_matrix_tables
 from eval.workers import ActorSource, EpisodeJob
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
+from train.config import ACT_MODES
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +57,7 @@ class EvalConfig:
     episodes: int = 20
     max_steps: int | None = None
     seed: int = 0
-    mode: str = "mean"  # action from the GMM: "mean" of the most likely mode, or "sample"
+    mode: str = "mean"  # how the GMM gives the action: train.config.ACT_MODES
     tasks: str = "lifelong"
     workers: int = 1
     env_cache: int = 4
@@ -68,7 +69,7 @@ class EvalConfig:
         require(self.max_steps is None or self.max_steps >= 1, "--max-steps", ">= 1", self.max_steps)
         require(self.seed >= 0, "--seed", ">= 0", self.seed)
         require(self.tasks in TASK_CHOICES, "--tasks", f"one of {TASK_CHOICES}", self.tasks)
-        require(self.mode in ("mean", "sample"), "--mode", "'mean' or 'sample'", self.mode)
+        require(self.mode in ACT_MODES, "--mode", f"one of {ACT_MODES}", self.mode)
         require(self.workers >= 1, "--workers", ">= 1", self.workers)
         require(self.env_cache >= 1, "--env-cache", ">= 1", self.env_cache)
         require(self.batch >= 1, "--batch", ">= 1", self.batch)

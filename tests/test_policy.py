@@ -161,6 +161,11 @@ def test_gmm_log_prob_matches_torch_distributions():
     best = params.logits.argmax(-1)
     assert torch.equal(params.mode_mean(), params.means[torch.arange(b), best])
     assert params.sample(torch.Generator().manual_seed(1)).shape == (b, a)
+    # mode_sample: each row is the mean of one of its modes, drawn by the weights (not always the best one)
+    draws = torch.stack([params.sample(torch.Generator().manual_seed(s), noise=False) for s in range(20)])
+    is_a_mean = (draws.unsqueeze(2) == params.means.unsqueeze(0)).all(-1)  # [draw, B, K]
+    assert is_a_mean.any(-1).all()
+    assert not (draws == params.mode_mean()).all(-1).all()
 
 
 def test_tiny_policy_overfits_a_small_batch():

@@ -417,7 +417,7 @@ def test_batched_runner_matches_one_runner_per_env(tiny_policy):
     instructions = ["pick up the butter", "pick up the milk", "pick up the ketchup"]
     trajectories = [[_fake_obs(rng) for _ in range(6)] for _ in instructions]
     L = tiny_policy.config.window
-    for mode in ("mean", "sample"):
+    for mode in ("mean", "sample", "mode_sample"):
         batched = BatchedPolicyRunner(tiny_policy, L, mode=mode, slots=3)
         singles = [PolicyRunner(tiny_policy, L, mode=mode) for _ in instructions]
         for slot, (instruction, single) in enumerate(zip(instructions, singles, strict=True)):

@@ -60,6 +60,9 @@ class LanguageConfig:
     lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
 
 
+#: How a policy turns its action mixture into an action (``Back.act``, ``pipeline eval --mode``).
+ACT_MODES = ("mean", "sample", "mode_sample")
+
 #: The proprio vector every store and rollout carries, in order, and the width of each part. ee_pos (the
 #: gripper's position in the world frame) came last, so the first 9 columns are those of older stores.
 PROPRIO_PARTS = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3}

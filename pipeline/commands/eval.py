@@ -15,6 +15,8 @@ import argparse
 import logging
 from pathlib import Path
 
+from train.config import ACT_MODES
+
 log = logging.getLogger(__name__)
 
 
@@ -45,7 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="eval seed (per-episode seeds derive from it)")
     parser.add_argument(
-        "--mode", choices=("mean", "sample"), default="mean", help="GMM action: mode mean or sample"
+        "--mode",
+        choices=ACT_MODES,
+        default="mean",
+        help="GMM action: the most likely mode's mean, a sample, or the mean of a mode drawn by the mixture"
+        " weights (mode_sample, robomimic's low-noise evaluation)",
     )
     parser.add_argument("--env-cache", type=int, default=4, help="envs kept per worker (one per task)")
     parser.add_argument(

@@ -37,12 +37,15 @@ class GMMParams:
         best = self.logits.argmax(dim=-1)
         return self.means[torch.arange(len(best), device=best.device), best]
 
-    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One draw per row [B, A]."""
+    def sample(self, generator: torch.Generator | None = None, noise: bool = True) -> torch.Tensor:
+        """One draw per row [B, A]; ``noise=False``: the drawn mode's mean (robomimic's low-noise evaluation
+        of GMM policies, which LIBERO's use)."""
         mode = torch.multinomial(F.softmax(self.logits, dim=-1), 1, generator=generator).squeeze(1)
         rows = torch.arange(len(mode), device=mode.device)
-        noise = torch.randn(self.means[rows, mode].shape, generator=generator, device=self.means.device)
-        return self.means[rows, mode] + self.stds[rows, mode] * noise
+        if not noise:
+            return self.means[rows, mode]
+        draw = torch.randn(self.means[rows, mode].shape, generator=generator, device=self.means.device)
+        return self.means[rows, mode] + self.stds[rows, mode] * draw
 
 
 class GMMHead(nn.Module):
