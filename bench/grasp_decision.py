@@ -1,9 +1,9 @@
 """When does a policy decide to close the gripper? Open loop on a training demonstration, the probability the
 GMM gives its closing modes (those whose gripper mean is > 0) at the steps around the demo's own first close,
 with the demo's inputs and with one input changed at a time: another task's instruction, the gripper 3 cm
-lower or higher (``ee_pos`` z), the fingers held at their opening before the close (as in a rollout that has not closed). A policy that grasps on sight
-of the object switches sharply at the close step and moves with the height and the instruction; one that
-copies the arm's own motion moves with the fingers. Writes bench/results/grasp_decision.md.
+lower or higher (``ee_pos`` z), the fingers held at their opening before the close (as in a rollout that has
+not closed). A policy that grasps on sight of the object switches sharply at the close step and moves with the
+height and the instruction; one that copies the arm's own motion moves with the fingers. Writes bench/results/grasp_decision.md.
 
     .venv/bin/python bench/grasp_decision.py --checkpoint RUN/policy.pt --data DIR --task bbq_sauce [--demo 0]
 """
@@ -25,8 +25,9 @@ from eval.rollout import PolicyRunner  # noqa: E402
 from featurestore.persist import write_lines_atomic  # noqa: E402
 from pipeline.demos.reader import find_demo_files, open_demo_file  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
+from train.config import PROPRIO_PARTS  # noqa: E402
 
-OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_pos")
+OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", *PROPRIO_PARTS)
 BEFORE, AFTER, EVERY = 10, 8, 2  # steps shown around the demo's close step
 
 
@@ -42,8 +43,7 @@ def close_probability(
     out = []
     with torch.no_grad():
         for t in steps:
-            H = windows[t] if windows[t].dim() == 4 else windows[t].unsqueeze(0)
-            gmm = policy.back(H).gmm
+            gmm = policy.back(windows[t].unsqueeze(0)).gmm  # the ring's window [L, M, E], as a batch of one
             weights = torch.softmax(gmm.logits[0], -1)
             out.append(float(weights[gmm.means[0, :, 6] > 0].sum()))
     return out

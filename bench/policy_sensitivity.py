@@ -21,18 +21,11 @@ from eval.rollout import PolicyRunner  # noqa: E402
 from featurestore.persist import write_lines_atomic  # noqa: E402
 from pipeline.demos.reader import find_demo_files, open_demo_file  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
+from train.config import PROPRIO_PARTS  # noqa: E402
 
-OBS_KEYS = (
-    "agentview_rgb",
-    "eye_in_hand_rgb",
-    "joint_states",
-    "gripper_states",
-    "ee_states",
-    "ee_pos",
-    "ee_ori",
-)
 FRAMES = ("agentview_rgb", "eye_in_hand_rgb")
-PROPRIO = ("joint_states", "gripper_states")
+PROPRIO = tuple(PROPRIO_PARTS)  # every part a front can read, so a swap covers whichever it reads
+OBS_KEYS = (*FRAMES, *PROPRIO)
 
 
 def open_loop(policy, window: int, instruction: str, obs: dict[str, np.ndarray], steps: int) -> np.ndarray:

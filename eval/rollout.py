@@ -141,12 +141,11 @@ class BatchedPolicyRunner:
                 if self.on_window is not None:
                     self.on_window(windows[-1].clone())
             H = torch.stack(windows)
-            if self.mode in ("sample", "mode_sample"):
+            if self.mode != "mean":  # each slot draws from its own generator
                 gmm = self.policy.back(H).gmm
-                noise = self.mode == "sample"
                 actions = torch.cat(
                     [
-                        GMMRow(gmm, i).sample(self._generators[s], noise)  # type: ignore[arg-type]
+                        GMMRow(gmm, i).action(self.mode, self._generators[s])  # type: ignore[arg-type]
                         for i, s in enumerate(slots)
                     ]
                 )

@@ -166,9 +166,12 @@ def epoch_order(data: StepData, config: TrainConfig, epoch: int) -> np.ndarray:
     return order
 
 
-def check_proprio_width(store: FeatureStore, width: int, input_dim: int) -> None:
-    """Refuse a store whose proprio vector is not the one the state encoder is built for (``InputError``)."""
-    if width != input_dim:
+def check_proprio_width(store: FeatureStore, input_dim: int) -> None:
+    """Refuse a store whose proprio vector is not the one the state encoder is built for (``InputError``);
+    a store without proprio is ``StepData``'s to refuse."""
+    spec = store.specs.get("proprio")
+    width = None if spec is None else spec.shape_tail[0]
+    if width is not None and width != input_dim:
         raise InputError(
             f"store {store.url}: its proprio vector is {width} wide, the policy's state.input_dim is {input_dim}"
             f" ({' ++ '.join(PROPRIO_PARTS)} = {PROPRIO_WIDTH}); a store built before ee_pos joined the proprio"
@@ -204,8 +207,8 @@ def pretrain(
             raise InputError(f"{ckpt_path} exists: pass --resume to continue it or choose another --out")
         policy = Policy(config)
     policy.train()
+    check_proprio_width(store, config.state.input_dim)
     data = StepData(store, task_ids, config.window)
-    check_proprio_width(store, data.proprio.shape[1], config.state.input_dim)
     if not state:
         policy.front.state_encoder.set_normalisation(data.proprio[torch.from_numpy(data.steps)])
     language = TaskLanguage([t.instruction for t in store.tasks])

@@ -15,9 +15,8 @@ from pipeline.experts.scene import eef_pose, object_footprint
 
 BACK_OFF = 0.05  # how far the open hand backs off the let-go handle along the pull direction, metres
 CLEARANCE = 0.04  # grip site above the drawer's top while the hand turns down over the object, metres
-RIM_OUT = (
-    0.015  # the hand comes down this far outside the rim grasp, then reaches in below the drawer's handle
-)
+# the hand comes down this far outside the rim grasp, then reaches in below the drawer's handle, metres
+RIM_OUT = 0.015
 PLAY = 0.004  # drop-point jitter allowed along the pull, metres
 SLIDE = 0.06  # how far the grasped object slides along the pull direction before it rises, metres
 

@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike
 from torch import nn
 
 from featurestore.errors import InputError
-from train.config import ACT_MODES, PolicyConfig
+from train.config import PolicyConfig
 from train.policy.front import LANGUAGE_TOKEN, NUM_TOKENS
 from train.policy.gmm import GMMHead, GMMParams
 
@@ -136,14 +136,8 @@ class Back(nn.Module):
     def act(
         self, H: torch.Tensor, mode: str = "mean", generator: torch.Generator | None = None
     ) -> torch.Tensor:
-        """Action [B, 7] (``ACT_MODES``): the most likely mode's mean (``mean``), a draw from the mixture
-        (``sample``), or the mean of a mode drawn by the mixture weights (``mode_sample``)."""
-        gmm = self(H).gmm
-        if mode == "mean":
-            return gmm.mode_mean()
-        if mode in ("sample", "mode_sample"):
-            return gmm.sample(generator, noise=mode == "sample")
-        raise InputError(f"act mode must be one of {ACT_MODES}, got {mode!r}")
+        """Action [B, 7] by ``mode`` (``GMMParams.action``)."""
+        return self(H).gmm.action(mode, generator)
 
 
 def _mean(values: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:

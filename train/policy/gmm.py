@@ -9,7 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from train.config import HeadConfig
+from featurestore.errors import InputError
+from train.config import ACT_MODES, HeadConfig
 
 
 @dataclass
@@ -36,6 +37,16 @@ class GMMParams:
         """Mean of the most likely mode [B, A]."""
         best = self.logits.argmax(dim=-1)
         return self.means[torch.arange(len(best), device=best.device), best]
+
+    def action(self, mode: str, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Action per row [B, A] by ``mode`` (``train.config.ACT_MODES``): the most likely mode's mean
+        (``mean``), a draw from the mixture (``sample``), or the mean of a mode drawn by the weights
+        (``mode_sample``)."""
+        if mode == "mean":
+            return self.mode_mean()
+        if mode in ("sample", "mode_sample"):
+            return self.sample(generator, noise=mode == "sample")
+        raise InputError(f"act mode must be one of {ACT_MODES}, got {mode!r}")
 
     def sample(self, generator: torch.Generator | None = None, noise: bool = True) -> torch.Tensor:
         """One draw per row [B, A]; ``noise=False``: the drawn mode's mean (robomimic's low-noise evaluation
