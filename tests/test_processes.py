@@ -141,9 +141,10 @@ def test_sigkill_of_the_parent_leaves_no_orphan_worker(tmp_path):
     proc = _start(tmp_path, "pool")
     try:
         children = _wait_busy(proc, tmp_path)
+        # Read the command lines while they are alive: a worker killed with its parent is a zombie.
+        workers = [c for c in children if "resource_tracker" not in " ".join(c.cmdline())]
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=60)
-        workers = [c for c in children if "resource_tracker" not in " ".join(c.cmdline())]
         assert _alive(workers) == []
     finally:
         with contextlib.suppress(ProcessLookupError):
