@@ -11,9 +11,9 @@ import torch
 from featurestore.errors import InputError
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, valid_steps
 from train.checkpoint import load_checkpoint
-from train.config import PROPRIO_WIDTH, preset
+from train.config import PROPRIO_WIDTH, preset, proprio_columns
 from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
-from train.pretrain import StepData, gripper_switches, pretrain, window_tokens
+from train.pretrain import StepData, gripper_switches, last_switch_rows, pretrain, window_tokens
 
 torch.set_num_threads(1)
 FEATURE = (112, 8, 8)  # EfficientNet-Lite0 after block 10 at 128x128
@@ -25,9 +25,14 @@ def _config(epochs: int = 2):
 
 
 def _backbone_store(
-    path, episodes_per_task: int = 2, length: int = 12, proprio_width: int = PROPRIO_WIDTH
+    path,
+    episodes_per_task: int = 2,
+    length: int = 12,
+    proprio_width: int = PROPRIO_WIDTH,
+    grasp: bool = False,
 ) -> FeatureStore:
-    """A real zarr backbone store with 3 tasks whose actions depend on the features (learnable)."""
+    """A real zarr backbone store with 3 tasks whose actions depend on the features (learnable); ``grasp``
+    makes every episode's gripper command open, close from step 3, open again from step 9."""
     rng = np.random.default_rng(0)
     store = FeatureStore.create(
         path,
@@ -48,6 +53,8 @@ def _backbone_store(
         for e in range(episodes_per_task):
             av = rng.random((length, *FEATURE), dtype=np.float32)
             actions = np.tanh(av.mean(axis=(2, 3)) @ direction * 4 + (t - 1) * 0.5).astype(np.float32)
+            if grasp:
+                actions[:, 6] = np.where((np.arange(length) >= 3) & (np.arange(length) < 9), 1.0, -1.0)
             store.append_episode(
                 EpisodeMeta(task, length, f"task{t}.hdf5", f"demo_{e}"),
                 {
@@ -106,6 +113,34 @@ def test_proprio_noise_perturbs_only_the_state_token(store):
     with pytest.raises(InputError, match="train.proprio_noise"):
         dataclasses.replace(
             preset("tiny"), train=dataclasses.replace(preset("tiny").train, proprio_noise=-1.0)
+        )
+
+
+def test_last_switch_rows_stay_inside_their_episode():
+    flips = np.array([0, 0, 1, 0, 0, 0, 1, 0, 0], dtype=bool)
+    np.testing.assert_array_equal(last_switch_rows(flips, [0, 4]), [-1, -1, 2, 2, -1, -1, 6, 6, 6])
+
+
+def test_gripper_hold_keeps_the_fingers_of_the_flip_for_a_prefix_of_the_steps_after_it(tmp_path):
+    store = _backbone_store(tmp_path / "grasp.zarr", grasp=True)
+    data = StepData(store, [0, 1, 2], 4)
+    rows = np.arange(store.n_steps)
+    torch.manual_seed(0)
+    held = data.hold_fingers(rows, data.proprio[rows], max_steps=3)
+    fingers = list(proprio_columns("gripper_states"))
+    others = [c for c in range(PROPRIO_WIDTH) if c not in fingers]
+    assert torch.equal(held[:, others], data.proprio[:, others])
+    changed = (held != data.proprio).any(dim=1).numpy()
+    flip = data.last_switch.numpy()
+    after = rows - flip
+    assert changed.any() and not changed[flip < 0].any()
+    assert (after[changed] >= 1).all() and (after[changed] <= 3).all()
+    assert torch.equal(held[changed][:, fingers], data.proprio[flip[changed]][:, fingers])
+    for row in np.nonzero(changed)[0]:  # a held step's predecessors since the flip are held too
+        assert all(changed[r] for r in range(flip[row] + 1, row))
+    with pytest.raises(InputError, match="train.gripper_hold_steps"):
+        dataclasses.replace(
+            preset("tiny"), train=dataclasses.replace(preset("tiny").train, gripper_hold_steps=-1)
         )
 
 

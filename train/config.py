@@ -71,6 +71,13 @@ PROPRIO_WIDTH = sum(PROPRIO_PARTS.values())
 JOINTS_AND_GRIPPER = ("joint_states", "gripper_states")
 
 
+def proprio_columns(part: str) -> range:
+    """Columns of one ``PROPRIO_PARTS`` part in the proprio vector."""
+    names = list(PROPRIO_PARTS)
+    start = sum(PROPRIO_PARTS[n] for n in names[: names.index(part)])
+    return range(start, start + PROPRIO_PARTS[part])
+
+
 @dataclass
 class StateConfig:
     """2-layer MLP over the ``inputs`` parts of the proprio vector (``PROPRIO_PARTS``)."""
@@ -84,12 +91,7 @@ class StateConfig:
 
     def dims(self) -> list[int]:
         """Indices of the ``inputs`` parts in the proprio vector."""
-        dims, start = [], 0
-        for name, width in PROPRIO_PARTS.items():
-            if name in self.inputs:
-                dims += range(start, start + width)
-            start += width
-        return dims
+        return [d for name in PROPRIO_PARTS if name in self.inputs for d in proprio_columns(name)]
 
 
 @dataclass
@@ -144,6 +146,11 @@ class TrainConfig:
     # mean). The fingers' motion shows the previous command, so a policy can copy it everywhere else and
     # learn the flips from nothing; weighting them makes it find what in the scene calls for the grasp.
     gripper_switch_weight: float = 1.0
+    # Up to this many steps after each flip of the demonstrated gripper command, the fingers' proprio is held
+    # at its value at the flip (a fresh length 0..N per flip and batch; 0 = off). A rollout that has not yet
+    # closed shows open fingers where the demonstration's already move, so the copy of the fingers' motion
+    # stops being an answer and the close has to come from the scene and the arm's pose.
+    gripper_hold_steps: int = 0
 
 
 @dataclass
@@ -192,6 +199,11 @@ def validate(config: PolicyConfig) -> None:
             config.train.gripper_switch_weight > 0,
             "train.gripper_switch_weight must be > 0 (--gripper-switch-weight), got "
             f"{config.train.gripper_switch_weight}",
+        ),
+        (
+            config.train.gripper_hold_steps >= 0,
+            "train.gripper_hold_steps must be >= 0 (--gripper-hold-steps), got "
+            f"{config.train.gripper_hold_steps}",
         ),
         (
             config.train.proprio_noise >= 0,

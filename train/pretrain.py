@@ -25,7 +25,7 @@ import torch
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore, target_steps
 from train.checkpoint import load_checkpoint, save_checkpoint
-from train.config import PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig
+from train.config import PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig, proprio_columns
 from train.policy import NUM_TOKENS, Policy
 
 log = logging.getLogger(__name__)
@@ -69,6 +69,26 @@ class StepData:
         self.proprio = torch.from_numpy(store.load("proprio"))
         self.actions = torch.from_numpy(store.load("actions"))
         self.gripper_switch = torch.from_numpy(gripper_switches(self.actions.numpy(), episodes.start))
+        self.last_switch = torch.from_numpy(last_switch_rows(self.gripper_switch.numpy(), episodes.start))
+
+    def hold_fingers(self, rows: np.ndarray, proprio: torch.Tensor, max_steps: int) -> torch.Tensor:
+        """``proprio`` of ``rows`` with the fingers held at their value at the last gripper flip for the first
+        k = 0..``max_steps`` steps after it (one k per flip, drawn from torch's generator): the fingers of a
+        rollout whose command has not yet taken effect."""
+        rows_t = torch.from_numpy(np.asarray(rows))
+        flip = self.last_switch[rows_t]
+        after = rows_t - flip
+        candidate = (flip >= 0) & (after >= 1) & (after <= max_steps)
+        if not candidate.any():
+            return proprio
+        flips, which = torch.unique(flip[candidate], return_inverse=True)
+        held_for = torch.randint(0, max_steps + 1, (len(flips),))
+        held = torch.zeros_like(candidate)
+        held[candidate] = after[candidate] <= held_for[which]
+        fingers = torch.tensor(proprio_columns("gripper_states"))
+        proprio = proprio.clone()
+        proprio[held.nonzero()[:, :1], fingers] = self.proprio[flip[held]][:, fingers].to(proprio.dtype)
+        return proprio
 
     def loss_weights(self, rows: np.ndarray, switch_weight: float) -> torch.Tensor | None:
         """Per-target loss weights of ``rows``: ``switch_weight`` where the gripper command flips, else 1."""
@@ -96,16 +116,34 @@ def gripper_switches(actions: np.ndarray, episode_starts: np.ndarray) -> np.ndar
     return flips
 
 
+def last_switch_rows(flips: np.ndarray, episode_starts: np.ndarray) -> np.ndarray:
+    """[N] int64: the row of the latest gripper flip at or before each row in its episode, -1 if none."""
+    rows = np.arange(len(flips), dtype=np.int64)
+    is_start = np.zeros(len(flips), dtype=bool)
+    is_start[np.asarray(episode_starts, dtype=np.int64)] = True
+    episode_start = np.maximum.accumulate(np.where(is_start, rows, 0))
+    last = np.maximum.accumulate(np.where(flips, rows, -1))
+    return np.where(last >= episode_start, last, -1)
+
+
 def window_tokens(
-    policy: Policy, data: StepData, windows: np.ndarray, language: torch.Tensor, proprio_noise: float = 0.0
+    policy: Policy,
+    data: StepData,
+    windows: np.ndarray,
+    language: torch.Tensor,
+    proprio_noise: float = 0.0,
+    gripper_hold_steps: int = 0,
 ) -> torch.Tensor:
     """Tokens of [B, L] windows of global rows -> H [B, L, M, E], the front run once per distinct step.
 
-    ``proprio_noise`` > 0 adds Gaussian noise of that many standard deviations (per dimension, the state
-    encoder's) to each step's proprio input: training augmentation, one draw per distinct step."""
+    Training augmentations of the proprio input, drawn once per distinct step: ``gripper_hold_steps`` > 0
+    holds the fingers after a gripper flip (``StepData.hold_fingers``); ``proprio_noise`` > 0 adds Gaussian
+    noise of that many standard deviations (per dimension, the state encoder's)."""
     rows, inverse = np.unique(windows.reshape(-1), return_inverse=True)
     av, eih = data.front_inputs(policy, rows)
     proprio = data.proprio[rows]
+    if gripper_hold_steps > 0:
+        proprio = data.hold_fingers(rows, proprio, gripper_hold_steps)
     if proprio_noise > 0:
         encoder = policy.front.state_encoder  # its std covers the columns it reads
         proprio = proprio.float().clone()
@@ -245,7 +283,14 @@ def pretrain(
         )
         for lo in bar:
             windows = data.windows[order[lo : lo + tc.batch_size]]
-            H = window_tokens(policy, data, windows, language(policy, data, windows), tc.proprio_noise)
+            H = window_tokens(
+                policy,
+                data,
+                windows,
+                language(policy, data, windows),
+                tc.proprio_noise,
+                tc.gripper_hold_steps,
+            )
             rows, valid = target_steps(windows, tc.loss_steps)
             loss = policy.back.nll(
                 H, data.actions[rows], valid, data.loss_weights(rows, tc.gripper_switch_weight)

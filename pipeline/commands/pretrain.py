@@ -59,6 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="loss weight of the steps where the demonstrated gripper command flips (default 1: plain mean)",
     )
     parser.add_argument(
+        "--gripper-hold-steps",
+        type=int,
+        help="hold the fingers' proprio at its value at each gripper flip for 0..N steps after it, drawn per"
+        " flip and batch (default 0: off)",
+    )
+    parser.add_argument(
         "--state-inputs",
         help="comma list of the proprio parts the state token reads: joint_states, gripper_states, ee_pos"
         " (default joint_states,gripper_states; gripper_states alone leaves the arm's joint angles out)",
@@ -104,6 +110,8 @@ def main(args: argparse.Namespace) -> int:
         train = dataclasses.replace(train, proprio_noise=args.proprio_noise)
     if args.gripper_switch_weight is not None:
         train = dataclasses.replace(train, gripper_switch_weight=args.gripper_switch_weight)
+    if args.gripper_hold_steps is not None:
+        train = dataclasses.replace(train, gripper_hold_steps=args.gripper_hold_steps)
     config = dataclasses.replace(config, train=train)
     if args.clip:
         if config.vision.backbone != "clip":
