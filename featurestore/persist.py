@@ -88,7 +88,12 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 def to_dict(config: Any) -> dict[str, Any]:
     """A dataclass (nested allowed) as a plain JSON-able dict."""
-    return json.loads(json.dumps(dataclasses.asdict(config), default=_json_default))
+    return jsonable(dataclasses.asdict(config))
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` with numpy values, paths and dataclasses turned into plain JSON types (``TypeError`` otherwise)."""
+    return json.loads(json.dumps(obj, default=_json_default))
 
 
 def from_dict(cls: type[T], data: dict[str, Any], where: str = "config") -> T:

@@ -283,15 +283,11 @@ def test_disk_full_while_creating_a_store_names_it_and_leaves_nothing(
 def test_disk_full_while_saving_a_lifelong_checkpoint_names_it(
     capsys, monkeypatch, tmp_path, store, tiny_checkpoint
 ):
-    import torch
+    from train import weights
 
-    def save(obj, f, *args, **kwargs):  # a Python file object: torch's own writer would raise RuntimeError
-        f.write(b"partial")
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-
-    monkeypatch.setattr(torch, "save", save)
+    monkeypatch.setattr(weights, "serialize", raising(OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))))
     out = tmp_path / "run"
-    checkpoint = out / "stages" / "stage_00.pt"
+    checkpoint = out / "stages" / "stage_00.safetensors"
     fails(
         capsys, lifelong_argv(store, tiny_checkpoint, out), 1, f"error: {checkpoint}: No space left on device"
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from train.config import PRESETS, PROPRIO_PARTS, policy_config_from_dict, preset
 from train.policy import LANGUAGE_TOKEN, NUM_TOKENS, TOKEN_LAYOUT, GMMParams, Policy
 from train.policy.efficientnet_lite import INPUT_MEAN, INPUT_STD, load_pretrained_lite0
 from train.policy.images import to_upright_float
+from train.weights import save_weights
 
 torch.set_num_threads(1)
 
@@ -209,14 +211,22 @@ def test_checkpoint_round_trip_gives_identical_actions(tiny, tmp_path):
     config = tiny.config
     lang = tiny.front.language_features(["open the drawer"]).expand(2, -1)
     H = tiny.front.encode_step(_obs(2), lang).unsqueeze(1).expand(-1, config.window, -1, -1)
-    path = save_checkpoint(tmp_path / "ck.pt", tiny, config, {"seed": 7, "epoch": 3})
-    assert [p.name for p in tmp_path.iterdir()] == ["ck.pt"]  # nothing temporary left behind
-    policy, loaded_config, meta = load_checkpoint(path)
-    assert loaded_config == config and meta == {"seed": 7, "epoch": 3}
-    assert policy.front.fingerprint() == tiny.front.fingerprint()
-    H2 = policy.front.encode_step(_obs(2), lang).unsqueeze(1).expand(-1, config.window, -1, -1)
-    assert torch.equal(H, H2)
-    assert torch.equal(policy.back.act(H), tiny.back.act(H))
+    meta = {"seed": 7, "epoch": 3, "optimizer": {"state": {0: {"step": torch.tensor(3.0)}}}}
+    path = save_checkpoint(tmp_path / "ck.pt", tiny, config, meta)
+    # nothing temporary left behind; the weights also as safetensors, with their header as JSON beside
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.json", "ck.pt", "ck.safetensors"]
+    header = json.loads((tmp_path / "ck.json").read_text())
+    assert (
+        header["meta"] == {"seed": 7, "epoch": 3} and header["front_fingerprint"] == tiny.front.fingerprint()
+    )
+    for saved in (path, tmp_path / "ck.safetensors"):
+        policy, loaded_config, loaded_meta = load_checkpoint(saved)
+        assert loaded_config == config
+        assert loaded_meta == (meta if saved == path else header["meta"])  # resume state only in the .pt
+        assert policy.front.fingerprint() == tiny.front.fingerprint()
+        H2 = policy.front.encode_step(_obs(2), lang).unsqueeze(1).expand(-1, config.window, -1, -1)
+        assert torch.equal(H, H2)
+        assert torch.equal(policy.back.act(H), tiny.back.act(H))
     # pretrained encoder weights are rebuilt from their packages, not stored
     stored = torch.load(path, weights_only=True)["state_dict"]
     assert not any(k.startswith("front.backbone.net.") for k in stored)
@@ -225,6 +235,12 @@ def test_checkpoint_round_trip_gives_identical_actions(tiny, tmp_path):
         load_checkpoint(tmp_path / "bad.pt")
     with pytest.raises(InputError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "bad.safetensors").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="bad.safetensors: not a safetensors file"):
+        load_checkpoint(tmp_path / "bad.safetensors")
+    save_weights(tmp_path / "other.safetensors", {"w": torch.zeros(2)}, {"format": "something else"})
+    with pytest.raises(InputError, match="other.safetensors: not a policy checkpoint"):
+        load_checkpoint(tmp_path / "other.safetensors")
 
 
 def test_fingerprints(tiny):

@@ -318,6 +318,7 @@ def tiny_run(tmp_path_factory, tiny_policy):
     from train.checkpoint import save_checkpoint
     from train.lifelong.rundir import RUN_FILE, stage_checkpoint_path
     from train.protocols import get_protocol, task_name
+    from train.weights import save_weights
 
     root = tmp_path_factory.mktemp("tiny_run")
     ckpt = save_checkpoint(root / "pretrain.pt", tiny_policy, tiny_policy.config, {"seed": 0})
@@ -337,7 +338,7 @@ def tiny_run(tmp_path_factory, tiny_policy):
     (run / RUN_FILE).write_text(json.dumps(meta))
     for stage in range(2):  # stages 3 and 4 not finished
         back = {k: v + 0.01 * stage for k, v in tiny_policy.back.state_dict().items()}
-        torch.save({"back": back}, stage_checkpoint_path(run, stage))
+        save_weights(stage_checkpoint_path(run, stage), {f"back.{k}": v for k, v in back.items()}, {})
     return ckpt, run, lifelong
 
 

@@ -26,6 +26,7 @@ from e2e_common import ENV, MAX_STEPS, REPO, TIMEOUT_S, cli_command, pretrained_
 from eval.metrics import compute_metrics
 from featurestore.persist import from_dict
 from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages
+from train.lifelong.rundir import read_stage_checkpoint
 
 pytestmark = pytest.mark.sim
 
@@ -103,7 +104,7 @@ def _episodes(run: Path) -> list[dict]:
 
 
 def _back_weights(run: Path) -> dict[str, torch.Tensor]:
-    return torch.load(run / "stages" / "stage_00.pt", map_location="cpu", weights_only=False)["back"]
+    return read_stage_checkpoint(run / "stages" / "stage_00.safetensors")["back"]
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +153,7 @@ def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
         out / "demos" / "libero_object" / f"{LIFELONG_TASK}_demo.hdf5",
         out / "pretrain" / "policy.pt",
         out / "latents.zarr" / "zarr.json",
-        *[run / "stages" / "stage_00.pt" for run in _runs(out)],
+        *[run / "stages" / "stage_00.safetensors" for run in _runs(out)],
         *[run / "eval" / "episodes.jsonl" for run in _runs(out)],
         report,
     ]

@@ -146,7 +146,7 @@ def test_eval_writes_its_tables_from_the_log_and_the_matrix(tmp_path):
     }
     (run / "run.json").write_text(json.dumps(meta))
     for k in range(2):
-        (run / "stages" / f"stage_{k:02d}.pt").write_bytes(b"weights")
+        (run / "stages" / f"stage_{k:02d}.safetensors").write_bytes(b"weights")
     source = {"kind": "run", "path": str(run.resolve()), "mode": "mean"}
     plan = EvalPlan(run / "eval", [], {"source": source}, run_dir=run)
     records = [_record(0, stage=0), _record(0, stage=1), _record(1, stage=1)]
@@ -335,7 +335,7 @@ def _lifelong_run(
     ]
     for k, summary in enumerate(summaries):
         (run / "stages" / f"stage_{k:02d}.json").write_text(json.dumps(summary))
-        (run / "stages" / f"stage_{k:02d}.pt").write_bytes(b"weights")
+        (run / "stages" / f"stage_{k:02d}.safetensors").write_bytes(b"weights")
     (run / "eval").mkdir()
     doc = {
         "r": [[1.0, None], [0.5, 0.5]],

@@ -1,7 +1,11 @@
 """Policy checkpoints: config, trained weights, seed and training state, written atomically.
 
-The pretrained encoder weights (EfficientNet-Lite0, MiniLM, CLIP towers) are not stored: they are rebuilt
-from their packages/directories and checked against the digest recorded at save time. LoRA adapters are stored.
+``save_checkpoint(X.pt)`` writes two forms of one checkpoint: ``X.pt`` (torch, with the optimizer and scheduler
+state ``--resume`` needs) and, beside it, ``X.safetensors`` (the weights, with config, fingerprints and
+provenance in its header; read without unpickling) plus ``X.json`` (that header, readable). ``load_checkpoint``
+takes either file. The pretrained encoder weights (EfficientNet-Lite0, MiniLM, CLIP towers) are not stored:
+they are rebuilt from their packages/directories and checked against the digest recorded at save time. LoRA
+adapters are stored.
 """
 
 from __future__ import annotations
@@ -18,11 +22,15 @@ from featurestore.persist import atomic_path, to_dict
 from train.config import PolicyConfig, policy_config_from_dict
 from train.policy import Policy
 from train.policy.front import is_pretrained_key
+from train.weights import SUFFIX as WEIGHTS_SUFFIX
+from train.weights import load_weights, save_weights
 
 log = logging.getLogger(__name__)
 
 FORMAT = "mlr-ifa-policy"
 VERSION = 1
+#: ``meta`` entries only ``--resume`` needs: kept in the .pt, left out of the safetensors header.
+RESUME_KEYS = ("optimizer", "scheduler")
 
 
 def save_checkpoint(
@@ -44,10 +52,15 @@ def save_checkpoint(
         "meta": dict(meta or {}),
     }
     path = Path(path)
+    header = {k: v for k, v in state.items() if k != "state_dict"}
+    header["meta"] = {k: v for k, v in state["meta"].items() if k not in RESUME_KEYS}
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         torch.save(state, f)  # through a Python file: a full disk is an OSError naming the path, not
         # torch's RuntimeError("unexpected pos ...")
-    log.info("saved checkpoint %s", path)
+    save_weights(
+        path.with_suffix(WEIGHTS_SUFFIX), state["state_dict"], header
+    )  # after the .pt --resume reads
+    log.info("saved checkpoint %s (weights also as %s)", path, path.with_suffix(WEIGHTS_SUFFIX).name)
     return path
 
 
@@ -76,14 +89,19 @@ def trained_render_lod(path: str | os.PathLike) -> str:
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The raw checkpoint dict, checked for format; ``InputError`` naming the file otherwise."""
+    """The raw checkpoint dict (``config``, ``state_dict``, ``meta``, digests) of a .pt or .safetensors
+    checkpoint, checked for format; ``InputError`` naming the file otherwise."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"checkpoint {path} does not exist")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise InputError(f"{path}: not a policy checkpoint ({_load_failure(err)})") from err
+    if path.suffix == WEIGHTS_SUFFIX:
+        tensors, state = load_weights(path)
+        state["state_dict"] = tensors
+    else:
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:
+            raise InputError(f"{path}: not a policy checkpoint ({_load_failure(err)})") from err
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise InputError(f"{path}: not a policy checkpoint (no format {FORMAT!r} record)")
     if state.get("version") != VERSION:

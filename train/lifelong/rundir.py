@@ -2,8 +2,10 @@
 
     RUN/run.json               settings, protocol task names, pretrain checkpoint and store it was trained from,
                                the trainable parts (``trainable``) and parameter counts, the input store
-    RUN/stages/stage_KK.pt     that stage's decoder + head weights (and, for an algorithm that trains the front,
-                               the front's trained weights), metadata (written atomically)
+    RUN/stages/stage_KK.safetensors  that stage's decoder + head weights (``back.*``; and, for an algorithm that
+                               trains the front, the front's trained weights ``front.*``), with the stage, the
+                               lifelong config, the summary and the front fingerprint in its header (written
+                               atomically; the stage's commit point)
     RUN/stages/stage_KK.json   human-readable stage summary (losses, IFA pairs, buffer size, wall time)
 
 Stage indices are 0-based in code (stage k learned ``stages[k]``); reports print them 1-based.
@@ -16,9 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from featurestore.errors import InputError
+from train.weights import load_weights
 
 RUN_FILE = "run.json"
 
@@ -33,7 +34,21 @@ class StageInfo:
 
 
 def stage_checkpoint_path(run: Path, index: int) -> Path:
-    return Path(run) / "stages" / f"stage_{index:02d}.pt"
+    return Path(run) / "stages" / f"stage_{index:02d}.safetensors"
+
+
+def read_stage_checkpoint(path: Path) -> dict[str, Any]:
+    """A stage checkpoint's header with its weights split into ``back`` and (where stored) ``front`` state
+    dicts; ``InputError`` naming the file when it is not one."""
+    tensors, state = load_weights(path)
+    for part in ("back", "front"):
+        prefix = f"{part}."
+        weights = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+        if weights:
+            state[part] = weights
+    if "back" not in state:
+        raise InputError(f"{path}: stage checkpoint without decoder weights (no back.* tensors)")
+    return state
 
 
 def stage_summary_path(run: Path, index: int) -> Path:
@@ -123,7 +138,7 @@ class LifelongRunDir:
         ckpt = stage_checkpoint_path(self.path, stage)
         if not ckpt.is_file():
             raise InputError(f"{self.path}: stage {stage + 1} has no checkpoint ({ckpt.name})")
-        return torch.load(ckpt, map_location="cpu", weights_only=False)
+        return read_stage_checkpoint(ckpt)
 
     def apply_stage(self, policy, stage: int) -> None:
         """Load ``stage``'s weights into a policy rebuilt from the pretrain checkpoint: its decoder + head and,

@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from featurestore.errors import InputError
-from featurestore.persist import atomic_path, to_dict, write_json_atomic
+from featurestore.persist import to_dict, write_json_atomic
 from featurestore.replay import ReplayBuffer, ReplayConfig
 from featurestore.similarity import ifa_pairs
 from featurestore.store import FeatureStore, target_steps
@@ -33,9 +33,10 @@ from train.lifelong.algorithms import LifelongAlgorithm, StagePlan, get_algorith
 from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, FrontWindows, LatentWindows, RawFrameWindows, raw_step_bytes
 from train.lifelong.ifa import ifa_loss, language_references
-from train.lifelong.rundir import RUN_FILE, stage_checkpoint_path, stage_summary_path
+from train.lifelong.rundir import RUN_FILE, read_stage_checkpoint, stage_checkpoint_path, stage_summary_path
 from train.policy import Back, Policy
 from train.policy.front import is_pretrained_key
+from train.weights import save_weights
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +156,7 @@ def train_lifelong(
     for stage in range(len(stages)):
         ckpt = stage_checkpoint_path(out, stage)
         if ckpt.is_file():
-            state = torch.load(ckpt, map_location="cpu", weights_only=False)
+            state = read_stage_checkpoint(ckpt)
             policy.back.load_state_dict(state["back"])
             if "front" in state:
                 load_trained_front_state(policy.front, state["front"], str(ckpt))
@@ -602,18 +603,14 @@ def _task_of_steps(store: FeatureStore, steps: np.ndarray) -> np.ndarray:
 def _save_stage(
     out: Path, stage: int, policy: Policy, config: LifelongConfig, summary: StageSummary, trains_front: bool
 ) -> None:
-    """stage_KK.json, then stage_KK.pt (the commit point): the back's weights and, where the algorithm trains
-    the front, the front's trained weights (head of the front, LoRA adapters) and its fingerprint."""
+    """stage_KK.json, then stage_KK.safetensors (the commit point): the back's weights and, where the algorithm
+    trains the front, the front's trained weights (head of the front, LoRA adapters) and its fingerprint."""
     write_json_atomic(stage_summary_path(out, stage), asdict(summary))
-    state: dict[str, Any] = {
-        "back": policy.back.state_dict(),
-        "stage": stage,
-        "config": to_dict(config),
-        "summary": asdict(summary),
-    }
+    tensors = {f"back.{k}": v for k, v in policy.back.state_dict().items()}
+    header: dict[str, Any] = {"stage": stage, "config": to_dict(config), "summary": asdict(summary)}
     if trains_front:
-        state["front"] = trained_front_state(policy.front)
-        state["front_fingerprint"] = policy.front.fingerprint()
-    with atomic_path(stage_checkpoint_path(out, stage)) as tmp, open(tmp, "wb") as f:
-        torch.save(state, f)  # a Python file: a full disk is an OSError naming the checkpoint
+        tensors |= {f"front.{k}": v for k, v in trained_front_state(policy.front).items()}
+        header["front_fingerprint"] = policy.front.fingerprint()
+    # stage_KK.json is the summary: the header's readable copy would overwrite it.
+    save_weights(stage_checkpoint_path(out, stage), tensors, header, readable_copy=False)
     log.info("stage %d checkpoint: %s", stage + 1, stage_checkpoint_path(out, stage))
