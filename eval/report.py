@@ -309,6 +309,54 @@ def plot_mean_heatmaps(results: list[RunResult], path: Path) -> Path | None:
     return save_figure_png(fig, path)
 
 
+def plot_lifelong_losses(runs: list[Path], path: Path) -> Path | None:
+    """One PNG of every run's lifelong training curves from its ``losses`` table: BC loss per epoch over the
+    stages (top) and, where a run has one, the IFA hinge (bottom), one colour per algorithm, dotted lines
+    between stages; None when no run has a finished stage."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in run_dataset(runs, "losses").to_table().to_pylist() if r["phase"] == "lifelong"]
+    if not rows:
+        return None
+    by_run: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        by_run[row["algo"], row["run"], row["seed"]].append(row)
+    algos = _ordered({algo for algo, _, _ in by_run}, ALGO_ORDER)
+    colours = {algo: plt.get_cmap("tab10")(k % 10) for k, algo in enumerate(algos)}
+    has_ifa = any(r["ifa_loss"] is not None for r in rows)
+    fig, axes = plt.subplots(
+        1 + has_ifa, 1, figsize=(7, 2.6 * (1 + has_ifa)), sharex=True, layout="constrained"
+    )
+    axes = np.atleast_1d(axes)
+    labelled: set[str] = set()
+    boundaries: set[float] = set()
+    for (algo, _run, _seed), curve in sorted(
+        by_run.items(), key=lambda kv: (algos.index(kv[0][0]), kv[0][1:])
+    ):
+        curve.sort(key=lambda r: (r["stage"], r["epoch"]))
+        x = np.arange(1, len(curve) + 1)
+        boundaries |= {k + 0.5 for k in range(1, len(curve)) if curve[k]["stage"] != curve[k - 1]["stage"]}
+        label = None if algo in labelled else algo
+        labelled.add(algo)
+        axes[0].plot(x, [r["bc_loss"] for r in curve], "-", color=colours[algo], alpha=0.8, label=label)
+        if has_ifa:
+            ifa = [np.nan if r["ifa_loss"] is None else r["ifa_loss"] for r in curve]
+            axes[1].plot(x, ifa, "-", color=colours[algo], alpha=0.8)
+    for ax in axes:
+        for b in sorted(boundaries):
+            ax.axvline(b, color="0.6", linestyle=":", linewidth=0.8)
+    axes[0].set_ylabel("BC loss (NLL)")
+    axes[0].legend(fontsize=7)
+    axes[0].set_title("lifelong training, epochs of every stage in order (dotted: a new stage)", fontsize=9)
+    if has_ifa:
+        axes[1].set_ylabel("IFA hinge")
+    axes[-1].set_xlabel("epoch (over all stages)")
+    return save_figure_png(fig, path)
+
+
 def _nanmean(mats: list[np.ndarray]) -> np.ndarray:
     """Element-wise mean over ``mats`` ignoring NaN; NaN where every matrix is NaN (cells never evaluated)."""
     stack = np.stack(mats)
@@ -339,6 +387,7 @@ def write_report(
         heatmaps[res.label] = str(plot_heatmap(res, out / name).name)
     table = aggregate(results)
     mean_png = plot_mean_heatmaps(results, out / "heatmap_mean.png")
+    losses_png = plot_lifelong_losses(runs, out / "losses.png")
     doc: dict[str, Any] = {
         "runs": [
             {
@@ -358,6 +407,7 @@ def write_report(
         "coverage": protocol_coverage(results),
         "units": "percent; std over seeds with ddof=0",
         "mean_heatmap": None if mean_png is None else mean_png.name,
+        "losses_plot": None if losses_png is None else losses_png.name,
         "tables": {
             name: [str(p) for run in runs if (p := Path(run) / rel).is_file()]
             for name, rel in RUN_TABLES.items()
@@ -414,6 +464,16 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
         )
         parts += ["", f"### {res.label} ({res.path})", "", summary, "", matrix_markdown(res), ""]
         parts += [f"![{res.label}]({run['heatmap']})"]
+    if doc["losses_plot"]:
+        parts += [
+            "",
+            "## Lifelong training curves",
+            "",
+            "Per epoch of every stage (`tables/losses.parquet` of each run: BC loss, IFA hinge, learning rate, "
+            "replay share).",
+            "",
+            f"![lifelong losses]({doc['losses_plot']})",
+        ]
     if "umap" in doc:
         u = doc["umap"]
         parts += [

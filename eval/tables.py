@@ -152,6 +152,19 @@ SCHEMAS: dict[str, pa.Schema] = {
                 "mean IFA loss over the epoch's batches with an IFA term; null without one",
                 nullable=True,
             ),
+            _field(
+                "lr",
+                pa.float64(),
+                "learning rate of the epoch's last optimizer step; null where the run did not record it",
+                nullable=True,
+            ),
+            _field(
+                "replay_share",
+                pa.float64(),
+                "fraction of the epoch's windows drawn from the replay buffer; null for pretraining and for "
+                "stages that did not record it",
+                nullable=True,
+            ),
         ],
     ),
     "similarity": _schema(
@@ -407,19 +420,53 @@ def _loss_rows(
     from train.checkpoint import read_checkpoint
 
     checkpoint = Path(run.meta["pretrain_checkpoint"])
-    pretrain: list[float] = []
+    meta: dict[str, Any] = {}
     if checkpoint.is_file():
-        pretrain = read_checkpoint(checkpoint)["meta"].get("epoch_losses", [])
+        meta = read_checkpoint(checkpoint)["meta"]
     else:
         log.warning("%s: no pretraining checkpoint, its losses are left out", checkpoint)
+    pretrain = meta.get("epoch_losses", [])
     rows = [
-        key.row(phase="pretrain", stage=None, epoch=e, bc_loss=float(loss), ifa_loss=None)
-        for e, loss in enumerate(pretrain, start=1)
+        key.row(
+            phase="pretrain",
+            stage=None,
+            epoch=e + 1,
+            bc_loss=float(loss),
+            ifa_loss=None,
+            lr=lr,
+            replay_share=None,
+        )
+        for e, (loss, lr) in enumerate(
+            zip(pretrain, _padded(meta.get("epoch_lr"), len(pretrain)), strict=True)
+        )
     ]
     for index, summary in summaries:
-        for e, (bc, ifa) in enumerate(zip(summary["epoch_bc_loss"], summary["epoch_ifa_loss"], strict=True)):
-            rows.append(key.row(phase="lifelong", stage=index, epoch=e + 1, bc_loss=bc, ifa_loss=ifa))
+        epochs = len(summary["epoch_bc_loss"])
+        columns = zip(
+            summary["epoch_bc_loss"],
+            summary["epoch_ifa_loss"],
+            _padded(summary.get("epoch_lr"), epochs),
+            _padded(summary.get("epoch_replay_share"), epochs),
+            strict=True,
+        )
+        for e, (bc, ifa, lr, share) in enumerate(columns):
+            rows.append(
+                key.row(
+                    phase="lifelong",
+                    stage=index,
+                    epoch=e + 1,
+                    bc_loss=bc,
+                    ifa_loss=ifa,
+                    lr=lr,
+                    replay_share=share,
+                )
+            )
     return rows
+
+
+def _padded(values: list[Any] | None, n: int) -> list[Any]:
+    """``values`` (recorded per epoch), or n None for an artefact written before they were recorded."""
+    return list(values) if values is not None and len(values) == n else [None] * n
 
 
 def _stage_similarity_rows(

@@ -15,7 +15,13 @@ import pytest
 import torch
 
 from eval.records import EpisodeLog, EpisodeRecord
-from eval.report import aggregate, load_run_result, results_from_tables, write_run_tables
+from eval.report import (
+    aggregate,
+    load_run_result,
+    plot_lifelong_losses,
+    results_from_tables,
+    write_run_tables,
+)
 from eval.tables import (
     RUN_TABLES,
     SCHEMAS,
@@ -331,6 +337,8 @@ def _lifelong_run(
             "ifa_pairs": [[f"task{o}", f"task{n}"] for o, n in pairs],
             "epoch_bc_loss": [0.9, 0.7],
             "epoch_ifa_loss": [0.2, 0.1],
+            "epoch_lr": [1e-4, 5e-5],
+            "epoch_replay_share": [0.5, 0.5],
         },
     ]
     for k, summary in enumerate(summaries):
@@ -358,14 +366,19 @@ def test_training_tables_of_a_lifelong_run(tmp_path):
 
     losses = read_table(run / RUN_TABLES["losses"], "losses").to_pylist()
     assert {(r["run"], r["algo"], r["suite"], r["seed"]) for r in losses} == {key}
-    assert [(r["phase"], r["stage"], r["epoch"], r["bc_loss"], r["ifa_loss"]) for r in losses] == [
-        ("pretrain", None, 1, 2.0, None),
-        ("pretrain", None, 2, 1.5, None),
-        ("lifelong", 0, 1, 1.0, None),
-        ("lifelong", 0, 2, 0.8, None),
-        ("lifelong", 1, 1, 0.9, 0.2),
-        ("lifelong", 1, 2, 0.7, 0.1),
+    columns = ("phase", "stage", "epoch", "bc_loss", "ifa_loss", "lr", "replay_share")
+    # stage 0's summary predates the learning rate and replay share: null there
+    assert [tuple(r[c] for c in columns) for r in losses] == [
+        ("pretrain", None, 1, 2.0, None, None, None),
+        ("pretrain", None, 2, 1.5, None, None, None),
+        ("lifelong", 0, 1, 1.0, None, None, None),
+        ("lifelong", 0, 2, 0.8, None, None, None),
+        ("lifelong", 1, 1, 0.9, 0.2, 1e-4, 0.5),
+        ("lifelong", 1, 2, 0.7, 0.1, 5e-5, 0.5),
     ]
+    png = plot_lifelong_losses([run], tmp_path / "losses.png")
+    assert png is not None and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot_lifelong_losses([tmp_path / "not_a_run"], tmp_path / "none.png") is None
     pair_rows = read_table(run / RUN_TABLES["ifa_pairs"], "ifa_pairs").to_pylist()
     assert [(r["stage"], r["old_task"], r["new_task"]) for r in pair_rows] == [(1, "task1", "task2")]
 

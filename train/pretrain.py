@@ -260,6 +260,8 @@ def pretrain(
     start_epoch = int(state.get("epoch", 0))
     epoch_losses: list[float] = list(state.get("epoch_losses", []))
     step_losses: list[float] = list(state.get("step_losses", []))
+    # None for the epochs of a checkpoint saved before the rate was recorded
+    epoch_lrs: list[float | None] = list(state.get("epoch_lr", [None] * len(epoch_losses)))
     wall = float(state.get("wall_s", 0.0))
     log.info(
         "pretraining %s: %d windows of %d tasks, %d trainable parameters, epochs %d..%d",
@@ -299,6 +301,7 @@ def pretrain(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(parameters, tc.grad_clip)
             optimizer.step()
+            lr = optimizer.param_groups[0]["lr"]  # the rate this step used (before the scheduler moves it)
             scheduler.step()
             value = float(loss.detach())
             if not math.isfinite(value):
@@ -307,6 +310,7 @@ def pretrain(
             step_losses.append(value)
             bar.set_postfix(loss=f"{value:.3f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
         epoch_losses.append(total / count)
+        epoch_lrs.append(lr)
         wall += time.perf_counter() - t0
         log.info(
             "epoch %d/%d: mean NLL %.4f (%.1f s)",
@@ -327,6 +331,7 @@ def pretrain(
                 "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
                 "epoch_losses": epoch_losses,
+                "epoch_lr": epoch_lrs,
                 "step_losses": step_losses,
                 "wall_s": wall,
                 "task_ids": list(task_ids),

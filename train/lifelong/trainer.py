@@ -57,6 +57,8 @@ class StageSummary:
     ifa_pairs: list[list[str]] = field(default_factory=list)
     epoch_bc_loss: list[float] = field(default_factory=list)
     epoch_ifa_loss: list[float | None] = field(default_factory=list)
+    epoch_lr: list[float] = field(default_factory=list)  # learning rate of the epoch's last optimizer step
+    epoch_replay_share: list[float] = field(default_factory=list)  # replayed fraction of the epoch's windows
     buffer_steps: int = 0
     buffer_bytes: int = 0
     # Steps encoded from raw data by the front: er_frozen's re-read frames; trainable-front algorithms: distinct
@@ -478,7 +480,7 @@ def _fit(
     )
     for _epoch in range(config.epochs):
         order = rng.permutation(len(steps))
-        bc_sum, ifa_sum, ifa_n = 0.0, 0.0, 0
+        bc_sum, ifa_sum, ifa_n, replayed = 0.0, 0.0, 0, 0
         running = {t: [torch.zeros(references.shape[1]), 0] for t in new_ids}
         for b in range(batches_per_epoch):
             pick = order[b * config.batch_size : (b + 1) * config.batch_size]
@@ -490,6 +492,7 @@ def _fit(
                 H = _gather(index, is_replay[pick], latent, replay_windows)
             targets = bc_targets(index, is_replay[pick], config.loss_steps, latent)
             tasks = torch.from_numpy(task_of_step[pick])
+            replayed += int(is_replay[pick].sum())
             summary.data_seconds += time.perf_counter() - loaded
             loss, g = batch_bc_loss(back, H, targets)
             bc_sum += float(loss.detach())
@@ -505,11 +508,14 @@ def _fit(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
             optimizer.step()
+            lr = optimizer.param_groups[0]["lr"]  # the rate this step used (before the scheduler moves it)
             scheduler.step()
             summary.optimizer_steps += 1
             progress.update()
         summary.epoch_bc_loss.append(bc_sum / batches_per_epoch)
         summary.epoch_ifa_loss.append(ifa_sum / ifa_n if ifa_n else None)
+        summary.epoch_lr.append(lr)
+        summary.epoch_replay_share.append(replayed / len(steps))
         progress.set_postfix(bc=f"{summary.epoch_bc_loss[-1]:.3f}")
     progress.close()
     ctx.policy.eval()
