@@ -170,6 +170,19 @@ def test_gmm_log_prob_matches_torch_distributions():
     assert not (draws == params.mode_mean()).all(-1).all()
 
 
+def test_gripper_vote_follows_the_marginal_of_the_closing_modes():
+    # row 0: the best mode opens (0.4) but two closing modes weigh 0.6 together; row 1: opening wins outright
+    weights = torch.tensor([[0.4, 0.3, 0.3], [0.7, 0.2, 0.1]])
+    means = torch.zeros(2, 3, 7)
+    means[:, :, 6] = torch.tensor([-1.0, 1.0, 1.0])
+    means[:, :, 0] = torch.tensor([0.1, 0.2, 0.3])
+    params = GMMParams(means=means, stds=torch.ones(2, 3, 7), logits=weights.log())
+    assert params.mode_mean()[:, 6].tolist() == [-1.0, -1.0]
+    vote = params.action("gripper_vote")
+    assert vote[:, 6].tolist() == [1.0, -1.0]
+    assert vote[:, 0].tolist() == pytest.approx([0.2, 0.1])  # the likelier closing mode; the best opening one
+
+
 def test_tiny_policy_overfits_a_small_batch():
     torch.manual_seed(0)
     policy = Policy(preset("tiny")).train()

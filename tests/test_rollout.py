@@ -413,12 +413,13 @@ def test_batched_runner_matches_one_runner_per_env(tiny_policy):
     """Three slots stepped together give each slot the actions its own one-env runner gives, in mean mode
     and (per-slot generators) in sample mode."""
     from eval.rollout import BatchedPolicyRunner
+    from train.config import ACT_MODES
 
     rng = np.random.default_rng(1)
     instructions = ["pick up the butter", "pick up the milk", "pick up the ketchup"]
     trajectories = [[_fake_obs(rng) for _ in range(6)] for _ in instructions]
     L = tiny_policy.config.window
-    for mode in ("mean", "sample", "mode_sample"):
+    for mode in ACT_MODES:
         batched = BatchedPolicyRunner(tiny_policy, L, mode=mode, slots=3)
         singles = [PolicyRunner(tiny_policy, L, mode=mode) for _ in instructions]
         for slot, (instruction, single) in enumerate(zip(instructions, singles, strict=True)):

@@ -61,7 +61,7 @@ class LanguageConfig:
 
 
 #: How a policy turns its action mixture into an action (``Back.act``, ``pipeline eval --mode``).
-ACT_MODES = ("mean", "sample", "mode_sample")
+ACT_MODES = ("mean", "sample", "mode_sample", "gripper_vote")
 
 #: The proprio vector every store and rollout carries, in order, and the width of each part. ee_pos (the
 #: gripper's position in the world frame) came last, so the first 9 columns are those of older stores.

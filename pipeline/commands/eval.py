@@ -50,8 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mode",
         choices=ACT_MODES,
         default="mean",
-        help="GMM action: the most likely mode's mean, a sample, or the mean of a mode drawn by the mixture"
-        " weights (mode_sample, robomimic's low-noise evaluation)",
+        help="GMM action: the most likely mode's mean, a sample, the mean of a mode drawn by the mixture"
+        " weights (mode_sample, robomimic's low-noise evaluation), or the most likely mode's mean on the"
+        " gripper side (open/close) whose modes weigh more in total (gripper_vote)",
     )
     parser.add_argument("--env-cache", type=int, default=4, help="envs kept per worker (one per task)")
     parser.add_argument(

@@ -38,12 +38,27 @@ class GMMParams:
         best = self.logits.argmax(dim=-1)
         return self.means[torch.arange(len(best), device=best.device), best]
 
+    def gripper_vote(self) -> torch.Tensor:
+        """Mean of the most likely mode [B, A] among those on the gripper side (closing: mean of the last action
+        > 0) whose modes together weigh more. The gripper command is binary (the env reads its sign), so it is
+        the mixture's marginal that should decide it: with the closing weight split over several modes, the
+        single most likely mode can be an opening one although closing is likelier."""
+        weights = F.softmax(self.logits, dim=-1)
+        closing = self.means[..., -1] > 0  # [B, K]
+        close = (weights * closing).sum(-1) > 0.5  # [B]
+        on_side = closing == close.unsqueeze(1)
+        best = torch.where(on_side, self.logits, torch.finfo(self.logits.dtype).min).argmax(dim=-1)
+        return self.means[torch.arange(len(best), device=best.device), best]
+
     def action(self, mode: str, generator: torch.Generator | None = None) -> torch.Tensor:
         """Action per row [B, A] by ``mode`` (``train.config.ACT_MODES``): the most likely mode's mean
-        (``mean``), a draw from the mixture (``sample``), or the mean of a mode drawn by the weights
-        (``mode_sample``)."""
+        (``mean``), a draw from the mixture (``sample``), the mean of a mode drawn by the weights
+        (``mode_sample``), or the most likely mode's mean on the gripper side the mixture favours
+        (``gripper_vote``)."""
         if mode == "mean":
             return self.mode_mean()
+        if mode == "gripper_vote":
+            return self.gripper_vote()
         if mode in ("sample", "mode_sample"):
             return self.sample(generator, noise=mode == "sample")
         raise InputError(f"act mode must be one of {ACT_MODES}, got {mode!r}")
