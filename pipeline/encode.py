@@ -26,11 +26,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import logging
 import os
 import re
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -286,6 +287,63 @@ def check_render_lod(store: FeatureStore, lod: str) -> None:
         raise InputError(f"{store.url}: holds frames rendered at LOD {recorded!r}, these demos at {lod!r}")
 
 
+def demo_format_of(tasks: Sequence[SourceTask]) -> dict[str, Any]:
+    """The one ``source_record`` of the tasks' demo sources (format, real proprio parts, frame orientation);
+    HDF5 and LeRobot sources mixed in one job are refused, naming a source of each."""
+    from pipeline.demos.reader import source_record
+
+    records: dict[str, tuple[dict[str, Any], Path]] = {}
+    for task in tasks:
+        record = source_record(task.path)
+        records.setdefault(json.dumps(record, sort_keys=True), (record, task.path))
+    if len(records) > 1:
+        raise InputError(
+            "demonstrations of different formats in one job: "
+            + "; ".join(f"{_describe_format(r)} ({path})" for r, path in records.values())
+            + "; a store holds one kind (LeRobot LIBERO has no joint angles): encode them into separate stores"
+        )
+    return next(iter(records.values()))[0] if records else source_record("")
+
+
+def _describe_format(record: Mapping[str, Any]) -> str:
+    extra = f", frames assumed {record['orientation']}" if "orientation" in record else ""
+    return f"{record['format']} (proprio parts {', '.join(record['proprio_parts'])}{extra})"
+
+
+def check_demo_format(store: FeatureStore, record: Mapping[str, Any]) -> None:
+    """Record the demonstrations' format in a new store (attributes ``demo_format`` and ``proprio_parts``, sealed
+    by the store's attribute digests); refuse to add demonstrations of another format (HDF5 and LeRobot mixed,
+    or LeRobot frames read under another orientation) to an existing one. A store made before the record holds
+    HDF5 demonstrations."""
+    fmt = {k: v for k, v in record.items() if k != "proprio_parts"}
+    recorded = store.attrs.get("demo_format")
+    held = store.attrs.get("proprio_parts")
+    if recorded is None and len(store.episodes(committed_only=False)) > 0:
+        recorded, held = {"format": "hdf5"}, list(PROPRIO_PARTS)
+    if recorded is None:
+        store.set_attrs({"demo_format": fmt, "proprio_parts": list(record["proprio_parts"])})
+        return
+    if recorded != fmt or list(held or PROPRIO_PARTS) != list(record["proprio_parts"]):
+        mine = _describe_format({**recorded, "proprio_parts": held or list(PROPRIO_PARTS)})
+        raise InputError(
+            f"--store {store.url}: holds {mine} demonstrations, these are {_describe_format(record)}; HDF5 and "
+            "LeRobot sources are not mixed in one store: use a new --store"
+        )
+    if store.attrs.get("demo_format") is None:
+        store.set_attrs({"demo_format": fmt, "proprio_parts": list(record["proprio_parts"])})
+
+
+def refuse_missing_parts(inputs: Sequence[str], held: Sequence[str], checkpoint: str | None) -> None:
+    """Refuse to encode latents with a front whose state token reads proprio parts the demonstrations lack
+    (their columns are zeros): ``InputError`` naming the parts and the option that pretrains without them."""
+    missing = [p for p in inputs if p not in held]
+    if missing:
+        raise InputError(
+            f"--checkpoint {checkpoint}: its state token reads {', '.join(missing)}, which these demonstrations "
+            f"do not have (they hold {', '.join(held)}); pretrain it with --state-inputs {','.join(held)}"
+        )
+
+
 def _refuse_unknown_tasks(suite: str, found: dict[str, Path]) -> None:
     """``InputError`` naming the demo files of ``DIR/<suite>/`` whose task the suite does not have (a misnamed
     file, or one of another suite), which would otherwise be left out without a word."""
@@ -442,7 +500,14 @@ def prepare_store(
 ) -> tuple[FeatureStore, list[EpisodeJob]]:
     """Create/open the store, record sources, tasks and demo counts, un-commit damaged episodes, plan every
     episode; returns the pending jobs. Bad demo counts are refused before anything is written."""
+    from pipeline.demos.reader import source_sha256
+
     fingerprint = encoder.fingerprint
+    record = demo_format_of(tasks)
+    if encoder.spec.kind == "latents":
+        refuse_missing_parts(
+            encoder.policy_config.state.inputs, record["proprio_parts"], config.encoder.checkpoint
+        )
     if selected is None:
         selected = select_demos(tasks, config.demos, check_values=False)
     if FeatureStore.exists(config.store):
@@ -451,6 +516,7 @@ def prepare_store(
             raise InputError(
                 f"--store {config.store}: holds arrays {store.specs}, this job writes {encoder.arrays()}"
             )
+        check_demo_format(store, record)
         check_demos(store, config.demos, tasks, selected)
     else:
         store = FeatureStore.create(
@@ -460,7 +526,8 @@ def prepare_store(
             fingerprint=fingerprint,
             language_dim=encoder.reference_dim,
         )
-    store.add_sources({str(t.path): file_sha256(t.path) for t in tasks})
+        check_demo_format(store, record)
+    store.add_sources({str(t.path): source_sha256(t.path) for t in tasks})
     check_render_lod(store, render_lod_of(tasks))
     store.set_attrs({"demos": to_dict(config.demos)})
     invalidate_damaged(store)

@@ -1,4 +1,5 @@
-"""Raw-frame access for ER's replay: read a demo's frames at given time steps straight from its HDF5 file."""
+"""Raw-frame access for ER's replay: read a demo's frames at given time steps straight from its HDF5 file (or
+from a LeRobot task source, ``pipeline.demos.lerobot``: its episode decoded whole and kept, a few at a time)."""
 
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ class HDF5FrameLoader:
         self.data_dir = Path(data_dir) if data_dir else None
         self.max_open = max_open
         self._files: OrderedDict[str, h5py.File] = OrderedDict()
+        self._episodes: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()  # LeRobot task sources
         self.frames_read = 0
 
     def _resolve(self, source: str) -> Path:
@@ -48,8 +50,27 @@ class HDF5FrameLoader:
             self._files.popitem(last=False)[1].close()
         return handle
 
+    def _lerobot(self, source: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
+        """Rows ``t`` of a LeRobot task source's episode (decoded whole, a few episodes kept: LRU)."""
+        from pipeline.demos.reader import open_demo_file
+
+        cache_key = f"{source}\0{demo_key}"
+        if cache_key in self._episodes:
+            self._episodes.move_to_end(cache_key)
+        else:
+            self._episodes[cache_key] = open_demo_file(source).demo(demo_key, obs_keys=OBS_KEYS).obs
+            if len(self._episodes) > self.max_open:
+                self._episodes.popitem(last=False)
+        obs = self._episodes[cache_key]
+        self.frames_read += len(t)
+        return {key: obs[key][t] for key in OBS_KEYS}
+
     def __call__(self, source: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
         t = np.asarray(t, dtype=np.int64)
+        from pipeline.demos.lerobot import is_lerobot_source
+
+        if is_lerobot_source(source):
+            return self._lerobot(source, demo_key, t)
         unique = np.unique(t)  # h5py fancy indexing needs increasing indices
         obs = self._file(source)["data"][demo_key]["obs"]
         out = {}
@@ -66,3 +87,4 @@ class HDF5FrameLoader:
         for handle in self._files.values():
             handle.close()
         self._files.clear()
+        self._episodes.clear()

@@ -217,6 +217,19 @@ def check_proprio_width(store: FeatureStore, input_dim: int) -> None:
         )
 
 
+def check_state_inputs(store: FeatureStore, inputs: tuple[str, ...]) -> None:
+    """Refuse state inputs naming a proprio part the store's demonstrations do not have (``InputError``): its
+    columns are zeros (LeRobot LIBERO data has no joint angles), which the state token would learn as real.
+    The store records the parts it really holds in ``proprio_parts``; a store without that record holds all."""
+    held = list(store.attrs.get("proprio_parts") or PROPRIO_PARTS)
+    missing = [part for part in inputs if part not in held]
+    if missing:
+        raise InputError(
+            f"store {store.url}: its demonstrations have no {', '.join(missing)} (they hold {', '.join(held)}; "
+            f"the state token's inputs are {', '.join(inputs)}): pass --state-inputs {','.join(held)}"
+        )
+
+
 def pretrain(
     config: PolicyConfig,
     store: FeatureStore,
@@ -246,6 +259,7 @@ def pretrain(
         policy = Policy(config)
     policy.train()
     check_proprio_width(store, config.state.input_dim)
+    check_state_inputs(store, config.state.inputs)
     data = StepData(store, task_ids, config.window)
     if not state:
         policy.front.state_encoder.set_normalisation(data.proprio[torch.from_numpy(data.steps)])

@@ -20,7 +20,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kind", choices=("latents", "backbone", "frames"), default="latents")
     parser.add_argument("--checkpoint", help="pretrained policy checkpoint (required for --kind latents)")
     parser.add_argument("--preset", help="policy preset for --kind backbone without a checkpoint (e.g. cpu)")
-    parser.add_argument("--data", required=True, help="demo directory (DIR/<suite>/<task>_demo.hdf5)")
+    parser.add_argument(
+        "--data",
+        required=True,
+        help="demo directory (DIR/<suite>/<task>_demo.hdf5) or a LeRobot LIBERO dataset",
+    )
     parser.add_argument("--store", required=True, help="output store path or URL")
     parser.add_argument(
         "--suite", default="libero_object", help="protocol: libero_object, libero_goal, libero_50"

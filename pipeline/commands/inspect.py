@@ -1,4 +1,4 @@
-"""Summarise a LIBERO demo file (task, instruction, demos, lengths, action ranges); optional contact sheet PNG."""
+"""Summarise a LIBERO demo file or LeRobot LIBERO dataset (tasks, demos, lengths, action ranges); contact sheet PNG."""
 
 from __future__ import annotations
 
@@ -6,9 +6,16 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", help="a <task>_demo.hdf5 file")
+    parser.add_argument(
+        "file", help="a <task>_demo.hdf5 file, or a LeRobot dataset directory (meta/info.json)"
+    )
     parser.add_argument("--contact-sheet", metavar="PNG", help="write a contact sheet of one demo's frames")
-    parser.add_argument("--demo", default="demo_0", help="demo for the contact sheet (default demo_0)")
+    parser.add_argument(
+        "--demo", help="demo for the contact sheet (default demo_0; LeRobot: episode_<i>, default the first)"
+    )
+    parser.add_argument(
+        "--suite", help="LeRobot: match instructions to this suite's tasks only (default: every suite)"
+    )
     parser.add_argument("--frames", type=int, default=8, help="frames in the contact sheet (default 8)")
 
 
@@ -23,6 +30,12 @@ def main(args: argparse.Namespace) -> int:
 
     if args.frames < 1:
         raise InputError("--frames must be >= 1")
+    from pipeline.demos.lerobot import is_lerobot_dir
+
+    if is_lerobot_dir(args.file):
+        from pipeline.demos.lerobot_inspect import inspect_dataset
+
+        return inspect_dataset(args.file, args.suite, args.contact_sheet, args.demo, args.frames)
     df = open_demo_file(args.file)
     lengths = np.array(list(df.lengths.values()))
     console = Console()
@@ -49,6 +62,6 @@ def main(args: argparse.Namespace) -> int:
         )
     console.print(dims)
     if args.contact_sheet:
-        out = save_contact_sheet(df, args.demo, args.contact_sheet, args.frames)
+        out = save_contact_sheet(df, args.demo or "demo_0", args.contact_sheet, args.frames)
         console.print(f"contact sheet: {out}")
     return 0

@@ -21,7 +21,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--suite", default="libero_object", help="protocol: libero_object, libero_goal, libero_50"
     )
-    parser.add_argument("--data", required=True, help="demo directory (DIR/<suite>/<task>_demo.hdf5)")
+    parser.add_argument(
+        "--data",
+        required=True,
+        help="demo directory (DIR/<suite>/<task>_demo.hdf5) or a LeRobot LIBERO dataset",
+    )
     parser.add_argument("--preset", default="cpu", help="policy preset: cpu (default), paper, tiny")
     parser.add_argument("--out", required=True, help="run directory (checkpoint, loss curve, stores)")
     parser.add_argument(
@@ -192,13 +196,16 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos
     import numpy as np
     from tqdm import tqdm
 
-    from featurestore.persist import file_sha256, to_dict
+    from featurestore.persist import to_dict
     from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore
+    from pipeline.demos.reader import source_sha256
     from pipeline.encode import (
         IMAGE_KEYS,
         PROPRIO_KEYS,
+        check_demo_format,
         check_demos,
         check_render_lod,
+        demo_format_of,
         read_episode,
         render_lod_of,
         resolve_tasks,
@@ -217,12 +224,14 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos
     }
     if FeatureStore.exists(path):
         store = FeatureStore.open(path, mode="a", fingerprint="raw-frames")
+        check_demo_format(store, demo_format_of(sources))
         check_demos(store, demos, sources, selected)
     else:
         store = FeatureStore.create(
             path, arrays, {"kind": "frames"}, fingerprint="raw-frames", language_dim=1
         )
-    store.add_sources({str(t.path): file_sha256(t.path) for t in sources})
+        check_demo_format(store, demo_format_of(sources))
+    store.add_sources({str(t.path): source_sha256(t.path) for t in sources})
     check_render_lod(store, render_lod_of(sources))
     store.set_attrs({"demos": to_dict(demos)})
     metas = []

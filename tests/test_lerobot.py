@@ -1,0 +1,589 @@
+"""LIBERO data in LeRobot format (``pipeline.demos.lerobot``): both layouts read to the same ``Demo`` arrays,
+task matching by instruction, resize and orientation, the state mapping, the store's record of the proprio parts
+(and its refusal to mix with HDF5 data), the pretraining refusal, inspect, and the errors.
+
+The fixtures are written here to the published schema (LeRobot v2.1: ``meta/info.json``, ``meta/episodes.jsonl``,
+``meta/tasks.jsonl``, one parquet file per episode; v3.0: ``meta/tasks.parquet``, ``meta/episodes/chunk-000/
+file-000.parquet``, several episodes per data file), with tiny PNG frames and real LIBERO-OBJECT instructions in
+both of LIBERO's phrasings. No simulator and no encoder runs.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from PIL import Image
+
+from featurestore.errors import InputError
+from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+from pipeline.cli import main
+from pipeline.demos import find_demo_files, open_demo_file
+from pipeline.demos import lerobot as lr
+from pipeline.demos.reader import DemoFormatError
+
+SOUP = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+CHEESE = "pick_up_the_cream_cheese_and_place_it_in_the_basket"
+# (instruction as the dataset writes it, steps): openpi's phrasing (the benchmark's task language), the BDDL
+# phrasing with a capital and a period, and an instruction of no LIBERO-OBJECT task.
+EPISODES = (
+    ("pick up the alphabet soup and place it in the basket", 3),
+    ("Pick the cream cheese and place it in the basket.", 4),
+    ("fold the towel", 2),
+    ("pick up the alphabet soup and place it in the basket", 2),
+)
+
+
+def _png(frame: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def make_episodes(size: int = 128, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Per episode: the HDF5-orientation frames a reader should return, and the state / actions rows."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _, steps in EPISODES:
+        out.append(
+            {
+                "agentview_rgb": rng.integers(0, 256, (steps, size, size, 3), dtype=np.uint8),
+                "eye_in_hand_rgb": rng.integers(0, 256, (steps, size, size, 3), dtype=np.uint8),
+                "state": rng.normal(size=(steps, 8)).astype(np.float32),
+                "actions": rng.uniform(-1, 1, (steps, 7)).astype(np.float32),
+            }
+        )
+    return out
+
+
+def _features(size: int, video: bool = False, state_shape: int = 8) -> dict:
+    image = {
+        "dtype": "video" if video else "image",
+        "shape": [size, size, 3],
+        "names": ["height", "width", "channel"],
+    }
+    scalar = {"shape": [1], "names": None}
+    return {
+        "image": image,
+        "wrist_image": image,
+        "state": {"dtype": "float32", "shape": [state_shape], "names": ["state"]},
+        "actions": {"dtype": "float32", "shape": [7], "names": ["actions"]},
+        "timestamp": {"dtype": "float32", **scalar},
+        "frame_index": {"dtype": "int64", **scalar},
+        "episode_index": {"dtype": "int64", **scalar},
+        "index": {"dtype": "int64", **scalar},
+        "task_index": {"dtype": "int64", **scalar},
+    }
+
+
+def _rows_table(episodes: list[dict[str, np.ndarray]], which: list[int], orientation: str) -> pa.Table:
+    """Data rows of ``which`` episodes as LeRobot stores them: frames turned by ``orientation`` (the inverse of
+    the HDF5 orientation), PNG bytes in {bytes, path} structs, list<float32> vectors."""
+    tasks = sorted({t for t, _ in EPISODES}, key=[t for t, _ in EPISODES].index)
+    cols: dict[str, list] = {
+        k: []
+        for k in (
+            "image",
+            "wrist_image",
+            "state",
+            "actions",
+            "timestamp",
+            "frame_index",
+            "episode_index",
+            "index",
+            "task_index",
+        )
+    }
+    start = {i: sum(n for _, n in EPISODES[:i]) for i in range(len(EPISODES))}
+    for e in which:
+        ep = episodes[e]
+        frames = {
+            k: lr.to_hdf5_frames(ep[k], orientation, ep[k].shape[1])
+            for k in ("agentview_rgb", "eye_in_hand_rgb")
+        }
+        for t in range(len(ep["actions"])):
+            cols["image"].append({"bytes": _png(frames["agentview_rgb"][t]), "path": None})
+            cols["wrist_image"].append({"bytes": _png(frames["eye_in_hand_rgb"][t]), "path": None})
+            cols["state"].append(ep["state"][t].tolist())
+            cols["actions"].append(ep["actions"][t].tolist())
+            cols["timestamp"].append(t / 10)
+            cols["frame_index"].append(t)
+            cols["episode_index"].append(e)
+            cols["index"].append(start[e] + t)
+            cols["task_index"].append(tasks.index(EPISODES[e][0]))
+    image = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+    types = {
+        "image": image,
+        "wrist_image": image,
+        "state": pa.list_(pa.float32()),
+        "actions": pa.list_(pa.float32()),
+        "timestamp": pa.float32(),
+    }
+    return pa.table({k: pa.array(v, type=types.get(k, pa.int64())) for k, v in cols.items()})
+
+
+def write_lerobot(
+    root: Path,
+    version: str,
+    episodes: list[dict[str, np.ndarray]],
+    orientation: str = "rotate_180",
+    video: bool = False,
+    state_shape: int = 8,
+) -> Path:
+    """A LeRobot dataset of ``EPISODES`` in layout ``version`` (v2.1 or v3.0)."""
+    meta = root / "meta"
+    meta.mkdir(parents=True)
+    size = episodes[0]["agentview_rgb"].shape[1]
+    tasks = sorted({t for t, _ in EPISODES}, key=[t for t, _ in EPISODES].index)
+    v3 = version.startswith("v3")
+    info = {
+        "codebase_version": version,
+        "robot_type": "panda",
+        "total_episodes": len(EPISODES),
+        "total_frames": sum(n for _, n in EPISODES),
+        "total_tasks": len(tasks),
+        "chunks_size": 1000,
+        "fps": 10,
+        "splits": {"train": f"0:{len(EPISODES)}"},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+        if v3
+        else "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": None,
+        "features": _features(size, video, state_shape),
+    }
+    (meta / "info.json").write_text(json.dumps(info, indent=4))
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    if not v3:
+        (meta / "tasks.jsonl").write_text(
+            "".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(tasks))
+        )
+        (meta / "episodes.jsonl").write_text(
+            "".join(
+                json.dumps({"episode_index": i, "tasks": [t], "length": n}) + "\n"
+                for i, (t, n) in enumerate(EPISODES)
+            )
+        )
+        for e in range(len(EPISODES)):
+            pq.write_table(
+                _rows_table(episodes, [e], orientation), root / f"data/chunk-000/episode_{e:06d}.parquet"
+            )
+        return root
+    # v3.0: episodes 0-1 in file-000, 2-3 in file-001; tasks.parquet as pandas writes it (the task as its index)
+    pq.write_table(
+        pa.table({"task_index": list(range(len(tasks))), "__index_level_0__": tasks}), meta / "tasks.parquet"
+    )
+    files = {0: [0, 1], 1: [2, 3]}
+    rows, start = [], 0
+    for file, which in files.items():
+        pq.write_table(
+            _rows_table(episodes, which, orientation), root / f"data/chunk-000/file-{file:03d}.parquet"
+        )
+        for e in which:
+            n = EPISODES[e][1]
+            rows.append(
+                {
+                    "episode_index": e,
+                    "tasks": [EPISODES[e][0]],
+                    "length": n,
+                    "data/chunk_index": 0,
+                    "data/file_index": file,
+                    "dataset_from_index": start,
+                    "dataset_to_index": start + n,
+                }
+            )
+            start += n
+    (meta / "episodes" / "chunk-000").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(rows), meta / "episodes" / "chunk-000" / "file-000.parquet")
+    return root
+
+
+@pytest.fixture(scope="module")
+def episodes() -> list[dict[str, np.ndarray]]:
+    return make_episodes()
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory, episodes) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("lerobot")
+    return {v: write_lerobot(base / v, v, episodes) for v in ("v2.1", "v3.0")}
+
+
+# ------------------------------------------------------------------------------------------- reading
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_both_layouts_read_to_the_hdf5_demo_arrays(datasets, episodes, version, caplog):
+    with caplog.at_level(logging.WARNING, logger="pipeline.demos.lerobot"):
+        found = find_demo_files(datasets[version], "libero_object")
+    assert list(found) == [SOUP, CHEESE]  # suite order
+    assert "1 episode(s) match no task of libero_object" in caplog.text and "fold the towel" in caplog.text
+    soup = open_demo_file(found[SOUP])
+    assert soup.demo_keys == ("episode_0", "episode_3") and soup.lengths == {"episode_0": 3, "episode_3": 2}
+    assert soup.instruction == "pick the alphabet soup and place it in the basket"  # the BDDL's, as rollouts
+    assert soup.render_lod == "full" and soup.total == 5
+    demo = soup.demo("episode_3")
+    want = episodes[3]
+    np.testing.assert_array_equal(
+        demo.obs["agentview_rgb"], want["agentview_rgb"]
+    )  # back to HDF5 orientation
+    np.testing.assert_array_equal(demo.obs["eye_in_hand_rgb"], want["eye_in_hand_rgb"])
+    np.testing.assert_array_equal(demo.actions, want["actions"].astype(np.float64))
+    assert demo.obs["agentview_rgb"].dtype == np.uint8 and demo.obs["agentview_rgb"].shape == (2, 128, 128, 3)
+    cheese = open_demo_file(found[CHEESE])
+    assert cheese.demo_keys == ("episode_1",) and cheese.lengths == {"episode_1": 4}
+
+
+def test_v2_and_v3_give_identical_demos(datasets):
+    for name in (SOUP, CHEESE):
+        a = open_demo_file(find_demo_files(datasets["v2.1"], "libero_object")[name])
+        b = open_demo_file(find_demo_files(datasets["v3.0"], "libero_object")[name])
+        assert a.demo_keys == b.demo_keys and a.instruction == b.instruction
+        for key in a.demo_keys:
+            da, db = a.demo(key), b.demo(key)
+            assert set(da.obs) == set(db.obs) == set(lr.OBS_KEYS)
+            for k in da.obs:
+                np.testing.assert_array_equal(da.obs[k], db.obs[k])
+            np.testing.assert_array_equal(da.actions, db.actions)
+
+
+def test_state_maps_to_ee_pos_and_gripper_and_joints_are_zero(datasets, episodes):
+    task = open_demo_file(find_demo_files(datasets["v3.0"], "libero_object")[CHEESE])
+    demo = task.demo("episode_1", obs_keys=("joint_states", "gripper_states", "ee_pos", "ee_ori"))
+    assert set(demo.obs) == {"joint_states", "gripper_states", "ee_pos", "ee_ori"}  # no frame decoded
+    state = episodes[1]["state"].astype(np.float64)
+    np.testing.assert_array_equal(demo.obs["ee_pos"], state[:, 0:3])
+    np.testing.assert_array_equal(demo.obs["ee_ori"], state[:, 3:6])
+    np.testing.assert_array_equal(demo.obs["gripper_states"], state[:, 6:8])
+    np.testing.assert_array_equal(demo.obs["joint_states"], np.zeros((4, 7)))
+    assert task.proprio_parts == ("gripper_states", "ee_pos")
+    from pipeline.demos.reader import source_record
+
+    assert source_record(task.path) == {
+        "format": "lerobot",
+        "proprio_parts": ["gripper_states", "ee_pos"],
+        "orientation": "rotate_180",
+    }
+
+
+def test_frames_are_resized_to_the_env_camera_size(tmp_path):
+    small = make_episodes(size=32, seed=1)
+    for ep in small:  # constant-colour frames stay constant through the resize
+        ep["agentview_rgb"][:] = np.array([10, 200, 30], dtype=np.uint8)
+    root = write_lerobot(tmp_path / "small", "v2.1", small)
+    demo = open_demo_file(find_demo_files(root, "libero_object")[SOUP]).demo("episode_0")
+    assert demo.obs["agentview_rgb"].shape == (3, 128, 128, 3) == demo.obs["eye_in_hand_rgb"].shape
+    assert (demo.obs["agentview_rgb"] == np.array([10, 200, 30])).all()
+    up = np.asarray(
+        Image.fromarray(small[0]["eye_in_hand_rgb"][0][::-1, ::-1]).resize(
+            (128, 128), Image.Resampling.BILINEAR
+        )
+    )
+    np.testing.assert_array_equal(demo.obs["eye_in_hand_rgb"][0], up[::-1, ::-1])
+
+
+@pytest.mark.parametrize("orientation", ["flip_vertical", "none"])
+def test_the_orientation_assumption_is_overridable(tmp_path, monkeypatch, episodes, orientation):
+    root = write_lerobot(tmp_path / orientation, "v2.1", episodes, orientation=orientation)
+    source = find_demo_files(root, "libero_object")[SOUP]
+    monkeypatch.setenv(lr.ORIENTATION_ENV, orientation)
+    task = open_demo_file(source)
+    np.testing.assert_array_equal(task.demo("episode_0").obs["agentview_rgb"], episodes[0]["agentview_rgb"])
+    monkeypatch.delenv(lr.ORIENTATION_ENV)  # the default assumption (rotate_180) reads these frames turned
+    other = open_demo_file(source).demo("episode_0").obs["agentview_rgb"]
+    assert not np.array_equal(other, episodes[0]["agentview_rgb"])
+    monkeypatch.setenv(lr.ORIENTATION_ENV, "sideways")
+    with pytest.raises(
+        InputError, match=r"MLR_IFA_LEROBOT_ORIENTATION='sideways': expected one of rotate_180"
+    ):
+        open_demo_file(source)
+
+
+def test_a_dataset_under_data_suite_is_found_too(tmp_path, episodes):
+    write_lerobot(tmp_path / "data" / "libero_object", "v3.0", episodes)
+    assert list(find_demo_files(tmp_path / "data", "libero_object")) == [SOUP, CHEESE]
+
+
+def test_no_matching_instruction_is_an_input_error(datasets):
+    with pytest.raises(InputError, match=r"no episode's instruction matches a task of libero_goal"):
+        find_demo_files(datasets["v2.1"], "libero_goal")
+
+
+def test_raw_frame_loader_reads_lerobot_sources(datasets, episodes):
+    from pipeline.raw_frames import HDF5FrameLoader
+
+    source = str(find_demo_files(datasets["v3.0"], "libero_object")[CHEESE])
+    loader = HDF5FrameLoader()
+    obs = loader(source, "episode_1", np.array([3, 0, 3]))
+    np.testing.assert_array_equal(obs["agentview_rgb"], episodes[1]["agentview_rgb"][[3, 0, 3]])
+    assert obs["joint_states"].shape == (3, 7) and loader.frames_read == 3
+    loader.close()
+
+
+# ------------------------------------------------------------------------------------------- stores
+def _write_hdf5_task(data_dir: Path, name: str) -> Path:
+    from synthetic_demos import write_demo_file
+
+    return write_demo_file(data_dir / "libero_object" / f"{name}_demo.hdf5", demos=1, seed=0, steps=3)
+
+
+def test_a_store_records_the_parts_and_refuses_mixing_with_hdf5(datasets, tmp_path):
+    from pipeline.commands.pretrain import build_frames_store
+    from pipeline.encode import demo_format_of, resolve_tasks
+    from train.protocols import DemoCounts
+
+    store_path = str(tmp_path / "frames.zarr")
+    build_frames_store(str(datasets["v2.1"]), "libero_object", [SOUP], store_path, DemoCounts(None, None))
+    store = FeatureStore.open(store_path)
+    assert store.attrs["proprio_parts"] == ["gripper_states", "ee_pos"]
+    assert store.attrs["demo_format"] == {"format": "lerobot", "orientation": "rotate_180"}
+    assert list(store.episodes().demo_key) == ["episode_0", "episode_3"]
+    proprio = store.load("proprio")
+    assert (
+        proprio.shape == (5, 12) and not proprio[:, :7].any() and proprio[:, 7:].any()
+    )  # joints zero-filled
+    src = next(iter(store.sources))
+    assert src.endswith(f"#libero_object/{SOUP}") and len(store.sources[src]) == 64
+    from featurestore.verify import verify
+
+    assert verify(store) == []  # the attributes are sealed by the store's digests
+
+    hdf5_dir = tmp_path / "hdf5"
+    _write_hdf5_task(hdf5_dir, SOUP)
+    with pytest.raises(
+        InputError, match=r"holds lerobot \(proprio parts gripper_states, ee_pos.*these are hdf5"
+    ):
+        build_frames_store(str(hdf5_dir), "libero_object", [SOUP], store_path, DemoCounts(None, None))
+    mixed = resolve_tasks(str(hdf5_dir), "libero_object", [SOUP]) + resolve_tasks(
+        str(datasets["v2.1"]), "libero_object", [CHEESE]
+    )
+    with pytest.raises(InputError, match=r"demonstrations of different formats in one job: hdf5 .*lerobot"):
+        demo_format_of(mixed)
+
+
+def test_an_hdf5_store_refuses_lerobot_demos(datasets, tmp_path):
+    from pipeline.commands.pretrain import build_frames_store
+    from train.protocols import DemoCounts
+
+    hdf5_dir = tmp_path / "hdf5"
+    _write_hdf5_task(hdf5_dir, SOUP)
+    store_path = str(tmp_path / "frames.zarr")
+    build_frames_store(str(hdf5_dir), "libero_object", [SOUP], store_path, DemoCounts(None, None))
+    store = FeatureStore.open(store_path)
+    assert store.attrs["proprio_parts"] == ["joint_states", "gripper_states", "ee_pos"]
+    assert store.attrs["demo_format"] == {"format": "hdf5"}
+    with pytest.raises(InputError, match=r"holds hdf5 .*these are lerobot"):
+        build_frames_store(str(datasets["v3.0"]), "libero_object", [SOUP], store_path, DemoCounts(None, None))
+
+
+def test_latents_of_a_front_reading_joints_are_refused():
+    from pipeline.encode import refuse_missing_parts
+
+    with pytest.raises(InputError, match=r"reads joint_states.*--state-inputs gripper_states,ee_pos"):
+        refuse_missing_parts(("joint_states", "gripper_states"), ["gripper_states", "ee_pos"], "policy.pt")
+    refuse_missing_parts(("gripper_states", "ee_pos"), ["gripper_states", "ee_pos"], "policy.pt")
+
+
+def _backbone_store(path: Path, parts: list[str] | None) -> FeatureStore:
+    rng = np.random.default_rng(0)
+    feature = (112, 8, 8)
+    attrs = {"kind": "backbone", **({"proprio_parts": parts} if parts else {})}
+    store = FeatureStore.create(
+        path,
+        {
+            "backbone/agentview": ArraySpec(feature, "float16"),
+            "backbone/eye_in_hand": ArraySpec(feature, "float16"),
+            "proprio": ArraySpec((12,), "float32"),
+            "actions": ArraySpec((7,), "float32"),
+        },
+        attrs,
+        fingerprint="test",
+        language_dim=384,
+    )
+    task = store.add_task(TaskInfo(SOUP, "libero_object", "pick the alphabet soup", "base"), np.zeros(384))
+    n = 6
+    store.append_episode(
+        EpisodeMeta(task, n, "x", "episode_0"),
+        {
+            "backbone/agentview": rng.random((n, *feature)).astype(np.float16),
+            "backbone/eye_in_hand": rng.random((n, *feature)).astype(np.float16),
+            "proprio": rng.normal(size=(n, 12)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (n, 7)).astype(np.float32),
+        },
+    )
+    return store
+
+
+def test_pretraining_refuses_state_inputs_the_store_lacks(tmp_path):
+    import dataclasses
+
+    from train.config import preset
+    from train.pretrain import check_state_inputs, pretrain
+
+    store = _backbone_store(tmp_path / "b.zarr", ["gripper_states", "ee_pos"])
+    config = preset("tiny")  # state.inputs: joint_states, gripper_states
+    with pytest.raises(InputError, match=r"have no joint_states .*pass --state-inputs gripper_states,ee_pos"):
+        pretrain(config, store, [0], tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "policy.pt").exists()
+    check_state_inputs(store, ("gripper_states", "ee_pos"))
+    state = dataclasses.replace(config.state, inputs=("gripper_states", "ee_pos"))
+    assert dataclasses.replace(config, state=state).state.inputs == ("gripper_states", "ee_pos")
+    check_state_inputs(_backbone_store(tmp_path / "old.zarr", None), config.state.inputs)  # no record: all
+
+
+# ------------------------------------------------------------------------------------------- inspect
+def test_inspect_a_lerobot_directory(datasets, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "300")  # rich wraps table cells to the terminal
+    sheet = tmp_path / "sheet.png"
+    rc = main(
+        [
+            "inspect",
+            str(datasets["v3.0"]),
+            "--suite",
+            "libero_object",
+            "--contact-sheet",
+            str(sheet),
+            "--demo",
+            "episode_1",
+            "--frames",
+            "3",
+        ]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out
+    for text in (
+        "LeRobot v3.0",
+        "episodes",
+        "libero_object/" + SOUP[:20],
+        "none: skipped",
+        "gripper_states, ee_pos",
+        "rotate_180",
+        "fold the towel",
+        "gripper",
+    ):
+        assert text in out, text
+    image = np.asarray(Image.open(sheet))
+    assert image.shape == (256, 3 * 128, 3)
+
+
+def test_inspect_without_a_suite_matches_every_suite(datasets, capsys):
+    assert main(["inspect", str(datasets["v2.1"])]) == 0
+    assert "LeRobot v2.1" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------------- errors
+def _edit_info(root: Path, **changes) -> None:
+    path = root / "meta" / "info.json"
+    info = json.loads(path.read_text())
+    for key, value in changes.items():
+        if value is None:
+            info.pop(key, None)
+        else:
+            info[key] = value
+    path.write_text(json.dumps(info))
+
+
+@pytest.fixture
+def copy(datasets, tmp_path):
+    import shutil
+
+    def make(version: str) -> Path:
+        return Path(shutil.copytree(datasets[version], tmp_path / version))
+
+    return make
+
+
+def test_missing_info_json_is_named(copy):
+    root = copy("v2.1")
+    (root / "meta" / "info.json").unlink()
+    with pytest.raises(InputError, match=r"meta/info.json: missing"):
+        find_demo_files(root, "libero_object")
+
+
+def test_unknown_codebase_version(copy):
+    root = copy("v2.1")
+    _edit_info(root, codebase_version="v1.6")
+    with pytest.raises(
+        InputError, match=r"codebase_version 'v1.6' is not supported \(reads v2.0, v2.1, v3.0\)"
+    ):
+        find_demo_files(root, "libero_object")
+
+
+@pytest.mark.parametrize(
+    ("drop", "message"),
+    [
+        ("state", r"no state feature \(looked for state, observation.state"),
+        ("actions", r"no actions feature"),
+        ("wrist_image", r"no wrist \(eye-in-hand\) image feature"),
+    ],
+)
+def test_a_missing_feature_is_named(copy, drop, message):
+    root = copy("v3.0")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    del info["features"][drop]
+    _edit_info(root, features=info["features"])
+    with pytest.raises(InputError, match=message):
+        find_demo_files(root, "libero_object")
+
+
+def test_wrong_shapes_are_named(copy, tmp_path):
+    root = copy("v2.1")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["features"]["state"]["shape"] = [7]
+    _edit_info(root, features=info["features"])
+    with pytest.raises(InputError, match=r"feature 'state' has shape \[7\], expected \[8\]"):
+        find_demo_files(root, "libero_object")
+    # rows narrower than the declared shape
+    bad = write_lerobot(tmp_path / "narrow", "v2.1", make_episodes(), state_shape=8)
+    table = pq.read_table(bad / "data/chunk-000/episode_000000.parquet")
+    narrow = pa.array([r[:5] for r in table.column("state").to_pylist()], type=pa.list_(pa.float32()))
+    pq.write_table(
+        table.set_column(table.schema.get_field_index("state"), "state", narrow),
+        bad / "data/chunk-000/episode_000000.parquet",
+    )
+    source = find_demo_files(bad, "libero_object")[SOUP]
+    with pytest.raises(DemoFormatError, match=r"episode_0: feature 'state' rows are not 8 wide"):
+        open_demo_file(source).demo("episode_0")
+
+
+def test_video_features_need_a_decoder(tmp_path, episodes):
+    root = write_lerobot(tmp_path / "video", "v3.0", episodes, video=True)
+    _edit_info(root, video_path="videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
+    with pytest.raises(
+        InputError, match=r"feature\(s\) 'image', 'wrist_image' are stored as mp4 video.*video decoder"
+    ):
+        find_demo_files(root, "libero_object")
+    assert main(["inspect", str(root), "--suite", "libero_object"]) == 0  # the summary needs no frames
+
+
+def test_missing_metadata_and_data_files_are_named(copy):
+    v2 = copy("v2.1")
+    (v2 / "meta" / "episodes.jsonl").unlink()
+    with pytest.raises(InputError, match=r"meta/episodes.jsonl: missing"):
+        find_demo_files(v2, "libero_object")
+    v3 = copy("v3.0")
+    (v3 / "meta" / "tasks.parquet").unlink()
+    with pytest.raises(InputError, match=r"meta/tasks.parquet: missing"):
+        find_demo_files(v3, "libero_object")
+
+
+def test_a_missing_data_file_is_named(copy):
+    root = copy("v3.0")
+    source = find_demo_files(root, "libero_object")[SOUP]
+    (root / "data/chunk-000/file-001.parquet").unlink()
+    with pytest.raises(InputError, match=r"file-001.parquet: missing data file of episode 3"):
+        open_demo_file(source).demo("episode_3")
+    with pytest.raises(DemoFormatError, match=r"no demo 'episode_9'"):
+        open_demo_file(source).demo("episode_9")
+
+
+def test_non_finite_actions_are_refused_naming_episode_and_feature(tmp_path):
+    eps = make_episodes()
+    eps[0]["actions"][1, 2] = np.nan
+    root = write_lerobot(tmp_path / "nan", "v2.1", eps)
+    task = open_demo_file(find_demo_files(root, "libero_object")[SOUP])
+    with pytest.raises(DemoFormatError, match=r"episode_0: dataset 'actions' holds non-finite values"):
+        task.check_finite(["episode_0"], ["actions"])
