@@ -368,15 +368,19 @@ def resolve_tasks(data_dir: str, suite: str, wanted: Sequence[str]) -> list[Sour
 
     ``wanted`` narrows them by task name or by position in the protocol (``0``.. base, then lifelong).
     """
-    from pipeline.demos import find_demo_files, open_demo_file
+    from pipeline.demos import DemoFormatError, find_demo_files, open_demo_file
     from train.protocols import get_protocol, task_name
 
     protocol = get_protocol(suite)
     refs = [(ref, "base") for ref in protocol.base] + [(ref, "lifelong") for ref in protocol.lifelong]
     files: dict[str, dict[str, Path]] = {}
     for s in protocol.suites:
-        with contextlib.suppress(FileNotFoundError, InputError):
+        try:
             files[s] = {name: Path(p) for name, p in find_demo_files(data_dir, s).items()}
+        except DemoFormatError:  # a malformed LeRobot dataset: its error names the file or feature
+            raise
+        except (FileNotFoundError, InputError):  # no demos of this suite
+            continue
     for s, found in files.items():
         _refuse_unknown_tasks(s, found)
     if not any(files.values()):

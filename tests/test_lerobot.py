@@ -417,12 +417,16 @@ def _backbone_store(path: Path, parts: list[str] | None) -> FeatureStore:
     return store
 
 
-def test_pretraining_refuses_state_inputs_the_store_lacks(tmp_path):
+def test_pretraining_refuses_state_inputs_the_store_lacks(tmp_path, monkeypatch):
     import dataclasses
+    from types import SimpleNamespace
 
+    import train.pretrain
     from train.config import preset
     from train.pretrain import check_state_inputs, pretrain
 
+    # the refusal comes before any training; a stand-in policy spares loading the encoders
+    monkeypatch.setattr(train.pretrain, "Policy", lambda config: SimpleNamespace(train=lambda: None))
     store = _backbone_store(tmp_path / "b.zarr", ["gripper_states", "ee_pos"])
     config = preset("tiny")  # state.inputs: joint_states, gripper_states
     with pytest.raises(InputError, match=r"have no joint_states .*pass --state-inputs gripper_states,ee_pos"):
@@ -568,6 +572,30 @@ def test_missing_metadata_and_data_files_are_named(copy):
     (v3 / "meta" / "tasks.parquet").unlink()
     with pytest.raises(InputError, match=r"meta/tasks.parquet: missing"):
         find_demo_files(v3, "libero_object")
+    from pipeline.encode import resolve_tasks
+
+    with pytest.raises(InputError, match=r"meta/tasks.parquet: missing"):  # not "no demo files for suite(s)"
+        resolve_tasks(str(v3), "libero_object", [])
+    assert (
+        main(
+            [
+                "encode",
+                "--kind",
+                "backbone",
+                "--preset",
+                "tiny",
+                "--data",
+                str(v3),
+                "--store",
+                str(v3.parent / "s.zarr"),
+                "--suite",
+                "libero_object",
+                "--workers",
+                "0",
+            ]
+        )
+        == 2
+    )
 
 
 def test_a_missing_data_file_is_named(copy):

@@ -181,7 +181,9 @@ class LeRobotDataset:
             cols = [c for c in wanted if c in schema.names]
             if "frame_index" in schema.names:
                 cols.append("frame_index")
-            table = pq.read_table(path, columns=list(dict.fromkeys(cols)))
+            # a v3 file holds several episodes: read only the row groups that can hold this one
+            filters = [("episode_index", "=", episode.index)] if "episode_index" in schema.names else None
+            table = pq.read_table(path, columns=list(dict.fromkeys(cols)), filters=filters)
         except (OSError, ValueError) as err:
             if isinstance(err, LeRobotFormatError):
                 raise
@@ -224,12 +226,12 @@ class LeRobotDataset:
         cols = self.read_columns(episode, columns)
         where = f"{self.root}"
         key = demo_key(index)
-        state = _float_rows(cols[self.features.state], self.features.state, STATE_WIDTH, where, key)
-        actions = _float_rows(cols[self.features.actions], self.features.actions, ACTION_WIDTH, where, key)
+        state = float_rows(cols[self.features.state], self.features.state, STATE_WIDTH, where, key)
+        actions = float_rows(cols[self.features.actions], self.features.actions, ACTION_WIDTH, where, key)
         check_finite(where, key, self.features.state, state)
         check_finite(where, key, self.features.actions, actions)
         if self.features.joints:
-            joints = _float_rows(cols[self.features.joints], self.features.joints, JOINT_WIDTH, where, key)
+            joints = float_rows(cols[self.features.joints], self.features.joints, JOINT_WIDTH, where, key)
             check_finite(where, key, self.features.joints, joints)
         else:
             joints = np.zeros((len(state), JOINT_WIDTH))
@@ -351,7 +353,7 @@ def decode_frames(column: Any, root: Path, name: str, key: str) -> np.ndarray:
     return np.stack(frames)
 
 
-def _float_rows(column: Any, name: str, width: int, root: str, key: str) -> np.ndarray:
+def float_rows(column: Any, name: str, width: int, root: str, key: str) -> np.ndarray:
     """A list/fixed-size-list float column -> [T, width] float64."""
     import pyarrow as pa
 
@@ -483,11 +485,15 @@ def _v2_episodes(root: Path, info: Mapping[str, Any]) -> tuple[list[Episode], li
     return episodes, tasks
 
 
-def _read_parquet_rows(path: Path) -> list[dict[str, Any]]:
+def _read_parquet_rows(path: Path, columns: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Rows of a metadata parquet file (only ``columns`` that it has, when given: v3 episode files also hold
+    per-episode statistics, which are not needed)."""
     import pyarrow.parquet as pq
 
     try:
-        return pq.read_table(path).to_pylist()
+        names = pq.read_schema(path).names
+        keep = None if columns is None else [c for c in columns if c in names]
+        return pq.read_table(path, columns=keep).to_pylist()
     except (OSError, ValueError) as err:
         raise LeRobotFormatError(f"{path}: not a readable parquet file ({err})") from err
 
@@ -505,6 +511,10 @@ def _v3_tasks(path: Path) -> list[str]:
     return [str(r[column]) for r in sorted(rows, key=lambda r: int(r["task_index"]))]
 
 
+#: The columns of a v3.0 episodes file this reader uses.
+EPISODE_COLUMNS = ("episode_index", "tasks", "length", "data/chunk_index", "data/file_index")
+
+
 def _v3_episodes(root: Path, info: Mapping[str, Any]) -> tuple[list[Episode], list[str]]:
     meta = root / "meta"
     tasks = _v3_tasks(meta / "tasks.parquet")
@@ -514,7 +524,7 @@ def _v3_episodes(root: Path, info: Mapping[str, Any]) -> tuple[list[Episode], li
     template = str(info.get("data_path") or "")
     episodes = []
     for path in files:
-        for row in _read_parquet_rows(path):
+        for row in _read_parquet_rows(path, EPISODE_COLUMNS):
             index, length = _episode_row(row, str(path))
             try:
                 chunk, file = int(row["data/chunk_index"]), int(row["data/file_index"])

@@ -35,7 +35,7 @@ def all_actions(dataset: lerobot.LeRobotDataset) -> np.ndarray:
             raise lerobot.LeRobotFormatError(f"{path}: missing data file")
         column = pq.read_table(path, columns=[dataset.features.actions]).column(dataset.features.actions)
         parts.append(
-            lerobot._float_rows(column, dataset.features.actions, lerobot.ACTION_WIDTH, str(path), rel)
+            lerobot.float_rows(column, dataset.features.actions, lerobot.ACTION_WIDTH, str(path), rel)
         )
     return np.concatenate(parts)
 
