@@ -56,6 +56,8 @@ class RunConfig:
     clip: str | None = None  # CLIP checkpoint (local directory or cached hub id) for the paper preset
     max_steps: int | None = None
     pretrain_epochs: int | None = None
+    # Pretraining's --state-inputs (None: the preset's); LeRobot LIBERO data has no joint angles (docs/lerobot.md).
+    state_inputs: str | None = None
     lifelong_epochs: int | None = None
     stages: int | None = None
     eval_base: bool = False
@@ -88,6 +90,16 @@ class RunConfig:
             require(value is None or value >= 1, option, ">= 1", value)
         if self.clip is not None and preset(self.preset).vision.backbone != "clip":
             raise InputError(f"--clip: preset {self.preset!r} has no CLIP backbone (use --preset paper)")
+        if self.state_inputs is not None:
+            from train.config import PROPRIO_PARTS
+
+            parts = [p.strip() for p in self.state_inputs.split(",") if p.strip()]
+            require(
+                bool(parts) and set(parts) <= set(PROPRIO_PARTS),
+                "--state-inputs",
+                f"a comma list of {', '.join(PROPRIO_PARTS)}",
+                self.state_inputs,
+            )
 
     def eval_episodes(self) -> int:
         return self.episodes if self.episodes is not None else EVAL_EPISODES.get(self.preset, 1)
@@ -166,6 +178,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         pretrain += ["--epochs", str(config.pretrain_epochs)]
     if config.clip is not None:
         pretrain += ["--clip", config.clip]
+    if config.state_inputs is not None:
+        pretrain += ["--state-inputs", config.state_inputs]
     stages.append(Stage("pretrain", pretrain))
     stages.append(
         Stage(

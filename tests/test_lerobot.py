@@ -615,3 +615,14 @@ def test_non_finite_actions_are_refused_naming_episode_and_feature(tmp_path):
     task = open_demo_file(find_demo_files(root, "libero_object")[SOUP])
     with pytest.raises(DemoFormatError, match=r"episode_0: dataset 'actions' holds non-finite values"):
         task.check_finite(["episode_0"], ["actions"])
+
+
+def test_pipeline_run_passes_state_inputs_to_pretraining(datasets):
+    from pipeline.run import RunConfig, plan_stages
+
+    stages = plan_stages(RunConfig(data=str(datasets["v2.1"]), state_inputs="gripper_states,ee_pos"))
+    pretrain = next(s for s in stages if s.name == "pretrain")
+    assert pretrain.argv[pretrain.argv.index("--state-inputs") + 1] == "gripper_states,ee_pos"
+    assert "--state-inputs" not in next(s for s in plan_stages(RunConfig()) if s.name == "pretrain").argv
+    with pytest.raises(InputError, match=r"--state-inputs"):
+        RunConfig(state_inputs="joint_angles")

@@ -58,6 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--max-steps", type=int, help="eval episode step limit (default per suite)")
     parser.add_argument("--pretrain-epochs", type=int)
+    parser.add_argument(
+        "--state-inputs",
+        help="pretraining's --state-inputs (LeRobot LIBERO data, no joint angles: gripper_states,ee_pos)",
+    )
     parser.add_argument("--lifelong-epochs", type=int)
     parser.add_argument("--stages", type=int, help="only the first N lifelong stages")
     parser.add_argument("--eval-base", action="store_true", help="also evaluate the base tasks")
@@ -91,6 +95,7 @@ def run_config(args: argparse.Namespace) -> RunConfig:
         clip=args.clip,
         max_steps=args.max_steps,
         pretrain_epochs=args.pretrain_epochs,
+        state_inputs=args.state_inputs,
         lifelong_epochs=args.lifelong_epochs,
         stages=args.stages,
         eval_base=args.eval_base,
