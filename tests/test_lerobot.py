@@ -626,3 +626,30 @@ def test_pipeline_run_passes_state_inputs_to_pretraining(datasets):
     assert "--state-inputs" not in next(s for s in plan_stages(RunConfig()) if s.name == "pretrain").argv
     with pytest.raises(InputError, match=r"--state-inputs"):
         RunConfig(state_inputs="joint_angles")
+
+
+def test_a_store_made_before_the_record_counts_as_hdf5(tmp_path):
+    from pipeline.encode import check_demo_format
+
+    old = _backbone_store(tmp_path / "old.zarr", None)  # episodes, no demo_format / proprio_parts attributes
+    lerobot = {
+        "format": "lerobot",
+        "proprio_parts": ["gripper_states", "ee_pos"],
+        "orientation": "rotate_180",
+    }
+    with pytest.raises(
+        InputError, match=r"holds hdf5 \(proprio parts joint_states, gripper_states, ee_pos\)"
+    ):
+        check_demo_format(old, lerobot)
+    check_demo_format(old, {"format": "hdf5", "proprio_parts": ["joint_states", "gripper_states", "ee_pos"]})
+    assert old.attrs["demo_format"] == {"format": "hdf5"}
+    with pytest.raises(InputError, match=r"frames assumed flip_vertical"):  # another orientation assumption
+        fresh = FeatureStore.create(
+            tmp_path / "new.zarr",
+            {"actions": ArraySpec((7,), "float32")},
+            {},
+            fingerprint="t",
+            language_dim=1,
+        )
+        check_demo_format(fresh, lerobot)
+        check_demo_format(fresh, {**lerobot, "orientation": "flip_vertical"})
