@@ -516,6 +516,13 @@ def test_unknown_codebase_version(copy):
         find_demo_files(root, "libero_object")
 
 
+def test_a_missing_data_path_template_is_named(copy):
+    root = copy("v3.0")
+    _edit_info(root, data_path=None)
+    with pytest.raises(InputError, match=r"info.json: no 'data_path'"):
+        find_demo_files(root, "libero_object")
+
+
 @pytest.mark.parametrize(
     ("drop", "message"),
     [

@@ -555,6 +555,8 @@ def _open_dataset(root_s: str, _mtime: int) -> LeRobotDataset:
     if not isinstance(info, dict):
         raise LeRobotFormatError(f"{info_path}: not a JSON object")
     version = str(info.get("codebase_version", ""))
+    if version in VERSIONS_V2 + VERSIONS_V3 and not isinstance(info.get("data_path"), str):
+        raise LeRobotFormatError(f"{info_path}: no 'data_path' (the template of the data files' paths)")
     if version in VERSIONS_V2:
         episodes, tasks = _v2_episodes(root, info)
     elif version in VERSIONS_V3:
