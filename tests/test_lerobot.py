@@ -660,3 +660,19 @@ def test_a_store_made_before_the_record_counts_as_hdf5(tmp_path):
         )
         check_demo_format(fresh, lerobot)
         check_demo_format(fresh, {**lerobot, "orientation": "flip_vertical"})
+
+
+def test_an_instruction_two_tasks_share_is_skipped_with_its_own_warning(tmp_path, caplog):
+    eps = make_episodes(size=16)
+    root = write_lerobot(tmp_path / "l90", "v2.1", eps)
+    lines = (root / "meta" / "episodes.jsonl").read_text().splitlines()
+    row = json.loads(lines[2])
+    row["tasks"] = ["open the top drawer of the cabinet"]  # LIBERO-90: KITCHEN_SCENE1 and others
+    lines[2] = json.dumps(row)
+    (root / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    with (
+        caplog.at_level(logging.WARNING, logger="pipeline.demos.lerobot"),
+        pytest.raises(InputError, match=r"no episode's instruction matches a task of libero_90"),
+    ):
+        find_demo_files(root, "libero_90")
+    assert "1 episode(s) carry an instruction several tasks of libero_90 share" in caplog.text

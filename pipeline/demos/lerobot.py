@@ -621,23 +621,29 @@ def match_tasks(dataset: LeRobotDataset, suite: str, warn: bool = True) -> dict[
     table = suite_instructions(suite)
     found: dict[str, list[Episode]] = {}
     skipped: dict[str, int] = {}
+    shared: dict[str, int] = {}
     for ep in dataset.episodes:
         name = table.get(normalise(ep.instruction), (None, None))[0]
         if name:
             found.setdefault(name, []).append(ep)
         else:
-            skipped[ep.instruction] = skipped.get(ep.instruction, 0) + 1
-    if skipped and warn:
-        shown = ", ".join(f"{text!r} ({n})" for text, n in list(skipped.items())[:8])
-        more = f", ... ({len(skipped)} instructions)" if len(skipped) > 8 else ""
-        log.warning(
-            "%s: %d episode(s) match no task of %s by instruction; skipped: %s%s",
-            dataset.root,
-            sum(skipped.values()),
-            suite,
-            shown,
-            more,
-        )
+            counts = skipped if name is None else shared
+            counts[ep.instruction] = counts.get(ep.instruction, 0) + 1
+    for counts, why in (
+        (skipped, "match no task of %s by instruction"),
+        (shared, "carry an instruction several tasks of %s share (scenes the data does not name)"),
+    ):
+        if counts and warn:
+            shown = ", ".join(f"{text!r} ({n})" for text, n in list(counts.items())[:8])
+            more = f", ... ({len(counts)} instructions)" if len(counts) > 8 else ""
+            log.warning(
+                "%s: %d episode(s) " + why + "; skipped: %s%s",
+                dataset.root,
+                sum(counts.values()),
+                suite,
+                shown,
+                more,
+            )
     order = [t.name for t in suite_tasks(suite)]
     return {n: found[n] for n in order if n in found}
 
