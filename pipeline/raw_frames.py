@@ -65,10 +65,22 @@ class HDF5FrameLoader:
         self.frames_read += len(t)
         return {key: obs[key][t] for key in OBS_KEYS}
 
+    def _relocate_lerobot(self, source: str) -> str:
+        """A LeRobot task source whose dataset is no longer where it was encoded from, looked up as
+        ``data_dir`` (or ``data_dir/<suite>``) holding the dataset; other sources unchanged."""
+        from pipeline.demos.lerobot import SOURCE_SEP, is_lerobot_source, lerobot_root
+
+        if SOURCE_SEP not in source or self.data_dir is None or is_lerobot_source(source):
+            return source
+        rest = source.rpartition(SOURCE_SEP)[2]
+        root = lerobot_root(self.data_dir, rest.partition("/")[0])
+        return source if root is None else f"{root}{SOURCE_SEP}{rest}"
+
     def __call__(self, source: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
         t = np.asarray(t, dtype=np.int64)
         from pipeline.demos.lerobot import is_lerobot_source
 
+        source = self._relocate_lerobot(source)
         if is_lerobot_source(source):
             return self._lerobot(source, demo_key, t)
         unique = np.unique(t)  # h5py fancy indexing needs increasing indices

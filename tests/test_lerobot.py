@@ -321,6 +321,10 @@ def test_raw_frame_loader_reads_lerobot_sources(datasets, episodes):
     np.testing.assert_array_equal(obs["agentview_rgb"], episodes[1]["agentview_rgb"][[3, 0, 3]])
     assert obs["joint_states"].shape == (3, 7) and loader.frames_read == 3
     loader.close()
+    # a store encoded elsewhere: the dataset is found under --data
+    moved = source.replace(str(datasets["v3.0"]), "/elsewhere/v3.0")
+    relocated = HDF5FrameLoader(datasets["v3.0"])(moved, "episode_1", np.array([1]))
+    np.testing.assert_array_equal(relocated["eye_in_hand_rgb"], episodes[1]["eye_in_hand_rgb"][[1]])
 
 
 # ------------------------------------------------------------------------------------------- stores
