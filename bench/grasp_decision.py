@@ -34,7 +34,8 @@ BEFORE, AFTER, EVERY = 10, 8, 2  # steps shown around the demo's close step
 def close_probability(
     policy, window: int, instruction: str, obs: dict[str, np.ndarray], steps: range
 ) -> list:
-    """P(closing modes) at ``steps``, the policy fed ``obs`` open loop from step 0."""
+    """(P(closing modes), whether the most likely mode closes) at ``steps``, the policy fed ``obs`` open loop
+    from step 0."""
     windows: list[torch.Tensor] = []
     runner = PolicyRunner(policy, window, on_window=lambda H: windows.append(H.clone()))
     runner.start(instruction)
@@ -45,7 +46,8 @@ def close_probability(
         for t in steps:
             gmm = policy.back(windows[t].unsqueeze(0)).gmm  # the ring's window [L, M, E], as a batch of one
             weights = torch.softmax(gmm.logits[0], -1)
-            out.append(float(weights[gmm.means[0, :, 6] > 0].sum()))
+            closing = gmm.means[0, :, 6] > 0
+            out.append((float(weights[closing].sum()), bool(closing[weights.argmax()])))
     return out
 
 
@@ -111,11 +113,15 @@ def main() -> int:
         "",
         f"{name}, {demo_file.demo_keys[args.demo]}: the expert closes at step {close}, the gripper at"
         f" z = {demo.obs['ee_pos'][close][2]:.3f} m. P(closing modes) of the policy, open loop, at steps relative"
-        " to that close:",
+        " to that close (`*`: the most likely mode closes, so the `mean` action would close; `gripper_vote`"
+        " closes where P > 0.5):",
         "",
         f"| inputs | {header} |",
         "|---|" + "---:|" * len(steps),
-        *(f"| {label} | " + " | ".join(f"{p:.2f}" for p in probs) + " |" for label, probs in rows),
+        *(
+            f"| {label} | " + " | ".join(f"{p:.2f}{'*' * best}" for p, best in probs) + " |"
+            for label, probs in rows
+        ),
     ]
     write_lines_atomic(Path(args.out), lines)
     print("\n".join(lines))

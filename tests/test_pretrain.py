@@ -126,7 +126,8 @@ def test_gripper_hold_keeps_the_fingers_of_the_flip_for_a_prefix_of_the_steps_af
     data = StepData(store, [0, 1, 2], 4)
     rows = np.arange(store.n_steps)
     torch.manual_seed(0)
-    held = data.hold_fingers(rows, data.proprio[rows], max_steps=3)
+    held_rows = data.held_rows(rows, max_steps=3)
+    held = data.hold_fingers(rows, data.proprio[rows], held_rows)
     fingers = list(proprio_columns("gripper_states"))
     others = [c for c in range(PROPRIO_WIDTH) if c not in fingers]
     assert torch.equal(held[:, others], data.proprio[:, others])
@@ -138,6 +139,11 @@ def test_gripper_hold_keeps_the_fingers_of_the_flip_for_a_prefix_of_the_steps_af
     assert torch.equal(held[changed][:, fingers], data.proprio[flip[changed]][:, fingers])
     for row in np.nonzero(changed)[0]:  # a held step's predecessors since the flip are held too
         assert all(changed[r] for r in range(flip[row] + 1, row))
+    np.testing.assert_array_equal(np.sort(held_rows), np.nonzero(changed)[0])
+    targets = np.array([[held_rows[0], 0], [1, 2]])
+    weights = data.loss_weights(targets, 1.0, held_rows, hold_weight=4.0)
+    assert weights.tolist() == [[4.0, 1.0], [1.0, 1.0]]
+    assert data.loss_weights(targets, 1.0, held_rows) is None
     with pytest.raises(InputError, match="train.gripper_hold_steps"):
         dataclasses.replace(
             preset("tiny"), train=dataclasses.replace(preset("tiny").train, gripper_hold_steps=-1)

@@ -151,6 +151,9 @@ class TrainConfig:
     # closed shows open fingers where the demonstration's already move, so the copy of the fingers' motion
     # stops being an answer and the close has to come from the scene and the arm's pose.
     gripper_hold_steps: int = 0
+    # Loss weight of those held steps (1 = as any step). The demonstrations approach the grasp slowly, so open
+    # labels outnumber the close labels at the grasp pose; weighting the held steps tips the balance to closing.
+    gripper_hold_weight: float = 1.0
 
 
 @dataclass
@@ -199,6 +202,11 @@ def validate(config: PolicyConfig) -> None:
             config.train.gripper_switch_weight > 0,
             "train.gripper_switch_weight must be > 0 (--gripper-switch-weight), got "
             f"{config.train.gripper_switch_weight}",
+        ),
+        (
+            config.train.gripper_hold_weight > 0,
+            "train.gripper_hold_weight must be > 0 (--gripper-hold-weight), got "
+            f"{config.train.gripper_hold_weight}",
         ),
         (
             config.train.gripper_hold_steps >= 0,

@@ -71,31 +71,48 @@ class StepData:
         self.gripper_switch = torch.from_numpy(gripper_switches(self.actions.numpy(), episodes.start))
         self.last_switch = torch.from_numpy(last_switch_rows(self.gripper_switch.numpy(), episodes.start))
 
-    def hold_fingers(self, rows: np.ndarray, proprio: torch.Tensor, max_steps: int) -> torch.Tensor:
-        """``proprio`` of ``rows`` with the fingers held at their value at the last gripper flip for the first
-        k = 0..``max_steps`` steps after it (one k per flip, drawn from torch's generator): the fingers of a
-        rollout whose command has not yet taken effect."""
+    def held_rows(self, rows: np.ndarray, max_steps: int) -> np.ndarray:
+        """The global rows among ``rows`` whose fingers are held this batch: the first k = 0..``max_steps``
+        steps after each gripper flip (one k per flip, drawn from torch's generator), the fingers of a rollout
+        whose command has not yet taken effect."""
         rows_t = torch.from_numpy(np.asarray(rows))
         flip = self.last_switch[rows_t]
         after = rows_t - flip
         candidate = (flip >= 0) & (after >= 1) & (after <= max_steps)
         if not candidate.any():
-            return proprio
+            return np.zeros(0, dtype=np.int64)
         flips, which = torch.unique(flip[candidate], return_inverse=True)
         held_for = torch.randint(0, max_steps + 1, (len(flips),))
-        held = torch.zeros_like(candidate)
-        held[candidate] = after[candidate] <= held_for[which]
+        held = after[candidate] <= held_for[which]
+        return rows_t[candidate][held].numpy()
+
+    def hold_fingers(self, rows: np.ndarray, proprio: torch.Tensor, held: np.ndarray) -> torch.Tensor:
+        """``proprio`` of ``rows`` with the fingers of the ``held`` rows set to their value at the last flip."""
+        mask = torch.from_numpy(np.isin(rows, held))
+        if not mask.any():
+            return proprio
+        flip = self.last_switch[torch.from_numpy(np.asarray(rows))[mask]]
         fingers = torch.tensor(proprio_columns("gripper_states"))
         proprio = proprio.clone()
-        proprio[held.nonzero()[:, :1], fingers] = self.proprio[flip[held]][:, fingers].to(proprio.dtype)
+        proprio[mask.nonzero()[:, :1], fingers] = self.proprio[flip][:, fingers].to(proprio.dtype)
         return proprio
 
-    def loss_weights(self, rows: np.ndarray, switch_weight: float) -> torch.Tensor | None:
-        """Per-target loss weights of ``rows``: ``switch_weight`` where the gripper command flips, else 1."""
-        if switch_weight == 1.0:
-            return None
-        flips = self.gripper_switch[torch.from_numpy(np.asarray(rows))]
-        return torch.where(flips, switch_weight, 1.0)
+    def loss_weights(
+        self,
+        rows: np.ndarray,
+        switch_weight: float,
+        held: np.ndarray | None = None,
+        hold_weight: float = 1.0,
+    ) -> torch.Tensor | None:
+        """Per-target loss weights of ``rows``: ``switch_weight`` where the gripper command flips,
+        ``hold_weight`` on the ``held`` rows (``held_rows``), else 1."""
+        rows = np.asarray(rows)
+        weights = torch.ones(rows.shape)
+        if switch_weight != 1.0:
+            weights[self.gripper_switch[torch.from_numpy(rows)]] = switch_weight
+        if held is not None and len(held) and hold_weight != 1.0:
+            weights[torch.from_numpy(np.isin(rows, held))] = hold_weight
+        return None if bool((weights == 1.0).all()) else weights
 
     def front_inputs(self, policy: Policy, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(agent-view, eye-in-hand) backbone features of global rows, from the cache or the live backbone."""
@@ -132,18 +149,18 @@ def window_tokens(
     windows: np.ndarray,
     language: torch.Tensor,
     proprio_noise: float = 0.0,
-    gripper_hold_steps: int = 0,
+    held: np.ndarray | None = None,
 ) -> torch.Tensor:
     """Tokens of [B, L] windows of global rows -> H [B, L, M, E], the front run once per distinct step.
 
-    Training augmentations of the proprio input, drawn once per distinct step: ``gripper_hold_steps`` > 0
-    holds the fingers after a gripper flip (``StepData.hold_fingers``); ``proprio_noise`` > 0 adds Gaussian
-    noise of that many standard deviations (per dimension, the state encoder's)."""
+    Training augmentations of the proprio input, the same for a step wherever it occurs in the batch: the
+    fingers of the ``held`` rows are held at the last gripper flip (``StepData.held_rows``); ``proprio_noise``
+    > 0 adds Gaussian noise of that many standard deviations (per dimension, the state encoder's)."""
     rows, inverse = np.unique(windows.reshape(-1), return_inverse=True)
     av, eih = data.front_inputs(policy, rows)
     proprio = data.proprio[rows]
-    if gripper_hold_steps > 0:
-        proprio = data.hold_fingers(rows, proprio, gripper_hold_steps)
+    if held is not None and len(held):
+        proprio = data.hold_fingers(rows, proprio, held)
     if proprio_noise > 0:
         encoder = policy.front.state_encoder  # its std covers the columns it reads
         proprio = proprio.float().clone()
@@ -299,18 +316,13 @@ def pretrain(
         )
         for lo in bar:
             windows = data.windows[order[lo : lo + tc.batch_size]]
-            H = window_tokens(
-                policy,
-                data,
-                windows,
-                language(policy, data, windows),
-                tc.proprio_noise,
-                tc.gripper_hold_steps,
+            held = (
+                data.held_rows(np.unique(windows), tc.gripper_hold_steps) if tc.gripper_hold_steps else None
             )
+            H = window_tokens(policy, data, windows, language(policy, data, windows), tc.proprio_noise, held)
             rows, valid = target_steps(windows, tc.loss_steps)
-            loss = policy.back.nll(
-                H, data.actions[rows], valid, data.loss_weights(rows, tc.gripper_switch_weight)
-            )
+            weights = data.loss_weights(rows, tc.gripper_switch_weight, held, tc.gripper_hold_weight)
+            loss = policy.back.nll(H, data.actions[rows], valid, weights)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(parameters, tc.grad_clip)

@@ -69,6 +69,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " flip and batch (default 0: off)",
     )
     parser.add_argument(
+        "--gripper-hold-weight",
+        type=float,
+        help="loss weight of the steps whose fingers --gripper-hold-steps holds (default 1)",
+    )
+    parser.add_argument(
         "--state-inputs",
         help="comma list of the proprio parts the state token reads: joint_states, gripper_states, ee_pos"
         " (default joint_states,gripper_states; gripper_states alone leaves the arm's joint angles out)",
@@ -116,6 +121,8 @@ def main(args: argparse.Namespace) -> int:
         train = dataclasses.replace(train, gripper_switch_weight=args.gripper_switch_weight)
     if args.gripper_hold_steps is not None:
         train = dataclasses.replace(train, gripper_hold_steps=args.gripper_hold_steps)
+    if args.gripper_hold_weight is not None:
+        train = dataclasses.replace(train, gripper_hold_weight=args.gripper_hold_weight)
     config = dataclasses.replace(config, train=train)
     if args.clip:
         if config.vision.backbone != "clip":
