@@ -299,6 +299,10 @@ def _cpu() -> PolicyConfig:
             warmup_steps=100,
             schedule="cosine",
             max_windows_per_epoch=6400,
+            # The scripted expert waits 12 steps after closing: hold the fingers over that wait, and weight it,
+            # so the close follows the arm's arrival, not the fingers' motion (docs/policy.md, the grasp decision).
+            gripper_hold_steps=12,
+            gripper_hold_weight=3.0,
         ),
     )
 
