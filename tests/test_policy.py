@@ -251,7 +251,12 @@ def test_checkpoint_round_trip_gives_identical_actions(tiny, tmp_path):
     (tmp_path / "bad.safetensors").write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match="bad.safetensors: not a safetensors file"):
         load_checkpoint(tmp_path / "bad.safetensors")
-    save_weights(tmp_path / "other.safetensors", {"w": torch.zeros(2)}, {"format": "something else"})
+    save_weights(
+        tmp_path / "other.safetensors",
+        {"w": torch.zeros(2)},
+        {"format": "something else"},
+        readable_copy=False,
+    )
     with pytest.raises(InputError, match="other.safetensors: not a policy checkpoint"):
         load_checkpoint(tmp_path / "other.safetensors")
 

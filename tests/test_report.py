@@ -138,6 +138,7 @@ def test_umap_of_global_latents_from_store(tmp_path):
     from train.config import preset
     from train.lifelong.rundir import stage_checkpoint_path
     from train.policy import Policy
+    from train.weights import save_weights
 
     torch.manual_seed(0)
     policy = Policy(preset("tiny")).eval()
@@ -182,7 +183,8 @@ def test_umap_of_global_latents_from_store(tmp_path):
         },
     )
     (run / "stages").mkdir()
-    torch.save({"back": policy.back.state_dict()}, stage_checkpoint_path(run, 0))
+    back = {f"back.{k}": v for k, v in policy.back.state_dict().items()}
+    save_weights(stage_checkpoint_path(run, 0), back, {"stage": 0}, readable_copy=False)
     out = tmp_path / "report"
     assert cli_main(["report", str(run), "--out", str(out), "--umap-per-task", "40"]) == 0
     doc = json.loads((out / "report.json").read_text())

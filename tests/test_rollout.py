@@ -338,7 +338,8 @@ def tiny_run(tmp_path_factory, tiny_policy):
     (run / RUN_FILE).write_text(json.dumps(meta))
     for stage in range(2):  # stages 3 and 4 not finished
         back = {k: v + 0.01 * stage for k, v in tiny_policy.back.state_dict().items()}
-        save_weights(stage_checkpoint_path(run, stage), {f"back.{k}": v for k, v in back.items()}, {})
+        tensors = {f"back.{k}": v for k, v in back.items()}
+        save_weights(stage_checkpoint_path(run, stage), tensors, {"stage": stage}, readable_copy=False)
     return ckpt, run, lifelong
 
 

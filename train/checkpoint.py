@@ -57,9 +57,8 @@ def save_checkpoint(
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         torch.save(state, f)  # through a Python file: a full disk is an OSError naming the path, not
         # torch's RuntimeError("unexpected pos ...")
-    save_weights(
-        path.with_suffix(WEIGHTS_SUFFIX), state["state_dict"], header
-    )  # after the .pt --resume reads
+    # after the .pt, which --resume reads: a failure here leaves a resumable checkpoint
+    save_weights(path.with_suffix(WEIGHTS_SUFFIX), state["state_dict"], header, readable_copy=True)
     log.info("saved checkpoint %s (weights also as %s)", path, path.with_suffix(WEIGHTS_SUFFIX).name)
     return path
 

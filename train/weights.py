@@ -32,10 +32,12 @@ def save_weights(
     path: str | os.PathLike,
     tensors: dict[str, torch.Tensor],
     header: dict[str, Any],
-    readable_copy: bool = True,
+    *,
+    readable_copy: bool,
 ) -> Path:
     """Write ``tensors`` and the JSON-able ``header`` to ``path`` (a ``.safetensors`` file) atomically, then
-    (``readable_copy``) the header's readable copy beside it."""
+    (``readable_copy``) the header's readable copy beside it; explicit, as ``X.json`` may be another file's
+    name (a lifelong stage's summary)."""
     path = Path(path)
     if path.suffix != SUFFIX:
         raise ValueError(f"{path}: a weights file ends in {SUFFIX}")
