@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from eval.records import EpisodeRecord, EpisodeSpec
+from train.config import SAMPLED_ACT_MODES
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +142,7 @@ class BatchedPolicyRunner:
                 if self.on_window is not None:
                     self.on_window(windows[-1].clone())
             H = torch.stack(windows)
-            if self.mode != "mean":  # each slot draws from its own generator
+            if self.mode in SAMPLED_ACT_MODES:  # each slot draws from its own generator
                 gmm = self.policy.back(H).gmm
                 actions = torch.cat(
                     [

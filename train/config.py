@@ -62,6 +62,8 @@ class LanguageConfig:
 
 #: How a policy turns its action mixture into an action (``Back.act``, ``pipeline eval --mode``).
 ACT_MODES = ("mean", "sample", "mode_sample", "gripper_vote")
+#: The modes that draw from a generator (the others are a function of the mixture alone).
+SAMPLED_ACT_MODES = ("sample", "mode_sample")
 
 #: The proprio vector every store and rollout carries, in order, and the width of each part. ee_pos (the
 #: gripper's position in the world frame) came last, so the first 9 columns are those of older stores.

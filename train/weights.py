@@ -1,8 +1,8 @@
 """Weights as safetensors: tensors plus a JSON header in one file, written atomically, read without unpickling.
 
-The header (config, fingerprints, provenance) is stored as the file's ``__metadata__`` under ``HEADER_KEY`` and
-also written as indented JSON beside it (``X.safetensors`` -> ``X.json``) for people and tools; loading reads
-only the safetensors file, so the two cannot disagree about what was loaded.
+The header (config, fingerprints, provenance) is stored as the file's ``__metadata__`` under ``HEADER_KEY`` and,
+where the caller asks, also written as indented JSON beside it (``X.safetensors`` -> ``X.json``) for people and
+tools; loading reads only the safetensors file, so the two cannot disagree about what was loaded.
 """
 
 from __future__ import annotations

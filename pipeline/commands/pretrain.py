@@ -229,15 +229,16 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos
         "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
         "actions": ArraySpec((7,), "float32"),
     }
+    record = demo_format_of(sources)  # mixed formats are refused before a store is created
     if FeatureStore.exists(path):
         store = FeatureStore.open(path, mode="a", fingerprint="raw-frames")
-        check_demo_format(store, demo_format_of(sources))
+        check_demo_format(store, record)
         check_demos(store, demos, sources, selected)
     else:
         store = FeatureStore.create(
             path, arrays, {"kind": "frames"}, fingerprint="raw-frames", language_dim=1
         )
-        check_demo_format(store, demo_format_of(sources))
+        check_demo_format(store, record)
     store.add_sources({str(t.path): source_sha256(t.path) for t in sources})
     check_render_lod(store, render_lod_of(sources))
     store.set_attrs({"demos": to_dict(demos)})

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from featurestore.errors import InputError
-from train.config import ACT_MODES, HeadConfig
+from train.config import ACT_MODES, SAMPLED_ACT_MODES, HeadConfig
 
 
 @dataclass
@@ -35,8 +35,11 @@ class GMMParams:
 
     def mode_mean(self) -> torch.Tensor:
         """Mean of the most likely mode [B, A]."""
-        best = self.logits.argmax(dim=-1)
-        return self.means[torch.arange(len(best), device=best.device), best]
+        return self._mean_of(self.logits.argmax(dim=-1))
+
+    def _mean_of(self, mode: torch.Tensor) -> torch.Tensor:
+        """Mean of mode ``mode[b]`` of each row b [B, A]."""
+        return self.means[torch.arange(len(mode), device=mode.device), mode]
 
     def gripper_vote(self) -> torch.Tensor:
         """Mean of the most likely mode [B, A] among those on the gripper side (closing: mean of the last action
@@ -47,8 +50,9 @@ class GMMParams:
         closing = self.means[..., -1] > 0  # [B, K]
         close = (weights * closing).sum(-1) > 0.5  # [B]
         on_side = closing == close.unsqueeze(1)
-        best = torch.where(on_side, self.logits, torch.finfo(self.logits.dtype).min).argmax(dim=-1)
-        return self.means[torch.arange(len(best), device=best.device), best]
+        return self._mean_of(
+            torch.where(on_side, self.logits, torch.finfo(self.logits.dtype).min).argmax(dim=-1)
+        )
 
     def action(self, mode: str, generator: torch.Generator | None = None) -> torch.Tensor:
         """Action per row [B, A] by ``mode`` (``train.config.ACT_MODES``): the most likely mode's mean
@@ -59,7 +63,7 @@ class GMMParams:
             return self.mode_mean()
         if mode == "gripper_vote":
             return self.gripper_vote()
-        if mode in ("sample", "mode_sample"):
+        if mode in SAMPLED_ACT_MODES:
             return self.sample(generator, noise=mode == "sample")
         raise InputError(f"act mode must be one of {ACT_MODES}, got {mode!r}")
 
