@@ -10,7 +10,9 @@ Plan, then compute, then write:
    an existing store is scanned for damage (``featurestore.verify.scan``): damaged episodes are un-committed,
    so they are re-encoded like any other pending episode (``pipeline store repair`` runs exactly this);
 2. dask workers (a ``LocalCluster`` of single-threaded processes by default, or the scheduler at
-   ``--scheduler``) each read one episode from its HDF5 file and encode it in fixed batches of frames;
+   ``--scheduler``) each read one episode from its HDF5 file and encode it in fixed batches of frames; with
+   ``--workers`` 0 or 1 the driver does it itself (a one-process cluster would only add its start-up: the
+   driver has loaded the encoder already);
 3. the driver alone writes each returned episode, then commits it in the index (no two writers on a chunk).
 
 An episode's encoding depends only on that episode (fixed batch boundaries, a fixed thread count), so a job
@@ -629,10 +631,10 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
 
 
 def _results(config: EncodeConfig, jobs: list[EpisodeJob]) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
-    """Encoded episodes as they finish: in the driver (``workers == 0``) or on a dask cluster."""
+    """Encoded episodes as they finish: in the driver (``workers`` 0 or 1) or on a dask cluster."""
     if not jobs:
         return
-    if config.workers == 0 and config.scheduler is None:
+    if config.workers <= 1 and config.scheduler is None:
         for job in jobs:
             yield encode_episode(config.encoder, job)
         return

@@ -184,7 +184,7 @@ def test_sigkill_midway_then_rerun_is_bitwise_identical(latent_store, checkpoint
         "--tasks",
         "0",
         "--workers",
-        "1",
+        "2",  # the dask cluster's path (0 or 1 encode in the driver); the re-run encodes in the driver
         "--batch",
         "16",
     ]

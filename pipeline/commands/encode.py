@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--tasks", default="", help="comma list of task names or protocol positions (default all)"
     )
     parser.add_argument(
-        "--workers", type=int, default=None, help="worker processes (default: cores; 0 = inline)"
+        "--workers", type=int, default=None, help="worker processes (default: cores; 0 or 1: in this process)"
     )
     parser.add_argument("--scheduler", help="dask scheduler address (default: a LocalCluster)")
     parser.add_argument("--batch", type=int, default=32, help="frames per encoder call")
