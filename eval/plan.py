@@ -48,6 +48,9 @@ log = logging.getLogger(__name__)
 #: each a margin above the suite's longest human demonstration, which stops a stuck policy from burning render
 #: time. Our scripted OBJECT demos take 140-232 steps (< 280).
 TASK_CHOICES = ("base", "lifelong", "all")
+# which (stage, task) cells of a run: every one, each task at the stage that learned it (the cells FWT reads),
+# or the last stage only (what a multitask upper bound is judged by)
+CELL_CHOICES = ("all", "own", "last")
 
 
 @dataclasses.dataclass
@@ -62,6 +65,7 @@ class EvalConfig:
     workers: int = 1
     env_cache: int = 4
     batch: int = 1  # envs per worker in lockstep (how episodes run, not what they record: not a setting)
+    cells: str = "all"  # which cells of a run (not a setting either: a cell's records do not depend on it)
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline eval` option that sets each field."""
@@ -73,6 +77,7 @@ class EvalConfig:
         require(self.workers >= 1, "--workers", ">= 1", self.workers)
         require(self.env_cache >= 1, "--env-cache", ">= 1", self.env_cache)
         require(self.batch >= 1, "--batch", ">= 1", self.batch)
+        require(self.cells in CELL_CHOICES, "--cells", f"one of {CELL_CHOICES}", self.cells)
 
     def steps_for(self, suite: str) -> int:
         if self.max_steps is not None:
@@ -237,19 +242,24 @@ def run_plan(
     run_dir: str | Path, config: EvalConfig, env_config: Any, out: str | Path | None = None
 ) -> EvalPlan:
     """Roll out every finished stage of a lifelong run on the lifelong tasks learned so far (and the base
-    tasks with ``tasks="all"``)."""
+    tasks with ``tasks="all"``); ``config.cells`` narrows this to each task's own stage or the last stage."""
     from train.lifelong.rundir import LifelongRunDir
 
     run = LifelongRunDir(run_dir)
     if config.tasks == "base":
         raise InputError("--tasks base is for --checkpoint; a run is evaluated on 'lifelong' or 'all' tasks")
+    if config.cells == "own" and config.tasks == "all":
+        raise InputError("--cells own: the base tasks have no stage of their own; use --tasks lifelong")
     stages = run.stages
     if not stages:
         raise InputError(f"{run.path}: no finished stage to evaluate")
+    if config.cells == "last":
+        stages = stages[-1:]
     suites = task_suites(run.suite)
     specs = []
     for stage in stages:
-        learned = _with_suites(run.tasks_learned_by(stage.index), suites, str(run.path))
+        tasks = stage.new_tasks if config.cells == "own" else run.tasks_learned_by(stage.index)
+        learned = _with_suites(tasks, suites, str(run.path))
         specs += episode_specs(stage.index, learned, "lifelong", config)
         if config.tasks == "all":
             base = _with_suites(run.base_tasks, suites, str(run.path))

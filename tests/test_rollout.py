@@ -394,6 +394,26 @@ def test_pipeline_eval_checkpoint(tiny_run, tmp_path):
     assert [r.init_index for r in EpisodeLog(out / "episodes.jsonl").read()] == [0, 1]
 
 
+def test_run_plan_cells_own_and_last(tiny_run, tmp_path):
+    """--cells own plans each task at the stage that learned it (FWT's cells), --cells last the last stage;
+    neither is a recorded setting, so their records resume under --cells all."""
+    from eval.plan import EvalConfig, run_plan
+
+    _, run, lifelong = tiny_run
+
+    def planned(cells: str) -> list[tuple[int, str]]:
+        plan = run_plan(run, EvalConfig(episodes=1, cells=cells), None, tmp_path / cells)
+        return [(j.spec.stage, j.spec.task) for j in plan.jobs]
+
+    assert planned("all") == [(0, lifelong[0]), (1, lifelong[0]), (1, lifelong[1])]
+    assert planned("own") == [(0, lifelong[0]), (1, lifelong[1])]
+    assert planned("last") == [(1, lifelong[0]), (1, lifelong[1])]
+    own, full = (run_plan(run, EvalConfig(cells=c), None, tmp_path) for c in ("own", "all"))
+    assert own.settings == full.settings
+    with pytest.raises(InputError, match="--cells"):
+        EvalConfig(cells="diagonal")
+
+
 def test_pipeline_eval_bad_options(tiny_run, tmp_path, capsys):
     from pipeline.cli import main as cli_main
 
@@ -405,6 +425,10 @@ def test_pipeline_eval_bad_options(tiny_run, tmp_path, capsys):
     assert cli_main(["eval", "--run", str(run), "--tasks", "base"]) == 2
     assert cli_main(["eval", "--checkpoint", str(ckpt), "--suite", "libero_object", "--only", "nope"]) == 2
     assert "--only" in capsys.readouterr().err
+    assert cli_main(["eval", "--run", str(run), "--cells", "own", "--tasks", "all"]) == 2
+    assert "--cells own" in capsys.readouterr().err
+    assert cli_main(["eval", "--checkpoint", str(ckpt), "--suite", "libero_object", "--cells", "last"]) == 2
+    assert "--cells is for --run" in capsys.readouterr().err
 
 
 # ---- lockstep batches ----------------------------------------------------------------------------------------

@@ -31,6 +31,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="which tasks (default: lifelong for --run, base for --checkpoint)",
     )
     parser.add_argument("--only", help="comma-separated task names: evaluate only these of the chosen tasks")
+    parser.add_argument(
+        "--cells",
+        choices=("all", "own", "last"),
+        default="all",
+        help="for --run: every (stage, task) cell (default), each task at the stage that learned it only"
+        " (own: the cells FWT reads), or the last stage only (last); records are shared, so a later"
+        " --cells all evaluates only what is missing",
+    )
     parser.add_argument("--episodes", type=int, default=20, help="episodes per task and stage (default 20)")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     parser.add_argument(
@@ -79,10 +87,13 @@ def main(args: argparse.Namespace) -> int:
         workers=args.workers,
         env_cache=args.env_cache,
         batch=args.batch,
+        cells=args.cells,
     )
     if args.run and args.suite:
         raise InputError("--suite is for --checkpoint; a run directory records its own suite")
     if args.checkpoint:
+        if args.cells != "all":
+            raise InputError("--cells is for --run: a checkpoint has no stages")
         if not args.suite:
             raise InputError("--checkpoint needs --suite (libero_object, libero_goal or libero_50)")
         get_protocol(args.suite)  # InputError naming --suite
