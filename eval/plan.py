@@ -227,6 +227,8 @@ def checkpoint_plan(
 
     if not Path(checkpoint).is_file():
         raise InputError(f"--checkpoint: no such file {checkpoint}")
+    if config.cells != "all":
+        raise InputError("--cells is for --run: a checkpoint has no stages")
     protocol = get_protocol(protocol_name)
     groups = {"base": protocol.base, "lifelong": protocol.lifelong}
     chosen = ["base", "lifelong"] if config.tasks == "all" else [config.tasks]

@@ -92,8 +92,6 @@ def main(args: argparse.Namespace) -> int:
     if args.run and args.suite:
         raise InputError("--suite is for --checkpoint; a run directory records its own suite")
     if args.checkpoint:
-        if args.cells != "all":
-            raise InputError("--cells is for --run: a checkpoint has no stages")
         if not args.suite:
             raise InputError("--checkpoint needs --suite (libero_object, libero_goal or libero_50)")
         get_protocol(args.suite)  # InputError naming --suite
