@@ -18,8 +18,9 @@ Plan, then compute, then write:
 An episode's encoding depends only on that episode (fixed batch boundaries, a fixed thread count), so a job
 killed at any point and re-run yields the same bytes as an uninterrupted run.
 
-Kinds: ``latents`` (tokens of a pretrained front: ``latents`` [N, M, E] float16, ``actions`` [N, 7] float32;
-task language = the language token, the IFA reference) and ``backbone`` (pretraining cache:
+Kinds: ``latents`` (tokens of a pretrained front: ``latents`` [N, M, E] float16, ``proprio``, ``actions`` [N, 7]
+float32; the proprio lets the lifelong stages hold the fingers (``train.gripper_hold``); task language = the
+language token, the IFA reference) and ``backbone`` (pretraining cache:
 ``backbone/agentview``, ``backbone/eye_in_hand`` float16, ``proprio`` [N, PROPRIO_WIDTH] float32 (the parts of
 ``train.config.PROPRIO_PARTS``), ``actions``; task language = the frozen language encoder's output).
 """
@@ -145,6 +146,7 @@ class StepEncoder:
 
             return {
                 "latents": ArraySpec((NUM_TOKENS, self.policy_config.embed_dim), "float16"),
+                "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
                 "actions": ArraySpec((7,), "float32"),
             }
         shape = tuple(self.front.backbone_feature_shape)
@@ -223,8 +225,7 @@ class StepEncoder:
                     out.setdefault(name, []).append(value)
         result = {name: np.concatenate(values) for name, values in out.items()}
         result["actions"] = np.asarray(actions, dtype=np.float32)
-        if self.spec.kind == "backbone":
-            result["proprio"] = proprio
+        result["proprio"] = proprio
         return result
 
 

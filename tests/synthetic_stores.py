@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from featurestore.store import ArraySpec, FeatureStore
+from train.config import PROPRIO_WIDTH
 from train.policy import NUM_TOKENS, TOKEN_LAYOUT
 
 
@@ -13,7 +14,11 @@ def empty_latent_store(url: Any, policy: Any) -> FeatureStore:
     E = policy.config.embed_dim
     return FeatureStore.create(
         url,
-        {"latents": ArraySpec((NUM_TOKENS, E), "float16"), "actions": ArraySpec((7,), "float32")},
+        {
+            "latents": ArraySpec((NUM_TOKENS, E), "float16"),
+            "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
+            "actions": ArraySpec((7,), "float32"),
+        },
         {"E": E, "M": NUM_TOKENS, "token_layout": list(TOKEN_LAYOUT), "kind": "latents"},
         fingerprint=policy.front.fingerprint(),
         language_dim=E,

@@ -360,6 +360,7 @@ def test_trainable_front_lifelong_stages_train_and_save_the_lora_adapters(clip_d
                 meta = EpisodeMeta(tid, len(steps), episodes.source_file[row], episodes.demo_key[row])
                 data = {
                     "latents": tokens.numpy().astype(np.float16),
+                    "proprio": frames.read("proprio", steps),
                     "actions": frames.read("actions", steps),
                 }
                 latent.append_episode(meta, data)

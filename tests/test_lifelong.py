@@ -21,7 +21,7 @@ from train.lifelong.algorithms import ALGORITHMS
 from train.lifelong.config import LIFELONG_PRESETS
 from train.lifelong.rundir import LifelongRunDir
 from train.lifelong.trainer import StageSummary, train_lifelong
-from train.policy import NUM_TOKENS, Policy
+from train.policy import NUM_TOKENS, Policy, proprio_from_obs
 from train.protocols import get_protocol, task_name
 
 TASKS = ["task_a", "task_b", "task_c"]
@@ -50,8 +50,9 @@ def _make_store(url, policy, config, tasks=TASKS, suite="libero_object") -> Feat
             latents[:, 0] += k  # task-specific agent-view direction
             latents[:, 3] = language
             actions = np.tanh(rng.normal(size=(LENGTH, 7))).astype(np.float32)
+            proprio = rng.normal(size=(LENGTH, PROPRIO_WIDTH)).astype(np.float32)
             meta = EpisodeMeta(tid, LENGTH, f"/nowhere/{name}_demo.hdf5", f"demo_{e}", success=True)
-            store.append_episode(meta, {"latents": latents, "actions": actions})
+            store.append_episode(meta, {"latents": latents, "proprio": proprio, "actions": actions})
     return store
 
 
@@ -147,14 +148,19 @@ def test_every_step_loss_with_replay_and_ifa(tmp_path, tiny_policy_ckpt):
         store,
         policy,
         ckpt,
-        _config("mlr_ifa", loss_steps="all"),
+        _config("mlr_ifa", loss_steps="all", gripper_hold_steps=3, gripper_hold_weight=3.0),
         tmp_path / "run",
         [["task_a"], ["task_b"]],
         [],
     )
     assert summaries[1].replay_steps > 0 and summaries[1].epoch_ifa_loss[-1] is not None
     assert all(np.isfinite(s.epoch_bc_loss).all() for s in summaries)
-    assert LifelongRunDir(tmp_path / "run").config["loss_steps"] == "all"
+    recorded = LifelongRunDir(tmp_path / "run").config
+    assert (recorded["loss_steps"], recorded["gripper_hold_steps"], recorded["gripper_hold_weight"]) == (
+        "all",
+        3,
+        3.0,
+    )
 
 
 def _overwrite_actions(url, actions: np.ndarray) -> None:
@@ -239,6 +245,66 @@ def test_batch_loss_weighs_each_window_once(tiny_policy_ckpt, tmp_path):
         torch.testing.assert_close(g, policy.back.step_latents(H)[:, -1])
 
 
+def test_held_fingers_rebuild_only_the_state_token_of_the_held_steps(tiny_policy_ckpt, tmp_path):
+    """Pretraining's held fingers on store latents: a held step's state token is the frozen front's token of its
+    proprio with the fingers of the last flip; every other token and step is the stored one; the held steps of
+    current windows weigh the hold weight, replayed windows keep weight 1."""
+    from train.config import proprio_columns
+    from train.lifelong.data import LatentWindows
+    from train.lifelong.trainer import bc_targets
+    from train.policy import STATE_TOKEN
+
+    policy, config, _ = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    latent = LatentWindows(store, config.window, proprio=True)
+    index = store.window_index(np.arange(store.n_steps), config.window)
+    torch.manual_seed(0)
+    held = latent.hold.held_rows(np.unique(index), max_steps=3)
+    assert len(held)
+    with torch.no_grad():
+        language = policy.front.language_features([t.instruction for t in store.tasks])
+    H = latent.windows(index)
+    got = latent.with_held_fingers(policy.front, index, H, held, language)
+    is_held = torch.from_numpy(np.isin(index, held))
+    others = [m for m in range(NUM_TOKENS) if m != STATE_TOKEN]
+    assert torch.equal(got[:, :, others], H[:, :, others])
+    assert torch.equal(got[~is_held], H[~is_held])
+    row = int(held[0])
+    proprio = torch.from_numpy(store.read("proprio", np.array([row, int(latent.hold.last_switch[row])])))
+    fingers = list(proprio_columns("gripper_states"))
+    proprio[0, fingers] = proprio[1, fingers]
+    task = store.episodes().task_id[store.episodes().id == store.episode_of(np.array([row]))[0]]
+    with torch.no_grad():
+        expected = policy.front.state_token(proprio[:1], language[int(task[0])][None]).half().float()
+    b, t = np.argwhere(index == row)[0]
+    torch.testing.assert_close(got[b, t, STATE_TOKEN], expected[0])
+    replay = np.zeros(len(index), dtype=bool)
+    replay[::2] = True
+    current, replayed = bc_targets(index, replay, "all", latent, held, hold_weight=3.0)
+    target_rows = index[~replay]
+    np.testing.assert_array_equal(current.weights.numpy() == 3.0, np.isin(target_rows, held))
+    assert replayed.weights is None
+
+
+def test_held_fingers_need_a_store_with_proprio(tiny_policy_ckpt, tmp_path):
+    from featurestore.errors import InputError
+    from featurestore.store import ArraySpec
+    from train.lifelong.data import LatentWindows
+
+    policy, config, _ = tiny_policy_ckpt
+    E = config.embed_dim
+    store = FeatureStore.create(
+        tmp_path / "old.zarr",
+        {"latents": ArraySpec((NUM_TOKENS, E), "float16"), "actions": ArraySpec((7,), "float32")},
+        {"kind": "latents"},
+        fingerprint=policy.front.fingerprint(),
+        language_dim=E,
+    )
+    with pytest.raises(InputError, match=r"old\.zarr.*no proprio.*--gripper-hold-steps 0"):
+        LatentWindows(store, config.window, proprio=True)
+    LatentWindows(store, config.window)  # without the hold it is still readable
+
+
 def test_replay_keeps_about_p_of_each_finished_task(tmp_path, tiny_policy_ckpt):
     policy, config, ckpt = tiny_policy_ckpt
     store = _make_store(tmp_path / "store.zarr", policy, config)
@@ -309,7 +375,12 @@ def test_raw_replay_rebuilds_the_stored_latent_windows(tmp_path, tiny_policy_ckp
                 )
                 meta = EpisodeMeta(tid, LENGTH, source, f"demo_{e}", success=True)
                 actions = np.zeros((LENGTH, 7), np.float32)
-                store.append_episode(meta, {"latents": tokens.numpy().astype(np.float16), "actions": actions})
+                data = {
+                    "latents": tokens.numpy().astype(np.float16),
+                    "proprio": proprio_from_obs(obs).numpy(),
+                    "actions": actions,
+                }
+                store.append_episode(meta, data)
     steps = np.array([0, 5, LENGTH + 1, 3 * LENGTH - 1])  # window starts padded, mid-episode and last steps
     index = store.window_index(steps, config.window)
     stored = LatentWindows(store, config.window).windows(index)

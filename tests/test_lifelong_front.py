@@ -105,7 +105,12 @@ def _stores(root, config, ckpt, names: list[str]) -> tuple[FeatureStore, Feature
                 )
             meta = EpisodeMeta(tid, LENGTH, f"/demos/{name}_demo.hdf5", f"demo_{e}", success=True)
             latent.append_episode(
-                meta, {"latents": tokens.numpy().astype(np.float16), "actions": step["actions"]}
+                meta,
+                {
+                    "latents": tokens.numpy().astype(np.float16),
+                    "proprio": step["proprio"],
+                    "actions": step["actions"],
+                },
             )
     return FeatureStore.open(root / "latents.zarr"), FeatureStore.open(root / "backbone.zarr")
 
@@ -224,14 +229,16 @@ def test_er_replays_the_buffer_of_mlr_through_the_moving_front(
     latent, backbone = stores
     policy = _policy(ckpt)
     seen: list[np.ndarray] = []
+    held_seen: list[np.ndarray] = []
     windows = FrontWindows.windows
 
-    def spy(self, policy, index):
+    def spy(self, policy, index, held=None):
         seen.append(index.copy())
-        return windows(self, policy, index)
+        held_seen.append(np.zeros(0, np.int64) if held is None else held.copy())
+        return windows(self, policy, index, held)
 
     monkeypatch.setattr(FrontWindows, "windows", spy)
-    run_config = _config("er")
+    run_config = _config("er", gripper_hold_steps=3, gripper_hold_weight=3.0)
     summaries = train_lifelong(
         latent,
         policy,
@@ -257,6 +264,11 @@ def test_er_replays_the_buffer_of_mlr_through_the_moving_front(
     np.testing.assert_array_equal(
         np.intersect1d(np.concatenate([b[:, -1] for b in stage2_batches]), kept), kept
     )
+    # the held fingers touch only the current task's windows: replayed ones go through the front as stored
+    held = np.concatenate(held_seen[-stage2.optimizer_steps :])
+    episodes = latent.episodes()
+    held_tasks = {int(episodes.task_id[episodes.id == e][0]) for e in np.unique(latent.episode_of(held))}
+    assert len(held) and held_tasks == {latent.task_id("task_b")}
     # ... and the front moved: its tokens of the replayed windows are not the stored latents any more, while the
     # pretrained front rebuilds them (up to float16 rounding)
     monkeypatch.undo()

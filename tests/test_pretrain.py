@@ -12,8 +12,9 @@ from featurestore.errors import InputError
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, valid_steps
 from train.checkpoint import load_checkpoint
 from train.config import PROPRIO_WIDTH, preset, proprio_columns
+from train.gripper_hold import gripper_switches, last_switch_rows
 from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
-from train.pretrain import StepData, gripper_switches, last_switch_rows, pretrain, window_tokens
+from train.pretrain import StepData, pretrain, window_tokens
 
 torch.set_num_threads(1)
 FEATURE = (112, 8, 8)  # EfficientNet-Lite0 after block 10 at 128x128
@@ -126,13 +127,13 @@ def test_gripper_hold_keeps_the_fingers_of_the_flip_for_a_prefix_of_the_steps_af
     data = StepData(store, [0, 1, 2], 4)
     rows = np.arange(store.n_steps)
     torch.manual_seed(0)
-    held_rows = data.held_rows(rows, max_steps=3)
-    held = data.hold_fingers(rows, data.proprio[rows], held_rows)
+    held_rows = data.hold.held_rows(rows, max_steps=3)
+    held = data.hold.hold_fingers(rows, data.proprio[rows], held_rows)
     fingers = list(proprio_columns("gripper_states"))
     others = [c for c in range(PROPRIO_WIDTH) if c not in fingers]
     assert torch.equal(held[:, others], data.proprio[:, others])
     changed = (held != data.proprio).any(dim=1).numpy()
-    flip = data.last_switch.numpy()
+    flip = data.hold.last_switch.numpy()
     after = rows - flip
     assert changed.any() and not changed[flip < 0].any()
     assert (after[changed] >= 1).all() and (after[changed] <= 3).all()
@@ -141,9 +142,9 @@ def test_gripper_hold_keeps_the_fingers_of_the_flip_for_a_prefix_of_the_steps_af
         assert all(changed[r] for r in range(flip[row] + 1, row))
     np.testing.assert_array_equal(np.sort(held_rows), np.nonzero(changed)[0])
     targets = np.array([[held_rows[0], 0], [1, 2]])
-    weights = data.loss_weights(targets, 1.0, held_rows, hold_weight=4.0)
+    weights = data.hold.loss_weights(targets, 1.0, held_rows, hold_weight=4.0)
     assert weights.tolist() == [[4.0, 1.0], [1.0, 1.0]]
-    assert data.loss_weights(targets, 1.0, held_rows) is None
+    assert data.hold.loss_weights(targets, 1.0, held_rows) is None
     with pytest.raises(InputError, match="train.gripper_hold_steps"):
         dataclasses.replace(
             preset("tiny"), train=dataclasses.replace(preset("tiny").train, gripper_hold_steps=-1)
@@ -216,8 +217,8 @@ def test_switch_weight_reweights_only_the_flip_steps(store):
     torch.manual_seed(0)
     policy = Policy(preset("tiny")).eval()
     data = StepData(store, [0, 1], policy.config.window)
-    data.gripper_switch[:] = False
-    data.gripper_switch[data.windows[0, -1]] = True
+    data.hold.gripper_switch[:] = False
+    data.hold.gripper_switch[data.windows[0, -1]] = True
     windows = data.windows[:3]
     language = policy.front.language_features([t.instruction for t in store.tasks])
     with torch.no_grad():
@@ -226,8 +227,8 @@ def test_switch_weight_reweights_only_the_flip_steps(store):
         targets = data.actions[windows.reshape(-1)].float()
         nll = -policy.back.head(latents).log_prob(targets).reshape(windows.shape)
     valid = torch.from_numpy(valid_steps(windows))
-    assert data.loss_weights(windows, 1.0) is None
-    weights = data.loss_weights(windows, 10.0)
+    assert data.hold.loss_weights(windows, 1.0) is None
+    weights = data.hold.loss_weights(windows, 10.0)
     assert weights[0, -1] == 10.0 and int((weights == 10.0).sum()) == int((windows == windows[0, -1]).sum())
     expected = (nll * weights)[valid].sum() / weights[valid].sum()
     with torch.no_grad():

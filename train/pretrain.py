@@ -25,7 +25,8 @@ import torch
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore, target_steps
 from train.checkpoint import load_checkpoint, save_checkpoint
-from train.config import PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig, proprio_columns
+from train.config import PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig
+from train.gripper_hold import GripperHold
 from train.policy import NUM_TOKENS, Policy
 
 log = logging.getLogger(__name__)
@@ -68,51 +69,7 @@ class StepData:
         self.agentview, self.eye_in_hand = (store.load(n) for n in names)
         self.proprio = torch.from_numpy(store.load("proprio"))
         self.actions = torch.from_numpy(store.load("actions"))
-        self.gripper_switch = torch.from_numpy(gripper_switches(self.actions.numpy(), episodes.start))
-        self.last_switch = torch.from_numpy(last_switch_rows(self.gripper_switch.numpy(), episodes.start))
-
-    def held_rows(self, rows: np.ndarray, max_steps: int) -> np.ndarray:
-        """The global rows among ``rows`` whose fingers are held this batch: the first k = 0..``max_steps``
-        steps after each gripper flip (one k per flip, drawn from torch's generator), the fingers of a rollout
-        whose command has not yet taken effect."""
-        rows_t = torch.from_numpy(np.asarray(rows))
-        flip = self.last_switch[rows_t]
-        after = rows_t - flip
-        candidate = (flip >= 0) & (after >= 1) & (after <= max_steps)
-        if not candidate.any():
-            return np.zeros(0, dtype=np.int64)
-        flips, which = torch.unique(flip[candidate], return_inverse=True)
-        held_for = torch.randint(0, max_steps + 1, (len(flips),))
-        held = after[candidate] <= held_for[which]
-        return rows_t[candidate][held].numpy()
-
-    def hold_fingers(self, rows: np.ndarray, proprio: torch.Tensor, held: np.ndarray) -> torch.Tensor:
-        """``proprio`` of ``rows`` with the fingers of the ``held`` rows set to their value at the last flip."""
-        mask = torch.from_numpy(np.isin(rows, held))
-        if not mask.any():
-            return proprio
-        flip = self.last_switch[torch.from_numpy(np.asarray(rows))[mask]]
-        fingers = torch.tensor(proprio_columns("gripper_states"))
-        proprio = proprio.clone()
-        proprio[mask.nonzero()[:, :1], fingers] = self.proprio[flip][:, fingers].to(proprio.dtype)
-        return proprio
-
-    def loss_weights(
-        self,
-        rows: np.ndarray,
-        switch_weight: float,
-        held: np.ndarray | None = None,
-        hold_weight: float = 1.0,
-    ) -> torch.Tensor | None:
-        """Per-target loss weights of ``rows``: ``switch_weight`` where the gripper command flips,
-        ``hold_weight`` on the ``held`` rows (``held_rows``), else 1."""
-        rows = np.asarray(rows)
-        weights = torch.ones(rows.shape)
-        if switch_weight != 1.0:
-            weights[self.gripper_switch[torch.from_numpy(rows)]] = switch_weight
-        if held is not None and len(held) and hold_weight != 1.0:
-            weights[torch.from_numpy(np.isin(rows, held))] = hold_weight
-        return None if bool((weights == 1.0).all()) else weights
+        self.hold = GripperHold(self.actions.numpy(), episodes.start, self.proprio)
 
     def front_inputs(self, policy: Policy, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(agent-view, eye-in-hand) backbone features of global rows, from the cache or the live backbone."""
@@ -121,26 +78,6 @@ class StepData:
         if self.kind == "frames":
             return policy.front.backbone_features(av), policy.front.backbone_features(eih)
         return av.float(), eih.float()
-
-
-def gripper_switches(actions: np.ndarray, episode_starts: np.ndarray) -> np.ndarray:
-    """[N] bool: the demonstrated gripper command (sign of action 6) differs from the step before's in the
-    same episode."""
-    closing = actions[:, 6] > 0
-    flips = np.zeros(len(actions), dtype=bool)
-    flips[1:] = closing[1:] != closing[:-1]
-    flips[np.asarray(episode_starts, dtype=np.int64)] = False
-    return flips
-
-
-def last_switch_rows(flips: np.ndarray, episode_starts: np.ndarray) -> np.ndarray:
-    """[N] int64: the row of the latest gripper flip at or before each row in its episode, -1 if none."""
-    rows = np.arange(len(flips), dtype=np.int64)
-    is_start = np.zeros(len(flips), dtype=bool)
-    is_start[np.asarray(episode_starts, dtype=np.int64)] = True
-    episode_start = np.maximum.accumulate(np.where(is_start, rows, 0))
-    last = np.maximum.accumulate(np.where(flips, rows, -1))
-    return np.where(last >= episode_start, last, -1)
 
 
 def window_tokens(
@@ -154,13 +91,13 @@ def window_tokens(
     """Tokens of [B, L] windows of global rows -> H [B, L, M, E], the front run once per distinct step.
 
     Training augmentations of the proprio input, the same for a step wherever it occurs in the batch: the
-    fingers of the ``held`` rows are held at the last gripper flip (``StepData.held_rows``); ``proprio_noise``
+    fingers of the ``held`` rows are held at the last gripper flip (``GripperHold.held_rows``); ``proprio_noise``
     > 0 adds Gaussian noise of that many standard deviations (per dimension, the state encoder's)."""
     rows, inverse = np.unique(windows.reshape(-1), return_inverse=True)
     av, eih = data.front_inputs(policy, rows)
     proprio = data.proprio[rows]
     if held is not None and len(held):
-        proprio = data.hold_fingers(rows, proprio, held)
+        proprio = data.hold.hold_fingers(rows, proprio, held)
     if proprio_noise > 0:
         encoder = policy.front.state_encoder  # its std covers the columns it reads
         proprio = proprio.float().clone()
@@ -317,11 +254,13 @@ def pretrain(
         for lo in bar:
             windows = data.windows[order[lo : lo + tc.batch_size]]
             held = (
-                data.held_rows(np.unique(windows), tc.gripper_hold_steps) if tc.gripper_hold_steps else None
+                data.hold.held_rows(np.unique(windows), tc.gripper_hold_steps)
+                if tc.gripper_hold_steps
+                else None
             )
             H = window_tokens(policy, data, windows, language(policy, data, windows), tc.proprio_noise, held)
             rows, valid = target_steps(windows, tc.loss_steps)
-            weights = data.loss_weights(rows, tc.gripper_switch_weight, held, tc.gripper_hold_weight)
+            weights = data.hold.loss_weights(rows, tc.gripper_switch_weight, held, tc.gripper_hold_weight)
             loss = policy.back.nll(H, data.actions[rows], valid, weights)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -58,6 +58,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads for training (default 1)")
     parser.add_argument("--replay-p", type=float, help="probability a finished task's step is kept (0.5)")
+    parser.add_argument(
+        "--gripper-hold-steps",
+        type=int,
+        help="hold the fingers in the state token for 0..N steps after each gripper flip of the current tasks'"
+        " windows, as pretraining does (default: the preset's; cpu 12, paper 0 = plain BC)",
+    )
+    parser.add_argument(
+        "--gripper-hold-weight",
+        type=float,
+        help="loss weight of the held steps (default: the preset's; cpu 3)",
+    )
     ifa = parser.add_argument_group("IFA ablations")
     ifa.add_argument("--alpha", type=float, help="margin scale (default per suite: 0.3 / 0.7 / 0.1)")
     ifa.add_argument("--lam", type=float, help="IFA loss weight (0.1)")
@@ -87,6 +98,8 @@ def build_config(args: argparse.Namespace):
         "lr": args.lr,
         "replay_probability": args.replay_p,
         "loss_steps": args.loss_steps,
+        "gripper_hold_steps": args.gripper_hold_steps,
+        "gripper_hold_weight": args.gripper_hold_weight,
     }
     config = dataclasses.replace(
         config,

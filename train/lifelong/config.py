@@ -65,6 +65,11 @@ class LifelongConfig:
     # pretraining). A replayed window is always supervised at its stored (last) step only: the buffer holds one
     # action per stored step.
     loss_steps: Literal["last", "all"] = "all"
+    # Pretraining's grasp-decision augmentation (``train.gripper_hold``) on the current tasks' windows: for
+    # 0..N steps after each gripper flip the state token sees the fingers held at the flip, and those steps
+    # weigh ``gripper_hold_weight``. 0 = plain BC (the paper's loss). Replayed windows stay as stored.
+    gripper_hold_steps: int = 0
+    gripper_hold_weight: float = 1.0
     ifa: IFAConfig = field(default_factory=IFAConfig)
 
     def __post_init__(self) -> None:
@@ -76,6 +81,8 @@ class LifelongConfig:
         require(self.lr > 0, "--lr", "> 0", self.lr)
         require(0.0 < self.replay_probability <= 1.0, "--replay-p", "in (0, 1]", self.replay_probability)
         require(self.loss_steps in ("last", "all"), "--loss-steps", "last or all", self.loss_steps)
+        require(self.gripper_hold_steps >= 0, "--gripper-hold-steps", ">= 0", self.gripper_hold_steps)
+        require(self.gripper_hold_weight > 0, "--gripper-hold-weight", "> 0", self.gripper_hold_weight)
         require(self.weight_decay >= 0, "lifelong weight_decay", ">= 0", self.weight_decay)
         require(self.warmup_steps >= 0, "lifelong warmup_steps", ">= 0", self.warmup_steps)
         require(self.grad_clip > 0, "lifelong grad_clip", "> 0", self.grad_clip)
@@ -85,9 +92,11 @@ class LifelongConfig:
 # lifelong objective, one action per window for new and replayed samples alike (Sec. 3.1: the expectation over
 # (o_<=t, a_t) ~ D_k u B of L_BC(pi(a_t | o_<=t), a_t)); the authors' release adds weight decay 0.1, 500 warm-up
 # steps and gradient clipping at 100. `cpu`: 5 epochs and a larger batch so a LIBERO-OBJECT stage trains in about
-# a minute on 2 cores, with the every-step loss on the new task's windows (up to 8 targets per window).
+# a minute on 2 cores, with the every-step loss on the new task's windows (up to 8 targets per window) and the
+# `cpu` pretraining's held fingers (12 steps, weight 3): without them a new bottle or carton is never grasped
+# (docs/lifelong.md).
 LIFELONG_PRESETS: dict[str, LifelongConfig] = {
     "paper": LifelongConfig(epochs=100, batch_size=10, warmup_steps=500, loss_steps="last"),
-    "cpu": LifelongConfig(epochs=5),
+    "cpu": LifelongConfig(epochs=5, gripper_hold_steps=12, gripper_hold_weight=3.0),
     "tiny": LifelongConfig(epochs=2, batch_size=8, warmup_steps=2),
 }

@@ -18,6 +18,8 @@ import torch
 
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore
+from train.gripper_hold import GripperHold
+from train.policy.front import STATE_TOKEN
 
 # (source demo file, demo key, time indices within the demo) -> observation arrays with dataset keys.
 FrameLoader = Callable[[str, str, np.ndarray], dict[str, np.ndarray]]
@@ -53,21 +55,59 @@ def raw_step_bytes(store: FeatureStore, frame_loader: FrameLoader, step: int) ->
 
 class LatentWindows:
     """Windows sliced from the store's ``latents`` (held in RAM: CPU-scale stores are a few hundred MB), and
-    the store's actions. ``latents=False``: only the actions are loaded (an algorithm that never reads latents).
+    the store's actions and gripper flips (``hold``). ``latents=False``: only the actions are loaded (an
+    algorithm that never reads latents). ``proprio=True`` loads the store's proprio too, which
+    ``with_held_fingers`` rebuilds state tokens from.
     """
 
-    def __init__(self, store: FeatureStore, window: int, latents: bool = True) -> None:
+    def __init__(self, store: FeatureStore, window: int, latents: bool = True, proprio: bool = False) -> None:
         self.store = store
         self.window = window
         if latents:
             store.load("latents")
-        store.load("actions")
+        episodes = store.episodes()
+        proprio_rows = None
+        if proprio:
+            if "proprio" not in store.specs:
+                raise InputError(
+                    f"store {store.url}: holds no proprio (encoded before latent stores kept it), which the "
+                    "held fingers (--gripper-hold-steps) need; re-encode it (pipeline encode --kind latents) or "
+                    "pass --gripper-hold-steps 0"
+                )
+            proprio_rows = torch.from_numpy(store.load("proprio"))
+            task_of_row = np.zeros(store.n_steps, dtype=np.int64)
+            for start, length, task in zip(episodes.start, episodes.length, episodes.task_id, strict=True):
+                task_of_row[start : start + length] = task
+            self.task_of_row = torch.from_numpy(task_of_row)
+        self.hold = GripperHold(store.load("actions"), episodes.start, proprio_rows)
 
     def actions(self, steps: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(self.store.read("actions", steps).astype(np.float32))
 
     def windows(self, index: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(self.store.read("latents", index).astype(np.float32))
+
+    def with_held_fingers(
+        self,
+        front: torch.nn.Module,
+        index: np.ndarray,
+        H: torch.Tensor,
+        held: np.ndarray,
+        language: torch.Tensor,
+    ) -> torch.Tensor:
+        """``H`` [*index.shape, M, E] with the state token of every ``held`` step rebuilt by the frozen
+        ``front`` from the step's proprio, its fingers held at the last flip (pretraining's augmentation;
+        ``language`` [T, D_lang] per store task id), rounded to float16 as the stored tokens are."""
+        mask = np.isin(index, held)
+        if not mask.any():
+            return H
+        rows = index[mask]
+        proprio = self.hold.hold_fingers(rows, self.hold.proprio[rows], held)
+        with torch.no_grad():
+            state = front.state_token(proprio, language[self.task_of_row[rows]])
+        H = H.clone()
+        H[torch.from_numpy(mask), STATE_TOKEN] = state.half().float()
+        return H
 
 
 class RawFrameWindows:
@@ -146,13 +186,17 @@ class FrontWindows:
             raise InputError(f"{self.input_store.url}: a window step has no matching input-store step")
         return rows
 
-    def windows(self, policy: torch.nn.Module, index: np.ndarray) -> torch.Tensor:
-        """H [*index.shape, M, E] through ``policy.front`` (with grad where the front trains)."""
+    def windows(
+        self, policy: torch.nn.Module, index: np.ndarray, held: np.ndarray | None = None
+    ) -> torch.Tensor:
+        """H [*index.shape, M, E] through ``policy.front`` (with grad where the front trains); the ``held``
+        latent-store steps see their fingers held at the last flip (``train.gripper_hold``)."""
         from train.pretrain import window_tokens
 
         rows = self.rows(index)
         self.steps_encoded += len(np.unique(rows))
-        return window_tokens(policy, self.data, rows, self.language(policy, self.data, rows))
+        held_rows = None if held is None else self.rows(held)
+        return window_tokens(policy, self.data, rows, self.language(policy, self.data, rows), held=held_rows)
 
 
 def _row_map(index_store: FeatureStore, input_store: FeatureStore, task_names: list[str]) -> np.ndarray:

@@ -82,6 +82,8 @@ class LifelongContext:
     pretrained_back: dict[str, torch.Tensor]
     frame_loader: FrameLoader | None = None
     front_windows: FrontWindows | None = None  # the trainable-front algorithms' windows
+    # language features [T, D_lang] per store task id, for the state tokens of held fingers (frozen front)
+    hold_language: torch.Tensor | None = None
 
 
 def train_lifelong(
@@ -137,6 +139,14 @@ def train_lifelong(
     if algorithm.raw_buffer and frame_loader is not None and len(first):
         raw_step_bytes(store, frame_loader, int(first[0]))  # a missing demo file fails now, not after stage 1
     set_trainable(policy, algorithm.trains_front)
+    holds_latents = config.gripper_hold_steps > 0 and not algorithm.trains_front
+    latent = LatentWindows(  # before the run file: a store without the proprio the hold needs is refused
+        store, policy.config.window, latents=not algorithm.trains_front, proprio=holds_latents
+    )
+    hold_language = None
+    if holds_latents:
+        with torch.no_grad():
+            hold_language = policy.front.language_features([t.instruction for t in store.tasks]).float()
     _write_run_file(
         out, config, pretrain_checkpoint, store, stages, base_tasks, policy, algorithm, input_store
     )
@@ -151,10 +161,10 @@ def train_lifelong(
         pretrained_back=copy.deepcopy(policy.back.state_dict()),
         frame_loader=frame_loader,
         front_windows=front_windows,
+        hold_language=hold_language,
     )
     buffer = ReplayBuffer(ReplayConfig(p=config.replay_probability, seed=config.seed), store.fingerprint)
     summaries = []
-    latent = LatentWindows(store, policy.config.window, latents=not algorithm.trains_front)
     for stage in range(len(stages)):
         ckpt = stage_checkpoint_path(out, stage)
         if ckpt.is_file():
@@ -486,13 +496,19 @@ def _fit(
             pick = order[b * config.batch_size : (b + 1) * config.batch_size]
             loaded = time.perf_counter()
             index = store.window_index(steps[pick], latent.window)  # [B, L] global steps
+            replay = is_replay[pick]
+            held = None  # the current windows' steps whose fingers are held this batch
+            if config.gripper_hold_steps:
+                held = latent.hold.held_rows(np.unique(index[~replay]), config.gripper_hold_steps)
             if trains_front:  # every window through the current front, with grad
-                H = replay_windows.windows(ctx.policy, index)
+                H = replay_windows.windows(ctx.policy, index, held)
             else:
-                H = _gather(index, is_replay[pick], latent, replay_windows)
-            targets = bc_targets(index, is_replay[pick], config.loss_steps, latent)
+                H = _gather(index, replay, latent, replay_windows)
+                if held is not None and len(held):
+                    H = latent.with_held_fingers(ctx.policy.front, index, H, held, ctx.hold_language)
+            targets = bc_targets(index, replay, config.loss_steps, latent, held, config.gripper_hold_weight)
             tasks = torch.from_numpy(task_of_step[pick])
-            replayed += int(is_replay[pick].sum())
+            replayed += int(replay.sum())
             summary.data_seconds += time.perf_counter() - loaded
             loss, g = batch_bc_loss(back, H, targets)
             bc_sum += float(loss.detach())
@@ -537,21 +553,29 @@ class BCTargets:
     rows: np.ndarray  # positions of the group's windows in the batch
     actions: torch.Tensor  # [n, 7] (last step) or [n, L, 7] (every step)
     valid: np.ndarray | None  # [n, L] for every-step targets
+    weights: torch.Tensor | None = None  # shaped as actions without the last axis; None: all 1
 
 
 def bc_targets(
-    index: np.ndarray, replay: np.ndarray, loss_steps: str, latent: LatentWindows
+    index: np.ndarray,
+    replay: np.ndarray,
+    loss_steps: str,
+    latent: LatentWindows,
+    held: np.ndarray | None = None,
+    hold_weight: float = 1.0,
 ) -> list[BCTargets]:
-    """Targets of a batch of windows ``index`` [B, L]: a current-task window per ``loss_steps``; a replayed
-    window only at its last step, the step the buffer stored with its action (the buffer is
-    B = {(H_n, a_n)}, one action per stored step): its other steps are context, and their actions are never read.
+    """Targets of a batch of windows ``index`` [B, L]: a current-task window per ``loss_steps``, its ``held``
+    steps weighing ``hold_weight``; a replayed window only at its last step, the step the buffer stored with
+    its action (the buffer is B = {(H_n, a_n)}, one action per stored step): its other steps are context, and
+    their actions are never read.
     """
     groups = []
-    for mask, steps in ((~replay, loss_steps), (replay, "last")):
+    for mask, steps, group_held in ((~replay, loss_steps, held), (replay, "last", None)):
         rows = np.flatnonzero(mask)
         if len(rows):
             target_rows, valid = target_steps(index[rows], steps)
-            groups.append(BCTargets(rows, latent.actions(target_rows), valid))
+            weights = latent.hold.loss_weights(target_rows, 1.0, group_held, hold_weight)
+            groups.append(BCTargets(rows, latent.actions(target_rows), valid, weights))
     return groups
 
 
@@ -561,7 +585,7 @@ def batch_bc_loss(back: Back, H: torch.Tensor, targets: list[BCTargets]) -> tupl
     every-step targets share its weight), so the every-step loss does not shrink replay's share."""
     losses, gs = [], []
     for group in targets:
-        loss, g = back.bc_loss(H[torch.from_numpy(group.rows)], group.actions, group.valid)
+        loss, g = back.bc_loss(H[torch.from_numpy(group.rows)], group.actions, group.valid, group.weights)
         losses.append(loss * len(group.rows))
         gs.append(g)
     order = np.concatenate([group.rows for group in targets])

@@ -7,12 +7,13 @@ from torch import nn
 
 from train.config import PolicyConfig
 from train.policy.back import Back, BackOutput
-from train.policy.front import LANGUAGE_TOKEN, NUM_TOKENS, TOKEN_LAYOUT, Front, proprio_from_obs
+from train.policy.front import LANGUAGE_TOKEN, NUM_TOKENS, STATE_TOKEN, TOKEN_LAYOUT, Front, proprio_from_obs
 from train.policy.gmm import GMMParams
 
 __all__ = [
     "LANGUAGE_TOKEN",
     "NUM_TOKENS",
+    "STATE_TOKEN",
     "TOKEN_LAYOUT",
     "Back",
     "BackOutput",

@@ -23,6 +23,7 @@ from train.policy.vision import build_backbone, build_feature_head
 
 TOKEN_LAYOUT = ("agentview", "eye_in_hand", "state", "language")
 LANGUAGE_TOKEN = TOKEN_LAYOUT.index("language")
+STATE_TOKEN = TOKEN_LAYOUT.index("state")
 NUM_TOKENS = len(TOKEN_LAYOUT)
 PROPRIO_KEYS = tuple(PROPRIO_PARTS)
 # State-dict prefixes of the pretrained encoders: rebuilt from their packages, not saved in checkpoints
@@ -84,9 +85,13 @@ class Front(nn.Module):
         language_feat = language_feat.float()
         agentview = self.film_agentview(self.agentview_head(agentview_feat), language_feat)
         eye_in_hand = self.film_eye_in_hand(self.eye_in_hand_head(eye_in_hand_feat), language_feat)
-        state = self.film_state(self.state_encoder(proprio), language_feat)
+        state = self.state_token(proprio, language_feat)
         language = self.language_proj(language_feat)
         return torch.stack([agentview, eye_in_hand, state, language], dim=1)
+
+    def state_token(self, proprio: torch.Tensor, language_feat: torch.Tensor) -> torch.Tensor:
+        """Proprio [B, PROPRIO_WIDTH], language [B, D_lang] -> the state token [B, E] (``tokens``' third)."""
+        return self.film_state(self.state_encoder(proprio), language_feat.float())
 
     def encode_step(self, obs: dict[str, torch.Tensor], language_feat: torch.Tensor) -> torch.Tensor:
         """Batched observation dict with dataset keys + language [B, D_lang] -> tokens [B, M, E]."""
