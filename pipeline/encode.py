@@ -521,7 +521,8 @@ def prepare_store(
         store = FeatureStore.open(config.store, mode="a", fingerprint=fingerprint)
         if store.specs != encoder.arrays():
             raise InputError(
-                f"--store {config.store}: holds arrays {store.specs}, this job writes {encoder.arrays()}"
+                f"--store {config.store}: holds arrays {store.specs}, this job writes {encoder.arrays()} (a store "
+                "of an older layout, or of another kind); delete it to re-encode"
             )
         check_demo_format(store, record)
         check_demos(store, config.demos, tasks, selected)

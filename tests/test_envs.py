@@ -93,7 +93,8 @@ def test_make_env_reset_step_observation():
 @pytest.mark.sim
 def test_several_envs_in_one_process_render_their_own_frames():
     """A worker caches one env per task: an earlier env's frames must not change once a later one exists
-    (robosuite 1.4 renders through whichever GL context is current)."""
+    (robosuite 1.4 renders through whichever GL context is current), nor once another env is closed while the
+    earlier one's context is current (robosuite frees GL objects in the current context)."""
     from eval.envs import EnvConfig, make_env
 
     with make_env("libero_object", 0, EnvConfig()) as first:
@@ -102,6 +103,7 @@ def test_several_envs_in_one_process_render_their_own_frames():
             second.reset(0)
             after = first.reset(0)["agentview_rgb"]
             np.testing.assert_array_equal(after, before)
+        np.testing.assert_array_equal(first.reset(0)["agentview_rgb"], before)  # second closed just now
 
 
 @pytest.mark.sim
