@@ -91,12 +91,12 @@ class LifelongConfig:
 # `paper`: batch 10, 100 epochs, AdamW 1e-4 with a linear schedule (paper Sec. 4 "Setup") and the paper's
 # lifelong objective, one action per window for new and replayed samples alike (Sec. 3.1: the expectation over
 # (o_<=t, a_t) ~ D_k u B of L_BC(pi(a_t | o_<=t), a_t)); the authors' release adds weight decay 0.1, 500 warm-up
-# steps and gradient clipping at 100. `cpu`: 5 epochs and a larger batch so a LIBERO-OBJECT stage trains in about
-# a minute on 2 cores, with the every-step loss on the new task's windows (up to 8 targets per window) and the
-# `cpu` pretraining's held fingers (12 steps, weight 3): without them a new bottle or carton is never grasped
-# (docs/lifelong.md).
+# steps and gradient clipping at 100. `cpu`: a larger batch, 10 epochs at 3e-4 (the `cpu` pretraining's rate; 5
+# epochs at 1e-4 left milk and orange juice at 0/10 through a front that can do them: docs/lifelong.md), the
+# every-step loss on the new task's windows (up to 8 targets per window) and the `cpu` pretraining's held
+# fingers (12 steps, weight 3).
 LIFELONG_PRESETS: dict[str, LifelongConfig] = {
     "paper": LifelongConfig(epochs=100, batch_size=10, warmup_steps=500, loss_steps="last"),
-    "cpu": LifelongConfig(epochs=5, gripper_hold_steps=12, gripper_hold_weight=3.0),
+    "cpu": LifelongConfig(epochs=10, lr=3e-4, gripper_hold_steps=12, gripper_hold_weight=3.0),
     "tiny": LifelongConfig(epochs=2, batch_size=8, warmup_steps=2),
 }
