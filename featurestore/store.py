@@ -619,6 +619,14 @@ class FeatureStore:
             [np.arange(s, s + n, dtype=np.int64) for s, n in zip(eps.start, eps.length, strict=True)]
         )
 
+    def task_of_steps(self) -> np.ndarray:
+        """[n_steps] int64: the task id of every global step of a committed episode, -1 elsewhere."""
+        task = np.full(self.n_steps, -1, dtype=np.int64)
+        eps = self.episodes()
+        for start, length, task_id in zip(eps.start, eps.length, eps.task_id, strict=True):
+            task[start : start + length] = task_id
+        return task
+
     def episode_of(self, steps: np.ndarray) -> np.ndarray:
         """Episode id of each global step; a step outside every committed episode is an ``InputError``."""
         steps = np.asarray(steps, dtype=np.int64)

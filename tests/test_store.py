@@ -59,6 +59,7 @@ def test_round_trip_and_index(url):
     assert reopened.steps_of(task_ids=[1]).tolist() == [8, 9, 10, 11]
     assert reopened.steps_of(episode_ids=[1]).tolist() == [5, 6, 7]
     assert reopened.steps_of().tolist() == list(range(12))
+    assert reopened.task_of_steps().tolist() == [0] * 8 + [1] * 4
 
 
 def test_windows_follow_padding_rule(tmp_path):

@@ -61,10 +61,7 @@ class StepData:
             raise InputError(f"store {store.url}: no committed episodes for task ids {task_ids}")
         self.windows = store.window_index(self.steps, window)  # [S, L] global rows
         episodes = store.episodes()
-        task_of_row = np.full(store.n_steps, -1, dtype=np.int64)
-        for start, length, task in zip(episodes.start, episodes.length, episodes.task_id, strict=True):
-            task_of_row[start : start + length] = task
-        self.task_of_row = torch.from_numpy(task_of_row)
+        self.task_of_row = torch.from_numpy(store.task_of_steps())
         names = SOURCES[self.kind]
         self.agentview, self.eye_in_hand = (store.load(n) for n in names)
         self.proprio = torch.from_numpy(store.load("proprio"))

@@ -75,10 +75,7 @@ class LatentWindows:
                     "pass --gripper-hold-steps 0"
                 )
             proprio_rows = torch.from_numpy(store.load("proprio"))
-            task_of_row = np.zeros(store.n_steps, dtype=np.int64)
-            for start, length, task in zip(episodes.start, episodes.length, episodes.task_id, strict=True):
-                task_of_row[start : start + length] = task
-            self.task_of_row = torch.from_numpy(task_of_row)
+            self.task_of_row = torch.from_numpy(store.task_of_steps())
         self.hold = GripperHold(store.load("actions"), episodes.start, proprio_rows)
 
     def actions(self, steps: np.ndarray) -> torch.Tensor:
