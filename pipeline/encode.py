@@ -34,7 +34,7 @@ import logging
 import os
 import re
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,6 +45,13 @@ from eval.render_lod import recorded_identity
 from featurestore.errors import InputError, require
 from featurestore.persist import file_sha256, to_dict
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, source_key
+from pipeline.cached_backbone import (
+    CachedEpisode,
+    FeatureReader,
+    describe,
+    find_cached,
+    open_backbone_stores,
+)
 from train.config import PROPRIO_PARTS, PROPRIO_WIDTH
 from train.protocols import DemoCounts
 
@@ -91,9 +98,14 @@ class EncodeConfig:
     scheduler: str | None = None
     # Demonstrations per base / lifelong task, the first N of each file (recorded in the store's ``demos``).
     demos: DemoCounts = DemoCounts()
+    # Latents only: backbone stores of the same frozen backbone whose features replace running it on the frames
+    # of the demos they hold (``pipeline.cached_backbone``).
+    backbone_stores: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         require(self.workers >= 0, "--workers", ">= 0", self.workers)
+        if self.backbone_stores and self.encoder.kind != "latents":
+            raise InputError(f"--backbone-store: only for --kind latents, not --kind {self.encoder.kind}")
 
 
 @dataclass(frozen=True)
@@ -105,6 +117,7 @@ class EpisodeJob:
     demo_key: str
     length: int
     language: np.ndarray  # [D_lang] frozen language feature of its task
+    cached: CachedEpisode | None = None  # its backbone features in a backbone store, if one holds them
 
 
 # ------------------------------------------------------------------------------------------- encoders
@@ -200,18 +213,41 @@ class StepEncoder:
         """One episode's observations -> the store's arrays for it, in batches of ``spec.batch`` frames."""
         import torch
 
+        def features(key: str, lo: int, hi: int) -> torch.Tensor:
+            return self.front.backbone_features(torch.from_numpy(np.ascontiguousarray(obs[key][lo:hi])))
+
+        proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=1)
+        return self._encode_batches(features, proprio, actions, language)
+
+    def encode_cached(self, cached: Mapping[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
+        """One episode's latents from its cached backbone features (``pipeline.cached_backbone``)."""
+        import torch
+
+        names = {"agentview_rgb": "backbone/agentview", "eye_in_hand_rgb": "backbone/eye_in_hand"}
+
+        def features(key: str, lo: int, hi: int) -> torch.Tensor:
+            return torch.from_numpy(np.asarray(cached[names[key]][lo:hi], dtype=np.float32))
+
+        return self._encode_batches(features, cached["proprio"], cached["actions"], language)
+
+    def _encode_batches(
+        self,
+        features: Callable[[str, int, int], Any],
+        proprio: np.ndarray,
+        actions: np.ndarray,
+        language: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        """``features(image_key, lo, hi)`` -> backbone features of frames lo..hi; fixed batch boundaries, so an
+        episode's bytes do not depend on what else the job encodes."""
+        import torch
+
         n = len(actions)
         out: dict[str, list[np.ndarray]] = {}
-        proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=1)
         with torch.no_grad():
             for lo in range(0, n, self.spec.batch):
                 hi = min(n, lo + self.spec.batch)
-                av = self.front.backbone_features(
-                    torch.from_numpy(np.ascontiguousarray(obs["agentview_rgb"][lo:hi]))
-                )
-                eih = self.front.backbone_features(
-                    torch.from_numpy(np.ascontiguousarray(obs["eye_in_hand_rgb"][lo:hi]))
-                )
+                av = features("agentview_rgb", lo, hi)
+                eih = features("eye_in_hand_rgb", lo, hi)
                 if self.spec.kind == "latents":
                     lang = torch.from_numpy(language).float().expand(hi - lo, -1)
                     tokens = self.front.tokens(av, eih, torch.from_numpy(proprio[lo:hi]), lang)
@@ -225,7 +261,7 @@ class StepEncoder:
                     out.setdefault(name, []).append(value)
         result = {name: np.concatenate(values) for name, values in out.items()}
         result["actions"] = np.asarray(actions, dtype=np.float32)
-        result["proprio"] = proprio
+        result["proprio"] = np.asarray(proprio, dtype=np.float32)
         return result
 
 
@@ -526,6 +562,12 @@ def prepare_store(
             )
         check_demo_format(store, record)
         check_demos(store, config.demos, tasks, selected)
+        recorded = tuple(store.attrs.get("encode", {}).get("backbone_stores", ()))
+        if recorded != config.backbone_stores:  # cached features are float16: the latents differ slightly
+            raise InputError(
+                f"--store {config.store}: encoded with --backbone-store {list(recorded) or 'none'}, this job "
+                f"with {list(config.backbone_stores) or 'none'}; pass the same, or delete the store to re-encode"
+            )
     else:
         store = FeatureStore.create(
             config.store,
@@ -603,10 +645,17 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     selected = select_demos(tasks, config.demos)  # refuses NaN/inf inputs before anything is written
     driver_encoder = StepEncoder(config.encoder)
     _WORKER_ENCODERS[config.encoder] = driver_encoder
+    # checked before the store is created: a refused --backbone-store leaves nothing behind
+    backbone_stores = open_backbone_stores(
+        config.backbone_stores,
+        driver_encoder.front.backbone_fingerprint(),
+        driver_encoder.front.backbone_feature_shape,
+    )
     store, jobs = prepare_store(config, driver_encoder, tasks, selected)
+    jobs, reader = _attach_cached(config.store, backbone_stores, store, jobs)
     total = sum(j.length for j in jobs)
     first_done, steps_after_first = None, 0
-    results = _results(config, jobs)
+    results = _results(config, jobs, driver_encoder, reader)
     with (
         tqdm(total=total, unit="step", desc="encode", disable=None if jobs else True) as bar,
         contextlib.closing(results),
@@ -632,8 +681,29 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     return store
 
 
-def _results(config: EncodeConfig, jobs: list[EpisodeJob]) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
-    """Encoded episodes as they finish: in the driver (``workers`` 0 or 1) or on a dask cluster."""
+def _attach_cached(
+    url: str, backbone_stores: list[FeatureStore], store: FeatureStore, jobs: list[EpisodeJob]
+) -> tuple[list[EpisodeJob], FeatureReader | None]:
+    """The jobs, each pointed at its cached backbone features where one of ``backbone_stores`` holds them."""
+    if not backbone_stores:
+        return jobs, None
+    cached = find_cached(
+        backbone_stores, store.sources, [(j.source_file, j.demo_key, j.length) for j in jobs]
+    )
+    log.info("store %s: %s", url, describe(cached))
+    jobs = [dataclasses.replace(j, cached=c) for j, c in zip(jobs, cached, strict=True)]
+    return jobs, FeatureReader(backbone_stores)
+
+
+def _results(
+    config: EncodeConfig, jobs: list[EpisodeJob], encoder: StepEncoder, reader: FeatureReader | None
+) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """Encoded episodes as they finish: those with cached features in the driver (only the head runs), then
+    the rest in the driver (``workers`` 0 or 1) or on a dask cluster."""
+    for job in jobs:
+        if job.cached is not None and reader is not None:
+            yield job.episode_id, encoder.encode_cached(reader.read(job.cached), job.language)
+    jobs = [job for job in jobs if job.cached is None]
     if not jobs:
         return
     if config.workers <= 1 and config.scheduler is None:

@@ -181,31 +181,16 @@ def plan_stages(config: RunConfig) -> list[Stage]:
     if config.state_inputs is not None:
         pretrain += ["--state-inputs", config.state_inputs]
     stages.append(Stage("pretrain", pretrain))
-    stages.append(
-        Stage(
-            "encode",
-            [
-                "encode",
-                "--kind",
-                "latents",
-                "--checkpoint",
-                checkpoint,
-                "--data",
-                data,
-                "--store",
-                store,
-                "--suite",
-                config.suite,
-                "--workers",
-                str(config.workers),
-                "--demos-lifelong",  # the count generated, or the protocol's from --data
-                "all" if lifelong_demos is None else str(lifelong_demos),
-            ],
-        )
-    )
     inputs = _input_store_stage(config, covered, checkpoint, data, lifelong_demos)
-    if inputs is not None:
+    if inputs is not None:  # before the latents: they reuse its cached features
         stages.append(inputs)
+    encode = ["encode", "--kind", "latents", "--checkpoint", checkpoint, "--data", data, "--store", store]
+    encode += ["--suite", config.suite, "--workers", str(config.workers)]
+    # the count generated, or the protocol's from --data
+    encode += ["--demos-lifelong", "all" if lifelong_demos is None else str(lifelong_demos)]
+    for backbone_store in _backbone_stores(config, pretrain_dir, inputs):
+        encode += ["--backbone-store", backbone_store]
+    stages.append(Stage("encode", encode))
     runs = []
     for algo in config.algos:
         for seed in config.seeds:
@@ -268,12 +253,25 @@ def _input_store_stage(
     if not any(get_algorithm(algo).trains_front for algo in config.algos):
         return None
     vision = preset(config.preset).vision
-    kind = "backbone" if vision.backbone == "efficientnet_lite0" or vision.lora_rank == 0 else "frames"
+    kind = "backbone" if vision.frozen else "frames"
     argv = ["encode", "--kind", kind, "--checkpoint", checkpoint, "--data", data]
     argv += ["--store", str(Path(config.out) / f"lifelong_{kind}.zarr"), "--suite", config.suite]
     argv += ["--workers", str(config.workers), "--tasks", _names(covered.lifelong)]
     argv += ["--demos-lifelong", "all" if lifelong_demos is None else str(lifelong_demos)]
     return Stage(f"encode:{kind}", argv)
+
+
+def _backbone_stores(config: RunConfig, pretrain_dir: Path, inputs: Stage | None) -> list[str]:
+    """The backbone stores the latents can reuse: pretraining's cache of the base tasks and the lifelong
+    tasks' input store, when the backbone is frozen (a LoRA backbone caches frames, not features)."""
+    from train.config import preset
+
+    if not preset(config.preset).vision.frozen:
+        return []
+    stores = [str(pretrain_dir / "backbone.zarr")]
+    if inputs is not None and inputs.name == "encode:backbone":
+        stores.append(_option(inputs.argv, "--store"))
+    return stores
 
 
 def _option(argv: list[str], flag: str) -> str:

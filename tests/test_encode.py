@@ -226,15 +226,21 @@ def test_sigkill_midway_then_rerun_is_bitwise_identical(latent_store, checkpoint
     assert tree_digest(target) == tree_digest(latent_store)
 
 
-def test_backbone_store_matches_backbone(checkpoint, short_demo_dir, tmp_path):
-    from pipeline.demos import open_demo_file
+@pytest.fixture(scope="module")
+def backbone_store(checkpoint, short_demo_dir, tmp_path_factory) -> Path:
     from pipeline.encode import run_encode
+
+    path = tmp_path_factory.mktemp("stores") / "backbone.zarr"
+    run_encode(encode_config("backbone", checkpoint, short_demo_dir, path))
+    return path
+
+
+def test_backbone_store_matches_backbone(checkpoint, backbone_store):
+    from pipeline.demos import open_demo_file
     from train.checkpoint import load_checkpoint
 
-    path = tmp_path / "backbone.zarr"
-    run_encode(encode_config("backbone", checkpoint, short_demo_dir, path))
     policy, _, _ = load_checkpoint(checkpoint)
-    store = FeatureStore.open(path, fingerprint=policy.front.backbone_fingerprint())
+    store = FeatureStore.open(backbone_store, fingerprint=policy.front.backbone_fingerprint())
     assert set(store.specs) == {"backbone/agentview", "backbone/eye_in_hand", "proprio", "actions"}
     assert verify(store) == []
     eps = store.episodes()
@@ -249,6 +255,52 @@ def test_backbone_store_matches_backbone(checkpoint, short_demo_dir, tmp_path):
     proprio = np.concatenate([demo.obs[k][:8] for k in ("joint_states", "gripper_states", "ee_pos")], axis=1)
     np.testing.assert_allclose(store.read("proprio", steps), proprio, rtol=1e-6)
     assert store.task_language.shape == (1, policy.front.language_dim)
+
+
+def test_latents_from_cached_backbone_features_match_the_frames_path(
+    latent_store, backbone_store, checkpoint, short_demo_dir, tmp_path, monkeypatch
+):
+    """With --backbone-store every episode takes its features from the cache (no frame is read) and gives the
+    latents of the frames path, up to the cache's float16; a resume with other stores, or a store that is not
+    backbone features, is refused before anything is written."""
+    import pipeline.encode as encode
+
+    def no_frames(*_):
+        raise AssertionError("a frame was read although the backbone store holds the episode")
+
+    monkeypatch.setattr(encode, "read_episode", no_frames)
+    path = tmp_path / "cached.zarr"
+    config = encode_config(
+        "latents", checkpoint, short_demo_dir, path, backbone_stores=(str(backbone_store),)
+    )
+    store = encode.run_encode(config)
+    assert verify(store) == [] and store.complete
+    assert store.attrs["encode"]["backbone_stores"] == [str(backbone_store)]
+    reference = FeatureStore.open(latent_store)
+    assert store.fingerprint == reference.fingerprint
+    steps = reference.steps_of()
+    np.testing.assert_array_equal(store.steps_of(), steps)
+    np.testing.assert_allclose(
+        store.read("latents", steps).astype(np.float32),
+        reference.read("latents", steps).astype(np.float32),
+        rtol=5e-3,
+        atol=5e-3,
+    )
+    for name in ("actions", "proprio"):
+        np.testing.assert_array_equal(store.read(name, steps), reference.read(name, steps))
+
+    before = tree_digest(path)
+    with pytest.raises(InputError, match="encoded with --backbone-store"):
+        encode.run_encode(encode_config("latents", checkpoint, short_demo_dir, path))
+    assert tree_digest(path) == before
+    other = tmp_path / "other.zarr"
+    with pytest.raises(InputError, match="--backbone-store .*not backbone features"):
+        encode.run_encode(
+            encode_config("latents", checkpoint, short_demo_dir, other, backbone_stores=(str(latent_store),))
+        )
+    assert not other.exists()
+    with pytest.raises(InputError, match="only for --kind latents"):
+        encode_config("backbone", checkpoint, short_demo_dir, other, backbone_stores=(str(backbone_store),))
 
 
 def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, short_demo_dir, tmp_path):

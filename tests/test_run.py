@@ -81,6 +81,11 @@ def _option(argv: list[str], flag: str) -> str | None:
     return argv[argv.index(flag) + 1] if flag in argv else None
 
 
+def _options(argv: list[str], flag: str) -> list[str]:
+    """Every value of a repeatable option."""
+    return [argv[i + 1] for i, arg in enumerate(argv) if arg == flag]
+
+
 def test_generated_goal_protocol_covers_the_tasks_with_a_scripted_expert():
     stages = {s.name: s.argv for s in plan_stages(RunConfig(suite="libero_goal", algos=("mlr",)))}
     protocol = get_protocol("libero_goal")
@@ -131,13 +136,21 @@ def test_lifelong_demo_count_is_generated_and_encoded_alike():
 
 def test_input_store_is_encoded_only_for_algorithms_that_train_the_front():
     """sequential and er train the front: one backbone store of the lifelong tasks' demos is encoded for
-    them (the counts the latent store has) and passed as their --input-store; mlr never sees it."""
-    frozen = [s.name for s in plan_stages(RunConfig(algos=("mlr", "sequential_frozen")))]
+    them (the counts the latent store has) and passed as their --input-store; mlr never sees it. The latents
+    reuse the cached features of pretraining's store and of that one (`--backbone-store`)."""
+    frozen = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr", "sequential_frozen")))}
     assert not any(name.startswith("encode:") for name in frozen)
+    assert _options(frozen["encode"], "--backbone-store") == ["runs/libero_object/pretrain/backbone.zarr"]
     stages = {s.name: s.argv for s in plan_stages(RunConfig(algos=("sequential", "er", "mlr")))}
     names = list(stages)
-    assert names.index("encode") < names.index("encode:backbone") < names.index("lifelong:sequential:seed0")
+    assert names.index("encode:backbone") < names.index("encode") < names.index("lifelong:sequential:seed0")
     encode = stages["encode:backbone"]
+    assert _options(stages["encode"], "--backbone-store") == [
+        "runs/libero_object/pretrain/backbone.zarr",
+        _option(encode, "--store"),
+    ]
+    paper = {s.name: s.argv for s in plan_stages(RunConfig(preset="paper", algos=("sequential", "mlr")))}
+    assert "--backbone-store" not in paper["encode"]  # a LoRA backbone caches frames, not features
     assert _option(encode, "--kind") == "backbone" and _option(encode, "--checkpoint").endswith("policy.pt")
     lifelong = [task_name(t) for t in get_protocol("libero_object").lifelong]
     assert _option(encode, "--tasks") == ",".join(lifelong)

@@ -42,6 +42,11 @@ class VisionConfig:
     lora_dropout: float = 0.0
     lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
 
+    @property
+    def frozen(self) -> bool:
+        """The backbone never trains (EfficientNet, or CLIP without LoRA): its features can be cached."""
+        return self.backbone == "efficientnet_lite0" or self.lora_rank == 0
+
 
 @dataclass
 class LanguageConfig:

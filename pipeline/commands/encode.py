@@ -35,6 +35,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers", type=int, default=None, help="worker processes (default: cores; 0 or 1: in this process)"
     )
+    parser.add_argument(
+        "--backbone-store",
+        action="append",
+        default=[],
+        help="--kind latents: a backbone store of the same frozen backbone (e.g. pretraining's RUN/backbone.zarr) "
+        "whose cached features are used for the demos it holds, instead of running the backbone on their frames "
+        "(repeatable)",
+    )
     parser.add_argument("--scheduler", help="dask scheduler address (default: a LocalCluster)")
     parser.add_argument("--batch", type=int, default=32, help="frames per encoder call")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per worker")
@@ -103,5 +111,6 @@ def _encode(args: argparse.Namespace, demos: DemoCounts, tasks: tuple[str, ...])
         workers=default_workers() if args.workers is None else args.workers,
         scheduler=args.scheduler,
         demos=demos,
+        backbone_stores=tuple(args.backbone_store),
     )
     return run_encode(config)

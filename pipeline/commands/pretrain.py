@@ -149,7 +149,7 @@ def main(args: argparse.Namespace) -> int:
         raise InputError(
             f"{out / CHECKPOINT_NAME} exists: pass --resume to continue it or choose another --out"
         )
-    frozen = config.vision.backbone == "efficientnet_lite0" or config.vision.lora_rank == 0
+    frozen = config.vision.frozen
     store_path = args.store or str(out / ("backbone.zarr" if frozen else "frames.zarr"))
     if frozen:
         from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
