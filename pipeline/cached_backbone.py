@@ -71,7 +71,8 @@ def find_cached(
             eps.source_file, eps.demo_key, eps.start, eps.length, strict=True
         ):
             ident = source_key(str(file), str(key))
-            if ident not in found and recorded.get(ident[0]) == current.get(ident[0]) is not None:
+            digest = current.get(ident[0])
+            if ident not in found and digest is not None and recorded.get(ident[0]) == digest:
                 found[ident] = CachedEpisode(store.url, int(start), int(length))
     out: list[CachedEpisode | None] = []
     for file, key, length in wanted:
@@ -94,5 +95,6 @@ class FeatureReader:
 
 
 def describe(cached: Sequence[CachedEpisode | None]) -> str:
+    """A log line's count of the episodes that use cached features."""
     hits = sum(c is not None for c in cached)
     return f"{hits} of {len(cached)} episodes from cached backbone features"

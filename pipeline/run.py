@@ -33,6 +33,25 @@ class StageFailed(Exception):
         self.code = code
 
 
+@dataclass(frozen=True)
+class RunScale:
+    """A named size of the generated-data job: what it costs and how finely it measures."""
+
+    demos_base: int  # generated demos per base task
+    demos_lifelong: int  # generated (and trained-on) demos per lifelong task
+    pretrain_epochs: int | None  # None: the preset's
+    episodes: int  # eval episodes per (stage, task)
+
+
+#: ``hour``: the default, sized to end within an hour on 2 cores (README "Main job: sizes and times");
+#: ``comparison``: the policy that does the base tasks (the `cpu` preset's 24 epochs on 20 demos per base task,
+#: docs/policy.md), the paper's 10 demos per lifelong task, 10 episodes per cell (several hours on 2 cores).
+RUN_SCALES = {
+    "hour": RunScale(demos_base=10, demos_lifelong=5, pretrain_epochs=10, episodes=1),
+    "comparison": RunScale(demos_base=20, demos_lifelong=10, pretrain_epochs=None, episodes=10),
+}
+
+
 @dataclass
 class RunConfig:
     """Everything `pipeline run` needs; saved to OUT/run_config.json."""
@@ -45,17 +64,19 @@ class RunConfig:
     seeds: tuple[int, ...] = (0,)
     out: str = "runs/libero_object"
     data: str | None = None  # official or pre-generated demos; None: generate into OUT/demos
+    # The named size (RUN_SCALES) that every sizing option below left at None takes its value from.
+    scale: str = "hour"
     # Generated demos per base task; pretraining and the store use every demo of a base task (the protocol's).
-    demos_per_base_task: int = 10
+    demos_per_base_task: int | None = None
     # Demos per lifelong task: generated, and the first N of each file encoded for the lifelong stages.
-    # None: GENERATED_LIFELONG_DEMOS when generating, the protocol's (the paper's 10) with --data.
+    # None: the scale's when generating, the protocol's (the paper's 10) with --data.
     demos_per_lifelong_task: int | None = None
     demo_tasks: str = "all"
     workers: int = 2
-    episodes: int | None = None  # eval episodes per (stage, task); None: the preset's (EVAL_EPISODES)
+    episodes: int | None = None  # eval episodes per (stage, task); None: the scale's (paper preset: 20)
     clip: str | None = None  # CLIP checkpoint (local directory or cached hub id) for the paper preset
     max_steps: int | None = None
-    pretrain_epochs: int | None = None
+    pretrain_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
     # Pretraining's --state-inputs (None: the preset's); LeRobot LIBERO data has no joint angles (docs/lerobot.md).
     state_inputs: str | None = None
     lifelong_epochs: int | None = None
@@ -68,6 +89,8 @@ class RunConfig:
         from train.lifelong.config import LIFELONG_PRESETS
 
         get_protocol(self.suite)  # InputError naming --suite
+        if self.scale not in RUN_SCALES:
+            raise InputError(f"--scale: unknown size {self.scale!r}; choose one of {sorted(RUN_SCALES)}")
         if self.preset not in PRESETS or self.preset not in LIFELONG_PRESETS:
             choices = sorted(set(PRESETS) & set(LIFELONG_PRESETS))
             raise InputError(f"--preset: unknown preset {self.preset!r}; choose one of {choices}")
@@ -78,7 +101,7 @@ class RunConfig:
         require(len(self.seeds) > 0, "--seeds", "a comma list of seeds", ",".join(map(str, self.seeds)))
         for seed in self.seeds:
             require(seed >= 0, "--seeds", ">= 0", seed)
-        DemoCounts(self.demos_per_base_task, self.demos_per_lifelong_task)  # InputError naming a bad count
+        DemoCounts(self.base_demos(), self.demos_per_lifelong_task)  # InputError naming a bad count
         require(self.workers >= 1, "--workers", ">= 1", self.workers)
         for option, value in (
             ("--episodes", self.episodes),
@@ -101,21 +124,33 @@ class RunConfig:
                 self.state_inputs,
             )
 
+    @property
+    def sizes(self) -> RunScale:
+        return RUN_SCALES[self.scale]
+
     def eval_episodes(self) -> int:
-        return self.episodes if self.episodes is not None else EVAL_EPISODES.get(self.preset, 1)
+        if self.episodes is not None:
+            return self.episodes
+        return PAPER_EVAL_EPISODES if self.preset == "paper" else self.sizes.episodes
+
+    def base_demos(self) -> int:
+        """Generated demos per base task."""
+        return self.demos_per_base_task if self.demos_per_base_task is not None else self.sizes.demos_base
 
     def lifelong_demos(self) -> int | None:
         """Demos per lifelong task (None: every demo of the file)."""
         if self.demos_per_lifelong_task is not None:
             return self.demos_per_lifelong_task
-        return GENERATED_LIFELONG_DEMOS if self.data is None else get_protocol(self.suite).demos.lifelong
+        return self.sizes.demos_lifelong if self.data is None else get_protocol(self.suite).demos.lifelong
+
+    def pretraining_epochs(self) -> int | None:
+        """Pretraining's --epochs (None: the preset's); a scale sizes the `cpu` preset's only."""
+        if self.pretrain_epochs is not None or self.preset != "cpu":
+            return self.pretrain_epochs
+        return self.sizes.pretrain_epochs
 
 
-# Generated demos per lifelong task by default: sized so the cpu default fits an hour on 2 cores (README "Main
-# job: sizes and times"), with demos_per_base_task's 10.
-GENERATED_LIFELONG_DEMOS = 5
-# cpu: one episode per cell keeps the default main job within an hour on 2 cores; paper: Sec. 4 (20 episodes).
-EVAL_EPISODES = {"cpu": 1, "paper": 20, "tiny": 1}
+PAPER_EVAL_EPISODES = 20  # paper Sec. 4
 
 
 @dataclass(frozen=True)
@@ -147,7 +182,7 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                     "--out",
                     data,
                     "--per-task",
-                    str(config.demos_per_base_task),
+                    str(config.base_demos()),
                     "--per-task-lifelong",
                     str(lifelong_demos),
                     "--workers",
@@ -174,8 +209,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
     ]
     if covered.base != protocol.base:
         pretrain += ["--tasks", _names(covered.base)]
-    if config.pretrain_epochs is not None:
-        pretrain += ["--epochs", str(config.pretrain_epochs)]
+    if (epochs := config.pretraining_epochs()) is not None:
+        pretrain += ["--epochs", str(epochs)]
     if config.clip is not None:
         pretrain += ["--clip", config.clip]
     if config.state_inputs is not None:
@@ -214,6 +249,10 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                 str(seed),
                 "--data",
                 data,
+                # a lifelong stage runs alone: one torch thread per core (1.34x at 2, measured; pretraining
+                # gained nothing from a second thread, so it keeps its one)
+                "--threads",
+                str(config.workers),
             ]
             if inputs is not None and get_algorithm(algo).trains_front:
                 lifelong += ["--input-store", _option(inputs.argv, "--store")]

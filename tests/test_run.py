@@ -71,6 +71,32 @@ def test_paper_preset_takes_clip_and_twenty_episodes_cpu_one():
     assert "--clip" not in cpu["pretrain"]
 
 
+def test_scales_size_generated_cpu_runs_and_explicit_options_win():
+    """`hour` (the default) and `comparison` set the demo counts, the cpu pretraining epochs and the episodes;
+    an explicit option overrides its scale; other presets keep their own epochs."""
+
+    def planned(**kw) -> dict[str, list[str]]:
+        return {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), **kw))}
+
+    for scale, (base, lifelong, epochs, episodes) in {
+        "hour": ("10", "5", "10", "1"),
+        "comparison": ("20", "10", None, "10"),
+    }.items():
+        stages = planned(scale=scale)
+        assert _option(stages["demos"], "--per-task") == base
+        assert _option(stages["demos"], "--per-task-lifelong") == lifelong
+        assert _option(stages["encode"], "--demos-lifelong") == lifelong
+        assert _option(stages["pretrain"], "--epochs") == epochs  # None: the cpu preset's 24
+        assert _option(stages["eval:mlr_seed0"], "--episodes") == episodes
+    explicit = planned(scale="comparison", demos_per_base_task=3, pretrain_epochs=2, episodes=4)
+    assert _option(explicit["demos"], "--per-task") == "3"
+    assert _option(explicit["pretrain"], "--epochs") == "2"
+    assert _option(explicit["eval:mlr_seed0"], "--episodes") == "4"
+    assert _option(planned(preset="tiny")["pretrain"], "--epochs") is None
+    with pytest.raises(InputError, match="--scale: unknown size 'day'"):
+        RunConfig(scale="day")
+
+
 def test_clip_flag_needs_a_clip_preset(tmp_path, capsys):
     argv = ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--clip", "/models/clip"]
     assert cli.main(argv) == 2

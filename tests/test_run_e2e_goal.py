@@ -21,7 +21,8 @@ def test_generated_goal_protocol_runs_the_chosen_tasks_and_names_the_ones_left_o
     out = tmp_path / "goal"
     argv = ["run", "--suite", "libero_goal", "--preset", "tiny", "--demos-base", "1", "--demos-lifelong", "1"]
     argv += ["--tasks", "1,6,8", "--algos", "mlr", "--episodes", "1", "--max-steps", str(MAX_STEPS)]
-    run_cli([*argv, "--workers", "2"], out)
+    # one worker: no pool or cluster start-ups (test_rollout and test_encode cover those)
+    run_cli([*argv, "--workers", "1"], out)
     goal = get_protocol("libero_goal")
     names = {t.index: task_name(t) for t in goal.base + goal.lifelong}
     assert pretrained_checkpoint(out)["meta"]["task_names"] == [names[1]]

@@ -292,15 +292,16 @@ def _paper() -> PolicyConfig:
 
 
 def _cpu() -> PolicyConfig:
-    # Sized for 2 CPU cores: 10 x 100 batches of 64 windows with the every-step loss (8 targets per window) in
-    # ~8 minutes; GPT-2 blocks with a 2E-wide MLP cost 0.6x the standard 4E (measured). docs/policy.md has the
-    # closed-loop success this reaches.
+    # Sized for 2 CPU cores: 24 x 100 batches of 64 windows with the every-step loss (8 targets per window);
+    # on 20 generated demos per base task that solves 56/60 base-task episodes (16 epochs: 51/60), docs/policy.md,
+    # which also has the measured time. GPT-2 blocks with a 2E-wide MLP cost 0.6x the standard 4E (measured).
+    # `pipeline run`'s default "hour" scale trains 10 epochs (pipeline.run.RUN_SCALES).
     return PolicyConfig(
         name="cpu",
         decoder=DecoderConfig(layers=4, heads=4, dropout=0.15, mlp_ratio=2),
         train=TrainConfig(
             batch_size=64,
-            epochs=10,
+            epochs=24,
             lr=3e-4,
             weight_decay=0.01,
             warmup_steps=100,

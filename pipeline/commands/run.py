@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipeline.run import GENERATED_LIFELONG_DEMOS, RunConfig, StageFailed, run_pipeline
+from pipeline.run import RUN_SCALES, RunConfig, StageFailed, run_pipeline
 
 
 def _csv(kind):
@@ -32,14 +32,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="output directory (default runs/<suite>)")
     parser.add_argument("--data", help="use these demos (e.g. official LIBERO files) instead of generating")
     parser.add_argument(
-        "--demos-base", type=int, default=RunConfig.demos_per_base_task, help="generated demos per base task"
+        "--scale",
+        choices=sorted(RUN_SCALES),
+        default=RunConfig.scale,
+        help="named size of the run, the defaults of --demos-base, --demos-lifelong, --pretrain-epochs and "
+        "--episodes: "
+        + "; ".join(
+            f"{name}: {s.demos_base}/{s.demos_lifelong} demos per base/lifelong task, "
+            f"{s.pretrain_epochs or 'the preset default'} pretraining epochs (cpu), {s.episodes} episodes per cell"
+            for name, s in RUN_SCALES.items()
+        )
+        + f" (default {RunConfig.scale})",
     )
+    parser.add_argument("--demos-base", type=int, help="generated demos per base task (default: the scale's)")
     parser.add_argument(
         "--demos-lifelong",
         type=int,
-        default=RunConfig.demos_per_lifelong_task,
-        help="demos per lifelong task: generated, and the first N of each file trained on (default "
-        f"{GENERATED_LIFELONG_DEMOS} generated; with --data the protocol's, the paper's 10)",
+        help="demos per lifelong task: generated, and the first N of each file trained on (default: the "
+        "scale's; with --data the protocol's, the paper's 10)",
     )
     parser.add_argument(
         "--tasks",
@@ -51,13 +61,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--episodes",
         type=int,
-        help="eval episodes per task and stage (default: 1 for cpu, 20 for paper)",
+        help="eval episodes per task and stage (default: the scale's; 20 for --preset paper)",
     )
     parser.add_argument(
         "--clip", help="CLIP model (local directory or cached hub id) for --preset paper; never downloads"
     )
     parser.add_argument("--max-steps", type=int, help="eval episode step limit (default per suite)")
-    parser.add_argument("--pretrain-epochs", type=int)
+    parser.add_argument(
+        "--pretrain-epochs",
+        type=int,
+        help="pretraining epochs (default: the scale's for --preset cpu, else the preset's)",
+    )
     parser.add_argument(
         "--state-inputs",
         help="pretraining's --state-inputs (LeRobot LIBERO data, no joint angles: gripper_states,ee_pos)",
@@ -87,6 +101,7 @@ def run_config(args: argparse.Namespace) -> RunConfig:
         seeds=args.seeds,
         out=args.out or f"runs/{args.suite}",
         data=args.data,
+        scale=args.scale,
         demos_per_base_task=args.demos_base,
         demos_per_lifelong_task=args.demos_lifelong,
         demo_tasks=args.tasks,
