@@ -17,8 +17,9 @@ import numpy as np
 
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore, source_key
+from train.config import FRONT_INPUT_ARRAYS
 
-FEATURE_ARRAYS = ("backbone/agentview", "backbone/eye_in_hand")
+FEATURE_ARRAYS = FRONT_INPUT_ARRAYS["backbone"]  # agent view, eye in hand
 
 
 @dataclass(frozen=True)

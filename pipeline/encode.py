@@ -46,6 +46,7 @@ from featurestore.errors import InputError, require
 from featurestore.persist import file_sha256, to_dict
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, source_key
 from pipeline.cached_backbone import (
+    FEATURE_ARRAYS,
     CachedEpisode,
     FeatureReader,
     describe,
@@ -223,7 +224,7 @@ class StepEncoder:
         """One episode's latents from its cached backbone features (``pipeline.cached_backbone``)."""
         import torch
 
-        names = {"agentview_rgb": "backbone/agentview", "eye_in_hand_rgb": "backbone/eye_in_hand"}
+        names = dict(zip(IMAGE_KEYS, FEATURE_ARRAYS, strict=True))
 
         def features(key: str, lo: int, hi: int) -> torch.Tensor:
             return torch.from_numpy(np.asarray(cached[names[key]][lo:hi], dtype=np.float32))
@@ -683,10 +684,10 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
 
 def _attach_cached(
     url: str, backbone_stores: list[FeatureStore], store: FeatureStore, jobs: list[EpisodeJob]
-) -> tuple[list[EpisodeJob], FeatureReader | None]:
+) -> tuple[list[EpisodeJob], FeatureReader]:
     """The jobs, each pointed at its cached backbone features where one of ``backbone_stores`` holds them."""
     if not backbone_stores:
-        return jobs, None
+        return jobs, FeatureReader([])
     cached = find_cached(
         backbone_stores, store.sources, [(j.source_file, j.demo_key, j.length) for j in jobs]
     )
@@ -696,12 +697,12 @@ def _attach_cached(
 
 
 def _results(
-    config: EncodeConfig, jobs: list[EpisodeJob], encoder: StepEncoder, reader: FeatureReader | None
+    config: EncodeConfig, jobs: list[EpisodeJob], encoder: StepEncoder, reader: FeatureReader
 ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     """Encoded episodes as they finish: those with cached features in the driver (only the head runs), then
     the rest in the driver (``workers`` 0 or 1) or on a dask cluster."""
     for job in jobs:
-        if job.cached is not None and reader is not None:
+        if job.cached is not None:
             yield job.episode_id, encoder.encode_cached(reader.read(job.cached), job.language)
     jobs = [job for job in jobs if job.cached is None]
     if not jobs:

@@ -303,12 +303,13 @@ def _input_store_stage(
 def _backbone_stores(config: RunConfig, pretrain_dir: Path, inputs: Stage | None) -> list[str]:
     """The backbone stores the latents can reuse: pretraining's cache of the base tasks and the lifelong
     tasks' input store, when the backbone is frozen (a LoRA backbone caches frames, not features)."""
+    from pipeline.commands.pretrain import default_step_store
     from train.config import preset
 
     if not preset(config.preset).vision.frozen:
         return []
-    stores = [str(pretrain_dir / "backbone.zarr")]
-    if inputs is not None and inputs.name == "encode:backbone":
+    stores = [str(default_step_store(pretrain_dir, frozen_backbone=True))]
+    if inputs is not None:  # a frozen backbone's input store is backbone features too
         stores.append(_option(inputs.argv, "--store"))
     return stores
 

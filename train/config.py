@@ -74,6 +74,11 @@ SAMPLED_ACT_MODES = ("sample", "mode_sample")
 #: gripper's position in the world frame) came last, so the first 9 columns are those of older stores.
 PROPRIO_PARTS = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3}
 PROPRIO_WIDTH = sum(PROPRIO_PARTS.values())
+#: The front's per-camera inputs (agent view, eye in hand) in a store of each kind that feeds it.
+FRONT_INPUT_ARRAYS = {
+    "backbone": ("backbone/agentview", "backbone/eye_in_hand"),
+    "frames": ("frames/agentview", "frames/eye_in_hand"),
+}
 #: The state token's parts before ``state.inputs`` existed (fingerprints omit ``inputs`` when it is this).
 JOINTS_AND_GRIPPER = ("joint_states", "gripper_states")
 

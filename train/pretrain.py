@@ -25,16 +25,12 @@ import torch
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore, target_steps
 from train.checkpoint import load_checkpoint, save_checkpoint
-from train.config import PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig
+from train.config import FRONT_INPUT_ARRAYS, PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig
 from train.gripper_hold import GripperHold
 from train.policy import NUM_TOKENS, Policy
 
 log = logging.getLogger(__name__)
 
-SOURCES = {
-    "backbone": ("backbone/agentview", "backbone/eye_in_hand"),
-    "frames": ("frames/agentview", "frames/eye_in_hand"),
-}
 CHECKPOINT_NAME = "policy.pt"
 
 
@@ -50,10 +46,12 @@ class StepData:
     """The base tasks' steps of a store held in RAM, and the front's inputs for any set of them."""
 
     def __init__(self, store: FeatureStore, task_ids: list[int], window: int) -> None:
-        self.kind = next((k for k, names in SOURCES.items() if all(n in store.specs for n in names)), None)
+        self.kind = next(
+            (k for k, names in FRONT_INPUT_ARRAYS.items() if all(n in store.specs for n in names)), None
+        )
         if self.kind is None or not {"proprio", "actions"} <= set(store.specs):
             raise InputError(
-                f"store {store.url}: needs proprio, actions and {SOURCES['backbone']} or {SOURCES['frames']}; "
+                f"store {store.url}: needs proprio, actions and {FRONT_INPUT_ARRAYS['backbone']} or {FRONT_INPUT_ARRAYS['frames']}; "
                 f"has {sorted(store.specs)}"
             )
         self.steps = store.steps_of(task_ids=task_ids)
@@ -62,7 +60,7 @@ class StepData:
         self.windows = store.window_index(self.steps, window)  # [S, L] global rows
         episodes = store.episodes()
         self.task_of_row = torch.from_numpy(store.task_of_steps())
-        names = SOURCES[self.kind]
+        names = FRONT_INPUT_ARRAYS[self.kind]
         self.agentview, self.eye_in_hand = (store.load(n) for n in names)
         self.proprio = torch.from_numpy(store.load("proprio"))
         self.actions = torch.from_numpy(store.load("actions"))

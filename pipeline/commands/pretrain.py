@@ -149,9 +149,8 @@ def main(args: argparse.Namespace) -> int:
         raise InputError(
             f"{out / CHECKPOINT_NAME} exists: pass --resume to continue it or choose another --out"
         )
-    frozen = config.vision.frozen
-    store_path = args.store or str(out / ("backbone.zarr" if frozen else "frames.zarr"))
-    if frozen:
+    store_path = args.store or str(default_step_store(out, config.vision.frozen))
+    if config.vision.frozen:
         from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
 
         workers = default_workers() if args.workers is None else args.workers
@@ -185,6 +184,12 @@ def main(args: argparse.Namespace) -> int:
         f"training wall time {result.wall_s:.0f} s; loss curve {out / 'loss.png'}"
     )
     return 0
+
+
+def default_step_store(out: Path, frozen_backbone: bool) -> Path:
+    """Pretraining's step store in its run directory: cached backbone features of a frozen backbone, else the
+    frames a LoRA backbone reads."""
+    return out / ("backbone.zarr" if frozen_backbone else "frames.zarr")
 
 
 def _base_task(wanted: str, base: list[str]) -> str:
