@@ -43,18 +43,27 @@ def run_dir(run_args: list[str]) -> Path:
 
 
 def table(out_dir: Path) -> list[str]:
-    """Markdown rows of the run's recorded stages, in the order the run plans them."""
+    """Markdown rows of the run's recorded stages, in the order the run plans them: when each started and
+    ended (minutes from the first start; stages overlap where the run ran them side by side) and its wall
+    time. The total is the span from the first start to the last end."""
     progress = json.loads((out_dir / PROGRESS_FILE).read_text())
     config = from_dict(RunConfig, json.loads((out_dir / "run_config.json").read_text()))
     order = [s.name for s in plan_stages(config) if s.name in progress]
-    total = sum(v["seconds"] for v in progress.values())
-    lines = ["| stage | wall time (s) | minutes | share |", "|---|---:|---:|---:|"]
+    timed = all("started" in progress[name] for name in order)
+    t0 = min(progress[name]["started"] for name in order) if timed else 0.0
+    lines = ["| stage | start (min) | end (min) | wall time (s) |", "|---|---:|---:|---:|"]
     for name in order:
         v = progress[name]
-        lines.append(
-            f"| {name} | {v['seconds']:.0f} | {v['seconds'] / 60:.1f} | {v['seconds'] / total:.0%} |"
-        )
-    lines.append(f"| **total** | **{total:.0f}** | **{total / 60:.1f}** | 100% |")
+        span = f"{(v['started'] - t0) / 60:.1f} | {(v['ended'] - t0) / 60:.1f}" if timed else "- | -"
+        lines.append(f"| {name} | {span} | {v['seconds']:.0f} |")
+    total = (
+        max(progress[n]["ended"] for n in order) - t0
+        if timed
+        else sum(v["seconds"] for v in progress.values())
+    )
+    summed = sum(progress[n]["seconds"] for n in order)
+    lines.append(f"| **total (first start to last end)** | | **{total / 60:.1f}** | **{total:.0f}** |")
+    lines.append(f"| sum of the stages' wall times | | | {summed:.0f} |")
     return lines
 
 

@@ -23,8 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from featurestore.errors import InputError, file_in_the_way
-from featurestore.processes import exit_code, interrupts, signal_name, stop_children
+from featurestore.processes import die_with_parent, exit_code, interrupts, signal_name, stop_children
 from pipeline import commands
+from pipeline.stage_runner import DIE_WITH_PARENT_ENV
 
 #: How many ``run_command`` calls are active in this process (`pipeline run` calls ``main`` for each stage).
 _depth = 0
@@ -80,7 +81,11 @@ def _version() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if parent := os.environ.pop(DIE_WITH_PARENT_ENV, None):  # a stage of `pipeline run`: die with the run
+        die_with_parent(int(parent))
     args = build_parser().parse_args(argv)
+    if not sys.stderr.isatty():  # transformers' "Loading weights" bars would fill a log file (read at import)
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

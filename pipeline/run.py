@@ -1,36 +1,29 @@
 """`pipeline run`: demos -> pretrain -> encode -> lifelong (per algorithm and seed) -> eval -> report.
 
-Each stage is the corresponding `pipeline` subcommand, called in-process with arguments derived from one
-``RunConfig``; each stage resumes on its own when interrupted. ``OUT/progress.json`` records finished stages with
-the exact arguments and wall time, so a re-run skips them. An OUT made with other settings is refused, except
-for other algorithms or seeds, which only add runs.
+Each stage is the corresponding `pipeline` subcommand, run as a subprocess (``pipeline.stage_runner``) with
+arguments derived from one ``RunConfig``; stages that do not depend on each other run side by side, up to
+``--workers`` at once. Each stage resumes on its own when interrupted. ``OUT/progress.json`` records finished
+stages with the exact arguments and wall time, so a re-run skips them. An OUT made with other settings is
+refused, except for other algorithms or seeds, which only add runs.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
+from pipeline.stage_runner import Launcher, Stage, launch_subprocess, run_stages
 from train.lifelong.algorithms import ALGORITHMS, get_algorithm
 from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
 
 log = logging.getLogger(__name__)
 
 PROGRESS_FILE = "progress.json"
-
-
-class StageFailed(Exception):
-    """A stage's command exited non-zero (it has printed why); `pipeline run` exits with the same code."""
-
-    def __init__(self, stage: str, code: int) -> None:
-        super().__init__(f"stage {stage} failed (exit {code}); fix the cause and re-run to resume")
-        self.code = code
 
 
 @dataclass(frozen=True)
@@ -40,6 +33,7 @@ class RunScale:
     demos_base: int  # generated demos per base task
     demos_lifelong: int  # generated (and trained-on) demos per lifelong task
     pretrain_epochs: int | None  # None: the preset's
+    lifelong_epochs: int | None  # epochs per lifelong stage; None: the preset's
     episodes: int  # eval episodes per (stage, task)
 
 
@@ -47,8 +41,10 @@ class RunScale:
 #: ``comparison``: the policy that does the base tasks (the `cpu` preset's 24 epochs on 20 demos per base task,
 #: docs/policy.md), the paper's 10 demos per lifelong task, 10 episodes per cell (several hours on 2 cores).
 RUN_SCALES = {
-    "hour": RunScale(demos_base=10, demos_lifelong=5, pretrain_epochs=10, episodes=1),
-    "comparison": RunScale(demos_base=20, demos_lifelong=10, pretrain_epochs=None, episodes=10),
+    "hour": RunScale(demos_base=10, demos_lifelong=10, pretrain_epochs=16, lifelong_epochs=5, episodes=1),
+    "comparison": RunScale(
+        demos_base=20, demos_lifelong=10, pretrain_epochs=None, lifelong_epochs=None, episodes=10
+    ),
 }
 
 
@@ -79,7 +75,7 @@ class RunConfig:
     pretrain_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
     # Pretraining's --state-inputs (None: the preset's); LeRobot LIBERO data has no joint angles (docs/lerobot.md).
     state_inputs: str | None = None
-    lifelong_epochs: int | None = None
+    lifelong_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
     stages: int | None = None
     eval_base: bool = False
 
@@ -149,18 +145,21 @@ class RunConfig:
             return self.pretrain_epochs
         return self.sizes.pretrain_epochs
 
+    def lifelong_stage_epochs(self) -> int | None:
+        """Lifelong --epochs (None: the preset's); a scale sizes the `cpu` preset's only."""
+        if self.lifelong_epochs is not None or self.preset != "cpu":
+            return self.lifelong_epochs
+        return self.sizes.lifelong_epochs
+
 
 PAPER_EVAL_EPISODES = 20  # paper Sec. 4
 
 
-@dataclass(frozen=True)
-class Stage:
-    name: str
-    argv: list[str]
-
-
 def plan_stages(config: RunConfig) -> list[Stage]:
-    """The ordered subcommand invocations of a run."""
+    """The run's subcommand invocations, in order, with what each must wait for. With ``--workers 2`` or
+    more, what needs no trained policy (the lifelong tasks' demos and their backbone store) runs beside
+    pretraining, whose training loop uses one core, and the lifelong runs and their evaluations run side by
+    side, one core each."""
     protocol, covered = covered_protocol(config)
     out = Path(config.out)
     data = config.data or str(out / "demos")
@@ -168,28 +167,25 @@ def plan_stages(config: RunConfig) -> list[Stage]:
     checkpoint = str(pretrain_dir / "policy.pt")
     store = str(out / "latents.zarr")
     lifelong_demos = config.lifelong_demos()
+    side_workers = max(1, config.workers - 1)  # beside pretraining's one training core
+    # one core per run while several runs share the machine, all of them for a single run
+    run_cores = max(1, config.workers // min(config.workers, len(config.algos) * len(config.seeds)))
     stages = []
     if config.data is None:
+        generate = ["demos", "--suite", config.suite, "--out", data, "--seed", "0"]
         stages.append(
             Stage(
                 "demos",
-                [
-                    "demos",
-                    "--suite",
-                    config.suite,
-                    "--tasks",
-                    config.demo_tasks,
-                    "--out",
-                    data,
-                    "--per-task",
-                    str(config.base_demos()),
-                    "--per-task-lifelong",
-                    str(lifelong_demos),
-                    "--workers",
-                    str(config.workers),
-                    "--seed",
-                    "0",
-                ],
+                [*generate, "--tasks", _names(covered.base), "--per-task", str(config.base_demos())]
+                + ["--workers", str(config.workers)],
+            )
+        )
+        stages.append(
+            Stage(
+                "demos:lifelong",
+                [*generate, "--tasks", _names(covered.lifelong), "--per-task", str(lifelong_demos)]
+                + ["--workers", str(side_workers)],
+                after=("demos",),
             )
         )
     pretrain = [
@@ -215,8 +211,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         pretrain += ["--clip", config.clip]
     if config.state_inputs is not None:
         pretrain += ["--state-inputs", config.state_inputs]
-    stages.append(Stage("pretrain", pretrain))
-    inputs = _input_store_stage(config, covered, checkpoint, data, lifelong_demos)
+    stages.append(Stage("pretrain", pretrain, after=("demos",)))
+    inputs = _input_store_stage(config, covered, data, lifelong_demos, side_workers)
     if inputs is not None:  # before the latents: they reuse its cached features
         stages.append(inputs)
     encode = ["encode", "--kind", "latents", "--checkpoint", checkpoint, "--data", data, "--store", store]
@@ -225,7 +221,8 @@ def plan_stages(config: RunConfig) -> list[Stage]:
     encode += ["--demos-lifelong", "all" if lifelong_demos is None else str(lifelong_demos)]
     for backbone_store in _backbone_stores(config, pretrain_dir, inputs):
         encode += ["--backbone-store", backbone_store]
-    stages.append(Stage("encode", encode))
+    encode_after = ("pretrain", "demos:lifelong") + ((inputs.name,) if inputs is not None else ())
+    stages.append(Stage("encode", encode, after=encode_after))
     runs = []
     for algo in config.algos:
         for seed in config.seeds:
@@ -249,21 +246,19 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                 str(seed),
                 "--data",
                 data,
-                # a lifelong stage runs alone: one torch thread per core (1.34x at 2, measured; pretraining
-                # gained nothing from a second thread, so it keeps its one)
                 "--threads",
-                str(config.workers),
+                str(run_cores),
             ]
             if inputs is not None and get_algorithm(algo).trains_front:
                 lifelong += ["--input-store", _option(inputs.argv, "--store")]
             if covered != protocol:
                 lifelong += ["--tasks", _names(covered.base + covered.lifelong)]
-            if config.lifelong_epochs is not None:
-                lifelong += ["--epochs", str(config.lifelong_epochs)]
+            if (epochs := config.lifelong_stage_epochs()) is not None:
+                lifelong += ["--epochs", str(epochs)]
             if config.stages is not None:
                 lifelong += ["--stages", str(config.stages)]
-            stages.append(Stage(f"lifelong:{algo}:seed{seed}", lifelong))
-    for run in runs:
+            stages.append(Stage(f"lifelong:{algo}:seed{seed}", lifelong, after=("encode",)))
+    for run, trained in zip(runs, [s.name for s in stages if s.name.startswith("lifelong:")], strict=True):
         evaluate = [
             "eval",
             "--run",
@@ -271,33 +266,35 @@ def plan_stages(config: RunConfig) -> list[Stage]:
             "--episodes",
             str(config.eval_episodes()),
             "--workers",
-            str(config.workers),
+            str(run_cores),
             "--tasks",
             "all" if config.eval_base else "lifelong",
         ]
         if config.max_steps is not None:
             evaluate += ["--max-steps", str(config.max_steps)]
-        stages.append(Stage(f"eval:{Path(run).name}", evaluate))
-    stages.append(Stage("report", ["report", *runs, "--out", str(out / "report")]))
+        stages.append(Stage(f"eval:{Path(run).name}", evaluate, after=(trained,)))
+    evals = tuple(s.name for s in stages if s.name.startswith("eval:"))
+    stages.append(Stage("report", ["report", *runs, "--out", str(out / "report")], after=evals))
     return stages
 
 
 def _input_store_stage(
-    config: RunConfig, covered: Protocol, checkpoint: str, data: str, lifelong_demos: int | None
+    config: RunConfig, covered: Protocol, data: str, lifelong_demos: int | None, workers: int
 ) -> Stage | None:
     """When an algorithm trains the front (sequential, er): encode the lifelong tasks' demos into the store of
-    the front's inputs, cached backbone features (a frozen backbone) or frames (a LoRA backbone)."""
+    the front's inputs, cached backbone features (a frozen backbone) or frames (a LoRA backbone). It needs the
+    preset's backbone, not the trained policy, so it runs beside pretraining."""
     from train.config import preset
 
     if not any(get_algorithm(algo).trains_front for algo in config.algos):
         return None
     vision = preset(config.preset).vision
     kind = "backbone" if vision.frozen else "frames"
-    argv = ["encode", "--kind", kind, "--checkpoint", checkpoint, "--data", data]
+    argv = ["encode", "--kind", kind, "--preset", config.preset, "--data", data]
     argv += ["--store", str(Path(config.out) / f"lifelong_{kind}.zarr"), "--suite", config.suite]
-    argv += ["--workers", str(config.workers), "--tasks", _names(covered.lifelong)]
+    argv += ["--workers", str(workers), "--tasks", _names(covered.lifelong)]
     argv += ["--demos-lifelong", "all" if lifelong_demos is None else str(lifelong_demos)]
-    return Stage(f"encode:{kind}", argv)
+    return Stage(f"encode:{kind}", argv, after=("demos:lifelong",))
 
 
 def _backbone_stores(config: RunConfig, pretrain_dir: Path, inputs: Stage | None) -> list[str]:
@@ -312,6 +309,23 @@ def _backbone_stores(config: RunConfig, pretrain_dir: Path, inputs: Stage | None
     if inputs is not None:  # a frozen backbone's input store is backbone features too
         stores.append(_option(inputs.argv, "--store"))
     return stores
+
+
+#: Options that size a stage's processes, not its results: a stage that finished with other values is done.
+RESOURCE_OPTIONS = ("--workers", "--threads")
+
+
+def _work(argv: list[str]) -> list[str]:
+    """``argv`` without its ``RESOURCE_OPTIONS`` (the cores a stage got depend on what runs beside it)."""
+    kept, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in RESOURCE_OPTIONS:
+            skip = True
+        else:
+            kept.append(arg)
+    return kept
 
 
 def _option(argv: list[str], flag: str) -> str:
@@ -367,10 +381,9 @@ def _check_same_settings(path: Path, saved: dict[str, Any], wanted: dict[str, An
         )
 
 
-def run_pipeline(config: RunConfig) -> Path:
-    """Run every unfinished stage in order; returns the report's markdown path."""
-    from pipeline.cli import main as cli_main
-
+def run_pipeline(config: RunConfig, launch: Launcher = launch_subprocess) -> Path:
+    """Run every unfinished stage, up to ``--workers`` at once (``plan_stages``); returns the report's
+    markdown path. Stage output is also kept in ``OUT/logs``."""
     out = Path(config.out)
     # The whole plan is checked before the first write: a refused command leaves OUT as it was (no
     # run_config.json with settings that were never run, which would refuse the corrected command).
@@ -403,24 +416,38 @@ def run_pipeline(config: RunConfig) -> Path:
             len(protocol.lifelong),
             ", ".join(left_out),
         )
-    for number, stage in enumerate(stages, 1):
+    number = {stage.name: n for n, stage in enumerate(stages, 1)}
+    todo = []
+    for stage in stages:
         done = progress.get(stage.name)
-        if done and done["argv"] == stage.argv:
+        if done and _work(done["argv"]) == _work(stage.argv):
             log.info(
                 "[%d/%d] %s: finished earlier (%.0f s), skipped",
-                number,
+                number[stage.name],
                 len(stages),
                 stage.name,
                 done["seconds"],
             )
-            continue
-        log.info("[%d/%d] %s: pipeline %s", number, len(stages), stage.name, " ".join(stage.argv))
-        started = time.perf_counter()
-        code = cli_main(stage.argv)
-        if code != 0:
-            raise StageFailed(stage.name, code)
-        progress[stage.name] = {"argv": stage.argv, "seconds": round(time.perf_counter() - started, 1)}
+        else:
+            todo.append(stage)
+
+    def started(stage: Stage) -> None:
+        log.info("[%d/%d] %s: pipeline %s", number[stage.name], len(stages), stage.name, " ".join(stage.argv))
+
+    def finished(stage: Stage, began: float, ended: float) -> None:
+        seconds = round(ended - began, 1)
+        progress[stage.name] = {"argv": stage.argv, "seconds": seconds, "started": began, "ended": ended}
         write_json_atomic(progress_file, progress)
+        log.info("[%d/%d] %s: finished (%.0f s)", number[stage.name], len(stages), stage.name, seconds)
+
+    run_stages(
+        todo,
+        parallel=config.workers,
+        log_dir=out / "logs",
+        on_start=started,
+        on_done=finished,
+        launch=launch,
+    )
     report = out / "report" / "report.md"
     times = ", ".join(f"{k} {v['seconds']:.0f}s" for k, v in progress.items())
     log.info("stage wall times: %s", times)

@@ -8,8 +8,10 @@ real work (LIBERO, a simulation, training) would mean a check is missing, and wo
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
+from stage_fakes import recording_launcher
 
 from pipeline import cli
 
@@ -169,7 +171,7 @@ def test_bad_option_exits_2_naming_it_and_writes_nothing(inputs, capsys, argv, o
 
 
 def test_refused_run_leaves_an_existing_out_untouched_and_the_corrected_command_is_not_blocked(
-    tmp_path, monkeypatch, capsys
+    tmp_path, capsys
 ):
     """A refused `pipeline run` writes no run_config.json: the same OUT then takes the corrected command."""
     from pipeline.run import RunConfig, run_pipeline
@@ -184,6 +186,15 @@ def test_refused_run_leaves_an_existing_out_untouched_and_the_corrected_command_
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
     assert "--episodes must be >= 1, got -1" in capsys.readouterr().err
     stages = []
-    monkeypatch.setattr(cli, "main", lambda argv: stages.append(argv[0]) or 0)  # no stage does real work
-    run_pipeline(RunConfig(out=str(out), algos=("mlr",), data=str(tmp_path)))
-    assert stages[0] == "pretrain" and (out / "run_config.json").is_file()
+    run_pipeline(
+        RunConfig(out=str(out), algos=("mlr",), data=str(tmp_path)), launch=recording_launcher(stages)
+    )
+    assert stages[0][0] == "pretrain" and (out / "run_config.json").is_file()
+
+
+def test_progress_bars_of_hugging_face_loaders_are_off_when_the_log_is_not_a_terminal(tmp_path, monkeypatch):
+    """transformers draws a "Loading weights" bar per model load; into a log file (a `pipeline run` stage, a
+    worker) it is noise, so the CLI turns huggingface_hub's bars off before any command imports them."""
+    monkeypatch.delenv("HF_HUB_DISABLE_PROGRESS_BARS", raising=False)
+    assert cli.main(["metrics", str(tmp_path / "missing.json")]) == 2  # pytest's stderr is not a terminal
+    assert os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] == "1"

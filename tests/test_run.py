@@ -1,10 +1,12 @@
 """`pipeline run`: every planned stage is a valid subcommand invocation; finished stages are skipped."""
 
 import pytest
+from stage_fakes import recording_launcher
 
 from featurestore.errors import InputError
 from pipeline import cli
-from pipeline.run import RunConfig, StageFailed, plan_stages, run_pipeline
+from pipeline.run import RunConfig, plan_stages, run_pipeline
+from pipeline.stage_runner import StageFailed
 from train.protocols import get_protocol, task_name
 
 
@@ -12,32 +14,32 @@ def test_every_planned_stage_parses_as_a_subcommand():
     parser = cli.build_parser()
     stages = plan_stages(RunConfig(algos=("mlr", "mlr_ifa"), seeds=(0, 1)))
     names = [s.name for s in stages]
-    assert names[:3] == ["demos", "pretrain", "encode"] and names[-1] == "report"
+    assert names[:4] == ["demos", "demos:lifelong", "pretrain", "encode"] and names[-1] == "report"
     assert sum(n.startswith("lifelong:") for n in names) == 4
     for stage in stages:
         parser.parse_args(stage.argv)
     assert "demos" not in [s.name for s in plan_stages(RunConfig(data="official/"))]
 
 
-def test_rerun_skips_finished_stages_and_refuses_other_settings(tmp_path, monkeypatch):
+def test_rerun_skips_finished_stages_and_refuses_other_settings(tmp_path):
     calls = []
-    monkeypatch.setattr(cli, "main", lambda argv: calls.append(argv[0]) or 0)
-    config = RunConfig(out=str(tmp_path), algos=("mlr",))
-    run_pipeline(config)
-    first = list(calls)
-    assert first == ["demos", "pretrain", "encode", "lifelong", "eval", "report"]
-    run_pipeline(config)
-    assert calls == first  # nothing re-run
+    config = RunConfig(out=str(tmp_path), algos=("mlr",), workers=1)
+    run_pipeline(config, launch=recording_launcher(calls))
+    first = [argv[0] for argv in calls]
+    assert first == ["demos", "demos", "pretrain", "encode", "lifelong", "eval", "report"]  # one at a time
+    run_pipeline(config, launch=recording_launcher(calls))
+    assert [argv[0] for argv in calls] == first  # nothing re-run
     with pytest.raises(InputError, match=r"other settings \(demos_per_base_task\)"):
-        run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",), demos_per_base_task=3))
+        run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",), workers=1, demos_per_base_task=3))
 
 
-def test_rerun_with_more_algorithms_and_seeds_runs_only_the_new_ones(tmp_path, monkeypatch):
+def test_rerun_with_more_algorithms_and_seeds_runs_only_the_new_ones(tmp_path):
     calls = []
-    monkeypatch.setattr(cli, "main", lambda argv: calls.append(argv) or 0)
-    run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)))
+    run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)), launch=recording_launcher(calls))
     calls.clear()
-    run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr", "er"), seeds=(0, 1)))
+    run_pipeline(
+        RunConfig(out=str(tmp_path), algos=("mlr", "er"), seeds=(0, 1)), launch=recording_launcher(calls)
+    )
     ran = [(argv[0], argv[argv.index("--out") + 1] if argv[0] == "lifelong" else None) for argv in calls]
     new_runs = {str(tmp_path / "lifelong" / r) for r in ("er_seed0", "er_seed1", "mlr_seed1")}
     assert sorted(r for kind, r in ran if kind == "lifelong") == sorted(new_runs)
@@ -47,10 +49,12 @@ def test_rerun_with_more_algorithms_and_seeds_runs_only_the_new_ones(tmp_path, m
     assert len(report) == 1 + 4 + 2  # report, the four runs, --out DIR
 
 
-def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path, monkeypatch):
-    monkeypatch.setattr(cli, "main", lambda argv: 1 if argv[0] == "encode" else 0)
+def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path):
+    calls = []
+    launch = recording_launcher(calls, lambda argv: 1 if argv[0] == "encode" else 0)
     with pytest.raises(StageFailed, match="stage encode failed") as failed:
-        run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)))
+        run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)), launch=launch)
+    assert "lifelong" not in [argv[0] for argv in calls]
     assert failed.value.code == 1
     assert '"encode"' not in (tmp_path / "progress.json").read_text()
 
@@ -78,21 +82,29 @@ def test_scales_size_generated_cpu_runs_and_explicit_options_win():
     def planned(**kw) -> dict[str, list[str]]:
         return {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), **kw))}
 
-    for scale, (base, lifelong, epochs, episodes) in {
-        "hour": ("10", "5", "10", "1"),
-        "comparison": ("20", "10", None, "10"),
+    for scale, (base, lifelong, epochs, stage_epochs, episodes) in {
+        "hour": ("10", "10", "16", "5", "1"),
+        "comparison": ("20", "10", None, None, "10"),
     }.items():
         stages = planned(scale=scale)
         assert _option(stages["demos"], "--per-task") == base
-        assert _option(stages["demos"], "--per-task-lifelong") == lifelong
+        assert _option(stages["demos:lifelong"], "--per-task") == lifelong
         assert _option(stages["encode"], "--demos-lifelong") == lifelong
         assert _option(stages["pretrain"], "--epochs") == epochs  # None: the cpu preset's 24
+        assert _option(stages["lifelong:mlr:seed0"], "--epochs") == stage_epochs  # None: the preset's 10
         assert _option(stages["eval:mlr_seed0"], "--episodes") == episodes
-    explicit = planned(scale="comparison", demos_per_base_task=3, pretrain_epochs=2, episodes=4)
+    explicit = planned(
+        scale="comparison", demos_per_base_task=3, pretrain_epochs=2, lifelong_epochs=3, episodes=4
+    )
     assert _option(explicit["demos"], "--per-task") == "3"
     assert _option(explicit["pretrain"], "--epochs") == "2"
+    assert _option(explicit["lifelong:mlr:seed0"], "--epochs") == "3"
     assert _option(explicit["eval:mlr_seed0"], "--episodes") == "4"
-    assert _option(planned(preset="tiny")["pretrain"], "--epochs") is None
+    tiny = planned(preset="tiny")
+    assert (
+        _option(tiny["pretrain"], "--epochs") is None
+        and _option(tiny["lifelong:mlr:seed0"], "--epochs") is None
+    )
     with pytest.raises(InputError, match="--scale: unknown size 'day'"):
         RunConfig(scale="day")
 
@@ -140,14 +152,14 @@ def test_tasks_without_a_lifelong_task_are_refused_by_name():
 
 
 def test_lifelong_demo_count_is_generated_and_encoded_alike():
-    """Generated: the count made is the count encoded (default 5); with --data the protocol's (the paper's 10)
+    """Generated: the count made is the count encoded (default 10); with --data the protocol's (the paper's 10)
     unless given; a bad count is refused by option name before any stage."""
     generated = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",)))}
-    assert _option(generated["demos"], "--per-task-lifelong") == "5"
-    assert _option(generated["encode"], "--demos-lifelong") == "5"
+    assert _option(generated["demos:lifelong"], "--per-task") == "10"
+    assert _option(generated["encode"], "--demos-lifelong") == "10"
     chosen = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), demos_per_lifelong_task=8))}
     assert (
-        _option(chosen["demos"], "--per-task-lifelong")
+        _option(chosen["demos:lifelong"], "--per-task")
         == _option(chosen["encode"], "--demos-lifelong")
         == "8"
     )
@@ -177,7 +189,9 @@ def test_input_store_is_encoded_only_for_algorithms_that_train_the_front():
     ]
     paper = {s.name: s.argv for s in plan_stages(RunConfig(preset="paper", algos=("sequential", "mlr")))}
     assert "--backbone-store" not in paper["encode"]  # a LoRA backbone caches frames, not features
-    assert _option(encode, "--kind") == "backbone" and _option(encode, "--checkpoint").endswith("policy.pt")
+    assert (
+        _option(encode, "--kind") == "backbone" and _option(encode, "--preset") == "cpu"
+    )  # no policy needed
     lifelong = [task_name(t) for t in get_protocol("libero_object").lifelong]
     assert _option(encode, "--tasks") == ",".join(lifelong)
     assert _option(encode, "--demos-lifelong") == _option(stages["encode"], "--demos-lifelong")

@@ -178,7 +178,7 @@ def test_killed_twice_then_resumed_ends_where_the_uninterrupted_run_ends(finishe
     _kill_when(out, tmp_path / "kill1.log", policy.is_file)
     meta = pretrained_checkpoint(out)["meta"]
     assert meta["epoch"] == 1 and not meta["complete"], "not killed mid-pretraining"
-    assert sorted(_progress(out)) == ["demos"]
+    assert sorted(_progress(out)) == ["demos", "demos:lifelong"]  # one at a time: planned before pretraining
 
     sequential, mlr = _runs(out)
     _kill_when(out, tmp_path / "kill2.log", (mlr / "eval" / "eval_config.json").is_file)

@@ -8,7 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipeline.run import RUN_SCALES, RunConfig, StageFailed, run_pipeline
+from pipeline.run import RUN_SCALES, RunConfig, run_pipeline
+from pipeline.stage_runner import StageFailed
 
 
 def _csv(kind):
@@ -35,11 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scale",
         choices=sorted(RUN_SCALES),
         default=RunConfig.scale,
-        help="named size of the run, the defaults of --demos-base, --demos-lifelong, --pretrain-epochs and "
-        "--episodes: "
+        help="named size of the run, the defaults of --demos-base, --demos-lifelong, --pretrain-epochs, "
+        "--lifelong-epochs and --episodes: "
         + "; ".join(
             f"{name}: {s.demos_base}/{s.demos_lifelong} demos per base/lifelong task, "
-            f"{s.pretrain_epochs or 'the preset default'} pretraining epochs (cpu), {s.episodes} episodes per cell"
+            f"{s.pretrain_epochs or 'the preset default'} pretraining and "
+            f"{s.lifelong_epochs or 'the preset default'} lifelong epochs (cpu), {s.episodes} episodes per cell"
             for name, s in RUN_SCALES.items()
         )
         + f" (default {RunConfig.scale})",
@@ -76,7 +78,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--state-inputs",
         help="pretraining's --state-inputs (LeRobot LIBERO data, no joint angles: gripper_states,ee_pos)",
     )
-    parser.add_argument("--lifelong-epochs", type=int)
+    parser.add_argument(
+        "--lifelong-epochs",
+        type=int,
+        help="epochs per lifelong stage (default: the scale's for --preset cpu, else the preset's)",
+    )
     parser.add_argument("--stages", type=int, help="only the first N lifelong stages")
     parser.add_argument("--eval-base", action="store_true", help="also evaluate the base tasks")
 
