@@ -83,7 +83,7 @@ def test_scales_size_generated_cpu_runs_and_explicit_options_win():
         return {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), **kw))}
 
     for scale, (base, lifelong, epochs, stage_epochs, episodes) in {
-        "hour": ("10", "10", "16", "5", "1"),
+        "hour": ("10", "10", "16", None, "1"),
         "comparison": ("20", "10", None, None, "10"),
     }.items():
         stages = planned(scale=scale)
