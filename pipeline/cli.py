@@ -11,7 +11,6 @@ output file, not a chunk or temporary file: ``featurestore.errors.naming``).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import errno
 import importlib
 import logging
@@ -26,9 +25,6 @@ from featurestore.errors import InputError, file_in_the_way
 from featurestore.processes import die_with_parent, exit_code, interrupts, signal_name, stop_children
 from pipeline import commands
 from pipeline.stage_runner import DIE_WITH_PARENT_ENV
-
-#: How many ``run_command`` calls are active in this process (`pipeline run` calls ``main`` for each stage).
-_depth = 0
 
 
 def _command_modules() -> dict[str, object]:
@@ -96,13 +92,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def run_command(command: Callable[[Any], int | None], args: Any) -> int:
     """Run ``command(args)`` and return its exit code: an ``InputError`` gives 2; SIGTERM/SIGINT stop every
-    worker process of the command and give 143/130. A nested call (`pipeline run` runs each stage through
-    ``main``) lets the interrupt through to the outermost one, so the run stops instead of going on."""
-    global _depth
-    outer = _depth == 0
-    _depth += 1
+    worker process of the command (for `pipeline run`, every stage process) and give 143/130."""
     try:
-        with interrupts() if outer else contextlib.nullcontext():
+        with interrupts():
             return int(command(args) or 0)
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -113,16 +105,12 @@ def run_command(command: Callable[[Any], int | None], args: Any) -> int:
         print(f"error: {os_error_line(err)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as err:
-        if not outer:
-            raise
         stop_children()  # what the command's own clean-up left (its pools stop their workers themselves)
         print(
             f"interrupted by {signal_name(err)}: worker processes stopped; re-run the same command to resume",
             file=sys.stderr,
         )
         return exit_code(err)
-    finally:
-        _depth -= 1
 
 
 #: What to do about a failed file operation, by errno (the errors a user can fix in the file system).

@@ -66,12 +66,18 @@ def log_name(stage: str) -> str:
     return stage.replace(":", "_") + ".log"
 
 
-def launch_subprocess(stage: Stage, log_path: Path) -> StageProcess:
-    """``python -m pipeline.cli ARGV``, its stderr copied line by line to this process's stderr (prefixed
-    ``[stage]``), its stdout to this process's stdout, both to ``log_path``."""
+#: The program a stage's argv is given to.
+PIPELINE_COMMAND = (sys.executable, "-m", "pipeline.cli")
+
+
+def launch_subprocess(
+    stage: Stage, log_path: Path, command: tuple[str, ...] = PIPELINE_COMMAND
+) -> StageProcess:
+    """``command ARGV`` (`pipeline` by default), its stderr copied line by line to this process's stderr
+    (prefixed ``[stage]``), its stdout to this process's stdout, both to ``log_path``."""
     env = {**os.environ, DIE_WITH_PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", *stage.argv],
+        [*command, *stage.argv],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

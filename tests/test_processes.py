@@ -1,12 +1,12 @@
 """SIGTERM/SIGINT stop every worker process of a command and exit 143/130 (no MuJoCo: sleeping workers).
 
 Each test runs a small script in a subprocess: it calls ``pipeline.cli.run_command`` (what every `pipeline`
-command runs through) and, inside it, a nested ``run_command`` (as `pipeline run` runs each stage), which
-starts workers through the real code paths: ``eval.workers._run_on_pool`` (the spawn process pool that
-`pipeline demos` and `pipeline eval` use, ``featurestore.processes.process_pool``) or ``pipeline.encode._client``
-(encode's dask ``LocalCluster``). The workers touch a file and sleep; the test signals the script's process
-only (as a batch scheduler does) once every worker is busy, then checks the exit status and that no process
-the script started is still alive.
+command runs through), which starts workers through the real code paths: ``eval.workers._run_on_pool`` (the
+spawn process pool that `pipeline demos` and `pipeline eval` use, ``featurestore.processes.process_pool``) or
+``pipeline.encode._client`` (encode's dask ``LocalCluster``); in ``run`` mode it is a `pipeline run` whose one
+stage (``pipeline.stage_runner``) is the script again in pool mode. The workers touch a file and sleep; the
+test signals the script's process only (as a batch scheduler does) once every worker is busy, then checks the
+exit status and that no process the script started is still alive.
 """
 
 from __future__ import annotations
@@ -55,12 +55,23 @@ SCRIPT = textwrap.dedent(
             client.gather(client.map(busy, [0, 1]))
 
 
-    def stage(_):  # `pipeline run` -> `pipeline.cli.main(stage argv)` -> the stage's workers
-        return run_command(pool if MODE == "pool" else dask, None)
+    def run(_):  # `pipeline run` -> a stage process (this script in pool mode) -> its workers
+        from functools import partial
+
+        from pipeline.stage_runner import Stage, launch_subprocess, run_stages
+
+        launch = partial(launch_subprocess, command=(sys.executable, __file__))
+        stage = Stage("stage", ["pool", str(OUT)])
+        run_stages([stage], parallel=1, log_dir=OUT, on_start=print, on_done=print, launch=launch)
 
 
     if __name__ == "__main__":
-        sys.exit(run_command(stage, None))
+        from featurestore.processes import die_with_parent
+        from pipeline.stage_runner import DIE_WITH_PARENT_ENV
+
+        if parent := os.environ.pop(DIE_WITH_PARENT_ENV, None):  # as `pipeline.cli.main` does for a stage
+            die_with_parent(int(parent))
+        sys.exit(run_command({"pool": pool, "dask": dask, "run": run}[MODE], None))
     """
 )
 
@@ -136,9 +147,21 @@ def test_sigint_stops_the_process_pool_and_exits_130(tmp_path):
     assert _alive(children) == []
 
 
-def test_sigkill_of_the_parent_leaves_no_orphan_worker(tmp_path):
-    """No clean-up code runs on SIGKILL: the pool's workers die with their parent (PR_SET_PDEATHSIG)."""
-    proc = _start(tmp_path, "pool")
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_to_pipeline_run_stops_its_stages_and_their_workers(tmp_path, signum):
+    """Signalled, `pipeline run` stops each running stage process with SIGTERM; the stage stops its own pool
+    and exits; the run exits with 128 + the signal's number and leaves nothing alive."""
+    code, children, log = _run_and_signal(tmp_path, "run", signum)
+    assert code == 128 + signum, log
+    assert "[stage] interrupted by SIGTERM: worker processes stopped" in log, log  # the run stopped it
+    assert _alive(children) == []
+
+
+@pytest.mark.parametrize("mode", ["pool", "run"])
+def test_sigkill_of_the_parent_leaves_no_orphan_worker(tmp_path, mode):
+    """No clean-up code runs on SIGKILL: the pool's workers die with their parent, a `pipeline run`'s stage
+    process with the run and its workers with it (PR_SET_PDEATHSIG)."""
+    proc = _start(tmp_path, mode)
     try:
         children = _wait_busy(proc, tmp_path)
         # Read the command lines while they are alive: a worker killed with its parent is a zombie.
