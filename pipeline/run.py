@@ -383,7 +383,7 @@ def _check_same_settings(path: Path, saved: dict[str, Any], wanted: dict[str, An
         )
 
 
-def run_pipeline(config: RunConfig, launch: Launcher = launch_subprocess) -> Path:
+def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
     """Run every unfinished stage, up to ``--workers`` at once (``plan_stages``); returns the report's
     markdown path. Stage output is also kept in ``OUT/logs``."""
     out = Path(config.out)
@@ -448,7 +448,7 @@ def run_pipeline(config: RunConfig, launch: Launcher = launch_subprocess) -> Pat
         log_dir=out / "logs",
         on_start=started,
         on_done=finished,
-        launch=launch,
+        launch=launch or launch_subprocess,  # looked up here, so a test can stand in for it
     )
     report = out / "report" / "report.md"
     times = ", ".join(f"{k} {v['seconds']:.0f}s" for k, v in progress.items())

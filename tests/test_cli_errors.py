@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from stage_fakes import recording_launcher
 from synthetic_demos import write_demo_file
 
 from featurestore.store import EpisodeMeta, FeatureStore, StoreError
@@ -400,8 +401,10 @@ def test_a_demo_file_of_an_unknown_task_is_refused_naming_it_and_the_suites_task
 @pytest.mark.parametrize("stage_code", [1, 2])
 def test_pipeline_run_exits_with_the_failed_stages_code(capsys, monkeypatch, tmp_path, data, stage_code):
     # the stage command prints its own error; run adds one line naming the stage and keeps the stage's code
-    monkeypatch.setattr(cli, "main", lambda argv: stage_code)
+    from pipeline import run as run_module
     from pipeline.commands import run as run_command
+
+    monkeypatch.setattr(run_module, "launch_subprocess", recording_launcher([], lambda argv: stage_code))
 
     out = tmp_path / "run"
     args = cli.build_parser().parse_args(
