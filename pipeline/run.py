@@ -225,11 +225,10 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         encode += ["--backbone-store", backbone_store]
     encode_after = ("pretrain", "demos:lifelong") + ((inputs.name,) if inputs is not None else ())
     stages.append(Stage("encode", encode, after=encode_after))
-    runs = []
+    trained_by: dict[str, str] = {}  # run directory -> the lifelong stage that trains it
     for algo in config.algos:
         for seed in config.seeds:
             run = str(out / "lifelong" / f"{algo}_seed{seed}")
-            runs.append(run)
             lifelong = [
                 "lifelong",
                 "--store",
@@ -259,8 +258,9 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                 lifelong += ["--epochs", str(epochs)]
             if config.stages is not None:
                 lifelong += ["--stages", str(config.stages)]
-            stages.append(Stage(f"lifelong:{algo}:seed{seed}", lifelong, after=("encode",)))
-    for run, trained in zip(runs, [s.name for s in stages if s.name.startswith("lifelong:")], strict=True):
+            trained_by[run] = f"lifelong:{algo}:seed{seed}"
+            stages.append(Stage(trained_by[run], lifelong, after=("encode",)))
+    for run, trained in trained_by.items():
         evaluate = [
             "eval",
             "--run",
@@ -276,7 +276,7 @@ def plan_stages(config: RunConfig) -> list[Stage]:
             evaluate += ["--max-steps", str(config.max_steps)]
         stages.append(Stage(f"eval:{Path(run).name}", evaluate, after=(trained,)))
     evals = tuple(s.name for s in stages if s.name.startswith("eval:"))
-    stages.append(Stage("report", ["report", *runs, "--out", str(out / "report")], after=evals))
+    stages.append(Stage("report", ["report", *trained_by, "--out", str(out / "report")], after=evals))
     return stages
 
 
