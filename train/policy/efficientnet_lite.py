@@ -6,12 +6,14 @@ strictly. Convolutions use TensorFlow "same" padding, as the converted TF weight
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from featurestore.errors import InputError
 
@@ -69,7 +71,11 @@ def _bn(channels: int) -> nn.BatchNorm2d:
 
 
 class MBConvBlock(nn.Module):
-    """Inverted residual: 1x1 expand, depthwise kxk, 1x1 project; identity skip when shapes match."""
+    """Inverted residual: 1x1 expand, depthwise kxk, 1x1 project; identity skip when shapes match.
+
+    Activations are in place: the network only ever runs frozen, and each copy of a 6x-expanded map is
+    memory traffic that costs about as much as its convolution on a CPU.
+    """
 
     def __init__(self, in_ch: int, out_ch: int, kernel: int, stride: int, expand: int) -> None:
         super().__init__()
@@ -87,8 +93,8 @@ class MBConvBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = x
         if self.has_expand:
-            y = F.relu6(self._bn0(self._expand_conv(y)))
-        y = F.relu6(self._bn1(self._depthwise_conv(y)))
+            y = F.relu6(self._bn0(self._expand_conv(y)), inplace=True)
+        y = F.relu6(self._bn1(self._depthwise_conv(y)), inplace=True)
         y = self._bn2(self._project_conv(y))
         return x + y if self.skip else y
 
@@ -114,11 +120,11 @@ class EfficientNetLite0(nn.Module):
 
     def features(self, x: torch.Tensor, last_block: int = NUM_BLOCKS) -> torch.Tensor:
         """Spatial map after MBConv block ``last_block`` (0-based); ``NUM_BLOCKS`` = after the conv head."""
-        x = F.relu6(self._bn0(self._conv_stem(x)))
+        x = F.relu6(self._bn0(self._conv_stem(x)), inplace=True)
         for block in self._blocks[: last_block + 1]:
             x = block(x)
         if last_block >= NUM_BLOCKS:
-            x = F.relu6(self._bn1(self._conv_head(x)))
+            x = F.relu6(self._bn1(self._conv_head(x)), inplace=True)
         return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -137,3 +143,23 @@ def load_pretrained_lite0() -> EfficientNetLite0:
     net = EfficientNetLite0()
     net.load_state_dict(state, strict=True)
     return net.eval()
+
+
+def fold_batch_norm(net: EfficientNetLite0) -> EfficientNetLite0:
+    """An inference copy of ``net`` with every batch norm folded into the convolution before it (eval-mode
+    statistics; ``torch.nn.utils.fusion``): the same function up to float32 rounding, without the batch norms'
+    pass over every feature map. ``net`` itself is left as it is (its state dict is the checkpoint's)."""
+    folded = copy.deepcopy(net).eval()
+    folded._conv_stem = fuse_conv_bn_eval(folded._conv_stem, folded._bn0)
+    folded._bn0 = nn.Identity()
+    folded._conv_head = fuse_conv_bn_eval(folded._conv_head, folded._bn1)
+    folded._bn1 = nn.Identity()
+    for block in folded._blocks:
+        if block.has_expand:
+            block._expand_conv = fuse_conv_bn_eval(block._expand_conv, block._bn0)
+            block._bn0 = nn.Identity()
+        block._depthwise_conv = fuse_conv_bn_eval(block._depthwise_conv, block._bn1)
+        block._bn1 = nn.Identity()
+        block._project_conv = fuse_conv_bn_eval(block._project_conv, block._bn2)
+        block._bn2 = nn.Identity()
+    return folded.requires_grad_(False)

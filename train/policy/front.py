@@ -98,12 +98,17 @@ class Front(nn.Module):
         missing = [k for k in ("agentview_rgb", "eye_in_hand_rgb", *PROPRIO_KEYS) if k not in obs]
         if missing:
             raise InputError(f"observation is missing key(s) {missing}")
-        return self.tokens(
-            self.backbone_features(obs["agentview_rgb"]),
-            self.backbone_features(obs["eye_in_hand_rgb"]),
-            proprio_from_obs(obs),
-            language_feat,
-        )
+        agentview, eye_in_hand = obs["agentview_rgb"], obs["eye_in_hand_rgb"]
+        if agentview.shape == eye_in_hand.shape:  # one backbone call for both cameras: half the per-call cost
+            agentview_feat, eye_in_hand_feat = self.backbone_features(
+                torch.cat([agentview, eye_in_hand])
+            ).chunk(2)
+        else:
+            agentview_feat, eye_in_hand_feat = (
+                self.backbone_features(agentview),
+                self.backbone_features(eye_in_hand),
+            )
+        return self.tokens(agentview_feat, eye_in_hand_feat, proprio_from_obs(obs), language_feat)
 
     # --- identity ------------------------------------------------------------------------------------------
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -10,7 +11,7 @@ from torch import nn
 
 from featurestore.errors import InputError
 from train.config import VisionConfig
-from train.policy.efficientnet_lite import INPUT_MEAN, INPUT_STD, load_pretrained_lite0
+from train.policy.efficientnet_lite import INPUT_MEAN, INPUT_STD, fold_batch_norm, load_pretrained_lite0
 from train.policy.images import to_upright_float
 from train.policy.lora import with_lora
 
@@ -23,17 +24,23 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 class EfficientNetBackbone(nn.Module):
     """Frozen ImageNet EfficientNet-Lite0 cut after MBConv block ``feature_block``: a spatial map [C, h, w].
 
-    Runs in channels-last memory format: oneDNN's convolutions are faster so on this CPU (timed by
-    `bench/bench_backbone.py`), equal to the default layout up to float32 rounding (~4e-5).
+    ``net`` holds the packaged weights (what the fingerprints hash); images run through an inference copy with
+    the batch norms folded into the convolutions (``fold_batch_norm``), ``CPU_CHUNK`` images at a time on a
+    CPU, in channels-last memory format. Each of the three is faster on this CPU and equal to the plain network
+    up to float32 rounding (~1e-4; timed by `bench/bench_backbone.py`): a chunk's feature maps stay in cache,
+    where a 32-image batch's 6x-expanded maps do not (15 vs 5 ms per image).
     """
 
     is_frozen = True
+    CPU_CHUNK = 8
 
     def __init__(self, config: VisionConfig) -> None:
         super().__init__()
         self.config = config
         self.net = load_pretrained_lite0().to(memory_format=torch.channels_last)
         self.net.requires_grad_(False)
+        self._folded: list[nn.Module] = []  # a list, so the copy is not a submodule: not in the state dict
+        self.register_load_state_dict_post_hook(lambda module, _: module._folded.clear())
         with torch.no_grad():
             probe = self.net.features(
                 torch.zeros(1, 3, config.image_size, config.image_size), config.feature_block
@@ -44,11 +51,29 @@ class EfficientNetBackbone(nn.Module):
         """Stays in eval mode: batch-norm statistics are part of the frozen backbone."""
         return super().train(False)
 
+    def _apply(
+        self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True
+    ) -> EfficientNetBackbone:
+        self._folded.clear()  # moved or cast: fold again from ``net`` on the next call
+        return super()._apply(fn, recurse)
+
+    def _inference_net(self) -> nn.Module:
+        if not self._folded:
+            self._folded.append(fold_batch_norm(self.net).to(memory_format=torch.channels_last))
+        return self._folded[0]
+
+    @staticmethod
+    def preprocess(images: torch.Tensor, config: VisionConfig) -> torch.Tensor:
+        """uint8 [B, H, W, 3] as stored -> the network's input [B, 3, S, S] (upright, TF-Lite scaling)."""
+        return (to_upright_float(images, config.orientation, config.image_size) - INPUT_MEAN) / INPUT_STD
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = to_upright_float(images, self.config.orientation, self.config.image_size)
-        x = ((x - INPUT_MEAN) / INPUT_STD).contiguous(memory_format=torch.channels_last)
+        x = self.preprocess(images, self.config).contiguous(memory_format=torch.channels_last)
+        net = self._inference_net()
+        chunk = self.CPU_CHUNK if x.device.type == "cpu" else max(1, len(x))
         with torch.no_grad():
-            return self.net.features(x, self.config.feature_block).contiguous()
+            maps = [net.features(part, self.config.feature_block) for part in x.split(chunk)]
+        return (torch.cat(maps) if len(maps) > 1 else maps[0]).contiguous()
 
 
 class ClipBackbone(nn.Module):
