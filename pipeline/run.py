@@ -43,7 +43,7 @@ class RunScale:
 #: ``comparison``: the policy that does the base tasks (the `cpu` preset's 24 epochs on 20 demos per base task,
 #: docs/policy.md), the paper's 10 demos per lifelong task, 10 episodes per cell (several hours on 2 cores).
 RUN_SCALES = {
-    "hour": RunScale(demos_base=10, demos_lifelong=10, pretrain_epochs=16, lifelong_epochs=None, episodes=1),
+    "hour": RunScale(demos_base=10, demos_lifelong=10, pretrain_epochs=16, lifelong_epochs=None, episodes=5),
     "comparison": RunScale(
         demos_base=20, demos_lifelong=10, pretrain_epochs=None, lifelong_epochs=None, episodes=10
     ),

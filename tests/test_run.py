@@ -59,7 +59,7 @@ def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path):
     assert '"encode"' not in (tmp_path / "progress.json").read_text()
 
 
-def test_paper_preset_takes_clip_and_twenty_episodes_cpu_one():
+def test_paper_preset_takes_clip_and_twenty_episodes_cpu_five():
     parser = cli.build_parser()
     paper = {
         s.name: s.argv
@@ -71,7 +71,7 @@ def test_paper_preset_takes_clip_and_twenty_episodes_cpu_one():
     for argv in paper.values():
         parser.parse_args(argv)
     cpu = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",)))}
-    assert cpu["eval:mlr_seed0"][cpu["eval:mlr_seed0"].index("--episodes") + 1] == "1"
+    assert cpu["eval:mlr_seed0"][cpu["eval:mlr_seed0"].index("--episodes") + 1] == "5"
     assert "--clip" not in cpu["pretrain"]
 
 
@@ -83,7 +83,7 @@ def test_scales_size_generated_cpu_runs_and_explicit_options_win():
         return {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), **kw))}
 
     for scale, (base, lifelong, epochs, stage_epochs, episodes) in {
-        "hour": ("10", "10", "16", None, "1"),
+        "hour": ("10", "10", "16", None, "5"),
         "comparison": ("20", "10", None, None, "10"),
     }.items():
         stages = planned(scale=scale)
