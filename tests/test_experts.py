@@ -96,10 +96,7 @@ def test_unsupported_task_raises():
     from pipeline.experts import UnsupportedTaskError, make_expert, supported_tasks
 
     assert supported_tasks("libero_object") == list(range(10))
-    # LIBERO-GOAL 5 (push the plate) has no reliable expert yet
-    assert supported_tasks("libero_goal") == [0, 1, 2, 3, 4, 6, 7, 8, 9]
-    with pytest.raises(UnsupportedTaskError, match="no reliable scripted expert"):
-        make_expert(resolve_task("libero_goal", 5), seed=0)
+    assert supported_tasks("libero_goal") == list(range(10))
     with pytest.raises(UnsupportedTaskError, match="no reliable scripted expert"):
         make_expert(resolve_task("libero_10", 0), seed=0)
 
@@ -150,3 +147,10 @@ def test_drawer_place_expert_puts_the_bowl_in_the_top_drawer():
     """LIBERO-GOAL 3: pull the top drawer partly open, let go, pick the bowl by its rim, lower it into the
     drawer until LIBERO's In predicate holds."""
     _run_expert("libero_goal", 3, init=20, seed=1)
+
+
+@pytest.mark.sim
+def test_push_expert_pushes_the_plate_to_the_front_of_the_stove():
+    """LIBERO-GOAL 5: fingers inside the plate's rim push it out past the cream cheese and back into the stove's
+    front region, until LIBERO's On predicate holds."""
+    _run_expert("libero_goal", 5, init=20, seed=1)

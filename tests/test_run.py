@@ -124,20 +124,30 @@ def _options(argv: list[str], flag: str) -> list[str]:
     return [argv[i + 1] for i, arg in enumerate(argv) if arg == flag]
 
 
-def test_generated_goal_protocol_covers_the_tasks_with_a_scripted_expert():
-    stages = {s.name: s.argv for s in plan_stages(RunConfig(suite="libero_goal", algos=("mlr",)))}
-    protocol = get_protocol("libero_goal")
-    names = {t.index: task_name(t) for t in protocol.base + protocol.lifelong}
-    # Task 5 (pushing the plate) has no scripted expert.
-    assert _option(stages["pretrain"], "--tasks") == ",".join(names[i] for i in (0, 1, 2, 3, 4))
-    kept = _option(stages["lifelong:mlr:seed0"], "--tasks").split(",")
-    assert kept == [names[i] for i in (0, 1, 2, 3, 4, 6, 7, 8, 9)]
-    for argv in stages.values():
-        cli.build_parser().parse_args(argv)
+def test_generated_protocols_cover_every_task_with_a_scripted_expert():
+    """Every LIBERO-OBJECT and LIBERO-GOAL task has an expert (docs/demos.md): the whole protocol, no --tasks."""
+    for suite in ("libero_object", "libero_goal"):
+        stages = {s.name: s.argv for s in plan_stages(RunConfig(suite=suite, algos=("mlr",)))}
+        protocol = get_protocol(suite)
+        generated = _option(stages["demos"], "--tasks").split(",")
+        assert generated == [task_name(t) for t in protocol.base]
+        assert "--tasks" not in stages["pretrain"] and "--tasks" not in stages["lifelong:mlr:seed0"]
+        for argv in stages.values():
+            cli.build_parser().parse_args(argv)
     official = {s.name: s.argv for s in plan_stages(RunConfig(suite="libero_goal", data="official/"))}
     assert "--tasks" not in official["pretrain"] and "--tasks" not in official["lifelong:sequential:seed0"]
-    full = {s.name: s.argv for s in plan_stages(RunConfig())}  # every LIBERO-OBJECT task has an expert
-    assert "--tasks" not in full["pretrain"] and "--tasks" not in full["lifelong:mlr:seed0"]
+
+
+def test_generated_demos_of_chosen_tasks_cover_only_those():
+    stages = {
+        s.name: s.argv
+        for s in plan_stages(RunConfig(suite="libero_goal", algos=("mlr",), demo_tasks="1,6,8"))
+    }
+    names = {
+        t.index: task_name(t) for t in get_protocol("libero_goal").base + get_protocol("libero_goal").lifelong
+    }
+    assert _option(stages["pretrain"], "--tasks") == names[1]
+    assert _option(stages["lifelong:mlr:seed0"], "--tasks").split(",") == [names[i] for i in (1, 6, 8)]
 
 
 def test_generated_libero50_is_refused_and_points_at_official_data():

@@ -18,6 +18,7 @@ from pipeline.experts.articulated import DrawerOpenExpert, KnobTurnExpert
 from pipeline.experts.base import Expert, UnsupportedTaskError
 from pipeline.experts.drawer_place import DrawerPlaceExpert
 from pipeline.experts.pick_place import PickPlaceExpert, PlaceTarget
+from pipeline.experts.push import PlatePushExpert
 
 __all__ = ["Expert", "UnsupportedTaskError", "make_expert", "supported_tasks", "is_supported"]
 
@@ -74,6 +75,14 @@ _GOAL_ARTICULATED: dict[str, Callable[[int], Expert]] = {
     ),
 }
 
+# Pushing: the plate is a shallow dish with a sloped rim the gripper cannot pinch, so it is pushed from inside,
+# round the cream cheese that sits on the direct route.
+_GOAL_PUSH: dict[str, Callable[[int], Expert]] = {
+    "push_the_plate_to_the_front_of_the_stove": lambda seed: PlatePushExpert(
+        "plate_1", "main_table_stove_front_region", "cream_cheese_1", seed
+    ),
+}
+
 
 def _pick_place(obj: str, target: PlaceTarget) -> Callable[[int], Expert]:
     return lambda seed: PickPlaceExpert(obj, target, seed)
@@ -83,6 +92,7 @@ _REGISTRY: dict[tuple[str, str], Callable[[int], Expert]] = {
     **{("libero_object", name): _pick_place(obj, _BASKET) for name, obj in _OBJECT_TASKS.items()},
     **{("libero_goal", name): _pick_place(obj, target) for name, (obj, target) in _GOAL_PICK_PLACE.items()},
     **{("libero_goal", name): factory for name, factory in _GOAL_ARTICULATED.items()},
+    **{("libero_goal", name): factory for name, factory in _GOAL_PUSH.items()},
 }
 
 
