@@ -4,8 +4,9 @@ task matching by instruction, resize and orientation, the state mapping, the sto
 
 The fixtures are written here to the published schema (LeRobot v2.1: ``meta/info.json``, ``meta/episodes.jsonl``,
 ``meta/tasks.jsonl``, one parquet file per episode; v3.0: ``meta/tasks.parquet``, ``meta/episodes/chunk-000/
-file-000.parquet``, several episodes per data file), with tiny PNG frames and real LIBERO-OBJECT instructions in
-both of LIBERO's phrasings. No simulator and no encoder runs.
+file-000.parquet``, several episodes per data file), with tiny PNG frames, or mp4 videos written with PyAV (one
+per episode in v2.1, several episodes per file in v3.0, as LeRobot lays them out), and real LIBERO-OBJECT
+instructions in both of LIBERO's phrasings. No simulator and no encoder runs.
 """
 
 from __future__ import annotations
@@ -82,9 +83,40 @@ def _features(size: int, video: bool = False, state_shape: int = 8) -> dict:
     }
 
 
-def _rows_table(episodes: list[dict[str, np.ndarray]], which: list[int], orientation: str) -> pa.Table:
+def _source_frames(ep: dict[str, np.ndarray], orientation: str) -> dict[str, np.ndarray]:
+    """An episode's frames as the dataset holds them: turned by ``orientation`` (the inverse of the HDF5 one)."""
+    return {
+        "image": lr.to_hdf5_frames(ep["agentview_rgb"], orientation, ep["agentview_rgb"].shape[1]),
+        "wrist_image": lr.to_hdf5_frames(ep["eye_in_hand_rgb"], orientation, ep["eye_in_hand_rgb"].shape[1]),
+    }
+
+
+def write_mp4(path: Path, frames: np.ndarray, codec: str, fps: int = 10) -> None:
+    """Frames [T, H, W, 3] as an mp4 video, one frame per 1/fps s from 0 (``libx264rgb`` at crf 0: lossless;
+    ``libsvtav1``: AV1 in yuv420p, LeRobot's default encoding)."""
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(codec, rate=fps)
+        stream.width, stream.height = frames.shape[2], frames.shape[1]
+        stream.pix_fmt = "rgb24" if codec == "libx264rgb" else "yuv420p"
+        stream.options = {"crf": "0"} if codec == "libx264rgb" else {"preset": "12"}
+        for t, frame in enumerate(frames):
+            video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+            video_frame.pts = t
+            for packet in stream.encode(video_frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def _rows_table(
+    episodes: list[dict[str, np.ndarray]], which: list[int], orientation: str, video: bool = False
+) -> pa.Table:
     """Data rows of ``which`` episodes as LeRobot stores them: frames turned by ``orientation`` (the inverse of
-    the HDF5 orientation), PNG bytes in {bytes, path} structs, list<float32> vectors."""
+    the HDF5 orientation), PNG bytes in {bytes, path} structs (no image columns with ``video``: the frames are
+    in the mp4 files), list<float32> vectors."""
     tasks = sorted({t for t, _ in EPISODES}, key=[t for t, _ in EPISODES].index)
     cols: dict[str, list] = {
         k: []
@@ -101,15 +133,14 @@ def _rows_table(episodes: list[dict[str, np.ndarray]], which: list[int], orienta
         )
     }
     start = {i: sum(n for _, n in EPISODES[:i]) for i in range(len(EPISODES))}
+    if video:
+        del cols["image"], cols["wrist_image"]
     for e in which:
         ep = episodes[e]
-        frames = {
-            k: lr.to_hdf5_frames(ep[k], orientation, ep[k].shape[1])
-            for k in ("agentview_rgb", "eye_in_hand_rgb")
-        }
+        frames = _source_frames(ep, orientation)
         for t in range(len(ep["actions"])):
-            cols["image"].append({"bytes": _png(frames["agentview_rgb"][t]), "path": None})
-            cols["wrist_image"].append({"bytes": _png(frames["eye_in_hand_rgb"][t]), "path": None})
+            for k in ("image", "wrist_image") if not video else ():
+                cols[k].append({"bytes": _png(frames[k][t]), "path": None})
             cols["state"].append(ep["state"][t].tolist())
             cols["actions"].append(ep["actions"][t].tolist())
             cols["timestamp"].append(t / 10)
@@ -133,10 +164,11 @@ def write_lerobot(
     version: str,
     episodes: list[dict[str, np.ndarray]],
     orientation: str = "rotate_180",
-    video: bool = False,
+    video: str | None = None,
     state_shape: int = 8,
 ) -> Path:
-    """A LeRobot dataset of ``EPISODES`` in layout ``version`` (v2.1 or v3.0)."""
+    """A LeRobot dataset of ``EPISODES`` in layout ``version`` (v2.1 or v3.0); ``video``: the frames as mp4
+    videos in that codec (``write_mp4``) instead of PNGs in the parquet files."""
     meta = root / "meta"
     meta.mkdir(parents=True)
     size = episodes[0]["agentview_rgb"].shape[1]
@@ -154,8 +186,14 @@ def write_lerobot(
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
         if v3
         else "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-        "video_path": None,
-        "features": _features(size, video, state_shape),
+        "video_path": (
+            "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+            if v3
+            else "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+        )
+        if video
+        else None,
+        "features": _features(size, bool(video), state_shape),
     }
     (meta / "info.json").write_text(json.dumps(info, indent=4))
     (root / "data" / "chunk-000").mkdir(parents=True)
@@ -171,8 +209,11 @@ def write_lerobot(
         )
         for e in range(len(EPISODES)):
             pq.write_table(
-                _rows_table(episodes, [e], orientation), root / f"data/chunk-000/episode_{e:06d}.parquet"
+                _rows_table(episodes, [e], orientation, bool(video)),
+                root / f"data/chunk-000/episode_{e:06d}.parquet",
             )
+            for key, frames in _source_frames(episodes[e], orientation).items() if video else ():
+                write_mp4(root / f"videos/chunk-000/{key}/episode_{e:06d}.mp4", frames, video)
         return root
     # v3.0: episodes 0-1 in file-000, 2-3 in file-001; tasks.parquet as pandas writes it (the task as its index)
     pq.write_table(
@@ -182,22 +223,35 @@ def write_lerobot(
     rows, start = [], 0
     for file, which in files.items():
         pq.write_table(
-            _rows_table(episodes, which, orientation), root / f"data/chunk-000/file-{file:03d}.parquet"
+            _rows_table(episodes, which, orientation, bool(video)),
+            root / f"data/chunk-000/file-{file:03d}.parquet",
         )
+        if video:  # the file's episodes one after another, as LeRobot v3.0 concatenates them
+            for key in ("image", "wrist_image"):
+                frames = np.concatenate([_source_frames(episodes[e], orientation)[key] for e in which])
+                write_mp4(root / f"videos/{key}/chunk-000/file-{file:03d}.mp4", frames, video)
+        video_start = 0.0
         for e in which:
             n = EPISODES[e][1]
-            rows.append(
-                {
-                    "episode_index": e,
-                    "tasks": [EPISODES[e][0]],
-                    "length": n,
-                    "data/chunk_index": 0,
-                    "data/file_index": file,
-                    "dataset_from_index": start,
-                    "dataset_to_index": start + n,
+            row = {
+                "episode_index": e,
+                "tasks": [EPISODES[e][0]],
+                "length": n,
+                "data/chunk_index": 0,
+                "data/file_index": file,
+                "dataset_from_index": start,
+                "dataset_to_index": start + n,
+            }
+            for key in ("image", "wrist_image") if video else ():
+                row |= {
+                    f"videos/{key}/chunk_index": 0,
+                    f"videos/{key}/file_index": file,
+                    f"videos/{key}/from_timestamp": video_start,
+                    f"videos/{key}/to_timestamp": video_start + n / info["fps"],
                 }
-            )
+            rows.append(row)
             start += n
+            video_start += n / info["fps"]
     (meta / "episodes" / "chunk-000").mkdir(parents=True)
     pq.write_table(pa.Table.from_pylist(rows), meta / "episodes" / "chunk-000" / "file-000.parquet")
     return root
@@ -564,14 +618,72 @@ def test_wrong_shapes_are_named(copy, tmp_path):
         open_demo_file(source).demo("episode_0")
 
 
-def test_video_features_need_a_decoder(tmp_path, episodes):
-    root = write_lerobot(tmp_path / "video", "v3.0", episodes, video=True)
-    _edit_info(root, video_path="videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_video_layouts_read_to_the_hdf5_demo_arrays(tmp_path, episodes, version):
+    """Frames in mp4 files (lossless here, so exact): each row's frame found by its timestamp, in v3.0 from the
+    episode's span of a file that holds two episodes; inspect reports the videos."""
+    root = write_lerobot(tmp_path / version, version, episodes, video="libx264rgb")
+    sources = find_demo_files(root, "libero_object")
+    soup = open_demo_file(sources[SOUP])
+    for key, e in (("episode_0", 0), ("episode_3", 3)):  # v3.0: episode 3 starts 0.2 s into file-001
+        demo = soup.demo(key)
+        for k in ("agentview_rgb", "eye_in_hand_rgb"):
+            np.testing.assert_array_equal(demo.obs[k], episodes[e][k])
+    cheese = open_demo_file(sources[CHEESE]).demo("episode_1")  # v3.0: 0.3 s into file-000
+    np.testing.assert_array_equal(cheese.obs["agentview_rgb"], episodes[1]["agentview_rgb"])
+    assert main(["inspect", str(root), "--suite", "libero_object"]) == 0
+
+
+def test_av1_videos_as_lerobot_writes_them_decode_to_the_right_frames(tmp_path):
+    """AV1 (yuv420p, lossy) as LeRobot encodes by default: smooth frames come back within a few levels, each
+    nearer its own frame than its neighbours."""
+    ramp = np.linspace(0, 255, 128)[None, :, None]
+    smooth = []
+    for e, (_, steps) in enumerate(EPISODES):
+        frames = np.stack(
+            [np.broadcast_to((ramp + 40 * t + 60 * e) % 256, (128, 128, 3)) for t in range(steps)]
+        )
+        smooth.append(
+            {
+                "agentview_rgb": frames.astype(np.uint8),
+                "eye_in_hand_rgb": frames[:, ::-1].astype(np.uint8),
+                "state": np.zeros((steps, 8), np.float32),
+                "actions": np.zeros((steps, 7), np.float32),
+            }
+        )
+    root = write_lerobot(tmp_path / "av1", "v3.0", smooth, video="libsvtav1")
+    demo = open_demo_file(find_demo_files(root, "libero_object")[CHEESE]).demo("episode_1")
+    want = smooth[1]["agentview_rgb"].astype(float)
+    got = demo.obs["agentview_rgb"].astype(float)
+    errors = np.abs(got[:, None] - want[None]).mean(axis=(2, 3, 4))  # [decoded, wanted]
+    assert np.diag(errors).max() < 6
+    assert (errors.argmin(axis=1) == np.arange(len(want))).all()
+
+
+def test_a_video_shorter_than_its_table_or_missing_is_named(tmp_path, episodes):
+    root = write_lerobot(tmp_path / "short", "v2.1", episodes, video="libx264rgb")
+    path = root / "videos/chunk-000/image/episode_000000.mp4"
+    write_mp4(path, _source_frames(episodes[0], "rotate_180")["image"][:2], "libx264rgb")
+    source = find_demo_files(root, "libero_object")[SOUP]
     with pytest.raises(
-        InputError, match=r"feature\(s\) 'image', 'wrist_image' are stored as mp4 video.*video decoder"
+        DemoFormatError, match=r"episode_000000.mp4: no frame within 50 ms of timestamp 0.200 s"
+    ):
+        open_demo_file(source).demo("episode_0")
+    path.unlink()
+    with pytest.raises(
+        DemoFormatError, match=r"episode_000000.mp4: missing video file \(episode_0, feature 'image'"
+    ):
+        open_demo_file(source).demo("episode_0")
+    open_demo_file(source).check_finite(["episode_0"], [])  # the float features need no frames
+
+
+def test_video_features_without_a_video_path_are_named(tmp_path, episodes):
+    root = write_lerobot(tmp_path / "video", "v3.0", episodes, video="libx264rgb")
+    _edit_info(root, video_path=None)
+    with pytest.raises(
+        InputError, match=r"'image', 'wrist_image' are stored as video but there is no 'video_path'"
     ):
         find_demo_files(root, "libero_object")
-    assert main(["inspect", str(root), "--suite", "libero_object"]) == 0  # the summary needs no frames
 
 
 def test_missing_metadata_and_data_files_are_named(copy):

@@ -23,8 +23,11 @@ What a ``Demo`` read from here holds, and the assumptions behind it (docs/lerobo
   orientation (upside down, as MuJoCo renders). The source's orientation relative to an HDF5 frame is an
   assumption: ``rotate_180`` by default (openpi's and OpenVLA's conversions rotated LIBERO's frames 180
   degrees), overridable with the environment variable ``MLR_IFA_LEROBOT_ORIENTATION`` (``rotate_180``,
-  ``flip_vertical``: upright, ``none``: as HDF5). Video features (mp4) need a video decoder, which is not
-  installed: they are refused, naming the feature;
+  ``flip_vertical``: upright, ``none``: as HDF5). Video features (``dtype: "video"``, the ``lerobot/libero_*``
+  sets) are decoded from their mp4 files with PyAV (``lerobot_video``): one file per episode in v2.x
+  (``video_path`` with ``episode_index``), or an episode's span of a shared file in v3.0 (the episodes table's
+  ``videos/<feature>/chunk_index``, ``file_index`` and ``from_timestamp``), each row's frame found by its
+  ``timestamp``;
 - proprio: ``state`` is the end-effector position (3), axis-angle (3) and the two gripper joints (2), so
   ``ee_pos = state[0:3]``, ``ee_ori = state[3:6]``, ``ee_states = state[0:6]``, ``gripper_states = state[6:8]``;
   LeRobot LIBERO has no joint angles (unless a ``observation.states.joint_state`` feature is present), so
@@ -108,13 +111,27 @@ class Features:
 
 
 @dataclass(frozen=True)
+class VideoSpan:
+    """Where one episode's frames of a video feature are: a file (relative to the dataset root) and the time
+    in it of the episode's first frame (0 in v2.x, whose files hold one episode each)."""
+
+    feature: str
+    file: str
+    start_s: float = 0.0
+
+
+@dataclass(frozen=True)
 class Episode:
-    """One episode's metadata: where its rows are and what it was told to do."""
+    """One episode's metadata: where its rows (and its video frames, if any) are and what it was told to do."""
 
     index: int
     instruction: str
     length: int
     data_file: str  # relative to the dataset root
+    videos: tuple[VideoSpan, ...] = ()
+
+    def video(self, feature: str) -> VideoSpan:
+        return next(v for v in self.videos if v.feature == feature)
 
 
 @dataclass(frozen=True)
@@ -148,22 +165,8 @@ class LeRobotDataset:
         raise LeRobotFormatError(f"{self.root}: no episode {index}")
 
     def video_features(self) -> list[str]:
-        """The image inputs stored as video (which this reader cannot decode)."""
-        feats = self.info["features"]
-        names = (self.features.agentview, self.features.wrist)
-        return [n for n in names if feats[n].get("dtype") == "video"]
-
-    def require_frames(self) -> None:
-        """``LeRobotFormatError`` naming the image features stored as mp4 video: decoding them needs a video
-        decoder (PyAV), which is not installed and is not downloaded at run time."""
-        videos = self.video_features()
-        if videos:
-            raise LeRobotFormatError(
-                f"{self.root}: feature(s) {', '.join(repr(v) for v in videos)} are stored as mp4 video "
-                f"({self.info.get('video_path')}); reading them needs a video decoder (PyAV), which is not "
-                "installed here. Use a LeRobot LIBERO set with image features (e.g. openpi's, whose frames "
-                "are PNGs inside the parquet files) or decode the videos into image features first"
-            )
+        """The image inputs stored as mp4 video."""
+        return video_features_of(self.info, self.features)
 
     def read_columns(self, episode: Episode, columns: Sequence[str]) -> dict[str, Any]:
         """The pyarrow columns of one episode's rows, in frame order; checks the row count."""
@@ -218,9 +221,11 @@ class LeRobotDataset:
             )
         images = {"agentview_rgb": self.features.agentview, "eye_in_hand_rgb": self.features.wrist}
         wanted_images = [k for k in IMAGE_KEYS if k in keys]
-        if wanted_images:
-            self.require_frames()
-        columns = [self.features.state, self.features.actions, *(images[k] for k in wanted_images)]
+        videos = self.video_features()
+        in_table = [images[k] for k in wanted_images if images[k] not in videos]
+        columns = [self.features.state, self.features.actions, *in_table]
+        if len(in_table) < len(wanted_images):
+            columns.append("timestamp")
         if self.features.joints:
             columns.append(self.features.joints)
         cols = self.read_columns(episode, columns)
@@ -244,7 +249,12 @@ class LeRobotDataset:
         }
         obs: dict[str, np.ndarray] = {}
         for k in keys:
-            if k in images:
+            if k in images and images[k] in videos:
+                frames = self.video_frames(episode, images[k], cols["timestamp"])
+                obs[k] = to_hdf5_frames(
+                    frames, orientation or source_orientation(), frame_size or frame_side()
+                )
+            elif k in images:
                 frames = decode_frames(cols[images[k]], self.root, images[k], key)
                 obs[k] = to_hdf5_frames(
                     frames, orientation or source_orientation(), frame_size or frame_side()
@@ -258,8 +268,23 @@ class LeRobotDataset:
             attrs={"lerobot_episode": index, "lerobot_task": episode.instruction},
         )
 
+    def video_frames(self, episode: Episode, feature: str, timestamps: Any) -> np.ndarray:
+        """[T, H, W, 3] frames of video ``feature`` at the episode's rows (their ``timestamp`` column)."""
+        from pipeline.demos.lerobot_video import frames_at
+
+        span = episode.video(feature)
+        times = np.asarray(timestamps.to_numpy(zero_copy_only=False), dtype=np.float64) + span.start_s
+        return frames_at(
+            self.root / span.file, times, self.fps or 0.0, f"{demo_key(episode.index)}, feature {feature!r}"
+        )
+
     def data_files(self, episodes: Sequence[Episode]) -> list[str]:
+        """The parquet files the episodes' rows are in."""
         return sorted({ep.data_file for ep in episodes})
+
+    def video_files(self, episodes: Sequence[Episode]) -> list[str]:
+        """The mp4 files the episodes' video frames are in."""
+        return sorted({v.file for ep in episodes for v in ep.videos})
 
 
 #: Observation keys a LeRobot ``Demo`` can hold (LIBERO's dataset keys).
@@ -428,6 +453,11 @@ def _check_image(features: Mapping[str, Any], name: str, info: Path) -> None:
         )
 
 
+def video_features_of(info: Mapping[str, Any], features: Features) -> list[str]:
+    """The camera features stored as mp4 video (``dtype: "video"``)."""
+    return [n for n in (features.agentview, features.wrist) if info["features"][n].get("dtype") == "video"]
+
+
 def features_of(info: Mapping[str, Any], where: Path) -> Features:
     """The feature names to read, checked for presence, dtype and shape."""
     features = info.get("features")
@@ -465,9 +495,29 @@ def _episode_row(row: Mapping[str, Any], where: str) -> tuple[int, int]:
         raise LeRobotFormatError(f"{where}: episode row lacks episode_index/length ({err})") from err
 
 
-def _v2_episodes(root: Path, info: Mapping[str, Any]) -> tuple[list[Episode], list[str]]:
+def _format_path(template: str, where: Path, what: str, **fields: Any) -> str:
+    try:
+        return template.format(**fields)
+    except (KeyError, IndexError, ValueError) as err:
+        raise LeRobotFormatError(f"{where}: {what} {template!r} does not format ({err})") from err
+
+
+def _video_template(info: Mapping[str, Any], videos: Sequence[str], where: Path) -> str:
+    template = info.get("video_path")
+    if videos and not isinstance(template, str):
+        raise LeRobotFormatError(
+            f"{where}: feature(s) {', '.join(repr(v) for v in videos)} are stored as video but there is no "
+            "'video_path' (the template of the video files' paths)"
+        )
+    return str(template or "")
+
+
+def _v2_episodes(
+    root: Path, info: Mapping[str, Any], videos: Sequence[str]
+) -> tuple[list[Episode], list[str]]:
     meta = root / "meta"
     template = str(info.get("data_path") or "")
+    video_template = _video_template(info, videos, meta / "info.json")
     chunks = int(info.get("chunks_size") or 1000)
     tasks = [
         str(r.get("task")) for r in sorted(_jsonl(meta / "tasks.jsonl"), key=lambda r: r.get("task_index", 0))
@@ -475,13 +525,27 @@ def _v2_episodes(root: Path, info: Mapping[str, Any]) -> tuple[list[Episode], li
     episodes = []
     for row in _jsonl(meta / "episodes.jsonl"):
         index, length = _episode_row(row, str(meta / "episodes.jsonl"))
-        try:
-            data_file = template.format(episode_chunk=index // chunks, episode_index=index)
-        except (KeyError, IndexError, ValueError) as err:
-            raise LeRobotFormatError(
-                f"{meta / 'info.json'}: data_path {template!r} does not format ({err})"
-            ) from err
-        episodes.append(Episode(index, _instruction(row, str(meta / "episodes.jsonl")), length, data_file))
+        where = meta / "info.json"
+        data_file = _format_path(
+            template, where, "data_path", episode_chunk=index // chunks, episode_index=index
+        )
+        spans = tuple(
+            VideoSpan(
+                v,
+                _format_path(
+                    video_template,
+                    where,
+                    "video_path",
+                    episode_chunk=index // chunks,
+                    video_key=v,
+                    episode_index=index,
+                ),
+            )
+            for v in videos
+        )
+        episodes.append(
+            Episode(index, _instruction(row, str(meta / "episodes.jsonl")), length, data_file, spans)
+        )
     return episodes, tasks
 
 
@@ -515,16 +579,41 @@ def _v3_tasks(path: Path) -> list[str]:
 EPISODE_COLUMNS = ("episode_index", "tasks", "length", "data/chunk_index", "data/file_index")
 
 
-def _v3_episodes(root: Path, info: Mapping[str, Any]) -> tuple[list[Episode], list[str]]:
+def _v3_video_span(row: Mapping[str, Any], feature: str, template: str, path: Path) -> VideoSpan:
+    """Where an episode's frames of ``feature`` are, from its row of a v3.0 episodes file."""
+    prefix = f"videos/{feature}/"
+    try:
+        chunk, file = int(row[prefix + "chunk_index"]), int(row[prefix + "file_index"])
+        start = float(row[prefix + "from_timestamp"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise LeRobotFormatError(
+            f"{path}: episode {row.get('episode_index')}: no location of its {feature!r} video "
+            f"({prefix}chunk_index, file_index, from_timestamp: {err})"
+        ) from err
+    return VideoSpan(
+        feature,
+        _format_path(template, path, "video_path", video_key=feature, chunk_index=chunk, file_index=file),
+        start,
+    )
+
+
+def _v3_episodes(
+    root: Path, info: Mapping[str, Any], videos: Sequence[str]
+) -> tuple[list[Episode], list[str]]:
     meta = root / "meta"
     tasks = _v3_tasks(meta / "tasks.parquet")
     files = sorted((meta / "episodes").glob("chunk-*/file-*.parquet"))
     if not files:
         raise LeRobotFormatError(f"{meta / 'episodes'}: no chunk-XXX/file-XXX.parquet episode files")
     template = str(info.get("data_path") or "")
+    video_template = _video_template(info, videos, meta / "info.json")
+    columns = [
+        *EPISODE_COLUMNS,
+        *(f"videos/{v}/{c}" for v in videos for c in ("chunk_index", "file_index", "from_timestamp")),
+    ]
     episodes = []
     for path in files:
-        for row in _read_parquet_rows(path, EPISODE_COLUMNS):
+        for row in _read_parquet_rows(path, columns):
             index, length = _episode_row(row, str(path))
             try:
                 chunk, file = int(row["data/chunk_index"]), int(row["data/file_index"])
@@ -534,7 +623,8 @@ def _v3_episodes(root: Path, info: Mapping[str, Any]) -> tuple[list[Episode], li
                     f"{path}: episode {index}: no data file location (data/chunk_index, data/file_index and "
                     f"info.json's data_path {template!r}: {err})"
                 ) from err
-            episodes.append(Episode(index, _instruction(row, str(path)), length, data_file))
+            spans = tuple(_v3_video_span(row, v, video_template, path) for v in videos)
+            episodes.append(Episode(index, _instruction(row, str(path)), length, data_file, spans))
     return episodes, tasks
 
 
@@ -557,10 +647,14 @@ def _open_dataset(root_s: str, _mtime: int) -> LeRobotDataset:
     version = str(info.get("codebase_version", ""))
     if version in VERSIONS_V2 + VERSIONS_V3 and not isinstance(info.get("data_path"), str):
         raise LeRobotFormatError(f"{info_path}: no 'data_path' (the template of the data files' paths)")
+    features = features_of(info, info_path) if version in VERSIONS_V2 + VERSIONS_V3 else None
+    videos = video_features_of(info, features) if features else []
+    if videos and not info.get("fps"):
+        raise LeRobotFormatError(f"{info_path}: no 'fps': video frames are matched to rows by timestamp")
     if version in VERSIONS_V2:
-        episodes, tasks = _v2_episodes(root, info)
+        episodes, tasks = _v2_episodes(root, info, videos)
     elif version in VERSIONS_V3:
-        episodes, tasks = _v3_episodes(root, info)
+        episodes, tasks = _v3_episodes(root, info, videos)
     else:
         raise LeRobotFormatError(
             f"{info_path}: codebase_version {version or None!r} is not supported "
@@ -575,7 +669,7 @@ def _open_dataset(root_s: str, _mtime: int) -> LeRobotDataset:
         root=root,
         version=version,
         info=info,
-        features=features_of(info, info_path),
+        features=features,
         episodes=tuple(sorted(episodes, key=lambda e: e.index)),
         tasks=tuple(tasks),
     )
@@ -687,7 +781,6 @@ def find_task_sources(data_dir: str | Path, suite: str) -> dict[str, Path]:
     if root is None:
         raise InputError(f"{data_dir}: not a LeRobot dataset (no meta/info.json)")
     dataset = open_dataset(root)
-    dataset.require_frames()
     matched = match_tasks(dataset, suite)
     if not matched:
         raise InputError(
@@ -772,8 +865,8 @@ def open_task_source(path: str | Path) -> LeRobotTaskFile:
 
 
 def source_sha256(path: str | Path) -> str:
-    """SHA-256 standing for a task source's bytes: over the metadata files and the data files of its episodes
-    (each file's SHA-256 with its path relative to the root)."""
+    """SHA-256 standing for a task source's bytes: over the metadata files and the data and video files of its
+    episodes (each file's SHA-256 with its path relative to the root)."""
     from featurestore.persist import file_sha256
 
     task = open_task_source(path)
@@ -784,7 +877,7 @@ def source_sha256(path: str | Path) -> str:
     )
     meta = [m for m in meta if not m.startswith("meta/stats") and "episodes_stats" not in m]
     digest = hashlib.sha256()
-    for rel in [*meta, *dataset.data_files(episodes)]:
+    for rel in [*meta, *dataset.data_files(episodes), *dataset.video_files(episodes)]:
         file = dataset.root / rel
         if not file.is_file():
             raise LeRobotFormatError(f"{file}: missing")

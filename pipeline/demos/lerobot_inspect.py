@@ -79,9 +79,7 @@ def inspect_dataset(
         ),
     ]
     if videos:
-        rows.append(
-            ("frames", f"stored as video ({', '.join(videos)}): not readable without a video decoder")
-        )
+        rows.append(("frames", f"stored as mp4 video ({', '.join(videos)}), decoded with PyAV by timestamp"))
     for k, v in rows:
         head.add_row(k, v)
     console.print(head)
