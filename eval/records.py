@@ -15,7 +15,6 @@ import os
 from collections import defaultdict
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
 
 from featurestore.errors import InputError
 
@@ -160,8 +159,3 @@ def success_matrix(
             row.append(s / n if n else None)
         rows.append(row)
     return rows
-
-
-def episodes_per_cell(records: Iterable[EpisodeRecord]) -> dict[str, Any]:
-    """``{"stage/task": episodes}``, for reports."""
-    return {f"{stage}/{task}": n for (stage, task), (_, n) in sorted(success_rates(records).items())}

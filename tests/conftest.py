@@ -26,8 +26,16 @@ def _one_torch_thread() -> None:
 SLOWEST_MODULES = ("test_run_e2e.py", "test_run_e2e_goal.py")
 
 
+# Fixtures that start MuJoCo: a test using one (directly or through another fixture) is a `sim` test, so that
+# `-m "not sim"` never starts the simulator, whether or not its module is marked.
+SIM_FIXTURES = ("tiny_demo_dir",)
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=lambda item: item.path.name not in SLOWEST_MODULES)  # stable: each module keeps its order
+    for item in items:
+        if any(name in getattr(item, "fixturenames", ()) for name in SIM_FIXTURES):
+            item.add_marker(pytest.mark.sim)
 
 
 TINY_SUITE = "libero_object"

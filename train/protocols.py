@@ -153,6 +153,12 @@ def get_protocol(name: str) -> Protocol:
         raise InputError(f"--suite: unknown protocol {name!r}; choose one of {sorted(PROTOCOLS)}") from None
 
 
+def lifelong_indices(suite: str) -> frozenset[int]:
+    """Indices of the LIBERO suite's tasks that arrive in a protocol's lifelong stages (LIBERO-OBJECT and
+    LIBERO-GOAL: 6-9)."""
+    return frozenset(t.index for p in PROTOCOLS.values() for t in p.lifelong if t.suite == suite)
+
+
 def task_name(ref: TaskRef) -> str:
     """The installed LIBERO package's name for ``ref`` (imports LIBERO lazily)."""
     return libero_benchmark(ref.suite).get_task_names()[ref.index]

@@ -26,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--per-task-lifelong",
         type=int,
         default=None,
-        help="demos per lifelong task (index >= 6); default --per-task",
+        help="demos per lifelong task (a protocol's lifelong tasks: 6-9 of LIBERO-OBJECT and LIBERO-GOAL); "
+        "default --per-task",
     )
     parser.add_argument("--out", required=True, help="output data directory")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")

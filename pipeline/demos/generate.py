@@ -27,11 +27,11 @@ from featurestore.processes import process_pool
 from pipeline.demos import schema
 from pipeline.demos.perturb import ActionPusher, PushConfig
 from pipeline.demos.writer import GENERATION_ATTR, DemoFileWriter, Episode
+from train.protocols import lifelong_indices
 
 log = logging.getLogger(__name__)
 
 SUMMARY_NAME = "demos_summary.json"
-LIFELONG_START = 6  # LIBERO-OBJECT/GOAL: tasks 0-5 base, 6-9 lifelong
 
 
 def _default_env_config() -> Any:
@@ -42,7 +42,8 @@ def _default_env_config() -> Any:
 
 @dataclass(frozen=True)
 class DemoGenConfig:
-    """What ``pipeline demos`` generates. ``per_task_lifelong`` (tasks >= 6) defaults to ``per_task``."""
+    """What ``pipeline demos`` generates. ``per_task_lifelong`` (the protocols' lifelong tasks,
+    ``train.protocols.lifelong_indices``) defaults to ``per_task``."""
 
     suite: str
     tasks: tuple[int, ...]
@@ -76,7 +77,7 @@ class DemoGenConfig:
         require(self.max_attempt_factor >= 1, "max_attempt_factor", ">= 1", self.max_attempt_factor)
 
     def wanted(self, task_index: int) -> int:
-        if task_index >= LIFELONG_START and self.per_task_lifelong is not None:
+        if self.per_task_lifelong is not None and task_index in lifelong_indices(self.suite):
             return self.per_task_lifelong
         return self.per_task
 

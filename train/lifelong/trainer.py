@@ -264,7 +264,7 @@ def _raw_row_bytes(ctx: LifelongContext, algorithm: LifelongAlgorithm, buffer: R
 def _task_id(store: FeatureStore, name: str) -> int:
     try:
         return store.task_id(name)
-    except (KeyError, InputError):
+    except InputError:
         raise InputError(
             f"{store.url}: task {name!r} is not in the store; encode its demonstrations first"
         ) from None
