@@ -80,6 +80,26 @@ def test_backbone_features_shape_orientation_and_frozen(tiny):
         front.backbone_features(images.float())
 
 
+def test_backbone_inference_copy_folds_batch_norm_and_chunks_without_changing_identity(tiny):
+    """The folded, chunked inference path gives the plain network's features at any batch size; it is not in
+    the state dict (checkpoints and fingerprints unchanged) and is rebuilt after loading weights."""
+    backbone = tiny.front.backbone
+    backbone.load_state_dict(backbone.state_dict())  # start without a folded copy
+    keys = set(tiny.state_dict())
+    images = torch.as_tensor(np.random.default_rng(0).integers(0, 256, (19, 128, 128, 3), dtype=np.uint8))
+    reference = load_pretrained_lite0()
+    x = (to_upright_float(images, backbone.config.orientation, 128) - INPUT_MEAN) / INPUT_STD
+    with torch.no_grad():
+        expected = reference.features(x, backbone.config.feature_block)
+    whole = backbone(images)  # 19 images: chunks of 8, 8 and 3
+    torch.testing.assert_close(whole, expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(backbone(images[:5]), whole[:5], rtol=1e-5, atol=1e-5)
+    assert set(tiny.state_dict()) == keys  # the folded copy is no part of the weights
+    assert backbone._folded
+    backbone.load_state_dict(backbone.state_dict())
+    assert not backbone._folded  # dropped: folded again from the loaded weights on the next call
+
+
 def test_minilm_matches_sentence_transformers_and_is_sensible(tiny):
     from sentence_transformers import SentenceTransformer
 

@@ -21,6 +21,12 @@ CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
+def _drop_folded_copy(module: EfficientNetBackbone, _incompatible_keys: object) -> None:
+    """After ``load_state_dict``: fold again from the loaded weights on the next call (a module-level function,
+    so the backbone still pickles)."""
+    module._folded.clear()
+
+
 class EfficientNetBackbone(nn.Module):
     """Frozen ImageNet EfficientNet-Lite0 cut after MBConv block ``feature_block``: a spatial map [C, h, w].
 
@@ -40,7 +46,7 @@ class EfficientNetBackbone(nn.Module):
         self.net = load_pretrained_lite0().to(memory_format=torch.channels_last)
         self.net.requires_grad_(False)
         self._folded: list[nn.Module] = []  # a list, so the copy is not a submodule: not in the state dict
-        self.register_load_state_dict_post_hook(lambda module, _: module._folded.clear())
+        self.register_load_state_dict_post_hook(_drop_folded_copy)
         with torch.no_grad():
             probe = self.net.features(
                 torch.zeros(1, 3, config.image_size, config.image_size), config.feature_block
