@@ -249,13 +249,12 @@ class LeRobotDataset:
         }
         obs: dict[str, np.ndarray] = {}
         for k in keys:
-            if k in images and images[k] in videos:
-                frames = self.video_frames(episode, images[k], cols["timestamp"])
-                obs[k] = to_hdf5_frames(
-                    frames, orientation or source_orientation(), frame_size or frame_side()
-                )
-            elif k in images:
-                frames = decode_frames(cols[images[k]], self.root, images[k], key)
+            if k in images:
+                name = images[k]
+                if name in videos:
+                    frames = self.video_frames(episode, name, cols["timestamp"])
+                else:
+                    frames = decode_frames(cols[name], self.root, name, key)
                 obs[k] = to_hdf5_frames(
                     frames, orientation or source_orientation(), frame_size or frame_side()
                 )
@@ -523,9 +522,9 @@ def _v2_episodes(
         str(r.get("task")) for r in sorted(_jsonl(meta / "tasks.jsonl"), key=lambda r: r.get("task_index", 0))
     ]
     episodes = []
+    where = meta / "info.json"
     for row in _jsonl(meta / "episodes.jsonl"):
         index, length = _episode_row(row, str(meta / "episodes.jsonl"))
-        where = meta / "info.json"
         data_file = _format_path(
             template, where, "data_path", episode_chunk=index // chunks, episode_index=index
         )

@@ -51,19 +51,12 @@ def frames_at(path: Path, times: np.ndarray, fps: float, where: str) -> np.ndarr
     if not frames:
         raise DemoFormatError(f"{path}: no frame between {first:.3f} s and {last:.3f} s ({where})")
     decoded = np.asarray(stamps)
-    order = np.argsort(decoded, kind="stable")
-    decoded = decoded[order]
-    after = np.clip(np.searchsorted(decoded, times), 1, len(decoded) - 1) if len(decoded) > 1 else None
-    if after is None:
-        nearest = np.zeros(len(times), dtype=int)
-    else:
-        before = after - 1
-        nearest = np.where(np.abs(decoded[before] - times) <= np.abs(decoded[after] - times), before, after)
+    nearest = np.abs(decoded[None, :] - times[:, None]).argmin(axis=1)  # one episode's frames: small
     off = np.abs(decoded[nearest] - times) > tolerance
     if off.any():
         t = float(times[np.flatnonzero(off)[0]])
         raise DemoFormatError(
             f"{path}: no frame within {tolerance * 1000:.0f} ms of timestamp {t:.3f} s ({where}; the video "
-            f"holds {len(decoded)} frames from {decoded[0]:.3f} to {decoded[-1]:.3f} s)"
+            f"holds {len(decoded)} frames from {decoded.min():.3f} to {decoded.max():.3f} s)"
         )
-    return np.stack([frames[order[i]] for i in nearest])
+    return np.stack([frames[i] for i in nearest])
