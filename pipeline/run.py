@@ -225,9 +225,11 @@ def plan_stages(config: RunConfig) -> list[Stage]:
         encode += ["--backbone-store", backbone_store]
     encode_after = ("pretrain", "demos:lifelong") + ((inputs.name,) if inputs is not None else ())
     stages.append(Stage("encode", encode, after=encode_after))
-    trained_by: dict[str, str] = {}  # run directory -> the lifelong stage that trains it
-    for algo in config.algos:
-        for seed in config.seeds:
+    # Seeds outermost and each run's evaluation right after its training: among ready stages the plan's order
+    # decides, so an interrupted comparison has whole seeds of every method, not every run trained and none
+    # evaluated.
+    for seed in config.seeds:
+        for algo in config.algos:
             run = str(out / "lifelong" / f"{algo}_seed{seed}")
             lifelong = [
                 "lifelong",
@@ -258,26 +260,22 @@ def plan_stages(config: RunConfig) -> list[Stage]:
                 lifelong += ["--epochs", str(epochs)]
             if config.stages is not None:
                 lifelong += ["--stages", str(config.stages)]
-            trained_by[run] = f"lifelong:{algo}:seed{seed}"
-            stages.append(Stage(trained_by[run], lifelong, after=("encode",)))
-    for run, trained in trained_by.items():
-        evaluate = [
-            "eval",
-            "--run",
-            run,
-            "--episodes",
-            str(config.eval_episodes()),
-            "--workers",
-            str(run_cores),
-            "--tasks",
-            "all" if config.eval_base else "lifelong",
-        ]
-        if config.max_steps is not None:
-            evaluate += ["--max-steps", str(config.max_steps)]
-        stages.append(Stage(f"eval:{Path(run).name}", evaluate, after=(trained,)))
+            trained = f"lifelong:{algo}:seed{seed}"
+            stages.append(Stage(trained, lifelong, after=("encode",)))
+            stages.append(_eval_stage(config, run, run_cores, after=trained))
     evals = tuple(s.name for s in stages if s.name.startswith("eval:"))
-    stages.append(Stage("report", ["report", *trained_by, "--out", str(out / "report")], after=evals))
+    runs = [str(out / "lifelong" / f"{algo}_seed{seed}") for algo in config.algos for seed in config.seeds]
+    stages.append(Stage("report", ["report", *runs, "--out", str(out / "report")], after=evals))
     return stages
+
+
+def _eval_stage(config: RunConfig, run: str, cores: int, after: str) -> Stage:
+    """Evaluate the lifelong run ``run`` once ``after`` (its training) has finished."""
+    evaluate = ["eval", "--run", run, "--episodes", str(config.eval_episodes()), "--workers", str(cores)]
+    evaluate += ["--tasks", "all" if config.eval_base else "lifelong"]
+    if config.max_steps is not None:
+        evaluate += ["--max-steps", str(config.max_steps)]
+    return Stage(f"eval:{Path(run).name}", evaluate, after=(after,))
 
 
 def _input_store_stage(

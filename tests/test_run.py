@@ -1,5 +1,7 @@
 """`pipeline run`: every planned stage is a valid subcommand invocation; finished stages are skipped."""
 
+from pathlib import Path
+
 import pytest
 from stage_fakes import recording_launcher
 
@@ -47,6 +49,28 @@ def test_rerun_with_more_algorithms_and_seeds_runs_only_the_new_ones(tmp_path):
     assert "demos" not in [kind for kind, _ in ran]
     report = calls[-1]
     assert len(report) == 1 + 4 + 2  # report, the four runs, --out DIR
+
+
+def test_plan_trains_and_evaluates_whole_seeds_first():
+    stages = plan_stages(RunConfig(algos=("sequential", "mlr"), seeds=(0, 1)))
+    runs = [s.name for s in stages if s.name.startswith(("lifelong:", "eval:"))]
+    assert runs == [
+        "lifelong:sequential:seed0",
+        "eval:sequential_seed0",
+        "lifelong:mlr:seed0",
+        "eval:mlr_seed0",
+        "lifelong:sequential:seed1",
+        "eval:sequential_seed1",
+        "lifelong:mlr:seed1",
+        "eval:mlr_seed1",
+    ]
+    report = stages[-1].argv
+    assert [Path(r).name for r in report[1:-2]] == [
+        "sequential_seed0",
+        "sequential_seed1",
+        "mlr_seed0",
+        "mlr_seed1",
+    ]
 
 
 def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path):

@@ -300,7 +300,7 @@ def _cpu() -> PolicyConfig:
     # Sized for 2 CPU cores: 24 x 100 batches of 64 windows with the every-step loss (8 targets per window);
     # on 20 generated demos per base task that solves 56/60 base-task episodes (16 epochs: 51/60), docs/policy.md,
     # which also has the measured time. GPT-2 blocks with a 2E-wide MLP cost 0.6x the standard 4E (measured).
-    # `pipeline run`'s default "hour" scale trains 10 epochs (pipeline.run.RUN_SCALES).
+    # `pipeline run`'s default "hour" scale trains 16 epochs (pipeline.run.RUN_SCALES).
     return PolicyConfig(
         name="cpu",
         decoder=DecoderConfig(layers=4, heads=4, dropout=0.15, mlp_ratio=2),
