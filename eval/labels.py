@@ -1,9 +1,17 @@
-"""Short task labels for plot axes and legends: what tells a set of LIBERO task names apart."""
+"""Labels for tables, plot axes and legends: suite titles, and what tells a set of LIBERO task names apart."""
 
 from __future__ import annotations
 
 import textwrap
 from collections.abc import Sequence
+
+SUITE_TITLES = {"libero_object": "LIBERO-OBJECT", "libero_goal": "LIBERO-GOAL", "libero_50": "LIBERO-50"}
+
+
+def suite_title(suite: str) -> str:
+    """The paper's name of a protocol (``libero_object`` -> ``LIBERO-OBJECT``); other names as given."""
+    return SUITE_TITLES.get(suite, suite)
+
 
 #: Words dropped from a label: they never distinguish one LIBERO task from another.
 FILLER = frozenset({"the", "a", "an", "it"})

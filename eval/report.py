@@ -1,5 +1,6 @@
-"""Reports over evaluated lifelong runs: success-matrix heatmaps, and FWT / NBT / AUC per algorithm and suite
-as mean +- std over seeds in the layout of the paper's Table 1 (methods as rows; per suite FWT, NBT, AUC).
+"""Reports over evaluated lifelong runs: success-matrix heatmaps; FWT / NBT / AUC per algorithm and suite as
+mean +- std over seeds in the layout of the paper's Table 1 (methods as rows; per suite FWT, NBT, AUC); and the
+comparison (``eval.comparison``): 95% intervals, paired differences, the paper's claims judged, and cost.
 
 A run is read from ``RUN/eval/success_matrix.json`` (written by ``pipeline eval --run``), which records its
 algorithm, suite and seed. The report first (re)writes every run's Parquet tables (``eval.tables``) and then
@@ -19,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from eval.labels import short_task_names, wrapped
+from eval.comparison import comparison_doc, comparison_markdown, cost_rows
+from eval.labels import short_task_names, suite_title, wrapped
 from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
 from eval.tables import (
     RUN_TABLES,
@@ -36,9 +38,8 @@ log = logging.getLogger(__name__)
 
 #: Column order of the table (the paper's), then any other suite alphabetically.
 SUITE_ORDER = ("libero_object", "libero_goal", "libero_50")
-SUITE_TITLES = {"libero_object": "LIBERO-OBJECT", "libero_goal": "LIBERO-GOAL", "libero_50": "LIBERO-50"}
-#: Row order of the table: the paper's Table 1 rows, the frozen-front ablations, then any other alphabetically.
-ALGO_ORDER = ("sequential", "er", "mlr", "mlr_ifa", "sequential_frozen", "er_frozen")
+#: Row order of the table: the paper's Table 1 rows, the multitask reference, the frozen-front ablations, then any other alphabetically.
+ALGO_ORDER = ("sequential", "er", "mlr", "mlr_ifa", "multitask", "sequential_frozen", "er_frozen")
 METRICS = (("fwt", "FWT ↑"), ("nbt", "NBT ↓"), ("auc", "AUC ↑"))
 
 
@@ -54,6 +55,9 @@ class RunResult:
     r: list[list[float | None]]
     stages: list[list[int]]
     metrics: dict[str, float | None] | None
+    # successes and episodes per cell (None inside: not evaluated); None where the files recorded no counts
+    successes: list[list[int | None]] | None = None
+    episodes: list[list[int | None]] | None = None
 
     @property
     def label(self) -> str:
@@ -124,9 +128,13 @@ def results_from_tables(runs: list[Path]) -> list[RunResult]:
         tasks = [""] * n_tasks
         learned_at = [0] * n_tasks
         r: list[list[float | None]] = [[None] * n_tasks for _ in range(n_stages)]
+        successes: list[list[int | None]] = [[None] * n_tasks for _ in range(n_stages)]
+        episodes: list[list[int | None]] = [[None] * n_tasks for _ in range(n_stages)]
         for c in rows:
-            tasks[c["task_index"]], learned_at[c["task_index"]] = c["task"], c["learned_at"]
-            r[c["stage"]][c["task_index"]] = c["rate"]
+            i, j = c["stage"], c["task_index"]
+            tasks[j], learned_at[j] = c["task"], c["learned_at"]
+            r[i][j], successes[i][j], episodes[i][j] = c["rate"], c["successes"], c["episodes"]
+        counted = all(c["episodes"] is not None for c in rows)
         results.append(
             RunResult(
                 path=Path(run),
@@ -137,6 +145,8 @@ def results_from_tables(runs: list[Path]) -> list[RunResult]:
                 r=r,
                 stages=[[j for j in range(n_tasks) if learned_at[j] == s] for s in range(n_stages)],
                 metrics={k: summary[k] for k in ("fwt", "nbt", "auc")} if summary["complete"] else None,
+                successes=successes if counted else None,
+                episodes=episodes if counted else None,
             )
         )
     return results
@@ -181,7 +191,7 @@ def table_markdown(table: dict[str, Any]) -> str:
     """The paper's Table 1 layout: one row per algorithm; per suite FWT, NBT, AUC as mean ± std (n seeds)."""
     suites = _ordered({s for cells in table.values() for s in cells}, SUITE_ORDER)
     algos = _ordered(set(table), ALGO_ORDER)
-    header = ["Method"] + [f"{SUITE_TITLES.get(s, s)} {name}" for s in suites for _, name in METRICS]
+    header = ["Method"] + [f"{suite_title(s)} {name}" for s in suites for _, name in METRICS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for algo in algos:
         row = [algo]
@@ -218,7 +228,7 @@ def coverage_markdown(coverage: dict[str, dict[str, Any]]) -> list[str]:
     lines = []
     for suite, c in coverage.items():
         lines.append(
-            f"{SUITE_TITLES.get(suite, suite)}: these runs cover {c['covered']} of the protocol's {c['of']} "
+            f"{suite_title(suite)}: these runs cover {c['covered']} of the protocol's {c['of']} "
             f"lifelong tasks; not covered: {', '.join(c['missing'])}. FWT, NBT and AUC are over the covered "
             "tasks (generated demonstrations exist only for tasks with a scripted expert, docs/demos.md; "
             "`--stages` trains only the first stages)."
@@ -303,7 +313,7 @@ def plot_mean_heatmaps(results: list[RunResult], path: Path) -> Path | None:
     axes = np.atleast_1d(axes)
     groups = _complete_runs_by_method(results)
     for ax, ((algo, suite), (r, n)) in zip(axes, means.items(), strict=True):
-        title = f"{algo} ({SUITE_TITLES.get(suite, suite)}), {n} seed{'s' * (n > 1)}"
+        title = f"{algo} ({suite_title(suite)}), {n} seed{'s' * (n > 1)}"
         image = _draw_matrix(ax, r, title, groups[algo, suite][0].tasks)
     fig.colorbar(image, ax=list(axes), label="mean success %")
     return save_figure_png(fig, path)
@@ -386,6 +396,8 @@ def write_report(
         name = f"heatmap_{k:02d}_{res.algo}_{res.suite}_seed{res.seed}.png"
         heatmaps[res.label] = str(plot_heatmap(res, out / name).name)
     table = aggregate(results)
+    comparison = comparison_doc(results)
+    costs = cost_rows(runs)
     mean_png = plot_mean_heatmaps(results, out / "heatmap_mean.png")
     losses_png = plot_lifelong_losses(runs, out / "losses.png")
     doc: dict[str, Any] = {
@@ -405,6 +417,8 @@ def write_report(
         "table": table,
         "table_markdown": table_markdown(table),
         "coverage": protocol_coverage(results),
+        "comparison": comparison,
+        "cost": costs,
         "units": "percent; std over seeds with ddof=0",
         "mean_heatmap": None if mean_png is None else mean_png.name,
         "losses_plot": None if losses_png is None else losses_png.name,
@@ -440,6 +454,8 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
     ]
     if doc["coverage"]:
         parts += [*coverage_markdown(doc["coverage"]), ""]
+    algos = _ordered({r.algo for r in results}, ALGO_ORDER)
+    parts += comparison_markdown(doc["comparison"], doc["cost"], algos)
     if doc["mean_heatmap"]:
         parts += [
             "Success matrices averaged over seeds:",

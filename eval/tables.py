@@ -11,7 +11,7 @@ names its run stays right when it is copied or globbed (``runs/**/eval/metrics.p
 Where they are, relative to a run (``RUN_TABLES``): ``eval/{episodes,success,metrics}.parquet``, written by
 ``pipeline eval`` (episodes also by a failed or interrupted eval, from the complete lines of
 ``episodes.jsonl``, which stays the crash-safe log) and again by ``pipeline report``;
-``tables/{losses,similarity,ifa_pairs}.parquet``, written by ``pipeline report`` from the stage files. The
+``tables/{losses,stages,similarity,ifa_pairs}.parquet``, written by ``pipeline report`` from the stage files. The
 store's index goes to ``store_episodes.parquet`` and ``store_tasks.parquet`` (``pipeline store
 export-index``).
 """
@@ -167,6 +167,30 @@ SCHEMAS: dict[str, pa.Schema] = {
             ),
         ],
     ),
+    "stages": _schema(
+        "stages",
+        [
+            *_RUN_FIELDS,
+            _field("stage", pa.int32(), "lifelong stage, 0-based"),
+            _field("wall_seconds", pa.float64(), "wall-clock seconds the stage's training took"),
+            _field("optimizer_steps", pa.int64(), "optimizer steps of the stage"),
+            _field("current_steps", pa.int64(), "store steps of the stage's new tasks trained on"),
+            _field("replay_steps", pa.int64(), "buffer steps replayed in the stage"),
+            _field(
+                "buffer_steps",
+                pa.int64(),
+                "steps in the replay buffer after the stage; null where not recorded",
+                nullable=True,
+            ),
+            _field(
+                "buffer_bytes",
+                pa.int64(),
+                "bytes the replay buffer holds after the stage (latents, or raw frames + proprio for raw "
+                "replay); null where not recorded",
+                nullable=True,
+            ),
+        ],
+    ),
     "similarity": _schema(
         "similarity",
         [
@@ -230,6 +254,7 @@ RUN_TABLES = {
     "success": "eval/success.parquet",
     "metrics": "eval/metrics.parquet",
     "losses": "tables/losses.parquet",
+    "stages": "tables/stages.parquet",
     "similarity": "tables/similarity.parquet",
     "ifa_pairs": "tables/ifa_pairs.parquet",
 }
@@ -376,7 +401,7 @@ def write_matrix_tables(eval_dir: str | os.PathLike, key: RunKey, matrix: Mappin
 
 
 def write_training_tables(run_dir: str | os.PathLike, key: RunKey) -> None:
-    """``RUN/tables/``: losses (pretraining and every finished stage), the IFA pairs each stage used and, for
+    """``RUN/tables/``: losses (pretraining and every finished stage), each stage's cost, the IFA pairs each stage used and, for
     algorithms with IFA, the similarity matrices their selection ranked (recomputed from the store and the
     replay buffers, as the trainer computed them; left out when the store is gone)."""
     from train.lifelong.rundir import LifelongRunDir
@@ -390,6 +415,9 @@ def write_training_tables(run_dir: str | os.PathLike, key: RunKey) -> None:
         for old, new in summary["ifa_pairs"]
     ]
     write_table(out / "losses.parquet", "losses", _loss_rows(run, summaries, key))
+    write_table(
+        out / "stages.parquet", "stages", [_stage_row(index, summary, key) for index, summary in summaries]
+    )
     write_table(out / "ifa_pairs.parquet", "ifa_pairs", pairs)
     similarity = _stage_similarity_rows(run, summaries, key)
     if similarity is not None:
@@ -462,6 +490,19 @@ def _loss_rows(
                 )
             )
     return rows
+
+
+def _stage_row(index: int, summary: dict[str, Any], key: RunKey) -> dict[str, Any]:
+    """A finished stage's cost: its wall time, optimizer and data steps, and the buffer it leaves."""
+    return key.row(
+        stage=index,
+        wall_seconds=float(summary["wall_seconds"]),
+        optimizer_steps=int(summary["optimizer_steps"]),
+        current_steps=int(summary["current_steps"]),
+        replay_steps=int(summary["replay_steps"]),
+        buffer_steps=summary.get("buffer_steps"),
+        buffer_bytes=summary.get("buffer_bytes"),
+    )
 
 
 def _padded(values: list[Any] | None, n: int) -> list[Any]:

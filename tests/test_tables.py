@@ -325,12 +325,22 @@ def _lifelong_run(
     buffer.save(run / "stages" / "buffer_00.npz")
     steps = buffer.steps_by_task() | {2: store.steps_of(task_ids=[2])}
     pairs = ifa_pairs(store, [1], [2], proportion=0.5, steps_by_task=steps)
+    cost = {
+        "optimizer_steps": 4,
+        "current_steps": 10,
+        "replay_steps": 5,
+        "buffer_bytes": 640,
+        "buffer_steps": 5,
+    }
     summaries = [
         {
             "new_tasks": ["task1"],
             "ifa_pairs": [],
             "epoch_bc_loss": [1.0, 0.8],
             "epoch_ifa_loss": [None, None],
+            "wall_seconds": 2.5,
+            **cost,
+            "replay_steps": 0,
         },
         {
             "new_tasks": ["task2"],
@@ -339,6 +349,8 @@ def _lifelong_run(
             "epoch_ifa_loss": [0.2, 0.1],
             "epoch_lr": [1e-4, 5e-5],
             "epoch_replay_share": [0.5, 0.5],
+            "wall_seconds": 3.5,
+            **cost,
         },
     ]
     for k, summary in enumerate(summaries):
@@ -381,6 +393,11 @@ def test_training_tables_of_a_lifelong_run(tmp_path):
     assert plot_lifelong_losses([tmp_path / "not_a_run"], tmp_path / "none.png") is None
     pair_rows = read_table(run / RUN_TABLES["ifa_pairs"], "ifa_pairs").to_pylist()
     assert [(r["stage"], r["old_task"], r["new_task"]) for r in pair_rows] == [(1, "task1", "task2")]
+    stage_rows = read_table(run / RUN_TABLES["stages"], "stages").to_pylist()
+    assert [(r["stage"], r["wall_seconds"], r["replay_steps"], r["buffer_bytes"]) for r in stage_rows] == [
+        (0, 2.5, 0, 640),
+        (1, 3.5, 5, 640),
+    ]
 
     sims = read_table(run / RUN_TABLES["similarity"], "similarity").to_pylist()
     assert (
