@@ -129,7 +129,7 @@ def resolution_text(claim: Claim, comparison: Comparison) -> str:
     if r is None:
         return "the observed difference is at the threshold: no sample size resolves it"
     episodes = (
-        f"{r.episodes} episodes per cell at {len(d.seeds)} seeds"
+        f"{r.episodes} episodes per cell at {len(d.seeds)} seed{'s' * (len(d.seeds) > 1)}"
         if r.episodes is not None
         else "no episode count at these seeds (the seed-to-seed spread dominates)"
     )

@@ -6,9 +6,12 @@ w_c r_c``. The weights come from ``compute_metrics`` itself, applied to one-hot 
 the tested ones.
 
 The interval is a two-level percentile bootstrap: each draw resamples the seeds with replacement, then, in
-each drawn run, every cell's ``n`` episodes with replacement (``k* ~ Binomial(n, k / n)``), and takes the mean
-metric over the drawn runs. A paired difference (method A minus method B on the same seeds) draws the seeds
-once for both, and each method's episodes independently.
+each drawn run, resamples every cell's ``n`` episodes, and takes the mean metric over the drawn runs. A cell
+with ``k`` successes is resampled as ``k* ~ Binomial(n, p~)`` at the Agresti-Coull rate ``p~ = (k + 2) / (n +
+4)``, shifted to centre on the observed ``k / n`` (plain resampling at ``k / n`` would give a cell at 0/n or n/n
+no uncertainty at all). The interval is then clipped to the values the metric can take. A paired difference
+(method A minus method B on the same seeds) draws the seeds once for both, and each method's cells
+independently.
 """
 
 from __future__ import annotations
@@ -119,16 +122,23 @@ def metric_weights(stage_of_task: Sequence[int], n_stages: int) -> dict[str, np.
 def _draw_means(
     runs: Sequence[RunCounts], weights: np.ndarray, picks: np.ndarray, rng: np.random.Generator
 ) -> np.ndarray:
-    """The mean metric over the runs ``picks`` [draws x seeds] names, each with its episodes resampled."""
+    """The mean metric over the runs ``picks`` [draws x seeds] names, each cell's episodes resampled (cells
+    without episodes carry no weight)."""
+    k = np.stack([r.successes for r in runs])[picks]
     n = np.stack([r.episodes for r in runs])[picks]
-    p = np.stack([r.rates for r in runs])[picks]
-    k = rng.binomial(n, p)
-    rates = np.divide(k, n, out=np.zeros(n.shape), where=n > 0)
+    adjusted = (k + 2) / (n + 4)
+    shift = np.divide(rng.binomial(n, adjusted), n, out=np.zeros(n.shape), where=n > 0) - adjusted
+    rates = np.divide(k, n, out=np.zeros(n.shape), where=n > 0) + shift
     return (rates * weights).sum(axis=(-2, -1)).mean(axis=1)
 
 
-def _percentile_interval(mean: float, draws: np.ndarray) -> Interval:
-    low, high = np.percentile(draws, [2.5, 97.5])
+def _range(weights: np.ndarray) -> tuple[float, float]:
+    """The least and greatest value of ``sum(weights * r)`` over success matrices ``r`` in [0, 1]."""
+    return float(np.minimum(weights, 0).sum()), float(np.maximum(weights, 0).sum())
+
+
+def _percentile_interval(mean: float, draws: np.ndarray, bounds: tuple[float, float]) -> Interval:
+    low, high = np.clip(np.percentile(draws, [2.5, 97.5]), *bounds)
     return Interval(mean, float(low), float(high))
 
 
@@ -137,7 +147,7 @@ def method_interval(runs: Sequence[RunCounts], weights: np.ndarray, draws: int =
     rng = np.random.default_rng(BOOTSTRAP_SEED)
     mean = float(np.mean([(r.rates * weights).sum() for r in runs]))
     picks = rng.integers(len(runs), size=(draws, len(runs)))
-    return _percentile_interval(mean, _draw_means(runs, weights, picks, rng))
+    return _percentile_interval(mean, _draw_means(runs, weights, picks, rng), _range(weights))
 
 
 def paired_difference(
@@ -159,7 +169,8 @@ def paired_difference(
     rng = np.random.default_rng(BOOTSTRAP_SEED)
     picks = rng.integers(len(seeds), size=(draws, len(seeds)))
     draws_diff = _draw_means(a, weights_a, picks, rng) - _draw_means(b, weights_b, picks, rng)
-    interval = _percentile_interval(float(per_seed.mean()), draws_diff)
+    (low_a, high_a), (low_b, high_b) = _range(weights_a), _range(weights_b)
+    interval = _percentile_interval(float(per_seed.mean()), draws_diff, (low_a - high_b, high_a - low_b))
     episode_var = [
         _episode_variance(x, weights_a) + _episode_variance(y, weights_b) for x, y in zip(a, b, strict=True)
     ]
@@ -168,9 +179,11 @@ def paired_difference(
 
 
 def _episode_variance(run: RunCounts, weights: np.ndarray) -> float:
-    """Variance of one run's metric from its episodes alone (binomial cells)."""
-    p = run.rates
-    cell = np.divide(p * (1 - p), run.episodes, out=np.zeros(p.shape), where=run.episodes > 0)
+    """Variance of one run's metric from its episodes alone, each cell binomial at its Agresti-Coull rate."""
+    adjusted = (run.successes + 2) / (run.episodes + 4)
+    cell = np.divide(
+        adjusted * (1 - adjusted), run.episodes, out=np.zeros(adjusted.shape), where=run.episodes > 0
+    )
     return float((weights**2 * cell).sum())
 
 

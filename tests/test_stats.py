@@ -40,10 +40,11 @@ def test_nbt_has_no_weights_when_undefined():
     assert metric_weights([0], 1)["nbt"] is None
 
 
-def test_identical_runs_without_episode_noise_give_a_point_interval():
+def test_a_perfect_cell_still_has_an_interval_below_it():
     runs = [_run(s, [[10, 0, 0, 0], [10, 10, 0, 0], [10, 10, 10, 0], [10, 10, 10, 10]]) for s in range(3)]
-    interval = method_interval(runs, metric_weights(SQUARE, 4)["auc"], draws=500)
-    assert (interval.mean, interval.low, interval.high) == (1.0, 1.0, 1.0)
+    interval = method_interval(runs, metric_weights(SQUARE, 4)["auc"], draws=2000)
+    # the observed rate is the top of the interval; below it, what 10/10 episodes cannot rule out
+    assert interval.mean == interval.high == 1.0 and 0.85 < interval.low < 0.97
 
 
 def test_interval_widens_with_episode_noise_and_covers_the_mean():
@@ -54,8 +55,8 @@ def test_interval_widens_with_episode_noise_and_covers_the_mean():
         [_run(s, [[2 * x for x in row] for row in half], 20) for s in range(3)], w, draws=4000
     )
     assert few.low < 0.5 < few.high and few.mean == pytest.approx(0.5)
-    # FWT averages 4 cells of 30 episodes each over 3 seeds: sd = sqrt(0.25 / 120)
-    assert (few.high - few.low) / 2 == pytest.approx(1.96 * math.sqrt(0.25 / 120), rel=0.15)
+    # FWT averages 4 cells over 3 identical seeds, each cell binomial at 7/14 over 10 episodes
+    assert (few.high - few.low) / 2 == pytest.approx(1.96 * math.sqrt(0.25 / 10 / 4 / 3), rel=0.1)
     assert many.high - many.low < few.high - few.low
 
 
