@@ -27,7 +27,7 @@ TASK = 0  # LIBERO-OBJECT task 0
 
 def _frames(n: int) -> tuple[list[dict[str, np.ndarray]], str]:
     """``n`` consecutive real observations (two 128x128 cameras) from a LIBERO-OBJECT episode."""
-    from eval.envs import EnvConfig, make_env
+    from sim.envs import EnvConfig, make_env
 
     rng = np.random.default_rng(0)
     with make_env("libero_object", TASK, EnvConfig()) as env:
@@ -93,9 +93,9 @@ def bench_batch_cost(policy, frames, instruction: str, batch: int) -> float:
 def bench_workers(
     ckpt: Path, episodes: int, max_steps: int, workers: int, lod: str = "fast", batch: int = 1
 ) -> dict[str, float]:
-    from eval.envs import EnvConfig, RenderConfig
     from eval.plan import EvalConfig, checkpoint_plan
     from eval.workers import run_episodes
+    from sim.envs import EnvConfig, RenderConfig
     from train.protocols import get_protocol, task_name
 
     name = task_name(get_protocol("libero_object").base[TASK])

@@ -25,8 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.envs import EnvConfig, RenderConfig, make_env  # noqa: E402
 from featurestore.persist import write_lines_atomic  # noqa: E402
+from sim.envs import EnvConfig, RenderConfig, make_env  # noqa: E402
 
 RENDER_VARIANTS = {
     "LIBERO default (4x MSAA, shadows, reflections, skybox; full meshes)": RenderConfig.libero_default(),

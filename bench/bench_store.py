@@ -55,9 +55,9 @@ def render_demos(out: Path, suite: str, tasks: list[int], episodes: int, steps: 
     """Real LIBERO frames for the bench: seeded random-walk episodes (not demonstrations of success)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from eval.envs import make_env
     from pipeline.demos import DemoFileWriter, Episode
     from pipeline.demos.schema import demo_file_name
+    from sim.envs import make_env
 
     for task in tasks:
         env = make_env(suite, task)

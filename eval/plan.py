@@ -34,16 +34,16 @@ from eval.records import (
     success_matrix,
     success_rates,
 )
-from eval.render_lod import lod_identity
 from eval.tables import RunKey, write_episodes_table, write_matrix_tables
 from eval.workers import ActorSource, EpisodeJob
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
+from sim.render_lod import lod_identity
 from train.config import ACT_MODES
 
 log = logging.getLogger(__name__)
 
-#: Max env steps per episode: ``eval.envs.DEFAULT_MAX_STEPS`` (280 OBJECT, 300 GOAL, 220 SPATIAL, 520 LIBERO-10,
+#: Max env steps per episode: ``sim.envs.DEFAULT_MAX_STEPS`` (280 OBJECT, 300 GOAL, 220 SPATIAL, 520 LIBERO-10,
 #: 400 LIBERO-90). LIBERO's own eval allows 600; later work (OpenVLA's LIBERO eval and followers) uses these,
 #: each a margin above the suite's longest human demonstration, which stops a stuck policy from burning render
 #: time. Our scripted OBJECT demos take 140-232 steps (< 280).
@@ -82,7 +82,7 @@ class EvalConfig:
     def steps_for(self, suite: str) -> int:
         if self.max_steps is not None:
             return self.max_steps
-        from eval.envs import DEFAULT_MAX_STEPS
+        from sim.envs import DEFAULT_MAX_STEPS
 
         if suite not in DEFAULT_MAX_STEPS:
             raise InputError(f"no default max steps for suite {suite!r}: pass --max-steps")
@@ -123,7 +123,7 @@ def episode_specs(
 @functools.cache
 def init_state_count(suite: str, task: str) -> int:
     """How many fixed init states the installed LIBERO package has for ``task``."""
-    from eval.envs import resolve_task
+    from sim.envs import resolve_task
 
     return len(resolve_task(suite, task).init_states())
 

@@ -517,11 +517,11 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
 def episode_video(run_dir: Path, stage: int, task: str, episode: int, out: Path) -> dict[str, Any]:
     """Re-run a recorded episode of ``run_dir`` (same policy, init state, seed and settings) with both cameras
     and write it as a GIF; the replay's outcome is checked against the record."""
-    from eval.envs import EnvConfig
     from eval.records import EpisodeLog, EpisodeSpec
     from eval.rollout import write_video
     from eval.workers import ActorSource, EpisodeJob, close_cached_envs, run_job
     from featurestore.persist import from_dict
+    from sim.envs import EnvConfig
 
     eval_dir = Path(run_dir) / "eval"
     lifelong = load_run_result(run_dir).tasks

@@ -1,5 +1,5 @@
 """One closed-loop episode: actors (the policy with a ring-buffer window, scripted experts, zero actions) and the
-episode loop over an ``eval.envs`` task env.
+episode loop over an ``sim.envs`` task env.
 
 The policy runner encodes each observation exactly once (``front.encode_step``) and keeps the last L step
 tokens in a ring buffer; the window is initialised with the first step's tokens repeated L times, which is the

@@ -33,8 +33,8 @@ ACTOR_KINDS = ("checkpoint", "run", "expert", "zero")
 class ActorSource:
     """Where a worker gets its actor: a pretrain ``checkpoint`` file, a lifelong ``run`` directory (the
     episode's stage picks the checkpoint), ``zero`` actions, or an ``expert``: ``path`` is then the import
-    path ``module:callable`` of a factory ``seed -> Actor`` (e.g. ``pipeline.experts.actor:ExpertActor``), so
-    this layer never imports the scripted experts above it."""
+    path ``module:callable`` of a factory ``seed -> Actor`` (the scripted experts:
+    ``sim.experts.actor.EXPERT_ACTOR``)."""
 
     kind: str
     path: str = ""
@@ -53,7 +53,7 @@ class EpisodeJob:
 
     spec: EpisodeSpec
     source: ActorSource
-    env_config: Any  # eval.envs.EnvConfig
+    env_config: Any  # sim.envs.EnvConfig
     max_steps: int
     env_cache: int = 4
 
@@ -83,7 +83,7 @@ def _env_for(job: EpisodeJob, slot: int = 0, slots: int = 1) -> Any:
     """The cached env of the job's task for ``slot``. Lockstep batches give each slot its own envs; a worker
     keeps at most ``max(env_cache, slots)`` of them, and a slot only ever evicts its own (another slot's env
     may be mid-episode)."""
-    from eval.envs import make_env
+    from sim.envs import make_env
 
     key = (slot, job.spec.suite, job.spec.task, repr(job.env_config))
     if key in _ENVS:

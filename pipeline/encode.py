@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 
-from eval.render_lod import recorded_identity
 from featurestore.errors import InputError, require
 from featurestore.persist import file_sha256, to_dict
 from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo, source_key
@@ -53,6 +52,7 @@ from pipeline.cached_backbone import (
     find_cached,
     open_backbone_stores,
 )
+from sim.render_lod import recorded_identity
 from train.config import PROPRIO_PARTS, PROPRIO_WIDTH
 from train.protocols import DemoCounts
 
@@ -387,8 +387,8 @@ def refuse_missing_parts(inputs: Sequence[str], held: Sequence[str], checkpoint:
 def _refuse_unknown_tasks(suite: str, found: dict[str, Path]) -> None:
     """``InputError`` naming the demo files of ``DIR/<suite>/`` whose task the suite does not have (a misnamed
     file, or one of another suite), which would otherwise be left out without a word."""
-    from eval.envs import suite_tasks
     from pipeline.demos.schema import DEMO_FILE_SUFFIX
+    from sim.envs import suite_tasks
 
     known = [t.name for t in suite_tasks(suite)]
     unknown = [(name, path) for name, path in found.items() if name not in known]

@@ -339,8 +339,8 @@ def _names(refs: tuple[TaskRef, ...]) -> str:
 def covered_protocol(config: RunConfig) -> tuple[Protocol, Protocol]:
     """(the suite's protocol, the part of it this run covers). With ``--data`` that is all of it; generated
     demonstrations cover ``--tasks``, by default every task with a scripted expert (docs/demos.md)."""
-    from eval.envs import resolve_task
-    from pipeline.experts import supported_tasks
+    from sim.envs import resolve_task
+    from sim.experts import supported_tasks
 
     protocol = get_protocol(config.suite)
     if config.data is not None:

@@ -379,7 +379,7 @@ def test_train_lifelong_refuses_an_incomplete_store(tmp_path, store, tiny_checkp
 def test_a_demo_file_of_an_unknown_task_is_refused_naming_it_and_the_suites_tasks(
     capsys, tmp_path, data, tiny_checkpoint
 ):
-    from eval.envs import suite_tasks
+    from sim.envs import suite_tasks
 
     mixed = tmp_path / "demos"
     shutil.copytree(data, mixed)

@@ -165,8 +165,8 @@ def test_unreadable_and_missing_files(tmp_path: Path):
 
 
 def test_find_demo_files_in_suite_order(tmp_path: Path):
-    from eval.envs import suite_tasks
     from featurestore.errors import InputError
+    from sim.envs import suite_tasks
 
     names = [t.name for t in suite_tasks("libero_object")]
     for n in (names[3], names[0], "zzz_extra"):
@@ -250,7 +250,7 @@ def _layout(path: Path) -> tuple[set[str], set[str], dict[str, tuple]]:
 
 @pytest.mark.sim
 def test_generated_file_matches_official_layout(tiny_demo_dir: Path, tmp_path: Path):
-    from eval.envs import suite_tasks
+    from sim.envs import suite_tasks
 
     generated = find_demo_files(tiny_demo_dir, "libero_object")[suite_tasks("libero_object")[0].name]
     official = write_official_file(tmp_path / "official_demo.hdf5")
@@ -273,7 +273,7 @@ def test_generated_file_matches_official_layout(tiny_demo_dir: Path, tmp_path: P
 
 @pytest.mark.sim
 def test_demo_replays_open_loop_to_success(tiny_demo_dir: Path):
-    from eval.envs import EnvConfig, make_env
+    from sim.envs import EnvConfig, make_env
 
     path = next(iter(find_demo_files(tiny_demo_dir, "libero_object").values()))
     df = open_demo_file(path)
@@ -323,7 +323,7 @@ def test_demos_past_the_fixed_states_start_from_sampled_placements(tmp_path: Pat
         metas = [json.loads(f["data"][k].attrs[EPISODE_ATTR]) for k in ("demo_0", "demo_1")]
         starts = [np.asarray(f["data"][k].attrs["init_state"]) for k in ("demo_0", "demo_1")]
     assert [(m["placement"], m["init_index"]) for m in metas] == [("fixed", 49), ("sampled", None)]
-    from eval.envs import resolve_task
+    from sim.envs import resolve_task
 
     fixed = resolve_task("libero_object", 0).init_states()
     assert np.abs(fixed[:, 10:] - starts[1][10:]).max(axis=1).min() > 1e-3  # objects placed anew

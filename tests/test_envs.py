@@ -1,4 +1,4 @@
-"""eval.envs: the numpy-2 compat patch, the task catalogue, and a real LIBERO-OBJECT env."""
+"""sim.envs: the numpy-2 compat patch, the task catalogue, and a real LIBERO-OBJECT env."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from featurestore.errors import InputError
 def test_numpy2_compat_patches_transform_utils():
     import robosuite.utils.transform_utils as T
 
-    import eval.compat  # noqa: F401  (eval.envs applies it on import too)
-    from eval.compat import apply_numpy2_compat
+    import sim.compat  # noqa: F401  (sim.envs applies it on import too)
+    from sim.compat import apply_numpy2_compat
 
     apply_numpy2_compat()
     assert apply_numpy2_compat() == []  # idempotent
@@ -29,7 +29,7 @@ def test_numpy2_compat_patches_transform_utils():
 
 
 def test_suite_tasks_match_libero_order():
-    from eval.envs import EXPECTED_LIFELONG_TASKS, suite_tasks
+    from sim.envs import EXPECTED_LIFELONG_TASKS, suite_tasks
 
     for suite in ("libero_object", "libero_goal"):
         tasks = suite_tasks(suite)
@@ -44,7 +44,7 @@ def test_suite_tasks_match_libero_order():
 
 
 def test_resolve_task_and_bad_input():
-    from eval.envs import resolve_task
+    from sim.envs import resolve_task
 
     assert resolve_task("libero_goal", 7).name == "turn_on_the_stove"
     assert resolve_task("libero_goal", "turn on the stove").index == 7
@@ -59,7 +59,7 @@ def test_resolve_task_and_bad_input():
 
 @pytest.mark.sim
 def test_make_env_reset_step_observation():
-    from eval.envs import EnvConfig, make_env
+    from sim.envs import EnvConfig, make_env
 
     with make_env("libero_object", 0, EnvConfig()) as env:
         assert env.instruction == "pick the alphabet soup and place it in the basket"
@@ -95,7 +95,7 @@ def test_several_envs_in_one_process_render_their_own_frames():
     """A worker caches one env per task: an earlier env's frames must not change once a later one exists
     (robosuite 1.4 renders through whichever GL context is current), nor once another env is closed while the
     earlier one's context is current (robosuite frees GL objects in the current context)."""
-    from eval.envs import EnvConfig, make_env
+    from sim.envs import EnvConfig, make_env
 
     with make_env("libero_object", 0, EnvConfig()) as first:
         before = first.reset(0)["agentview_rgb"].copy()
@@ -110,7 +110,7 @@ def test_several_envs_in_one_process_render_their_own_frames():
 def test_sampled_placements_are_seeded_and_new():
     """Demonstrations beyond the fixed init states start from LIBERO's own placement samplers: the same seed
     gives the same scene, and no sampled scene is one of the 50 fixed states (which evaluation uses)."""
-    from eval.envs import EnvConfig, make_env
+    from sim.envs import EnvConfig, make_env
 
     with make_env("libero_object", 0, EnvConfig(cameras=False)) as env:
         states = []

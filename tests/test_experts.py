@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.experts import motion
-from pipeline.experts.pick_place import choose_yaw, reachable_neighbours
-from pipeline.experts.scene import footprint_of_points
+from sim.experts import motion
+from sim.experts.pick_place import choose_yaw, reachable_neighbours
+from sim.experts.scene import footprint_of_points
 
 
 def _box_points(center, size, yaw, z=(0.0, 0.05)):
@@ -92,8 +92,8 @@ def test_yaw_jitter_perturbs_the_chosen_grasp_and_never_flips_the_turn():
 
 
 def test_unsupported_task_raises():
-    from eval.envs import resolve_task
-    from pipeline.experts import UnsupportedTaskError, make_expert, supported_tasks
+    from sim.envs import resolve_task
+    from sim.experts import UnsupportedTaskError, make_expert, supported_tasks
 
     assert supported_tasks("libero_object") == list(range(10))
     assert supported_tasks("libero_goal") == list(range(10))
@@ -103,8 +103,8 @@ def test_unsupported_task_raises():
 
 @pytest.mark.sim
 def test_expert_succeeds_closed_loop():
-    from eval.envs import EnvConfig, make_env
-    from pipeline.experts import make_expert
+    from sim.envs import EnvConfig, make_env
+    from sim.experts import make_expert
 
     with make_env("libero_object", 6, EnvConfig(cameras=False)) as env:  # butter: a flat box
         expert = make_expert(env.task, seed=3)
@@ -117,8 +117,8 @@ def test_expert_succeeds_closed_loop():
 
 
 def _run_expert(suite: str, task: int, init: int, seed: int) -> None:
-    from eval.envs import EnvConfig, make_env
-    from pipeline.experts import make_expert
+    from sim.envs import EnvConfig, make_env
+    from sim.experts import make_expert
 
     with make_env(suite, task, EnvConfig(cameras=False)) as env:
         expert = make_expert(env.task, seed=seed)

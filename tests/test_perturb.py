@@ -7,7 +7,7 @@ import pytest
 
 from featurestore.errors import InputError
 from pipeline.demos.perturb import ActionPusher, PushConfig
-from pipeline.experts.motion import GRIP_CLOSE, GRIP_OPEN
+from sim.experts.motion import GRIP_CLOSE, GRIP_OPEN
 
 
 def _action(grip: float) -> np.ndarray:

@@ -246,10 +246,10 @@ def test_a_store_from_before_ee_pos_is_refused_before_training(tmp_path):
 
 @pytest.mark.sim
 def test_pipeline_pretrain_on_real_demos_then_drives_the_env(tiny_demo_dir, tmp_path, capsys):
-    from eval.envs import make_env
     from eval.records import EpisodeSpec
     from eval.rollout import PolicyRunner, run_episode
     from pipeline.cli import main
+    from sim.envs import make_env
 
     run = tmp_path / "run"
     common = ["pretrain", "--suite", "libero_object", "--data", str(tiny_demo_dir), "--tasks", "0"]

@@ -1,4 +1,4 @@
-"""eval.render_lod: decimated visual meshes, downscaled textures, identical physics; the LOD guard."""
+"""sim.render_lod: decimated visual meshes, downscaled textures, identical physics; the LOD guard."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import h5py
 import numpy as np
 import pytest
 
-from eval.render_lod import LOD_REVISION, level_of_identity, lod_identity, recorded_identity
 from featurestore.errors import InputError
+from sim.render_lod import LOD_REVISION, level_of_identity, lod_identity, recorded_identity
 
 
 def _sphere(n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -29,7 +29,7 @@ def _scene(tmp_path: Path) -> str:
     """A free body with a dense textured visual sphere (density 500: it adds mass) and a collision box."""
     from PIL import Image
 
-    from eval.render_lod import MeshData, write_msh
+    from sim.render_lod import MeshData, write_msh
 
     verts, faces, uv = _sphere()
     write_msh(tmp_path / "ball.msh", MeshData(verts, faces, None, uv))
@@ -53,7 +53,7 @@ def _scene(tmp_path: Path) -> str:
 
 
 def test_render_lod_settings_are_validated():
-    from eval.render_lod import LOD_LEVELS, RenderLod, lod_level
+    from sim.render_lod import LOD_LEVELS, RenderLod, lod_level
 
     assert lod_level("full").is_full and not lod_level("fast").is_full
     assert lod_level("fast").name == "fast" and RenderLod(mesh_max_faces=77).name.startswith("mesh_max")
@@ -65,7 +65,7 @@ def test_render_lod_settings_are_validated():
         RenderLod(arm_max_faces=100)
     fast = lod_level("fast")
     assert fast.max_faces("robot0_link3_vis") == fast.arm_max_faces < fast.max_faces("gripper0_finger_vis")
-    from eval.envs import RenderConfig
+    from sim.envs import RenderConfig
 
     with pytest.raises(ValueError, match="unknown render LOD"):
         RenderConfig(lod="nope")
@@ -74,7 +74,7 @@ def test_render_lod_settings_are_validated():
 
 
 def test_texture_factor_keeps_grid_cells_whole():
-    from eval.render_lod import _texture_factor
+    from sim.render_lod import _texture_factor
 
     assert _texture_factor(4096, 4096, 512, (1, 1)) == 8
     assert _texture_factor(512, 512, 512, (1, 1)) == 1
@@ -84,7 +84,7 @@ def test_texture_factor_keeps_grid_cells_whole():
 
 
 def test_decimate_keeps_shape_and_texcoords():
-    from eval.render_lod import Surface, decimate
+    from sim.render_lod import Surface, decimate
 
     verts, faces, uv = _sphere()
     out = decimate(Surface(verts, faces, uv[faces], flat=False), 500)
@@ -107,7 +107,7 @@ def test_decimate_keeps_shape_and_texcoords():
 
 
 def test_crease_normals_keep_a_cube_sharp():
-    from eval.render_lod import crease_normals
+    from sim.render_lod import crease_normals
 
     corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
@@ -120,7 +120,7 @@ def test_crease_normals_keep_a_cube_sharp():
 def test_lod_model_has_fewer_faces_and_identical_physics(tmp_path: Path):
     import mujoco
 
-    from eval.render_lod import RenderLod, apply_lod, compile_with_lod
+    from sim.render_lod import RenderLod, apply_lod, compile_with_lod
 
     xml = _scene(tmp_path)
     lod = RenderLod(mesh_max_faces=400, texture_max_size=128)
@@ -148,7 +148,7 @@ def test_lod_model_has_fewer_faces_and_identical_physics(tmp_path: Path):
 def test_lod_cache_is_reused(tmp_path: Path):
     import mujoco
 
-    from eval.render_lod import RenderLod, apply_lod
+    from sim.render_lod import RenderLod, apply_lod
 
     xml = _scene(tmp_path)
     full = mujoco.MjModel.from_xml_string(xml)
@@ -165,11 +165,11 @@ def test_lod_cache_is_reused(tmp_path: Path):
 def test_demo_files_record_render_lod_and_mixes_are_refused(tiny_demo_dir: Path, tmp_path: Path):
     from test_demo_files import write_official_file
 
-    from eval.envs import suite_tasks
     from featurestore.store import TaskInfo
     from pipeline.demos.reader import find_demo_files, open_demo_file
     from pipeline.demos.writer import GENERATION_ATTR
     from pipeline.encode import SourceTask, render_lod_of
+    from sim.envs import suite_tasks
 
     generated = find_demo_files(tiny_demo_dir, "libero_object")[suite_tasks("libero_object")[0].name]
     official = write_official_file(tmp_path / "official_demo.hdf5")
@@ -206,7 +206,7 @@ def test_recorded_lod_identity_names_the_revision():
 @pytest.mark.sim
 def test_real_scene_lod_same_states_fewer_triangles():
     """LIBERO-OBJECT task 0 at full and fast LOD: the same actions give the same states, bit for bit."""
-    from eval.envs import EnvConfig, RenderConfig, make_env
+    from sim.envs import EnvConfig, RenderConfig, make_env
 
     states, faces = {}, {}
     for lod in ("full", "fast"):

@@ -179,7 +179,7 @@ def test_policy_runner_encodes_each_frame_once_and_matches_full_reencoding(tiny_
 @pytest.fixture(scope="module")
 def blind_env():
     """A LIBERO-OBJECT task-0 env without cameras (fast), for expert / zero-action episodes."""
-    from eval.envs import EnvConfig, make_env
+    from sim.envs import EnvConfig, make_env
 
     env = make_env("libero_object", 0, EnvConfig(cameras=False))
     yield env
@@ -199,7 +199,7 @@ def test_zero_actions_fail(blind_env):
 
 @pytest.mark.sim
 def test_scripted_expert_succeeds(blind_env):
-    from pipeline.experts.actor import ExpertActor
+    from sim.experts.actor import ExpertActor
 
     record = run_episode(blind_env, ExpertActor(seed=0), _spec(), max_steps=280)
     assert record.success, record
@@ -210,8 +210,8 @@ def test_scripted_expert_succeeds(blind_env):
 def test_rollout_window_equals_store_window(tmp_path, tiny_policy):
     """Train/eval parity: the decoder input at rollout step t equals the store reader's window for the same
     recorded trajectory (latents encoded per step and written to a real FeatureStore)."""
-    from eval.envs import EnvConfig, make_env
     from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore, TaskInfo
+    from sim.envs import EnvConfig, make_env
 
     windows: list[torch.Tensor] = []
     observations: list[dict[str, np.ndarray]] = []
@@ -257,7 +257,7 @@ def test_rollout_window_equals_store_window(tmp_path, tiny_policy):
 _INTERRUPTED = textwrap.dedent(
     """
     import sys
-    from eval.envs import EnvConfig
+    from sim.envs import EnvConfig
     from eval.plan import EvalConfig, episode_specs, make_plan
     from eval.workers import ActorSource, run_episodes
 
@@ -290,7 +290,7 @@ def test_interrupted_eval_resumes_without_rerunning(tmp_path):
     before = log.read()
     assert still_running and 2 <= len(before) < total, f"not interrupted mid-way ({len(before)} records)"
 
-    from eval.envs import EnvConfig
+    from sim.envs import EnvConfig
 
     config = EvalConfig(episodes=total, max_steps=3)
     specs = episode_specs(0, [("libero_object", TASK0)], "lifelong", config)
@@ -467,7 +467,7 @@ def test_lockstep_batches_group_by_source_and_stage():
         spec = EpisodeSpec(stage, "libero_object", TASK0, "lifelong", episode, episode, episode)
         return EpisodeJob(spec, source, None, 5)
 
-    expert = ActorSource("expert", "pipeline.experts.actor:ExpertActor")
+    expert = ActorSource("expert", "sim.experts.actor:ExpertActor")
     with pytest.raises(InputError, match="module:callable"):
         ActorSource("expert")  # eval must be told where the experts live: it does not import pipeline
     jobs = [job(0, e) for e in range(5)] + [job(1, e) for e in range(3)] + [job(1, 9, expert)]
@@ -487,8 +487,8 @@ def test_lockstep_batches_group_by_source_and_stage():
 def test_lockstep_eval_gives_the_same_records_as_one_env_at_a_time(tmp_path):
     """The scripted expert on 3 episodes: batch 2 (slots handed on as episodes end) and batch 1 give the same
     success and steps for every episode, and the log holds each once."""
-    from eval.envs import EnvConfig
-    from pipeline.experts.actor import EXPERT_ACTOR
+    from sim.envs import EnvConfig
+    from sim.experts.actor import EXPERT_ACTOR
 
     config = EvalConfig(episodes=3, max_steps=280)
     specs = episode_specs(0, [("libero_object", TASK0)], "lifelong", config)
@@ -512,8 +512,8 @@ def test_lockstep_eval_gives_the_same_records_as_one_env_at_a_time(tmp_path):
 def test_env_cache_slots_only_evict_their_own(monkeypatch):
     """With 2 slots and --env-cache 2 a worker holds one env per slot: a slot changing task closes its own
     env, never the other slot's (which may be mid-episode)."""
-    import eval.envs
     import eval.workers as workers
+    import sim.envs
 
     class FakeEnv:
         def __init__(self, suite, task, config):
@@ -522,7 +522,7 @@ def test_env_cache_slots_only_evict_their_own(monkeypatch):
         def close(self):
             self.closed = True
 
-    monkeypatch.setattr(eval.envs, "make_env", FakeEnv)
+    monkeypatch.setattr(sim.envs, "make_env", FakeEnv)
     monkeypatch.setattr(workers, "_ENVS", workers.OrderedDict())
 
     def job(task: str) -> workers.EpisodeJob:

@@ -66,8 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _parse_tasks(suite: str, text: str) -> tuple[int, ...]:
-    from eval.envs import resolve_task
-    from pipeline.experts import supported_tasks
+    from sim.envs import resolve_task
+    from sim.experts import supported_tasks
 
     if text.strip() == "all":
         return tuple(supported_tasks(suite))
@@ -77,9 +77,9 @@ def _parse_tasks(suite: str, text: str) -> tuple[int, ...]:
 def main(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from eval.envs import EnvConfig, RenderConfig
     from pipeline.demos.generate import DemoGenConfig, generate_demos
     from pipeline.demos.perturb import PushConfig
+    from sim.envs import EnvConfig, RenderConfig
 
     render = RenderConfig(lod=args.render_lod)
     if args.multisamples is not None:

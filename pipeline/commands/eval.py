@@ -72,10 +72,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from eval.envs import EnvConfig, RenderConfig
     from eval.plan import EvalConfig, check_settings, checkpoint_plan, run_plan
     from eval.workers import run_episodes
     from featurestore.errors import InputError
+    from sim.envs import EnvConfig, RenderConfig
     from train.protocols import get_protocol
 
     config = EvalConfig(  # every option range-checked, before any file is read or written
@@ -123,8 +123,8 @@ def main(args: argparse.Namespace) -> int:
 def _render_lod(args: argparse.Namespace) -> str:
     """``--render-lod``, else the LOD of the frames the policy was trained on; a mismatch is logged, since
     data rendered one way must never be evaluated the other way without saying so."""
-    from eval.render_lod import level_of_identity, lod_identity, recorded_identity
     from featurestore.errors import InputError
+    from sim.render_lod import level_of_identity, lod_identity, recorded_identity
     from train.checkpoint import trained_render_lod
     from train.lifelong.rundir import LifelongRunDir
 

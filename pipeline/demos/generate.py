@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from eval.render_lod import lod_identity
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
 from featurestore.processes import process_pool
 from pipeline.demos import schema
 from pipeline.demos.perturb import ActionPusher, PushConfig
 from pipeline.demos.writer import GENERATION_ATTR, DemoFileWriter, Episode
+from sim.render_lod import lod_identity
 from train.protocols import lifelong_indices
 
 log = logging.getLogger(__name__)
@@ -35,7 +35,7 @@ SUMMARY_NAME = "demos_summary.json"
 
 
 def _default_env_config() -> Any:
-    from eval.envs import EnvConfig
+    from sim.envs import EnvConfig
 
     return EnvConfig()
 
@@ -60,7 +60,7 @@ class DemoGenConfig:
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline demos` option that sets each field."""
-        from eval.envs import SUITES
+        from sim.envs import SUITES
 
         require(self.suite in SUITES, "--suite", f"one of {', '.join(SUITES)}", self.suite)
         require(self.per_task >= 1, "--per-task", ">= 1", self.per_task)
@@ -113,7 +113,7 @@ _MAX_ENVS = 2
 
 
 def _worker_env(suite: str, task_index: int, env_config: Any) -> Any:
-    from eval.envs import make_env
+    from sim.envs import make_env
 
     key = (suite, task_index)
     if key in _ENVS:
@@ -170,7 +170,7 @@ def record_episode(
 
 def run_attempt(attempt: Attempt, env_config: Any) -> AttemptResult:
     """One episode in this process (module-level so worker processes can run it)."""
-    from pipeline.experts import make_expert
+    from sim.experts import make_expert
 
     t0 = time.perf_counter()
     env = _worker_env(attempt.suite, attempt.task_index, env_config)
@@ -238,9 +238,11 @@ def _existing_complete(final: Path, wanted: int) -> bool:
 
 def _header(env_spec: Any, cfg: DemoGenConfig) -> dict[str, Any]:
     """``data`` attributes as LIBERO writes them, plus the generation settings."""
-    import robosuite.macros as macros
+    from sim.envs import DEFAULT_MAX_STEPS
+    from sim.runtime import prepare_simulator
 
-    from eval.envs import DEFAULT_MAX_STEPS
+    prepare_simulator()  # before robosuite's first import
+    import robosuite.macros as macros
 
     problem_info = {
         "problem_name": env_spec.problem_name,
@@ -288,8 +290,8 @@ def _attempt_seed(seed: int, task_index: int, attempt: int) -> int:
 
 def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
     """Generate (or complete) the demo files of ``cfg``; return the summary (also written as JSON)."""
-    from eval.envs import DEFAULT_MAX_STEPS, suite_tasks
-    from pipeline.experts import make_expert
+    from sim.envs import DEFAULT_MAX_STEPS, suite_tasks
+    from sim.experts import make_expert
 
     specs = suite_tasks(cfg.suite)
     max_steps = cfg.max_steps or DEFAULT_MAX_STEPS[cfg.suite]

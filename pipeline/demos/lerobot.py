@@ -19,7 +19,7 @@ suite are skipped with a logged warning.
 What a ``Demo`` read from here holds, and the assumptions behind it (docs/lerobot.md):
 
 - frames: decoded from the parquet image structs ({bytes, path}) with PIL, resized to the frame size of the
-  HDF5 files and of rollouts (``eval.envs.EnvConfig.camera_size``, 128) and turned into the HDF5 files'
+  HDF5 files and of rollouts (``sim.envs.EnvConfig.camera_size``, 128) and turned into the HDF5 files'
   orientation (upside down, as MuJoCo renders). The source's orientation relative to an HDF5 frame is an
   assumption: ``rotate_180`` by default (openpi's and OpenVLA's conversions rotated LIBERO's frames 180
   degrees), overridable with the environment variable ``MLR_IFA_LEROBOT_ORIENTATION`` (``rotate_180``,
@@ -319,7 +319,7 @@ def source_orientation() -> str:
 def frame_side() -> int:
     """Side of the frames the HDF5 files and rollouts hold (the env's camera size), which LeRobot frames are
     resized to so that every store and rollout sees one resolution."""
-    from eval.envs import EnvConfig
+    from sim.envs import EnvConfig
 
     return int(EnvConfig().camera_size)
 
@@ -687,7 +687,7 @@ def suite_instructions(suite: str) -> dict[str, tuple[str, str]]:
     LIBERO has: the BDDL file's (``pick the ...``, what rollouts give the policy) and the benchmark's task
     language (``pick up the ...``, what openpi's data was converted with). An instruction two tasks share maps
     to ``("", "")``: it cannot say which task an episode is."""
-    from eval.envs import suite_tasks
+    from sim.envs import suite_tasks
     from train.protocols import libero_benchmark
 
     specs = suite_tasks(suite)
@@ -709,7 +709,7 @@ def suite_instructions(suite: str) -> dict[str, tuple[str, str]]:
 def match_tasks(dataset: LeRobotDataset, suite: str, warn: bool = True) -> dict[str, list[Episode]]:
     """``{task name: its episodes}`` for the suite's tasks (suite order) whose instruction the dataset's
     episodes carry; episodes of other instructions are skipped with one warning."""
-    from eval.envs import suite_tasks
+    from sim.envs import suite_tasks
 
     table = suite_instructions(suite)
     found: dict[str, list[Episode]] = {}

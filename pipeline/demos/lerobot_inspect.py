@@ -47,7 +47,7 @@ def inspect_dataset(
     from rich.console import Console
     from rich.table import Table
 
-    from eval.envs import SUITES
+    from sim.envs import SUITES
 
     dataset = lerobot.open_dataset(root)
     suites = [suite] if suite else [s for s in SUITES if s != "libero_100"]

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from featurestore.errors import InputError
-from pipeline.experts.motion import GRIP_OPEN
+from sim.experts.motion import GRIP_OPEN
 
 # Separates the push stream from the expert's own perturbation stream drawn from the same attempt seed.
 PUSH_STREAM = 0x5055_5348

@@ -68,8 +68,8 @@ class DemoFile:
         """The ``lod_identity`` of the frames: generated files record it, files generated before it was
         recorded hold the level's name (revision 1 of a non-full level), anything else (LIBERO's official
         files) was rendered at ``full``."""
-        from eval.render_lod import recorded_identity
         from pipeline.demos.writer import GENERATION_ATTR
+        from sim.render_lod import recorded_identity
 
         raw = self.attrs.get(GENERATION_ATTR)
         if raw is None:
@@ -314,7 +314,7 @@ def find_demo_files(data_dir: str | Path, suite: str) -> dict[str, Path]:
     if not found:
         raise InputError(f"{folder}: no *{schema.DEMO_FILE_SUFFIX} files")
     try:
-        from eval.envs import suite_tasks
+        from sim.envs import suite_tasks
 
         order = [t.name for t in suite_tasks(suite)]
     except InputError:

@@ -419,6 +419,9 @@ def compile_with_lod(xml: str, lod: RenderLod) -> object:
 def robosuite_lod(lod: RenderLod) -> Iterator[None]:
     """While active, robosuite environments compile their scenes at ``lod`` (robosuite 1.4 has no hook that
     runs before the first compile inside ``__init__``, so its ``MjSim`` factory is swapped for the block)."""
+    from sim.runtime import prepare_simulator
+
+    prepare_simulator()
     import robosuite.environments.base as base
     from robosuite.utils.binding_utils import MjSim
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 #: The import path ``eval.workers`` builds expert actors from.
-EXPERT_ACTOR = "pipeline.experts.actor:ExpertActor"
+EXPERT_ACTOR = "sim.experts.actor:ExpertActor"
 
 
 class ExpertActor:
-    """Adapter from a scripted expert (``pipeline.experts``) to the ``Actor`` protocol: a fresh expert per
+    """Adapter from a scripted expert (``sim.experts``) to the ``Actor`` protocol: a fresh expert per
     episode, its perturbations drawn from ``seed``; it reads privileged state from the env."""
 
     def __init__(self, seed: int) -> None:
@@ -18,7 +18,7 @@ class ExpertActor:
         self.expert: Any = None
 
     def begin(self, env: Any, obs: Any) -> None:
-        from pipeline.experts import make_expert
+        from sim.experts import make_expert
 
         self.env = env
         self.expert = make_expert(env.task, self.seed)

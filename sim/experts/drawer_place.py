@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.experts import motion
-from pipeline.experts.articulated import DrawerOpenExpert, body_boxes, joint_state
-from pipeline.experts.base import Expert, Waypoint, WaypointFollower
-from pipeline.experts.pick_place import RIM_INSET, PickPlaceExpert, PlaceTarget, rim_direction
-from pipeline.experts.scene import eef_pose, object_footprint
+from sim.experts import motion
+from sim.experts.articulated import DrawerOpenExpert, body_boxes, joint_state
+from sim.experts.base import Expert, Waypoint, WaypointFollower
+from sim.experts.pick_place import RIM_INSET, PickPlaceExpert, PlaceTarget, rim_direction
+from sim.experts.scene import eef_pose, object_footprint
 
 BACK_OFF = 0.05  # how far the open hand backs off the let-go handle along the pull direction, metres
 CLEARANCE = 0.04  # grip site above the drawer's top while the hand turns down over the object, metres

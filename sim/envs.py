@@ -13,24 +13,18 @@ import contextlib
 import dataclasses
 import io
 import logging
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from eval.compat import apply_numpy2_compat  # noqa: E402
-from eval.render_lod import lod_level, robosuite_lod  # noqa: E402
-from featurestore.errors import InputError  # noqa: E402
-from train.protocols import libero_benchmark  # noqa: E402
+from featurestore.errors import InputError
+from sim.render_lod import lod_level, robosuite_lod
+from sim.runtime import prepare_simulator
+from train.protocols import libero_benchmark
 
 log = logging.getLogger(__name__)
-
-apply_numpy2_compat()
 
 #: Suites with a fixed task list in the installed package; ``libero_100`` is ``libero_90`` then ``libero_10``.
 SUITES = ("libero_object", "libero_goal", "libero_spatial", "libero_10", "libero_90", "libero_100")
@@ -148,6 +142,7 @@ def suite_tasks(suite: str) -> list[TaskSpec]:
     if suite == "libero_100":
         parts = suite_tasks("libero_90") + suite_tasks("libero_10")
         return [dataclasses.replace(t, suite=suite, index=i) for i, t in enumerate(parts)]
+    prepare_simulator()  # LIBERO's envs package imports robosuite
     import libero.libero.envs.bddl_utils as bddl_utils
 
     bench = libero_benchmark(suite)
@@ -221,6 +216,7 @@ class TaskEnv:
     """
 
     def __init__(self, spec: TaskSpec, config: EnvConfig) -> None:
+        prepare_simulator()
         from libero.libero.envs import OffScreenRenderEnv
 
         self.task = spec

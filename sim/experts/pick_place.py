@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.experts import motion
-from pipeline.experts.base import Expert, Waypoint, WaypointFollower
-from pipeline.experts.scene import (
+from sim.experts import motion
+from sim.experts.base import Expert, Waypoint, WaypointFollower
+from sim.experts.scene import (
     Footprint,
     body_pos,
     eef_pose,

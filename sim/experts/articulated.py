@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.experts import motion
-from pipeline.experts.base import Expert, Waypoint, WaypointFollower
-from pipeline.experts.scene import eef_pose
+from sim.experts import motion
+from sim.experts.base import Expert, Waypoint, WaypointFollower
+from sim.experts.scene import eef_pose
 
 PAD_BACK = 0.004  # finger pads' centres behind the grip site, towards the hand, metres
 

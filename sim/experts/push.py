@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.experts import motion
-from pipeline.experts.articulated import body_boxes
-from pipeline.experts.base import Expert, Waypoint, WaypointFollower
-from pipeline.experts.drawer_place import site_world_box
-from pipeline.experts.scene import body_id, body_pos, eef_pose, object_footprint
+from sim.experts import motion
+from sim.experts.articulated import body_boxes
+from sim.experts.base import Expert, Waypoint, WaypointFollower
+from sim.experts.drawer_place import site_world_box
+from sim.experts.scene import body_id, body_pos, eef_pose, object_footprint
 
 FINGER_BELOW = 0.009  # the closed fingers' lowest point below the grip site (gripper pointing down), metres
 RIM_START = 0.012  # the grip site comes down this far from the plate's centre, towards the push, metres

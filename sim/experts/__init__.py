@@ -3,7 +3,7 @@
 ``make_expert(task, seed)`` returns an :class:`Expert` for a supported task (``supported_tasks(suite)``)
 and raises :class:`UnsupportedTaskError` for the others. Usage::
 
-    env = eval.envs.make_env(suite, task)
+    env = sim.envs.make_env(suite, task)
     expert = make_expert(env.task, seed)
     env.reset(init_index); expert.reset(env)
     while not done: obs, done = env.step(expert.act(env))
@@ -14,11 +14,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from pipeline.experts.articulated import DrawerOpenExpert, KnobTurnExpert
-from pipeline.experts.base import Expert, UnsupportedTaskError
-from pipeline.experts.drawer_place import DrawerPlaceExpert
-from pipeline.experts.pick_place import PickPlaceExpert, PlaceTarget
-from pipeline.experts.push import PlatePushExpert
+from sim.experts.articulated import DrawerOpenExpert, KnobTurnExpert
+from sim.experts.base import Expert, UnsupportedTaskError
+from sim.experts.drawer_place import DrawerPlaceExpert
+from sim.experts.pick_place import PickPlaceExpert, PlaceTarget
+from sim.experts.push import PlatePushExpert
 
 __all__ = ["Expert", "UnsupportedTaskError", "make_expert", "supported_tasks", "is_supported"]
 
@@ -102,13 +102,13 @@ def is_supported(task: Any) -> bool:
 
 def supported_tasks(suite: str) -> list[int]:
     """Indices of the tasks of ``suite`` with a reliable scripted expert."""
-    from eval.envs import suite_tasks
+    from sim.envs import suite_tasks
 
     return [t.index for t in suite_tasks(suite) if is_supported(t)]
 
 
 def make_expert(task: Any, seed: int) -> Expert:
-    """The scripted expert of ``task`` (an ``eval.envs.TaskSpec``), its perturbations drawn from ``seed``."""
+    """The scripted expert of ``task`` (an ``sim.envs.TaskSpec``), its perturbations drawn from ``seed``."""
     factory = _REGISTRY.get((task.problem_folder, task.name))
     if factory is None:
         raise UnsupportedTaskError(

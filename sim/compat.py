@@ -1,4 +1,4 @@
-"""Work-arounds for robosuite 1.4 under numpy 2, applied once on import.
+"""Work-arounds for robosuite 1.4 under numpy 2, applied by ``sim.runtime.prepare_simulator()``.
 
 robosuite 1.4's ``transform_utils`` calls ``np.array(x, dtype=..., copy=False)``. Under numpy 2 ``copy=False``
 means "never copy" and raises ``ValueError`` whenever a copy is needed (a float64 matrix cast to float32, a list

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 
 from featurestore.errors import InputError
-from pipeline.experts import motion
-from pipeline.experts.scene import eef_pose
+from sim.experts import motion
+from sim.experts.scene import eef_pose
 
 
 class UnsupportedTaskError(InputError):
