@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -409,3 +410,45 @@ def test_cli_tasks_limit_the_protocol_to_the_tasks_kept(tmp_path, tiny_policy_ck
     # what the lifelong tasks trained on: the store's demo counts (none recorded here) and demos per task
     assert run.meta["demos"] is None
     assert run.meta["demo_keys"] == {t: [f"demo_{e}" for e in range(EPISODES_PER_TASK)] for t in lifelong}
+
+
+def _docs_algorithm_example() -> str:
+    """The EWC example of docs/lifelong.md ("Hooks, and adding an algorithm"), as written there."""
+    text = (Path(__file__).resolve().parent.parent / "docs" / "lifelong.md").read_text()
+    section = text[text.index("### Hooks, and adding an algorithm") :]
+    return section[section.index("```python\n") + len("```python\n") : section.index("\n```\n")]
+
+
+@pytest.fixture
+def ewc():
+    exec(compile(_docs_algorithm_example(), "docs/lifelong.md", "exec"), {})
+    yield ALGORITHMS["ewc"]
+    del ALGORITHMS["ewc"]
+
+
+def test_the_documented_ewc_example_trains_and_resumes_bit_identical(ewc, tmp_path, tiny_policy_ckpt):
+    policy, config, ckpt = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    stages = [["task_a"], ["task_b"], ["task_c"]]
+    pretrained = {k: v.clone() for k, v in policy.back.state_dict().items()}
+    summaries = train_lifelong(store, policy, ckpt, _config("ewc"), tmp_path / "full", stages, [])
+    full = {k: v.clone() for k, v in policy.back.state_dict().items()}
+    # no penalty in the first stage, a positive one once there is an anchor
+    assert all(x is None for x in summaries[0].epoch_ifa_loss)
+    assert all(x is not None and x > 0 for s in summaries[1:] for x in s.epoch_ifa_loss)
+    from train.lifelong.rundir import read_stage_checkpoint, stage_checkpoint_path
+
+    saved = read_stage_checkpoint(stage_checkpoint_path(tmp_path / "full", 1))["algorithm"]
+    assert {k.split(".", 1)[0] for k in saved} == {"anchor", "fisher"}
+
+    # killed after stage 2: the resumed third stage reads the anchor and Fisher from stage 2's checkpoint
+    policy.back.load_state_dict(pretrained)
+    train_lifelong(store, policy, ckpt, _config("ewc"), tmp_path / "part", stages[:2], [])
+    meta = json.loads((tmp_path / "part" / "run.json").read_text())
+    meta["stages"], meta["lifelong_tasks"] = stages, [s[0] for s in stages]
+    meta["demo_keys"]["task_c"] = [f"demo_{e}" for e in range(EPISODES_PER_TASK)]
+    (tmp_path / "part" / "run.json").write_text(json.dumps(meta))
+    policy.back.load_state_dict(pretrained)
+    train_lifelong(store, policy, ckpt, _config("ewc"), tmp_path / "part", stages, [])
+    for key, value in policy.back.state_dict().items():
+        assert torch.equal(value, full[key]), key

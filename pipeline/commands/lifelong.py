@@ -23,10 +23,10 @@ if TYPE_CHECKING:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", required=True, help="latent store written by `pipeline encode`")
     parser.add_argument("--checkpoint", required=True, help="pretrained policy checkpoint")
+    from train.lifelong.algorithms import algorithm_names
+
     parser.add_argument(
-        "--algo",
-        required=True,
-        help="sequential | er | mlr | mlr_ifa | multitask | sequential_frozen | er_frozen",
+        "--algo", required=True, choices=algorithm_names(), help="lifelong algorithm (docs/lifelong.md)"
     )
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument(

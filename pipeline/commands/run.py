@@ -10,6 +10,7 @@ import sys
 
 from pipeline.run import RUN_SCALES, RunConfig, run_pipeline
 from pipeline.stage_runner import StageFailed
+from train.lifelong.algorithms import algorithm_names
 
 
 def _csv(kind):
@@ -27,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--algos",
         type=_csv(str),
         default=RunConfig.algos,
-        help=f"comma list of lifelong algorithms (default {','.join(RunConfig.algos)}; er is opt-in: slow)",
+        help=f"comma list of lifelong algorithms, of {', '.join(algorithm_names())} (default "
+        f"{','.join(RunConfig.algos)}; er is opt-in: slow)",
     )
     parser.add_argument("--seeds", type=_csv(int), default=(0,))
     parser.add_argument("--out", default=None, help="output directory (default runs/<suite>)")

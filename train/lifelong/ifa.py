@@ -9,12 +9,15 @@ d(ref_k, ref_j), so any alpha < 1 leaves the margin satisfiable.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+log = logging.getLogger(__name__)
 
 Distance = Literal["angle", "cosine"]
 
@@ -73,4 +76,112 @@ def language_references(store: Any) -> torch.Tensor:
         steps = store.steps_of(task_ids=[task])
         if len(steps):
             refs[task] = torch.from_numpy(store.read("latents", steps[:1])[0, token].astype(np.float32))
+    return refs
+
+
+class IFATerm:
+    """One stage's IFA term: its (new, old) task pairs, chosen from the store's similarity matrices among the
+    buffer's tasks, their references, and the hinge on a batch (``extra_loss`` of ``mlr_ifa``)."""
+
+    def __init__(self, pairs: list[tuple[int, int]], references: torch.Tensor, config: Any) -> None:
+        self.pairs = pairs  # (new task id, old task id)
+        self.references = references
+        self.alpha = config.ifa.resolved_alpha(config.suite)
+        self.distance: Distance = config.ifa.distance
+        self.weight = config.ifa.lam
+        self.mean_global = config.ifa.reference == "mean-global"
+        self.running: dict[int, list[Any]] = {}
+
+    @classmethod
+    def for_stage(cls, stage: Any) -> IFATerm:
+        pairs = select_pairs(stage)
+        return cls(pairs, stage_references(stage) if pairs else torch.zeros(0, 0), stage.config)
+
+    def start_epoch(self) -> None:
+        """Mean-global references of the new tasks restart from nothing each epoch."""
+        self.running = {
+            t: [torch.zeros(self.references.shape[1]), 0] for t in sorted({n for n, _ in self.pairs})
+        }
+
+    def loss(self, g: torch.Tensor, tasks: torch.Tensor) -> torch.Tensor | None:
+        if not self.pairs:
+            return None
+        refs = (
+            _running_references(self.references, self.running, g, tasks)
+            if self.mean_global
+            else self.references
+        )
+        return ifa_loss(g, tasks, refs, self.pairs, alpha=self.alpha, distance=self.distance)
+
+
+def select_pairs(stage: Any) -> list[tuple[int, int]]:
+    """IFA pairs as (new task id, old task id); old tasks are those in the replay buffer."""
+    from featurestore.similarity import ifa_pairs
+
+    config, names = stage.config, stage.task_names
+    old_tasks = stage.buffer.task_ids
+    if not old_tasks:
+        log.info(
+            "stage %d: no previously learned task in the buffer, so no IFA pair: training without IFA",
+            stage.index + 1,
+        )
+        return []
+    steps_by_task = stage.buffer.steps_by_task()
+    steps_by_task.update({t: stage.store.steps_of(task_ids=[t]) for t in stage.new_tasks})
+    selected = ifa_pairs(
+        stage.store,
+        old_tasks,
+        stage.new_tasks,
+        modalities=config.ifa.modalities,
+        proportion=config.ifa.pair_proportion,
+        steps_by_task=steps_by_task,
+    )
+    if not selected:
+        log.info(
+            "stage %d: no task pair is in the top %.0f%% of %s: training without IFA",
+            stage.index + 1,
+            100 * config.ifa.pair_proportion,
+            "+".join(config.ifa.modalities),
+        )
+        return []
+    log.info(
+        "stage %d: IFA pairs %s", stage.index + 1, ", ".join(f"({names[o]}, {names[n]})" for o, n in selected)
+    )
+    return [(new, old) for old, new in selected]
+
+
+def stage_references(stage: Any) -> torch.Tensor:
+    """[T, E] IFA references per store task id.
+
+    ``language``: the task's language token h^(l) exactly as the decoder sees it (read from one stored step;
+    it is the same on every step of a task). ``mean-global``: old tasks use the centroid of their replayed
+    global latents under the stage's starting weights; new tasks' references are updated during training.
+    """
+    store, back, window = stage.store, stage.policy.back, stage.policy.config.window
+    refs = language_references(store)
+    if stage.config.ifa.reference == "language":
+        return refs
+    back.eval()
+    with torch.no_grad():
+        for task, steps in stage.buffer.steps_by_task().items():
+            g = []
+            for lo in range(0, len(steps), 256):
+                H = store.read_windows("latents", steps[lo : lo + 256], window)
+                g.append(back(torch.from_numpy(H.astype(np.float32))).g)
+            refs[task] = torch.cat(g).mean(0)
+    return refs
+
+
+def _running_references(
+    references: torch.Tensor, running: dict[int, list[Any]], g: torch.Tensor, tasks: torch.Tensor
+) -> torch.Tensor:
+    """Mean-global variant: a new task's reference is the mean of its g since the start of the epoch."""
+    refs = references.clone()
+    for task, acc in running.items():
+        mask = tasks == task
+        if bool(mask.any()):
+            acc[0] = acc[0] + g[mask].detach().sum(0)
+            acc[1] += int(mask.sum())
+        if acc[1]:
+            refs[task] = acc[0] / acc[1]
     return refs

@@ -39,9 +39,9 @@ def stage_checkpoint_path(run: Path, index: int) -> Path:
 
 def read_stage_checkpoint(path: Path) -> dict[str, Any]:
     """A stage checkpoint's header with its weights split into ``back`` and (where stored) ``front`` state
-    dicts; ``InputError`` naming the file when it is not one."""
+    dicts and the lifelong ``algorithm``'s state; ``InputError`` naming the file when it is not one."""
     tensors, state = load_weights(path)
-    for part in ("back", "front"):
+    for part in ("back", "front", "algorithm"):
         prefix = f"{part}."
         weights = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
         if weights:

@@ -2,11 +2,12 @@
 store latents; the trainable-front ones (``sequential``, ``er``: the paper's Table 1 baselines) train every part
 that pretraining trains, on windows their current front builds from an input store.
 
-Per stage: the algorithm plans the steps (new task data + replay), IFA pairs are chosen from the store's
-similarity matrices, the trainable parts are trained with BC (+ lambda * IFA; a replayed window is supervised
-only at the step the buffer stored), the replay buffer takes the finished tasks' steps with probability P, and
-the stage checkpoint is written atomically (it is the stage's commit point, so a killed run resumes after the
-last finished stage and, with per-stage seeds, ends where an uninterrupted run ends).
+Per stage the algorithm's hooks (``train.lifelong.algorithms``) plan the steps (new task data + replay) and add
+their own loss terms (IFA's, on the task pairs it selects); the trainer trains the trainable parts with BC (+
+those terms; a replayed window is supervised only at the step the buffer stored), lets the algorithm end the
+stage (a replay buffer takes the finished tasks' steps with probability P), and writes the stage checkpoint
+atomically (it is the stage's commit point, so a killed run resumes after the last finished stage and, with
+per-stage seeds, ends where an uninterrupted run ends). No step of it depends on which algorithm runs.
 """
 
 from __future__ import annotations
@@ -26,13 +27,11 @@ from tqdm import tqdm
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
 from featurestore.replay import ReplayBuffer, ReplayConfig
-from featurestore.similarity import ifa_pairs
 from featurestore.store import FeatureStore, target_steps
 from train.checkpoint import load_trained_front_state, trained_front_state
-from train.lifelong.algorithms import LifelongAlgorithm, StagePlan, get_algorithm
+from train.lifelong.algorithms import Batch, LifelongAlgorithm, Stage, StagePlan, get_algorithm
 from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, FrontWindows, LatentWindows, RawFrameWindows, raw_step_bytes
-from train.lifelong.ifa import ifa_loss, language_references
 from train.lifelong.rundir import RUN_FILE, read_stage_checkpoint, stage_checkpoint_path, stage_summary_path
 from train.policy import Back, Policy
 from train.policy.front import is_pretrained_key
@@ -47,15 +46,16 @@ class StageSummary:
 
     stage: int
     new_tasks: list[str]
-    current_steps: int
-    replay_steps: int
-    replay_source: str
+    current_steps: int = 0
+    replay_steps: int = 0
+    replay_source: str = "latent"
     current_source: str = "latent"  # where the new task's windows came from (``front``: the trainable front)
     # Parts of the policy this stage trained (``front.<module>``, ``back.<module>``) and the parameter counts.
     trainable: list[str] = field(default_factory=list)
     parameters: dict[str, Any] = field(default_factory=dict)
     ifa_pairs: list[list[str]] = field(default_factory=list)
     epoch_bc_loss: list[float] = field(default_factory=list)
+    # mean of the algorithm's extra loss term over the epoch's batches that had one (IFA's hinge for mlr_ifa)
     epoch_ifa_loss: list[float | None] = field(default_factory=list)
     epoch_lr: list[float] = field(default_factory=list)  # learning rate of the epoch's last optimizer step
     epoch_replay_share: list[float] = field(default_factory=list)  # replayed fraction of the epoch's windows
@@ -172,20 +172,18 @@ def train_lifelong(
             policy.back.load_state_dict(state["back"])
             if "front" in state:
                 load_trained_front_state(policy.front, state["front"], str(ckpt))
+            algorithm.load_state_dict(state.get("algorithm", {}))
             buffer = ReplayBuffer.load(_buffer_path(out, stage), store=store)
             summaries.append(StageSummary(**state["summary"]))
             log.info("stage %d/%d already finished: resumed from %s", stage + 1, len(stages), ckpt)
             continue
         summary = _train_stage(ctx, algorithm, stage, buffer, latent)
-        if algorithm.replay_source is not None:
-            for task in stage_tasks[stage]:
-                buffer.add_task(store, task)
         nbytes = buffer.nbytes(
             store, window=policy.config.window, window_row_bytes=_raw_row_bytes(ctx, algorithm, buffer)
         )
         summary.buffer_steps, summary.buffer_bytes = int(nbytes["steps"]), int(nbytes["bytes"])
         buffer.save(_buffer_path(out, stage))
-        _save_stage(out, stage, policy, config, summary, algorithm.trains_front)
+        _save_stage(out, stage, policy, config, summary, algorithm)
         summaries.append(summary)
     return summaries
 
@@ -347,27 +345,25 @@ def _train_stage(
     latent: LatentWindows,
 ) -> StageSummary:
     started = time.perf_counter()
-    store, policy, config = ctx.store, ctx.policy, ctx.config
-    rng = _seed_stage(config, stage)
+    store, policy = ctx.store, ctx.policy
+    rng = _seed_stage(ctx.config, stage)
     new_tasks = ctx.stage_tasks[stage]
-    seen = [t for s in ctx.stage_tasks[:stage] for t in s]
-    plan = algorithm.plan(
-        new_steps=store.steps_of(task_ids=new_tasks),
-        buffer_steps=buffer.steps(),
-        seen_steps=store.steps_of(task_ids=seen) if seen else np.zeros(0, dtype=np.int64),
+    summary = StageSummary(stage=stage, new_tasks=[ctx.task_names[t] for t in new_tasks])
+    view = Stage(
+        index=stage,
+        new_tasks=new_tasks,
+        seen_tasks=[t for s in ctx.stage_tasks[:stage] for t in s],
+        store=store,
+        policy=policy,
+        config=ctx.config,
+        buffer=buffer,
+        task_names=ctx.task_names,
+        pretrained_back=ctx.pretrained_back,
+        summary=summary,
     )
-    if plan.restart_from_pretrained:
-        policy.back.load_state_dict(ctx.pretrained_back)
-    pairs = _select_pairs(ctx, plan, stage, buffer) if plan.use_ifa else []
-    summary = StageSummary(
-        stage=stage,
-        new_tasks=[ctx.task_names[t] for t in new_tasks],
-        current_steps=len(plan.current_steps),
-        replay_steps=len(plan.replay_steps),
-        replay_source=plan.replay_source,
-        current_source=plan.current_source,
-        ifa_pairs=[[ctx.task_names[old], ctx.task_names[new]] for new, old in pairs],
-    )
+    plan = algorithm.start_stage(view)
+    summary.current_steps, summary.replay_steps = len(plan.current_steps), len(plan.replay_steps)
+    summary.replay_source, summary.current_source = plan.replay_source, plan.current_source
     summary.trainable, summary.parameters = trainable_parts(policy)
     replay_windows: LatentWindows | RawFrameWindows | FrontWindows = latent
     if plan.current_source == "front" or plan.replay_source == "front":
@@ -377,89 +373,27 @@ def _train_stage(
         with torch.no_grad():
             language = policy.front.language_features([t.instruction for t in store.tasks])
         replay_windows = RawFrameWindows(store, policy.front, ctx.frame_loader, language)
-    # IFA only: the language references are read from the latents (a trainable front never reads them)
-    references = _references(ctx, plan, buffer) if plan.use_ifa else torch.zeros(0, 0)
     encoded_before = ctx.front_windows.steps_encoded if ctx.front_windows is not None else 0
-    _fit(ctx, plan, pairs, references, latent, replay_windows, rng, summary)
+    _fit(ctx, algorithm, view, plan, latent, replay_windows, rng)
     if isinstance(replay_windows, RawFrameWindows):
         summary.frames_encoded = replay_windows.frames_encoded
     if isinstance(replay_windows, FrontWindows):
         summary.frames_encoded = replay_windows.steps_encoded - encoded_before
+    algorithm.end_stage(view)
     summary.wall_seconds = time.perf_counter() - started
     return summary
 
 
-def _select_pairs(
-    ctx: LifelongContext, plan: StagePlan, stage: int, buffer: ReplayBuffer
-) -> list[tuple[int, int]]:
-    """IFA pairs as (new task id, old task id); old tasks are those in the replay buffer."""
-    new_tasks = ctx.stage_tasks[stage]
-    old_tasks = buffer.task_ids
-    if not old_tasks:
-        log.info(
-            "stage %d: no previously learned task in the buffer, so no IFA pair: training without IFA",
-            stage + 1,
-        )
-        return []
-    steps_by_task = buffer.steps_by_task()
-    steps_by_task.update({t: ctx.store.steps_of(task_ids=[t]) for t in new_tasks})
-    selected = ifa_pairs(
-        ctx.store,
-        old_tasks,
-        new_tasks,
-        modalities=ctx.config.ifa.modalities,
-        proportion=ctx.config.ifa.pair_proportion,
-        steps_by_task=steps_by_task,
-    )
-    if not selected:
-        log.info(
-            "stage %d: no task pair is in the top %.0f%% of %s: training without IFA",
-            stage + 1,
-            100 * ctx.config.ifa.pair_proportion,
-            "+".join(ctx.config.ifa.modalities),
-        )
-        return []
-    log.info(
-        "stage %d: IFA pairs %s",
-        stage + 1,
-        ", ".join(f"({ctx.task_names[o]}, {ctx.task_names[n]})" for o, n in selected),
-    )
-    return [(new, old) for old, new in selected]
-
-
-def _references(ctx: LifelongContext, plan: StagePlan, buffer: ReplayBuffer) -> torch.Tensor:
-    """[T, E] IFA references per store task id.
-
-    ``language``: the task's language token h^(l) exactly as the decoder sees it (read from one stored step;
-    it is the same on every step of a task). ``mean-global``: old tasks use the centroid of their replayed
-    global latents under the stage's starting weights; new tasks' references are updated during training.
-    """
-    store, window = ctx.store, ctx.policy.config.window
-    refs = language_references(store)
-    if ctx.config.ifa.reference == "language" or not plan.use_ifa:
-        return refs
-    ctx.policy.back.eval()
-    with torch.no_grad():
-        for task, steps in buffer.steps_by_task().items():
-            g = []
-            for lo in range(0, len(steps), 256):
-                H = store.read_windows("latents", steps[lo : lo + 256], window)
-                g.append(ctx.policy.back(torch.from_numpy(H.astype(np.float32))).g)
-            refs[task] = torch.cat(g).mean(0)
-    return refs
-
-
 def _fit(
     ctx: LifelongContext,
+    algorithm: LifelongAlgorithm,
+    stage: Stage,
     plan: StagePlan,
-    pairs: list[tuple[int, int]],
-    references: torch.Tensor,
     latent: LatentWindows,
     replay_windows: LatentWindows | RawFrameWindows | FrontWindows,
     rng: np.random.Generator,
-    summary: StageSummary,
 ) -> None:
-    config, back, store = ctx.config, ctx.policy.back, ctx.store
+    config, back, store, summary = ctx.config, ctx.policy.back, ctx.store, stage.summary
     parameters = ctx.policy.trainable_parameters()  # the back, and the front where the algorithm trains it
     trains_front = isinstance(replay_windows, FrontWindows)
     steps = np.concatenate([plan.current_steps, plan.replay_steps]).astype(np.int64)
@@ -479,9 +413,6 @@ def _fit(
         optimizer,
         lambda s: (s + 1) / (warmup + 1) if s < warmup else max(0.0, (total - s) / max(1, total - warmup)),
     )
-    alpha = config.ifa.resolved_alpha(config.suite)
-    mean_global = config.ifa.reference == "mean-global"
-    new_ids = sorted({n for n, _ in pairs})
     back.train()
     if trains_front:
         ctx.policy.front.train()  # the frozen encoders keep themselves in eval mode
@@ -490,8 +421,8 @@ def _fit(
     )
     for _epoch in range(config.epochs):
         order = rng.permutation(len(steps))
-        bc_sum, ifa_sum, ifa_n, replayed = 0.0, 0.0, 0, 0
-        running = {t: [torch.zeros(references.shape[1]), 0] for t in new_ids}
+        bc_sum, extra_sum, extra_n, replayed = 0.0, 0.0, 0, 0
+        algorithm.start_epoch(stage)
         for b in range(batches_per_epoch):
             pick = order[b * config.batch_size : (b + 1) * config.batch_size]
             loaded = time.perf_counter()
@@ -512,16 +443,15 @@ def _fit(
             summary.data_seconds += time.perf_counter() - loaded
             loss, g = batch_bc_loss(back, H, targets)
             bc_sum += float(loss.detach())
-            if pairs:
-                refs = references
-                if mean_global:
-                    refs = _running_references(references, running, g, tasks)
-                term = ifa_loss(g, tasks, refs, pairs, alpha=alpha, distance=config.ifa.distance)
-                if term is not None:
-                    loss = loss + config.ifa.lam * term
-                    ifa_sum, ifa_n = ifa_sum + float(term.detach()), ifa_n + 1
+            batch = Batch(g, tasks, ctx.policy)
+            extra = algorithm.extra_loss(batch)
+            if extra is not None:
+                term, weight = extra
+                loss = loss + weight * term
+                extra_sum, extra_n = extra_sum + float(term.detach()), extra_n + 1
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            algorithm.observe(batch)
             torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
             optimizer.step()
             lr = optimizer.param_groups[0]["lr"]  # the rate this step used (before the scheduler moves it)
@@ -529,7 +459,7 @@ def _fit(
             summary.optimizer_steps += 1
             progress.update()
         summary.epoch_bc_loss.append(bc_sum / batches_per_epoch)
-        summary.epoch_ifa_loss.append(ifa_sum / ifa_n if ifa_n else None)
+        summary.epoch_ifa_loss.append(extra_sum / extra_n if extra_n else None)
         summary.epoch_lr.append(lr)
         summary.epoch_replay_share.append(replayed / len(steps))
         progress.set_postfix(bc=f"{summary.epoch_bc_loss[-1]:.3f}")
@@ -542,7 +472,7 @@ def _fit(
         len(plan.replay_steps),
         plan.replay_source,
         summary.epoch_bc_loss[-1],
-        f", IFA {summary.epoch_ifa_loss[-1]:.4f}" if summary.epoch_ifa_loss[-1] is not None else "",
+        f", extra loss {summary.epoch_ifa_loss[-1]:.4f}" if summary.epoch_ifa_loss[-1] is not None else "",
     )
 
 
@@ -593,21 +523,6 @@ def batch_bc_loss(back: Back, H: torch.Tensor, targets: list[BCTargets]) -> tupl
     return torch.stack(losses).sum() / len(order), g
 
 
-def _running_references(
-    references: torch.Tensor, running: dict[int, list], g: torch.Tensor, tasks: torch.Tensor
-) -> torch.Tensor:
-    """Mean-global variant: a new task's reference is the mean of its g since the start of the epoch."""
-    refs = references.clone()
-    for task, acc in running.items():
-        mask = tasks == task
-        if bool(mask.any()):
-            acc[0] = acc[0] + g[mask].detach().sum(0)
-            acc[1] += int(mask.sum())
-        if acc[1]:
-            refs[task] = acc[0] / acc[1]
-    return refs
-
-
 def _gather(
     index: np.ndarray,
     replay: np.ndarray,
@@ -631,14 +546,21 @@ def _task_of_steps(store: FeatureStore, steps: np.ndarray) -> np.ndarray:
 
 
 def _save_stage(
-    out: Path, stage: int, policy: Policy, config: LifelongConfig, summary: StageSummary, trains_front: bool
+    out: Path,
+    stage: int,
+    policy: Policy,
+    config: LifelongConfig,
+    summary: StageSummary,
+    algorithm: LifelongAlgorithm,
 ) -> None:
-    """stage_KK.json, then stage_KK.safetensors (the commit point): the back's weights and, where the algorithm
-    trains the front, the front's trained weights (head of the front, LoRA adapters) and its fingerprint."""
+    """stage_KK.json, then stage_KK.safetensors (the commit point): the back's weights, the algorithm's state
+    and, where the algorithm trains the front, the front's trained weights (head of the front, LoRA adapters)
+    and its fingerprint."""
     write_json_atomic(stage_summary_path(out, stage), asdict(summary))
     tensors = {f"back.{k}": v for k, v in policy.back.state_dict().items()}
+    tensors |= {f"algorithm.{k}": v for k, v in algorithm.state_dict().items()}
     header: dict[str, Any] = {"stage": stage, "config": to_dict(config), "summary": asdict(summary)}
-    if trains_front:
+    if algorithm.trains_front:
         tensors |= {f"front.{k}": v for k, v in trained_front_state(policy.front).items()}
         header["front_fingerprint"] = policy.front.fingerprint()
     # stage_KK.json is the summary: the header's readable copy would overwrite it.
