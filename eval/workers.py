@@ -14,7 +14,6 @@ import dataclasses
 import importlib
 import logging
 import math
-from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -22,6 +21,7 @@ from tqdm import tqdm
 
 from eval.records import EpisodeLog, EpisodeRecord, EpisodeSpec
 from featurestore.errors import InputError
+from featurestore.lru import LRUCache
 from featurestore.processes import process_pool
 
 log = logging.getLogger(__name__)
@@ -68,7 +68,8 @@ class _LoadedPolicy:
     stage: int | None  # for a run: the stage whose decoder + head are loaded
 
 
-_ENVS: OrderedDict[tuple[int, str, str, str], Any] = OrderedDict()
+#: (slot, suite, task, env config) -> env; the capacity is per slot (``_env_for``).
+_ENVS: LRUCache[tuple[int, str, str, str], Any] = LRUCache(capacity=1, on_evict=lambda env: env.close())
 _POLICIES: dict[ActorSource, _LoadedPolicy] = {}
 
 
@@ -85,18 +86,13 @@ def _env_for(job: EpisodeJob, slot: int = 0, slots: int = 1) -> Any:
     may be mid-episode)."""
     from sim.envs import make_env
 
+    def build() -> Any:
+        log.info("building env %s/%s (slot %d)", job.spec.suite, job.spec.task, slot)
+        return make_env(job.spec.suite, job.spec.task, job.env_config)
+
     key = (slot, job.spec.suite, job.spec.task, repr(job.env_config))
-    if key in _ENVS:
-        _ENVS.move_to_end(key)
-        return _ENVS[key]
     per_slot = max(1, job.env_cache // slots)
-    own = [k for k in _ENVS if k[0] == slot]
-    for old_key in own[: max(0, len(own) - per_slot + 1)]:  # least recently used first
-        _ENVS.pop(old_key).close()
-    log.info("building env %s/%s (slot %d)", job.spec.suite, job.spec.task, slot)
-    env = make_env(job.spec.suite, job.spec.task, job.env_config)
-    _ENVS[key] = env
-    return env
+    return _ENVS.get(key, build, within=lambda k: k[0] == slot, capacity=per_slot)
 
 
 def _policy_for(source: ActorSource, stage: int) -> tuple[Any, int]:
@@ -197,9 +193,7 @@ def lockstep_batches(
 
 def close_cached_envs() -> None:
     """Close this process's cached envs (the driver calls it after inline runs)."""
-    while _ENVS:
-        _, env = _ENVS.popitem(last=False)
-        env.close()
+    _ENVS.clear()
     _POLICIES.clear()
 
 

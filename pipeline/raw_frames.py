@@ -3,13 +3,13 @@ from a LeRobot task source, ``pipeline.demos.lerobot``: its episode decoded whol
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from featurestore.errors import InputError
+from featurestore.lru import LRUCache
 from pipeline.demos.reader import check_finite
 from train.config import PROPRIO_PARTS
 
@@ -25,9 +25,8 @@ class HDF5FrameLoader:
 
     def __init__(self, data_dir: str | Path | None = None, max_open: int = 16) -> None:
         self.data_dir = Path(data_dir) if data_dir else None
-        self.max_open = max_open
-        self._files: OrderedDict[str, h5py.File] = OrderedDict()
-        self._episodes: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()  # LeRobot task sources
+        self._files: LRUCache[str, h5py.File] = LRUCache(max_open, on_evict=lambda handle: handle.close())
+        self._episodes: LRUCache[str, dict[str, np.ndarray]] = LRUCache(max_open)  # LeRobot task sources
         self.frames_read = 0
 
     def _resolve(self, source: str) -> Path:
@@ -41,27 +40,15 @@ class HDF5FrameLoader:
         raise InputError(f"raw replay: demo file {source} not found (pass --data DIR holding it)")
 
     def _file(self, source: str) -> h5py.File:
-        if source in self._files:
-            self._files.move_to_end(source)
-            return self._files[source]
-        handle = h5py.File(self._resolve(source), "r")
-        self._files[source] = handle
-        if len(self._files) > self.max_open:
-            self._files.popitem(last=False)[1].close()
-        return handle
+        return self._files.get(source, lambda: h5py.File(self._resolve(source), "r"))
 
     def _lerobot(self, source: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
         """Rows ``t`` of a LeRobot task source's episode (decoded whole, a few episodes kept: LRU)."""
         from pipeline.demos.reader import open_demo_file
 
-        cache_key = f"{source}\0{demo_key}"
-        if cache_key in self._episodes:
-            self._episodes.move_to_end(cache_key)
-        else:
-            self._episodes[cache_key] = open_demo_file(source).demo(demo_key, obs_keys=OBS_KEYS).obs
-            if len(self._episodes) > self.max_open:
-                self._episodes.popitem(last=False)
-        obs = self._episodes[cache_key]
+        obs = self._episodes.get(
+            f"{source}\0{demo_key}", lambda: open_demo_file(source).demo(demo_key, obs_keys=OBS_KEYS).obs
+        )
         self.frames_read += len(t)
         return {key: obs[key][t] for key in OBS_KEYS}
 
@@ -96,7 +83,5 @@ class HDF5FrameLoader:
         return out
 
     def close(self) -> None:
-        for handle in self._files.values():
-            handle.close()
-        self._files.clear()
+        self._files.clear()  # closes them
         self._episodes.clear()

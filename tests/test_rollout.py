@@ -21,6 +21,7 @@ from eval.records import EpisodeLog, EpisodeRecord, EpisodeSpec, success_matrix
 from eval.rollout import PolicyRunner, RingWindow, ZeroActor, run_episode
 from eval.workers import ActorSource, pending, run_episodes
 from featurestore.errors import InputError
+from featurestore.lru import LRUCache
 
 torch.set_num_threads(1)  # 2 shared cores: avoid OpenMP oversubscription
 
@@ -523,7 +524,7 @@ def test_env_cache_slots_only_evict_their_own(monkeypatch):
             self.closed = True
 
     monkeypatch.setattr(sim.envs, "make_env", FakeEnv)
-    monkeypatch.setattr(workers, "_ENVS", workers.OrderedDict())
+    monkeypatch.setattr(workers, "_ENVS", LRUCache(1, on_evict=lambda env: env.close()))
 
     def job(task: str) -> workers.EpisodeJob:
         return workers.EpisodeJob(

@@ -12,7 +12,6 @@ import json
 import logging
 import math
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from featurestore.errors import InputError, require
+from featurestore.lru import LRUCache
 from featurestore.persist import to_dict, write_json_atomic
 from featurestore.processes import process_pool
 from pipeline.demos import schema
@@ -108,22 +108,13 @@ class AttemptResult:
 
 
 # -- worker side --------------------------------------------------------------------------------------------
-_ENVS: OrderedDict[tuple[str, int], Any] = OrderedDict()
-_MAX_ENVS = 2
+_ENVS: LRUCache[tuple[str, int], Any] = LRUCache(capacity=2, on_evict=lambda env: env.close())
 
 
 def _worker_env(suite: str, task_index: int, env_config: Any) -> Any:
     from sim.envs import make_env
 
-    key = (suite, task_index)
-    if key in _ENVS:
-        _ENVS.move_to_end(key)
-        return _ENVS[key]
-    while len(_ENVS) >= _MAX_ENVS:
-        _, old = _ENVS.popitem(last=False)
-        old.close()
-    _ENVS[key] = make_env(suite, task_index, env_config)
-    return _ENVS[key]
+    return _ENVS.get((suite, task_index), lambda: make_env(suite, task_index, env_config))
 
 
 def record_episode(
