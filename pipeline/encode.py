@@ -60,7 +60,6 @@ log = logging.getLogger(__name__)
 
 KINDS = ("latents", "backbone")
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
-PROPRIO_KEYS = tuple(PROPRIO_PARTS)
 
 
 @dataclass(frozen=True)
@@ -110,7 +109,7 @@ class EncodeConfig:
 
 
 @dataclass(frozen=True)
-class EpisodeJob:
+class EncodeJob:
     """One episode to encode: where it is and what the store calls it."""
 
     episode_id: int
@@ -217,7 +216,7 @@ class StepEncoder:
         def features(key: str, lo: int, hi: int) -> torch.Tensor:
             return self.front.backbone_features(torch.from_numpy(np.ascontiguousarray(obs[key][lo:hi])))
 
-        proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=1)
+        proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_PARTS], axis=1)
         return self._encode_batches(features, proprio, actions, language)
 
     def encode_cached(self, cached: Mapping[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
@@ -269,7 +268,7 @@ class StepEncoder:
 _WORKER_ENCODERS: dict[EncoderSpec, StepEncoder] = {}
 
 
-def encode_episode(spec: EncoderSpec, job: EpisodeJob) -> tuple[int, dict[str, np.ndarray]]:
+def encode_episode(spec: EncoderSpec, job: EncodeJob) -> tuple[int, dict[str, np.ndarray]]:
     """Worker task: read one episode and encode it (the encoder is built once per process)."""
     if spec not in _WORKER_ENCODERS:
         _WORKER_ENCODERS[spec] = StepEncoder(spec)
@@ -285,8 +284,8 @@ def read_episode(path: str, demo_key: str) -> tuple[dict[str, np.ndarray], np.nd
     """The observation arrays the encoder needs and the actions of one demo (via ``pipeline.demos``)."""
     from pipeline.demos import open_demo_file
 
-    demo = open_demo_file(path).demo(demo_key, obs_keys=(*IMAGE_KEYS, *PROPRIO_KEYS))
-    obs = {k: np.asarray(demo.obs[k]) for k in (*IMAGE_KEYS, *PROPRIO_KEYS)}
+    demo = open_demo_file(path).demo(demo_key, obs_keys=(*IMAGE_KEYS, *PROPRIO_PARTS))
+    obs = {k: np.asarray(demo.obs[k]) for k in (*IMAGE_KEYS, *PROPRIO_PARTS)}
     return obs, np.asarray(demo.actions)
 
 
@@ -465,7 +464,7 @@ def check_finite_inputs(tasks: Sequence[SourceTask], selected: Sequence[Sequence
     or inf: the float inputs that enter a store, checked before anything is written."""
     from pipeline.demos import open_demo_file
 
-    datasets = ("actions", *(f"obs/{k}" for k in PROPRIO_KEYS))
+    datasets = ("actions", *(f"obs/{k}" for k in PROPRIO_PARTS))
     for task, keys in zip(tasks, selected, strict=True):
         open_demo_file(task.path).check_finite([key for key, _ in keys], datasets)
 
@@ -541,7 +540,7 @@ def prepare_store(
     encoder: StepEncoder,
     tasks: Sequence[SourceTask],
     selected: Sequence[Sequence[tuple[str, int]]] | None = None,
-) -> tuple[FeatureStore, list[EpisodeJob]]:
+) -> tuple[FeatureStore, list[EncodeJob]]:
     """Create/open the store, record sources, tasks and demo counts, un-commit damaged episodes, plan every
     episode; returns the pending jobs. Bad demo counts are refused before anything is written."""
     from pipeline.demos.reader import source_sha256
@@ -592,7 +591,7 @@ def prepare_store(
     ids = store.plan(metas)
     committed = store.committed
     jobs = [
-        EpisodeJob(int(i), m.source_file, m.demo_key, m.length, lang)
+        EncodeJob(int(i), m.source_file, m.demo_key, m.length, lang)
         for i, m, lang in zip(ids, metas, languages, strict=True)
         if not committed[i]
     ]
@@ -683,8 +682,8 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
 
 
 def _attach_cached(
-    url: str, backbone_stores: list[FeatureStore], store: FeatureStore, jobs: list[EpisodeJob]
-) -> tuple[list[EpisodeJob], FeatureReader]:
+    url: str, backbone_stores: list[FeatureStore], store: FeatureStore, jobs: list[EncodeJob]
+) -> tuple[list[EncodeJob], FeatureReader]:
     """The jobs, each pointed at its cached backbone features where one of ``backbone_stores`` holds them."""
     if not backbone_stores:
         return jobs, FeatureReader([])
@@ -697,7 +696,7 @@ def _attach_cached(
 
 
 def _results(
-    config: EncodeConfig, jobs: list[EpisodeJob], encoder: StepEncoder, reader: FeatureReader
+    config: EncodeConfig, jobs: list[EncodeJob], encoder: StepEncoder, reader: FeatureReader
 ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     """Encoded episodes as they finish: those with cached features in the driver (only the head runs), then
     the rest in the driver (``workers`` 0 or 1) or on a dask cluster."""
@@ -741,7 +740,7 @@ def _client(config: EncodeConfig) -> Iterator[Any]:
 
 
 def _dask_results(
-    client: Any, spec: EncoderSpec, jobs: list[EpisodeJob], in_flight: int
+    client: Any, spec: EncoderSpec, jobs: list[EncodeJob], in_flight: int
 ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     """Submit jobs with at most ``in_flight`` results pending, yield each as it completes."""
     from distributed import as_completed
@@ -756,7 +755,7 @@ def _dask_results(
             queue.add(client.submit(encode_episode, spec, job, pure=False))
 
 
-def _take(it: Iterator[EpisodeJob], n: int) -> list[EpisodeJob]:
+def _take(it: Iterator[EncodeJob], n: int) -> list[EncodeJob]:
     out = []
     for _ in range(n):
         try:

@@ -58,9 +58,6 @@ EXPECTED_LIFELONG_TASKS = {
 #: Robosuite camera names, in the order of the dataset keys they fill.
 CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
 
-#: Observation keys produced for every step (images only when cameras are on).
-PROPRIO_KEYS = ("joint_states", "gripper_states", "ee_states", "ee_pos", "ee_ori")
-
 
 @dataclass(frozen=True)
 class RenderConfig:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from train.config import LOSS_STEPS, PROPRIO_WIDTH
+from train.config import LOSS_STEPS, PROPRIO_PARTS, PROPRIO_WIDTH
 from train.protocols import DemoCounts
 
 
@@ -213,7 +213,6 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos
     from pipeline.demos.reader import source_sha256
     from pipeline.encode import (
         IMAGE_KEYS,
-        PROPRIO_KEYS,
         check_demo_format,
         check_demos,
         check_render_lod,
@@ -263,7 +262,7 @@ def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos
                 "frames/agentview": obs[IMAGE_KEYS[0]],
                 "frames/eye_in_hand": obs[IMAGE_KEYS[1]],
                 "proprio": np.concatenate(
-                    [np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=1
+                    [np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_PARTS], axis=1
                 ),
                 "actions": np.asarray(actions, dtype=np.float32),
             },

@@ -32,7 +32,6 @@ class Field:
 
 
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
-PROPRIO_KEYS = ("joint_states", "gripper_states", "ee_states", "ee_pos", "ee_ori")
 
 FIELDS: tuple[Field, ...] = (
     Field("actions", (7,), "f"),

@@ -332,8 +332,14 @@ def _demo_keys(store: FeatureStore, names: list[str]) -> dict[str, list[str]]:
     }
 
 
+#: Stage k of seed s seeds torch with s * STAGE_SEED_STRIDE + k: distinct for every (seed, stage) of up to this
+#: many stages, and fixed, so a resumed stage draws what an uninterrupted run's would.
+STAGE_SEED_STRIDE = 1_000
+
+
 def _seed_stage(config: LifelongConfig, stage: int) -> np.random.Generator:
-    torch.manual_seed(config.seed * 1_000 + stage)
+    """Seed torch (dropout) and return the stage's numpy generator (batch order) from (seed, stage) alone."""
+    torch.manual_seed(config.seed * STAGE_SEED_STRIDE + stage)
     return np.random.default_rng([config.seed, stage])
 
 

@@ -25,7 +25,6 @@ TOKEN_LAYOUT = ("agentview", "eye_in_hand", "state", "language")
 LANGUAGE_TOKEN = TOKEN_LAYOUT.index("language")
 STATE_TOKEN = TOKEN_LAYOUT.index("state")
 NUM_TOKENS = len(TOKEN_LAYOUT)
-PROPRIO_KEYS = tuple(PROPRIO_PARTS)
 # State-dict prefixes of the pretrained encoders: rebuilt from their packages, not saved in checkpoints
 # (LoRA weights inside them are saved).
 PRETRAINED_PREFIXES = ("backbone.net.", "backbone.tower.", "language.model.")
@@ -95,7 +94,7 @@ class Front(nn.Module):
 
     def encode_step(self, obs: dict[str, torch.Tensor], language_feat: torch.Tensor) -> torch.Tensor:
         """Batched observation dict with dataset keys + language [B, D_lang] -> tokens [B, M, E]."""
-        missing = [k for k in ("agentview_rgb", "eye_in_hand_rgb", *PROPRIO_KEYS) if k not in obs]
+        missing = [k for k in ("agentview_rgb", "eye_in_hand_rgb", *PROPRIO_PARTS) if k not in obs]
         if missing:
             raise InputError(f"observation is missing key(s) {missing}")
         agentview, eye_in_hand = obs["agentview_rgb"], obs["eye_in_hand_rgb"]
@@ -179,4 +178,4 @@ def is_pretrained_key(key: str) -> bool:
 
 def proprio_from_obs(obs: dict[str, torch.Tensor]) -> torch.Tensor:
     """The ``PROPRIO_PARTS`` of an observation, concatenated in order -> [B, PROPRIO_WIDTH] float32."""
-    return torch.cat([torch.as_tensor(obs[k]).float() for k in PROPRIO_KEYS], dim=-1)
+    return torch.cat([torch.as_tensor(obs[k]).float() for k in PROPRIO_PARTS], dim=-1)
