@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from featurestore.persist import write_lines_atomic  # noqa: E402
 from featurestore.replay import ReplayBuffer, ReplayConfig  # noqa: E402
 from featurestore.store import FeatureStore  # noqa: E402
-from pipeline.encode import EncodeConfig, EncoderSpec, StepEncoder, read_episode, resolve_tasks, run_encode  # noqa: E402
+from pipeline.encode import EncodeConfig, EncoderSpec, LatentEncoder, read_episode, resolve_tasks, run_encode  # noqa: E402
 from train.config import PROPRIO_PARTS  # noqa: E402
 
 
@@ -141,7 +141,7 @@ def encode_runs(args, checkpoint: str, tasks, tmp: Path) -> tuple[list[dict], Pa
     return rows, store_path
 
 
-def per_window(encoder: StepEncoder, store: FeatureStore, n_windows: int, window: int) -> dict:
+def per_window(encoder: LatentEncoder, store: FeatureStore, n_windows: int, window: int) -> dict:
     """Encode ``n_windows`` windows of ``window`` steps separately, one frame at a time (batch 1)."""
     rng = np.random.default_rng(0)
     steps = np.sort(rng.choice(store.steps_of(), size=n_windows, replace=False))
@@ -222,7 +222,7 @@ def main() -> None:
         tasks = resolve_tasks(args.data, args.suite, tuple(args.tasks.split(",")))
         runs, store_path = encode_runs(args, checkpoint, tasks, tmp)
         store = FeatureStore.open(store_path)
-        encoder = StepEncoder(EncoderSpec("latents", checkpoint))
+        encoder = LatentEncoder(EncoderSpec("latents", checkpoint))
         window = int(store.attrs["window"])
         pw = per_window(encoder, store, args.windows, window)
         sz = sizes(store, window)

@@ -37,7 +37,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -53,12 +53,12 @@ from pipeline.cached_backbone import (
     open_backbone_stores,
 )
 from sim.render_lod import recorded_identity
-from train.config import PROPRIO_PARTS, PROPRIO_WIDTH
+from train.config import ACTION_DIM, PROPRIO_PARTS, PROPRIO_WIDTH
 from train.protocols import DemoCounts
 
 log = logging.getLogger(__name__)
 
-KINDS = ("latents", "backbone")
+KINDS = ("latents", "backbone", "frames")
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
 
 
@@ -79,7 +79,7 @@ class EncoderSpec:
             raise InputError(f"--kind must be one of {KINDS}, got {self.kind!r}")
         if self.kind == "latents" and not self.checkpoint:
             raise InputError("--kind latents needs --checkpoint (a pretrained policy)")
-        if not self.checkpoint and not self.preset:
+        if self.kind == "backbone" and not self.checkpoint and not self.preset:
             raise InputError("--kind backbone needs --preset or --checkpoint")
         require(self.batch >= 1, "--batch", ">= 1", self.batch)
         require(self.torch_threads >= 1, "--torch-threads", ">= 1", self.torch_threads)
@@ -122,13 +122,114 @@ class EncodeJob:
 
 # ------------------------------------------------------------------------------------------- encoders
 class StepEncoder:
-    """The frozen front of a policy, used to encode whole episodes of frames."""
+    """What one kind of store holds per step, and how a demonstration episode becomes it: one subclass per
+    ``--kind`` (``ENCODERS``). Every kind stores the step's proprio and action beside its own arrays."""
+
+    kind: ClassVar[str]
+
+    def __init__(self, spec: EncoderSpec) -> None:
+        self.spec = spec
+
+    @property
+    def fingerprint(self) -> str:
+        """What a store of this kind was made by: reopening it with another encoder is refused."""
+        raise NotImplementedError
+
+    def step_arrays(self) -> dict[str, ArraySpec]:
+        raise NotImplementedError
+
+    def arrays(self) -> dict[str, ArraySpec]:
+        return {
+            **self.step_arrays(),
+            "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
+            "actions": ArraySpec((ACTION_DIM,), "float32"),
+        }
+
+    def attrs(self) -> dict[str, Any]:
+        return {"kind": self.kind}
+
+    @property
+    def reference_dim(self) -> int:
+        """Width of the task table's language embedding."""
+        raise NotImplementedError
+
+    def language(self, instructions: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(the language features [T, D] an episode is encoded with, task-table references [T, reference_dim])."""
+        raise NotImplementedError
+
+    def encode_steps(self, obs: dict[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
+        """One episode's observations -> this kind's own arrays."""
+        raise NotImplementedError
+
+    def encode(
+        self, obs: dict[str, np.ndarray], actions: np.ndarray, language: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """One episode's observations -> the store's arrays for it."""
+        proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_PARTS], axis=1)
+        return {**self.encode_steps(obs, language), **_step_inputs(proprio, actions)}
+
+    def check_inputs(self, proprio_parts: Sequence[str]) -> None:
+        """Refuse demonstrations without what this encoder reads (before anything is written)."""
+
+    def inspect_data(
+        self, tasks: Sequence[SourceTask], selected: Sequence[Sequence[tuple[str, int]]]
+    ) -> None:
+        """Learn from the job's demonstrations what ``arrays`` needs (before the store is created)."""
+
+
+def _step_inputs(proprio: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
+    return {
+        "actions": np.asarray(actions, dtype=np.float32),
+        "proprio": np.asarray(proprio, dtype=np.float32),
+    }
+
+
+class FramesEncoder(StepEncoder):
+    """Raw frames, no network: the input store of a LoRA backbone, which changes in every training step."""
+
+    kind = "frames"
+
+    def __init__(self, spec: EncoderSpec) -> None:
+        super().__init__(spec)
+        self.frame_shape: tuple[int, ...] = ()
+
+    def inspect_data(
+        self, tasks: Sequence[SourceTask], selected: Sequence[Sequence[tuple[str, int]]]
+    ) -> None:
+        """The frames' shape, from the job's first demonstration."""
+        first_obs, _ = read_episode(str(tasks[0].path), selected[0][0][0])
+        self.frame_shape = tuple(first_obs[IMAGE_KEYS[0]].shape[1:])
+
+    @property
+    def fingerprint(self) -> str:
+        return "raw-frames"
+
+    def step_arrays(self) -> dict[str, ArraySpec]:
+        return {
+            "frames/agentview": ArraySpec(self.frame_shape, "uint8"),
+            "frames/eye_in_hand": ArraySpec(self.frame_shape, "uint8"),
+        }
+
+    @property
+    def reference_dim(self) -> int:
+        return 1
+
+    def language(self, instructions: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        zeros = np.zeros((len(instructions), 1), dtype=np.float32)
+        return zeros, zeros
+
+    def encode_steps(self, obs: dict[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
+        return {"frames/agentview": obs[IMAGE_KEYS[0]], "frames/eye_in_hand": obs[IMAGE_KEYS[1]]}
+
+
+class _FrontEncoder(StepEncoder):
+    """An encoder that runs a policy's frozen front (a checkpoint's, or a preset's freshly built one)."""
 
     def __init__(self, spec: EncoderSpec) -> None:
         import torch
 
+        super().__init__(spec)
         torch.set_num_threads(spec.torch_threads)
-        self.spec = spec
         if spec.checkpoint:
             from train.checkpoint import load_checkpoint
 
@@ -149,32 +250,9 @@ class StepEncoder:
         for p in self.front.parameters():
             p.requires_grad_(False)
 
-    @property
-    def fingerprint(self) -> str:
-        return self.front.fingerprint() if self.spec.kind == "latents" else self.front.backbone_fingerprint()
-
-    def arrays(self) -> dict[str, ArraySpec]:
-        if self.spec.kind == "latents":
-            from train.policy.front import NUM_TOKENS
-
-            return {
-                "latents": ArraySpec((NUM_TOKENS, self.policy_config.embed_dim), "float16"),
-                "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
-                "actions": ArraySpec((7,), "float32"),
-            }
-        shape = tuple(self.front.backbone_feature_shape)
-        return {
-            "backbone/agentview": ArraySpec(shape, "float16"),
-            "backbone/eye_in_hand": ArraySpec(shape, "float16"),
-            "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
-            "actions": ArraySpec((7,), "float32"),
-        }
-
     def attrs(self) -> dict[str, Any]:
-        from train.policy.front import TOKEN_LAYOUT
-
         attrs: dict[str, Any] = {
-            "kind": self.spec.kind,
+            **super().attrs(),
             "policy_config": to_dict(self.policy_config),
             "backbone_feature_shape": list(self.front.backbone_feature_shape),
             "language_encoder_dim": int(self.front.language_dim),
@@ -185,39 +263,117 @@ class StepEncoder:
                 "path": str(self.spec.checkpoint),
                 "sha256": file_sha256(self.spec.checkpoint),
             }
-        if self.spec.kind == "latents":
-            attrs.update(
-                E=int(self.policy_config.embed_dim), M=len(TOKEN_LAYOUT), token_layout=list(TOKEN_LAYOUT)
-            )
         return attrs
 
-    @property
-    def reference_dim(self) -> int:
-        """Width of the task table's language embedding."""
-        return (
-            int(self.policy_config.embed_dim) if self.spec.kind == "latents" else int(self.front.language_dim)
-        )
+    def references(self, features: Any) -> Any:
+        """The task table's language embedding from the frozen language features."""
+        raise NotImplementedError
 
     def language(self, instructions: list[str]) -> tuple[np.ndarray, np.ndarray]:
-        """(frozen language features [T, D_lang], task-table references [T, reference_dim]) float32."""
         import torch
 
         with torch.no_grad():
             feats = self.front.language_features(instructions).float()
-            refs = self.front.language_proj(feats) if self.spec.kind == "latents" else feats
+            refs = self.references(feats)
         return feats.numpy(), refs.numpy()
 
-    def encode(
-        self, obs: dict[str, np.ndarray], actions: np.ndarray, language: np.ndarray
-    ) -> dict[str, np.ndarray]:
-        """One episode's observations -> the store's arrays for it, in batches of ``spec.batch`` frames."""
+    def encode_steps(self, obs: dict[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
         import torch
 
         def features(key: str, lo: int, hi: int) -> torch.Tensor:
             return self.front.backbone_features(torch.from_numpy(np.ascontiguousarray(obs[key][lo:hi])))
 
         proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_PARTS], axis=1)
-        return self._encode_batches(features, proprio, actions, language)
+        return self._encode_batches(features, proprio, language)
+
+    def batch_arrays(self, av: Any, eih: Any, proprio: Any, language: Any) -> dict[str, np.ndarray]:
+        """One batch's backbone features -> this kind's arrays."""
+        raise NotImplementedError
+
+    def _encode_batches(
+        self, features: Callable[[str, int, int], Any], proprio: np.ndarray, language: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """``features(image_key, lo, hi)`` -> backbone features of frames lo..hi; fixed batch boundaries, so an
+        episode's bytes do not depend on what else the job encodes."""
+        import torch
+
+        n = len(proprio)
+        out: dict[str, list[np.ndarray]] = {}
+        with torch.no_grad():
+            for lo in range(0, n, self.spec.batch):
+                hi = min(n, lo + self.spec.batch)
+                av = features("agentview_rgb", lo, hi)
+                eih = features("eye_in_hand_rgb", lo, hi)
+                lang = torch.from_numpy(language).float().expand(hi - lo, -1)
+                for name, value in self.batch_arrays(av, eih, torch.from_numpy(proprio[lo:hi]), lang).items():
+                    out.setdefault(name, []).append(value)
+        return {name: np.concatenate(values) for name, values in out.items()}
+
+
+class BackboneEncoder(_FrontEncoder):
+    """The frozen backbone's features of both cameras: pretraining's cache, and the trainable-front
+    algorithms' input store (the front head runs on them in every step)."""
+
+    kind = "backbone"
+
+    @property
+    def fingerprint(self) -> str:
+        return self.front.backbone_fingerprint()
+
+    def step_arrays(self) -> dict[str, ArraySpec]:
+        shape = tuple(self.front.backbone_feature_shape)
+        return {
+            "backbone/agentview": ArraySpec(shape, "float16"),
+            "backbone/eye_in_hand": ArraySpec(shape, "float16"),
+        }
+
+    @property
+    def reference_dim(self) -> int:
+        return int(self.front.language_dim)
+
+    def references(self, features: Any) -> Any:
+        return features
+
+    def batch_arrays(self, av: Any, eih: Any, proprio: Any, language: Any) -> dict[str, np.ndarray]:
+        return {"backbone/agentview": av.half().numpy(), "backbone/eye_in_hand": eih.half().numpy()}
+
+
+class LatentEncoder(_FrontEncoder):
+    """The front's M tokens per step: the lifelong stages' latent store."""
+
+    kind = "latents"
+
+    @property
+    def fingerprint(self) -> str:
+        return self.front.fingerprint()
+
+    def step_arrays(self) -> dict[str, ArraySpec]:
+        from train.policy.front import NUM_TOKENS
+
+        return {"latents": ArraySpec((NUM_TOKENS, self.policy_config.embed_dim), "float16")}
+
+    def attrs(self) -> dict[str, Any]:
+        from train.policy.front import TOKEN_LAYOUT
+
+        return {
+            **super().attrs(),
+            "E": int(self.policy_config.embed_dim),
+            "M": len(TOKEN_LAYOUT),
+            "token_layout": list(TOKEN_LAYOUT),
+        }
+
+    @property
+    def reference_dim(self) -> int:
+        return int(self.policy_config.embed_dim)
+
+    def references(self, features: Any) -> Any:
+        return self.front.language_proj(features)
+
+    def check_inputs(self, proprio_parts: Sequence[str]) -> None:
+        refuse_missing_parts(self.policy_config.state.inputs, proprio_parts, self.spec.checkpoint)
+
+    def batch_arrays(self, av: Any, eih: Any, proprio: Any, language: Any) -> dict[str, np.ndarray]:
+        return {"latents": self.front.tokens(av, eih, proprio, language).half().numpy()}
 
     def encode_cached(self, cached: Mapping[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
         """One episode's latents from its cached backbone features (``pipeline.cached_backbone``)."""
@@ -228,41 +384,15 @@ class StepEncoder:
         def features(key: str, lo: int, hi: int) -> torch.Tensor:
             return torch.from_numpy(np.asarray(cached[names[key]][lo:hi], dtype=np.float32))
 
-        return self._encode_batches(features, cached["proprio"], cached["actions"], language)
+        latents = self._encode_batches(features, cached["proprio"], language)
+        return {**latents, **_step_inputs(cached["proprio"], cached["actions"])}
 
-    def _encode_batches(
-        self,
-        features: Callable[[str, int, int], Any],
-        proprio: np.ndarray,
-        actions: np.ndarray,
-        language: np.ndarray,
-    ) -> dict[str, np.ndarray]:
-        """``features(image_key, lo, hi)`` -> backbone features of frames lo..hi; fixed batch boundaries, so an
-        episode's bytes do not depend on what else the job encodes."""
-        import torch
 
-        n = len(actions)
-        out: dict[str, list[np.ndarray]] = {}
-        with torch.no_grad():
-            for lo in range(0, n, self.spec.batch):
-                hi = min(n, lo + self.spec.batch)
-                av = features("agentview_rgb", lo, hi)
-                eih = features("eye_in_hand_rgb", lo, hi)
-                if self.spec.kind == "latents":
-                    lang = torch.from_numpy(language).float().expand(hi - lo, -1)
-                    tokens = self.front.tokens(av, eih, torch.from_numpy(proprio[lo:hi]), lang)
-                    parts = {"latents": tokens.half().numpy()}
-                else:
-                    parts = {
-                        "backbone/agentview": av.half().numpy(),
-                        "backbone/eye_in_hand": eih.half().numpy(),
-                    }
-                for name, value in parts.items():
-                    out.setdefault(name, []).append(value)
-        result = {name: np.concatenate(values) for name, values in out.items()}
-        result["actions"] = np.asarray(actions, dtype=np.float32)
-        result["proprio"] = np.asarray(proprio, dtype=np.float32)
-        return result
+ENCODERS: dict[str, type[StepEncoder]] = {e.kind: e for e in (LatentEncoder, BackboneEncoder, FramesEncoder)}
+
+
+def make_encoder(spec: EncoderSpec) -> StepEncoder:
+    return ENCODERS[spec.kind](spec)
 
 
 _WORKER_ENCODERS: dict[EncoderSpec, StepEncoder] = {}
@@ -271,7 +401,7 @@ _WORKER_ENCODERS: dict[EncoderSpec, StepEncoder] = {}
 def encode_episode(spec: EncoderSpec, job: EncodeJob) -> tuple[int, dict[str, np.ndarray]]:
     """Worker task: read one episode and encode it (the encoder is built once per process)."""
     if spec not in _WORKER_ENCODERS:
-        _WORKER_ENCODERS[spec] = StepEncoder(spec)
+        _WORKER_ENCODERS[spec] = make_encoder(spec)
     encoder = _WORKER_ENCODERS[spec]
     obs, actions = read_episode(job.source_file, job.demo_key)
     if len(actions) != job.length:
@@ -547,12 +677,10 @@ def prepare_store(
 
     fingerprint = encoder.fingerprint
     record = demo_format_of(tasks)
-    if encoder.spec.kind == "latents":
-        refuse_missing_parts(
-            encoder.policy_config.state.inputs, record["proprio_parts"], config.encoder.checkpoint
-        )
+    encoder.check_inputs(record["proprio_parts"])
     if selected is None:
         selected = select_demos(tasks, config.demos, check_values=False)
+    encoder.inspect_data(tasks, selected)
     if FeatureStore.exists(config.store):
         store = FeatureStore.open(config.store, mode="a", fingerprint=fingerprint)
         if store.specs != encoder.arrays():
@@ -643,14 +771,16 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     if not tasks:
         raise InputError(f"--data {config.data}: no tasks to encode")
     selected = select_demos(tasks, config.demos)  # refuses NaN/inf inputs before anything is written
-    driver_encoder = StepEncoder(config.encoder)
+    driver_encoder = make_encoder(config.encoder)
     _WORKER_ENCODERS[config.encoder] = driver_encoder
     # checked before the store is created: a refused --backbone-store leaves nothing behind
-    backbone_stores = open_backbone_stores(
-        config.backbone_stores,
-        driver_encoder.front.backbone_fingerprint(),
-        driver_encoder.front.backbone_feature_shape,
-    )
+    backbone_stores: list[FeatureStore] = []
+    if config.backbone_stores:  # latents only (EncodeConfig)
+        assert isinstance(driver_encoder, LatentEncoder)
+        front = driver_encoder.front
+        backbone_stores = open_backbone_stores(
+            config.backbone_stores, front.backbone_fingerprint(), front.backbone_feature_shape
+        )
     store, jobs = prepare_store(config, driver_encoder, tasks, selected)
     jobs, reader = _attach_cached(config.store, backbone_stores, store, jobs)
     total = sum(j.length for j in jobs)
@@ -701,7 +831,8 @@ def _results(
     """Encoded episodes as they finish: those with cached features in the driver (only the head runs), then
     the rest in the driver (``workers`` 0 or 1) or on a dask cluster."""
     for job in jobs:
-        if job.cached is not None:
+        if job.cached is not None:  # only latents jobs have cached features (EncodeConfig)
+            assert isinstance(encoder, LatentEncoder)
             yield job.episode_id, encoder.encode_cached(reader.read(job.cached), job.language)
     jobs = [job for job in jobs if job.cached is None]
     if not jobs:

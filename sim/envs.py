@@ -22,6 +22,7 @@ import numpy as np
 from featurestore.errors import InputError
 from sim.render_lod import lod_level, robosuite_lod
 from sim.runtime import prepare_simulator
+from train.config import ACTION_DIM
 from train.protocols import libero_benchmark
 
 log = logging.getLogger(__name__)
@@ -313,8 +314,8 @@ class TaskEnv:
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
         """Apply one 7-D action; return the new observation and whether the task's goal now holds."""
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (7,):
-            raise InputError(f"action must have shape (7,), got {action.shape}")
+        if action.shape != (ACTION_DIM,):
+            raise InputError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
         success = self._step_raw(action)
         self.steps += 1
         return adapt_observation(self.raw_obs), success

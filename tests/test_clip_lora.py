@@ -245,7 +245,7 @@ def test_text_lora_gets_gradients_through_the_pretraining_batch(clip_dir, tmp_pa
 
 
 def test_text_lora_trains_in_pretraining_is_checkpointed_and_frozen_after(clip_dir, tmp_path):
-    from pipeline.encode import EncoderSpec, StepEncoder
+    from pipeline.encode import EncoderSpec, make_encoder
     from train.pretrain import pretrain
 
     base = _config(clip_dir, lora_rank=8)
@@ -279,7 +279,7 @@ def test_text_lora_trains_in_pretraining_is_checkpointed_and_frozen_after(clip_d
     # the latent-store encoder and the rollout use the adapted text tower
     from eval.rollout import PolicyRunner
 
-    feats, refs = StepEncoder(EncoderSpec("latents", checkpoint=str(path))).language(INSTRUCTIONS)
+    feats, refs = make_encoder(EncoderSpec("latents", checkpoint=str(path))).language(INSTRUCTIONS)
     torch.testing.assert_close(torch.from_numpy(feats), features)
     torch.testing.assert_close(torch.from_numpy(refs), policy.front.language_proj(features).detach())
     runner = PolicyRunner(policy, policy.config.window)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import zarr
+from encode_jobs import encode_frames
 from synthetic_demos import write_demo_file
 
 from featurestore.errors import InputError
@@ -106,11 +107,9 @@ def test_a_file_with_fewer_demos_than_asked_is_refused_by_option_name(checkpoint
 
 
 def test_pretraining_frames_store_selects_and_records_the_same_way(data_dir, tmp_path):
-    from pipeline.commands.pretrain import build_frames_store
-
     path = tmp_path / "frames.zarr"
-    build_frames_store(str(data_dir), "libero_object", [BASE], str(path), DemoCounts(base=2))
+    encode_frames(str(data_dir), "libero_object", [BASE], str(path), DemoCounts(base=2))
     store = FeatureStore.open(path)
     assert _keys(store, BASE) == ["demo_0", "demo_1"] and store.attrs["demos"]["base"] == 2
     with pytest.raises(InputError, match="--demos-base"):
-        build_frames_store(str(data_dir), "libero_object", [BASE], str(path), PROTOCOL.demos)
+        encode_frames(str(data_dir), "libero_object", [BASE], str(path), PROTOCOL.demos)

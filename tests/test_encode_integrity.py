@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from encode_jobs import encode_frames
 from synthetic_demos import write_demo_file as _write
 
 import pipeline.encode
@@ -162,29 +163,24 @@ def test_rerunning_encode_reencodes_a_deleted_shard(clean_store, checkpoint, dat
     assert tree(store) == clean
 
 
-def test_a_frames_store_is_uncommitted_for_the_command_that_made_it(data_dir, tmp_path, capsys):
-    from pipeline.commands.pretrain import build_frames_store
-
+def test_a_frames_store_is_repaired_by_re_encoding_its_damaged_episodes(data_dir, tmp_path, capsys):
+    """A frames store records its encode job like the other kinds, so `pipeline store repair` rebuilds it."""
     path = tmp_path / "frames.zarr"
-    build_frames_store(str(data_dir), "libero_object", TASKS[:1], str(path), DemoCounts())
+    encode_frames(str(data_dir), "libero_object", TASKS[:1], str(path), DemoCounts())
     clean = tree(path)
     raw = zarr.open_group(str(path), mode="r+")
     raw["proprio"][7] = 0.0  # episode 2
-    assert main(["store", "repair", str(path)]) == 1
-    out = capsys.readouterr().out
-    assert "1 damaged episode(s) un-committed, ids [2]" in out and "re-run the command that made it" in out
-    build_frames_store(str(data_dir), "libero_object", TASKS[:1], str(path), DemoCounts())
+    assert main(["store", "repair", str(path)]) == 0
+    assert "re-encoding 1 damaged episode(s), ids [2]" in capsys.readouterr().out
     assert tree(path) == clean and verify(FeatureStore.open(path)) == []
 
 
 def test_the_pretraining_frames_store_refuses_non_finite_demos_before_writing(tmp_path):
-    from pipeline.commands.pretrain import build_frames_store
-
     data = tmp_path / "demos"
     bad = write_demo_file(demo_path(data, 0), demos=3, seed=0, bad=("obs/joint_states", 1, np.nan))
     path = tmp_path / "frames.zarr"
     with pytest.raises(DemoFormatError, match=rf"{bad}: demo_1: dataset 'obs/joint_states' holds non-finite"):
-        build_frames_store(str(data), "libero_object", TASKS[:1], str(path), DemoCounts())
+        encode_frames(str(data), "libero_object", TASKS[:1], str(path), DemoCounts())
     assert not path.exists()
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from encode_jobs import encode_frames
 from PIL import Image
 
 from featurestore.errors import InputError
@@ -389,12 +390,11 @@ def _write_hdf5_task(data_dir: Path, name: str) -> Path:
 
 
 def test_a_store_records_the_parts_and_refuses_mixing_with_hdf5(datasets, tmp_path):
-    from pipeline.commands.pretrain import build_frames_store
     from pipeline.encode import demo_format_of, resolve_tasks
     from train.protocols import DemoCounts
 
     store_path = str(tmp_path / "frames.zarr")
-    build_frames_store(str(datasets["v2.1"]), "libero_object", [SOUP], store_path, DemoCounts(None, None))
+    encode_frames(str(datasets["v2.1"]), "libero_object", [SOUP], store_path, DemoCounts(None, None))
     store = FeatureStore.open(store_path)
     assert store.attrs["proprio_parts"] == ["gripper_states", "ee_pos"]
     assert store.attrs["demo_format"] == {"format": "lerobot", "orientation": "rotate_180"}
@@ -414,7 +414,7 @@ def test_a_store_records_the_parts_and_refuses_mixing_with_hdf5(datasets, tmp_pa
     with pytest.raises(
         InputError, match=r"holds lerobot \(proprio parts gripper_states, ee_pos.*these are hdf5"
     ):
-        build_frames_store(str(hdf5_dir), "libero_object", [SOUP], store_path, DemoCounts(None, None))
+        encode_frames(str(hdf5_dir), "libero_object", [SOUP], store_path, DemoCounts(None, None))
     mixed = resolve_tasks(str(hdf5_dir), "libero_object", [SOUP]) + resolve_tasks(
         str(datasets["v2.1"]), "libero_object", [CHEESE]
     )
@@ -423,18 +423,17 @@ def test_a_store_records_the_parts_and_refuses_mixing_with_hdf5(datasets, tmp_pa
 
 
 def test_an_hdf5_store_refuses_lerobot_demos(datasets, tmp_path):
-    from pipeline.commands.pretrain import build_frames_store
     from train.protocols import DemoCounts
 
     hdf5_dir = tmp_path / "hdf5"
     _write_hdf5_task(hdf5_dir, SOUP)
     store_path = str(tmp_path / "frames.zarr")
-    build_frames_store(str(hdf5_dir), "libero_object", [SOUP], store_path, DemoCounts(None, None))
+    encode_frames(str(hdf5_dir), "libero_object", [SOUP], store_path, DemoCounts(None, None))
     store = FeatureStore.open(store_path)
     assert store.attrs["proprio_parts"] == ["joint_states", "gripper_states", "ee_pos"]
     assert store.attrs["demo_format"] == {"format": "hdf5"}
     with pytest.raises(InputError, match=r"holds hdf5 .*these are lerobot"):
-        build_frames_store(str(datasets["v3.0"]), "libero_object", [SOUP], store_path, DemoCounts(None, None))
+        encode_frames(str(datasets["v3.0"]), "libero_object", [SOUP], store_path, DemoCounts(None, None))
 
 
 def test_latents_of_a_front_reading_joints_are_refused():

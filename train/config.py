@@ -74,6 +74,8 @@ SAMPLED_ACT_MODES = ("sample", "mode_sample")
 #: gripper's position in the world frame) came last, so the first 9 columns are those of older stores.
 PROPRIO_PARTS = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3}
 PROPRIO_WIDTH = sum(PROPRIO_PARTS.values())
+#: LIBERO's action: the OSC_POSE end-effector delta (3 position + 3 axis-angle) and the gripper command.
+ACTION_DIM = 7
 #: The front's per-camera inputs (agent view, eye in hand) in a store of each kind that feeds it.
 FRONT_INPUT_ARRAYS = {
     "backbone": ("backbone/agentview", "backbone/eye_in_hand"),
@@ -131,7 +133,7 @@ class HeadConfig:
     modes: int = 5
     hidden: tuple[int, ...] = (1024, 1024)
     min_std: float = 1e-4
-    action_dim: int = 7
+    action_dim: int = ACTION_DIM
 
 
 @dataclass

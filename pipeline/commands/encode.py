@@ -83,14 +83,7 @@ def main(args: argparse.Namespace) -> int:
         lifelong=resolve_count(args.demos_lifelong, protocol.lifelong),
     )
     tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
-    if args.kind == "frames":  # no encoder: the frames store pretraining builds for a LoRA backbone
-        from featurestore.store import FeatureStore
-        from pipeline.commands.pretrain import build_frames_store
-
-        build_frames_store(args.data, args.suite, list(tasks), args.store, demos)
-        store = FeatureStore.open(args.store)
-    else:
-        store = _encode(args, demos, tasks)
+    store = _encode(args, demos, tasks)
     info = summary(store)
     print(
         f"{args.store}: {info['episodes']} episodes, {info['steps']} steps, "

@@ -13,8 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from train.config import LOSS_STEPS, PROPRIO_PARTS, PROPRIO_WIDTH
-from train.protocols import DemoCounts
+from train.config import LOSS_STEPS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -150,23 +149,23 @@ def main(args: argparse.Namespace) -> int:
             f"{out / CHECKPOINT_NAME} exists: pass --resume to continue it or choose another --out"
         )
     store_path = args.store or str(default_step_store(out, config.vision.frozen))
-    if config.vision.frozen:
-        from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
+    from pipeline.encode import EncodeConfig, EncoderSpec, default_workers, run_encode
 
-        workers = default_workers() if args.workers is None else args.workers
-        run_encode(
-            EncodeConfig(
-                EncoderSpec("backbone", preset=args.preset, feature_block=args.feature_block),
-                data=args.data,
-                store=store_path,
-                suite=args.suite,
-                tasks=tuple(base),
-                workers=workers,
-                demos=protocol.demos,
-            )
+    # a frozen backbone's features are cached once; a LoRA backbone changes in every step, so its frames are
+    kind = "backbone" if config.vision.frozen else "frames"
+    run_encode(
+        EncodeConfig(
+            EncoderSpec(
+                kind, preset=args.preset, feature_block=args.feature_block if config.vision.frozen else None
+            ),
+            data=args.data,
+            store=store_path,
+            suite=args.suite,
+            tasks=tuple(base),
+            workers=default_workers() if args.workers is None else args.workers,
+            demos=protocol.demos,
         )
-    else:
-        build_frames_store(args.data, args.suite, base, store_path, protocol.demos)
+    )
     store = FeatureStore.open(store_path)
     task_ids = [store.task_id(name) for name in base]
     log.info("training on %d base tasks of %s from %s", len(task_ids), args.suite, store_path)
@@ -200,70 +199,3 @@ def _base_task(wanted: str, base: list[str]) -> str:
     if wanted in base:
         return wanted
     raise InputError(f"--tasks: {wanted!r} is neither a base task name nor a position 0..{len(base) - 1}")
-
-
-def build_frames_store(data: str, suite: str, tasks: list[str], path: str, demos: DemoCounts) -> None:
-    """Raw frames + proprio + actions of the tasks' demos (``demos`` per split, as ``pipeline encode`` selects
-    them) in a step store (resumable, like ``pipeline encode``)."""
-    import numpy as np
-    from tqdm import tqdm
-
-    from featurestore.persist import to_dict
-    from featurestore.store import ArraySpec, EpisodeMeta, FeatureStore
-    from pipeline.demos.reader import source_sha256
-    from pipeline.encode import (
-        IMAGE_KEYS,
-        check_demo_format,
-        check_demos,
-        check_render_lod,
-        demo_format_of,
-        read_episode,
-        render_lod_of,
-        resolve_tasks,
-        select_demos,
-    )
-
-    sources = resolve_tasks(data, suite, tasks)
-    selected = select_demos(sources, demos)
-    first_obs, _ = read_episode(str(sources[0].path), selected[0][0][0])
-    frame = tuple(first_obs[IMAGE_KEYS[0]].shape[1:])
-    arrays = {
-        "frames/agentview": ArraySpec(frame, "uint8"),
-        "frames/eye_in_hand": ArraySpec(frame, "uint8"),
-        "proprio": ArraySpec((PROPRIO_WIDTH,), "float32"),
-        "actions": ArraySpec((7,), "float32"),
-    }
-    record = demo_format_of(sources)  # mixed formats are refused before a store is created
-    if FeatureStore.exists(path):
-        store = FeatureStore.open(path, mode="a", fingerprint="raw-frames")
-        check_demo_format(store, record)
-        check_demos(store, demos, sources, selected)
-    else:
-        store = FeatureStore.create(
-            path, arrays, {"kind": "frames"}, fingerprint="raw-frames", language_dim=1
-        )
-        check_demo_format(store, record)
-    store.add_sources({str(t.path): source_sha256(t.path) for t in sources})
-    check_render_lod(store, render_lod_of(sources))
-    store.set_attrs({"demos": to_dict(demos)})
-    metas = []
-    for task, keys in zip(sources, selected, strict=True):
-        task_id = store.add_task(task.info, np.zeros(1, dtype=np.float32))
-        metas += [EpisodeMeta(task_id, n, str(task.path), key, success=True) for key, n in keys]
-    ids = store.plan(metas)
-    committed = store.committed
-    for episode_id, meta in tqdm(list(zip(ids, metas, strict=True)), desc="frames store", disable=None):
-        if committed[episode_id]:
-            continue
-        obs, actions = read_episode(meta.source_file, meta.demo_key)
-        store.write_episode(
-            int(episode_id),
-            {
-                "frames/agentview": obs[IMAGE_KEYS[0]],
-                "frames/eye_in_hand": obs[IMAGE_KEYS[1]],
-                "proprio": np.concatenate(
-                    [np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_PARTS], axis=1
-                ),
-                "actions": np.asarray(actions, dtype=np.float32),
-            },
-        )
