@@ -25,8 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="pretrained policy checkpoint")
     from train.lifelong.algorithms import algorithm_names
 
-    parser.add_argument(
-        "--algo", required=True, choices=algorithm_names(), help="lifelong algorithm (docs/lifelong.md)"
+    parser.add_argument(  # checked in main (an InputError naming the option, as every other option)
+        "--algo", required=True, help=f"lifelong algorithm: {', '.join(algorithm_names())} (docs/lifelong.md)"
     )
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument(
