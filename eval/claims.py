@@ -133,4 +133,11 @@ def resolution_text(claim: Claim, comparison: Comparison) -> str:
         if r.episodes is not None
         else "no episode count at these seeds (the seed-to-seed spread dominates)"
     )
-    return f"~{r.seeds} seeds at {d.episodes_per_cell} episodes per cell, or {episodes}"
+    toward = "confirmed" if comparison.advantage[0] > -claim.margin else "refuted"
+    caveat = (
+        "; one seed measures no seed-to-seed spread, so these are lower bounds" if len(d.seeds) == 1 else ""
+    )
+    return (
+        f"~{r.seeds} seeds at {d.episodes_per_cell} episodes per cell, or {episodes} (the observed difference "
+        f"points to {toward}{caveat})"
+    )

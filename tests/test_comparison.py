@@ -66,6 +66,7 @@ def test_comparison_judges_the_papers_claims(runs):
     assert (
         comparison["to_resolve"].startswith("~")
         and "episodes per cell at 3 seeds" in comparison["to_resolve"]
+        and "points to refuted" in comparison["to_resolve"]
     )
     # NBT: mlr_ifa (3.3) is below sequential (90) and er (30) but above mlr (0)
     nbt = verdicts["ifa_lowest_nbt"]
