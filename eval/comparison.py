@@ -54,14 +54,19 @@ def run_counts(res: RunResult) -> RunCounts | None:
     return RunCounts(res.seed, k, n)
 
 
-def method_groups(results: list[RunResult]) -> dict[tuple[str, str], MethodRuns]:
-    """(algorithm, suite) -> its complete runs with episode counts; runs without counts are left out."""
+def complete_runs_by_method(results: list[RunResult]) -> dict[tuple[str, str], list[RunResult]]:
+    """The runs with a complete success matrix, grouped by (algorithm, suite)."""
     groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
     for res in results:
         if res.metrics is not None:
             groups[(res.algo, res.suite)].append(res)
+    return groups
+
+
+def method_groups(results: list[RunResult]) -> dict[tuple[str, str], MethodRuns]:
+    """(algorithm, suite) -> its complete runs with episode counts; runs without counts are left out."""
     out = {}
-    for (algo, suite), members in groups.items():
+    for (algo, suite), members in complete_runs_by_method(results).items():
         counted = [(res, c) for res in members if (c := run_counts(res)) is not None]
         if len(counted) < len(members):
             log.warning(

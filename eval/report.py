@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from eval.comparison import comparison_doc, comparison_markdown, cost_rows
+from eval.comparison import comparison_doc, comparison_markdown, complete_runs_by_method, cost_rows
 from eval.labels import short_task_names, suite_title, wrapped
 from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
 from eval.tables import (
@@ -156,18 +156,9 @@ def _ordered(values: set[str], order: tuple[str, ...]) -> list[str]:
     return [v for v in order if v in values] + sorted(values - set(order))
 
 
-def _complete_runs_by_method(results: list[RunResult]) -> dict[tuple[str, str], list[RunResult]]:
-    """The runs with a complete success matrix, grouped by (algorithm, suite)."""
-    groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
-    for res in results:
-        if res.metrics is not None:
-            groups[(res.algo, res.suite)].append(res)
-    return groups
-
-
 def aggregate(results: list[RunResult]) -> dict[str, dict[str, dict[str, dict[str, float | int | None]]]]:
     """``table[algo][suite][metric] = {"mean", "std", "n", "seeds"}`` in percent over the complete runs."""
-    groups = _complete_runs_by_method(results)
+    groups = complete_runs_by_method(results)
     table: dict[str, dict[str, dict[str, dict[str, Any]]]] = defaultdict(dict)
     for (algo, suite), runs in groups.items():
         seeds = [r.seed for r in runs]
@@ -289,7 +280,7 @@ def plot_heatmap(res: RunResult, path: Path) -> Path:
 def mean_matrices(results: list[RunResult]) -> dict[tuple[str, str], tuple[np.ndarray, int]]:
     """(algorithm, suite) -> (success matrix in percent averaged over its complete runs, number of runs), in the
     table's order; cells no run evaluated stay NaN."""
-    groups = _complete_runs_by_method(results)
+    groups = complete_runs_by_method(results)
     suites = _ordered({suite for _, suite in groups}, SUITE_ORDER)
     algos = _ordered({algo for algo, _ in groups}, ALGO_ORDER)
     keys = [(algo, suite) for suite in suites for algo in algos if (algo, suite) in groups]
@@ -311,7 +302,7 @@ def plot_mean_heatmaps(results: list[RunResult], path: Path) -> Path | None:
     size = (0.4 + (1.0 * cols + 0.8) * len(means), 1.8 + 0.7 * rows)
     fig, axes = plt.subplots(1, len(means), figsize=size, layout="constrained")
     axes = np.atleast_1d(axes)
-    groups = _complete_runs_by_method(results)
+    groups = complete_runs_by_method(results)
     for ax, ((algo, suite), (r, n)) in zip(axes, means.items(), strict=True):
         title = f"{algo} ({suite_title(suite)}), {n} seed{'s' * (n > 1)}"
         image = _draw_matrix(ax, r, title, groups[algo, suite][0].tasks)
