@@ -157,8 +157,10 @@ class StepEncoder:
         """(the language features [T, D] an episode is encoded with, task-table references [T, reference_dim])."""
         raise NotImplementedError
 
-    def encode_steps(self, obs: dict[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
-        """One episode's observations -> this kind's own arrays."""
+    def encode_steps(
+        self, obs: dict[str, np.ndarray], proprio: np.ndarray, language: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """One episode's observations (and its proprio rows, [T, PROPRIO_WIDTH]) -> this kind's own arrays."""
         raise NotImplementedError
 
     def encode(
@@ -166,7 +168,7 @@ class StepEncoder:
     ) -> dict[str, np.ndarray]:
         """One episode's observations -> the store's arrays for it."""
         proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_PARTS], axis=1)
-        return {**self.encode_steps(obs, language), **_step_inputs(proprio, actions)}
+        return {**self.encode_steps(obs, proprio, language), **_step_inputs(proprio, actions)}
 
     def check_inputs(self, proprio_parts: Sequence[str]) -> None:
         """Refuse demonstrations without what this encoder reads (before anything is written)."""
@@ -218,7 +220,9 @@ class FramesEncoder(StepEncoder):
         zeros = np.zeros((len(instructions), 1), dtype=np.float32)
         return zeros, zeros
 
-    def encode_steps(self, obs: dict[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
+    def encode_steps(
+        self, obs: dict[str, np.ndarray], proprio: np.ndarray, language: np.ndarray
+    ) -> dict[str, np.ndarray]:
         return {"frames/agentview": obs[IMAGE_KEYS[0]], "frames/eye_in_hand": obs[IMAGE_KEYS[1]]}
 
 
@@ -277,13 +281,14 @@ class _FrontEncoder(StepEncoder):
             refs = self.references(feats)
         return feats.numpy(), refs.numpy()
 
-    def encode_steps(self, obs: dict[str, np.ndarray], language: np.ndarray) -> dict[str, np.ndarray]:
+    def encode_steps(
+        self, obs: dict[str, np.ndarray], proprio: np.ndarray, language: np.ndarray
+    ) -> dict[str, np.ndarray]:
         import torch
 
         def features(key: str, lo: int, hi: int) -> torch.Tensor:
             return self.front.backbone_features(torch.from_numpy(np.ascontiguousarray(obs[key][lo:hi])))
 
-        proprio = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_PARTS], axis=1)
         return self._encode_batches(features, proprio, language)
 
     def batch_arrays(self, av: Any, eih: Any, proprio: Any, language: Any) -> dict[str, np.ndarray]:
