@@ -40,9 +40,7 @@ class RunCounts:
 
     @property
     def rates(self) -> np.ndarray:
-        return np.divide(
-            self.successes, self.episodes, out=np.zeros(self.episodes.shape), where=self.episodes > 0
-        )
+        return _per_episode(self.successes, self.episodes)
 
     def episodes_per_cell(self, weights: np.ndarray) -> int:
         """The most common episode count among the cells ``weights`` uses."""
@@ -102,6 +100,11 @@ class Difference:
         return Resolution(seeds, episodes, math.sqrt(seed_var), math.sqrt(noise))
 
 
+def _per_episode(values: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """``values / episodes`` per cell; 0 where a cell has no episode (it carries no weight)."""
+    return np.divide(values, episodes, out=np.zeros(np.shape(episodes)), where=episodes > 0)
+
+
 def metric_weights(stage_of_task: Sequence[int], n_stages: int) -> dict[str, np.ndarray | None]:
     """``{metric: w}`` with ``metric(r) = sum(w * r)`` for every success matrix ``r`` [n_stages x tasks];
     None for NBT when no task has a later stage (undefined)."""
@@ -127,8 +130,7 @@ def _draw_means(
     k = np.stack([r.successes for r in runs])[picks]
     n = np.stack([r.episodes for r in runs])[picks]
     adjusted = (k + 2) / (n + 4)
-    shift = np.divide(rng.binomial(n, adjusted), n, out=np.zeros(n.shape), where=n > 0) - adjusted
-    rates = np.divide(k, n, out=np.zeros(n.shape), where=n > 0) + shift
+    rates = _per_episode(k, n) + (_per_episode(rng.binomial(n, adjusted), n) - adjusted)
     return (rates * weights).sum(axis=(-2, -1)).mean(axis=1)
 
 
@@ -181,17 +183,5 @@ def paired_difference(
 def _episode_variance(run: RunCounts, weights: np.ndarray) -> float:
     """Variance of one run's metric from its episodes alone, each cell binomial at its Agresti-Coull rate."""
     adjusted = (run.successes + 2) / (run.episodes + 4)
-    cell = np.divide(
-        adjusted * (1 - adjusted), run.episodes, out=np.zeros(adjusted.shape), where=run.episodes > 0
-    )
+    cell = _per_episode(adjusted * (1 - adjusted), run.episodes)
     return float((weights**2 * cell).sum())
-
-
-def wilson_interval(successes: int, episodes: int) -> tuple[float, float]:
-    """Wilson score 95% interval of a success rate (a cell's k of n)."""
-    if episodes <= 0:
-        raise ValueError("a Wilson interval needs at least one episode")
-    p, n, z2 = successes / episodes, episodes, Z95**2
-    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
-    half = Z95 * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
-    return max(0.0, centre - half), min(1.0, centre + half)

@@ -1,5 +1,5 @@
 """eval.stats: the metrics' cell weights, bootstrap intervals over seeds and episodes, paired differences, the
-sample sizes that would resolve one, and Wilson intervals."""
+sample sizes that would resolve one."""
 
 import math
 
@@ -12,7 +12,6 @@ from eval.stats import (
     method_interval,
     metric_weights,
     paired_difference,
-    wilson_interval,
 )
 
 SQUARE = [0, 1, 2, 3]  # one new task per stage, as LIBERO-OBJECT and LIBERO-GOAL
@@ -98,10 +97,3 @@ def test_resolution_says_no_episode_count_suffices_when_seeds_disagree():
     assert resolution.episodes is None and resolution.seeds == math.ceil(1.959964**2 * 4 / 3 / (1 / 9))
     # against a threshold it is further from, fewer seeds do
     assert diff.resolution(threshold=-1.0).seeds < resolution.seeds
-
-
-@pytest.mark.parametrize(
-    ("k", "n", "low", "high"), [(0, 10, 0.0, 0.2775), (5, 10, 0.2366, 0.7634), (10, 10, 0.7225, 1.0)]
-)
-def test_wilson_interval_matches_published_values(k, n, low, high):
-    assert wilson_interval(k, n) == pytest.approx((low, high), abs=1e-4)
