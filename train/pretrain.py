@@ -28,6 +28,7 @@ from train.checkpoint import load_checkpoint, save_checkpoint
 from train.config import FRONT_INPUT_ARRAYS, PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig
 from train.gripper_hold import GripperHold
 from train.policy import NUM_TOKENS, Policy
+from train.schedules import warmup_schedule
 
 log = logging.getLogger(__name__)
 
@@ -128,22 +129,6 @@ class TaskLanguage:
         return self._frozen
 
 
-def lr_lambda(config: TrainConfig, total_steps: int):
-    """Linear warm-up, then ``schedule`` (linear or cosine decay to 0, or constant)."""
-
-    def factor(step: int) -> float:
-        if step < config.warmup_steps:
-            return (step + 1) / config.warmup_steps
-        progress = min(1.0, (step - config.warmup_steps) / max(1, total_steps - config.warmup_steps))
-        if config.schedule == "linear":
-            return 1.0 - progress
-        if config.schedule == "cosine":
-            return 0.5 * (1.0 + math.cos(math.pi * progress))
-        return 1.0
-
-    return factor
-
-
 def epoch_order(data: StepData, config: TrainConfig, epoch: int) -> np.ndarray:
     """Positions into ``data.steps`` for one epoch: a seeded permutation (optionally truncated)."""
     rng = np.random.default_rng([config.seed, epoch])
@@ -216,7 +201,7 @@ def pretrain(
     parameters = policy.trainable_parameters()
     optimizer = torch.optim.AdamW(parameters, lr=tc.lr, weight_decay=tc.weight_decay)
     batches_per_epoch = math.ceil(len(epoch_order(data, tc, 0)) / tc.batch_size)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(tc, batches_per_epoch * tc.epochs))
+    scheduler = warmup_schedule(optimizer, tc.schedule, tc.warmup_steps, batches_per_epoch * tc.epochs)
     if state:
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])

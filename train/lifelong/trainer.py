@@ -35,6 +35,7 @@ from train.lifelong.data import FrameLoader, FrontWindows, LatentWindows, RawFra
 from train.lifelong.rundir import RUN_FILE, read_stage_checkpoint, stage_checkpoint_path, stage_summary_path
 from train.policy import Back, Policy
 from train.policy.front import is_pretrained_key
+from train.schedules import warmup_schedule
 from train.weights import save_weights
 
 log = logging.getLogger(__name__)
@@ -415,10 +416,7 @@ def _fit(
     total = max(1, batches_per_epoch * config.epochs)
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
     warmup = max(0, min(config.warmup_steps, total // 2))
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer,
-        lambda s: (s + 1) / (warmup + 1) if s < warmup else max(0.0, (total - s) / max(1, total - warmup)),
-    )
+    scheduler = warmup_schedule(optimizer, "linear", warmup, total)  # the paper's linear schedule
     back.train()
     if trains_front:
         ctx.policy.front.train()  # the frozen encoders keep themselves in eval mode
