@@ -39,7 +39,12 @@ class PretrainStage:
 
     def __post_init__(self) -> None:
         require(self.threads >= 1, "--threads", ">= 1", self.threads)
-        require(self.workers is None or self.workers >= 0, "--workers", ">= 0 (0 or 1: in this process)", self.workers)
+        require(
+            self.workers is None or self.workers >= 0,
+            "--workers",
+            ">= 0 (0 or 1: in this process)",
+            self.workers,
+        )
         vision = self.policy.vision
         if vision.backbone != "clip" and vision.clip_model is not None:
             raise InputError(

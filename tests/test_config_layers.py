@@ -73,7 +73,10 @@ def test_a_pretrain_key_nested_deep_is_set_by_its_dotted_name() -> None:
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--set", "lifelong.lr=abc"], r"--set lifelong.lr=abc: lifelong.lr: .*could not be converted to Float"),
+        (
+            ["--set", "lifelong.lr=abc"],
+            r"--set lifelong.lr=abc: lifelong.lr: .*could not be converted to Float",
+        ),
         (["--set", "lifelong.lrr=1"], r"lifelong.lrr: Key 'lrr' not in 'LifelongConfig'. Did you mean: 'lr'"),
         (["--set", "lifelong.loss_steps=bad"], r"expected one of \['last', 'all'\]"),
         (["--set", "lifelong.lr"], r"--set lifelong.lr: expected KEY=VALUE"),
@@ -89,7 +92,9 @@ def test_a_bad_value_is_refused_naming_where_it_came_from(argv, message) -> None
 def test_a_bad_file_is_refused_naming_it(tmp_path) -> None:
     unknown = tmp_path / "unknown.json"
     unknown.write_text('{"lifelong": {"epochz": 1}}')
-    with pytest.raises(InputError, match=r"--config .*unknown.json: lifelong.epochz: .*Did you mean: 'epochs'"):
+    with pytest.raises(
+        InputError, match=r"--config .*unknown.json: lifelong.epochz: .*Did you mean: 'epochs'"
+    ):
         _resolve("lifelong", [*REQUIRED["lifelong"], "--config", str(unknown)])
     listed = tmp_path / "list.yaml"
     listed.write_text("- 1\n")
