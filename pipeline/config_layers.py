@@ -3,7 +3,8 @@
 A command's *schema* is a dataclass tree (``pipeline.configs``) whose dataclasses check their own values. It is
 resolved in layers, each over the last:
 
-1. the preset's values (``--preset NAME``, else the file's ``preset`` key, else the schema's default);
+1. the defaults that depend on other keys: a preset's values (``--preset NAME``, else the ``preset`` key of
+   the file or of ``--set``, else the schema's default), the suite's demo counts;
 2. ``--config FILE``: YAML or JSON, any part of the tree (the ``config.yaml`` written beside an artefact is all
    of it, so passing it back reproduces the artefact);
 3. the named options: each is a shorthand for one key (``--lr 3e-4`` is ``--set lifelong.lr=3e-4``);
@@ -43,6 +44,8 @@ class Option:
     help: str
     # argparse ``type`` (a tuple field takes a comma list); None: from the field's type
     parse: Callable[[str], Any] | None = None
+    # a tuple field whose flag is given once per element (``--backbone-store A --backbone-store B``)
+    repeat: bool = False
 
     @property
     def dest(self) -> str:
@@ -52,6 +55,14 @@ class Option:
 def comma_list(text: str) -> tuple[str, ...]:
     """``a, b,c`` -> ``("a", "b", "c")``."""
     return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def comma_ints(text: str) -> tuple[int, ...]:
+    """``0, 1,2`` -> ``(0, 1, 2)``; argparse names the option for anything else."""
+    try:
+        return tuple(int(part) for part in comma_list(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a comma list of integers, got {text!r}") from None
 
 
 def field_type(schema: type, key: str) -> Any:
@@ -109,7 +120,12 @@ def add_config_arguments(parser: argparse.ArgumentParser, schema: type, options:
             parser.add_argument(option.flag, action="store_true", default=None, help=text)
             continue
         kwargs: dict[str, Any] = {"default": None, "help": text}
-        if typing.get_origin(hint) is Literal:
+        if not option.flag.startswith("-"):  # positional: none given leaves it to the file or --set
+            kwargs["nargs"] = "*"
+            kwargs["metavar"] = option.flag.rstrip("s").upper()
+        elif option.repeat:
+            kwargs["action"] = "append"
+        elif typing.get_origin(hint) is Literal:
             kwargs["choices"] = typing.get_args(hint)
         elif option.parse is not None:
             kwargs["type"] = option.parse
@@ -120,44 +136,73 @@ def add_config_arguments(parser: argparse.ArgumentParser, schema: type, options:
         parser.add_argument(option.flag, **kwargs)
 
 
+#: A named option's parsed value that sets its key to None (``--demos-lifelong all``: every demo), where a
+#: value of None means the option was not given.
+SET_NONE = object()
+
+
 def resolve(
     schema: type[T],
     args: argparse.Namespace,
     options: Sequence[Option],
-    preset_values: Callable[[str], dict[str, Any]] | None = None,
+    base: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> T:
-    """The ``schema`` instance the layers describe (module docstring). ``preset_values(name)`` gives the
-    preset's layer (a nested dict) for the resolved ``preset`` key."""
+    """The ``schema`` instance the command line describes: ``--config``, the named ``options`` and ``--set``
+    over ``base`` (module docstring)."""
     from omegaconf import OmegaConf
 
-    file_layer = _read_config_file(args.config) if args.config else OmegaConf.create()
-    named = [(option, getattr(args, option.dest)) for option in options]
-    config = OmegaConf.structured(schema)
-    OmegaConf.set_readonly(
-        config, False
-    )  # a frozen dataclass's config is read-only; the instance stays frozen
-    if preset_values is not None:
-        name = next((v for o, v in named if o.key == "preset" and v is not None), None)
-        name = name or file_layer.get("preset") or config.get("preset")
-        _merge_into(config, preset_values(str(name)), "--preset")
+    layers: list[tuple[str, Any]] = []
     if args.config:
-        _merge_into(config, file_layer, f"--config {args.config}")
-    for option, value in named:
-        if value is not None:
-            _merge_into(
-                config, _nested(option.key, list(value) if isinstance(value, tuple) else value), option.flag
-            )
+        layers.append((f"--config {args.config}", _read_config_file(args.config)))
+    for option in options:
+        value = getattr(args, option.dest)
+        if value is not None and (option.flag.startswith("-") or value):  # argparse gives [] for none
+            value = None if value is SET_NONE else list(value) if isinstance(value, tuple) else value
+            layers.append((option.flag, OmegaConf.create(_nested(option.key, value))))
     for override in args.overrides:
         key, sep, _ = override.partition("=")
         if not sep or not key.strip():
             raise InputError(f"--set {override}: expected KEY=VALUE, a dotted key of the config tree")
-        _merge_into(config, OmegaConf.from_dotlist([override]), f"--set {override}")
+        layers.append((f"--set {override}", OmegaConf.from_dotlist([override])))
+    return build(schema, layers, base, flags={o.key: o.flag for o in options})
+
+
+def build(
+    schema: type[T],
+    layers: Sequence[tuple[str, Any]],
+    base: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+    flags: dict[str, str] | None = None,
+) -> T:
+    """The ``schema`` instance of ``layers`` (``(source, nested dict or DictConfig)``, each over the last) over
+    ``base(given)``, where ``given`` is what the layers say, merged and untyped. A refused value names its
+    source; a missing required key names its option (``flags``: key -> flag)."""
+    from omegaconf import OmegaConf
+
+    config = _writable(OmegaConf.structured(schema))
+    if base is not None:
+        given = OmegaConf.to_container(OmegaConf.merge(*(layer for _, layer in layers))) if layers else {}
+        _merge_into(config, base(given), "the defaults")
+    for source, layer in layers:
+        _merge_into(config, layer, source)
     missing = sorted(OmegaConf.missing_keys(config))
     if missing:
-        flags = {o.key: o.flag for o in options}
+        flags = flags or {}
         named_missing = ", ".join(f"{flags[k]} ({k})" if k in flags else k for k in missing)
         raise InputError(f"required: {named_missing}; give each as an option, in --config or with --set")
     return OmegaConf.to_object(config)  # the dataclasses' __post_init__ checks run here
+
+
+def _writable(node: Any) -> Any:
+    """``node`` with every frozen dataclass's node made writable (the instances built from it are frozen)."""
+    from omegaconf import DictConfig, OmegaConf
+
+    OmegaConf.set_readonly(node, False)
+    if isinstance(node, DictConfig):
+        for key in node:
+            child = node._get_node(key)
+            if isinstance(child, DictConfig):
+                _writable(child)
+    return node
 
 
 def _nested(key: str, value: Any) -> dict[str, Any]:

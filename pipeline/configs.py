@@ -8,12 +8,16 @@ option is a shorthand for one key of the tree; every key can also be set with ``
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
+from eval.plan import EvalConfig
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict
-from pipeline.config_layers import Option
+from pipeline.config_layers import SET_NONE, Option, build
+from pipeline.demos.generate import DemoGenConfig
+from pipeline.encode import EncodeConfig
 from train.config import PolicyConfig
 from train.lifelong.config import LIFELONG_PRESETS, LifelongConfig
 
@@ -53,11 +57,11 @@ class PretrainStage:
             )
 
 
-def pretrain_preset(name: str) -> dict[str, Any]:
-    """The preset layer of a ``PretrainStage``: the named policy preset."""
+def pretrain_preset(given: dict[str, Any]) -> dict[str, Any]:
+    """The bottom layer of a ``PretrainStage``: the policy preset it names."""
     from train.config import preset
 
-    return {"policy": to_dict(preset(name))}
+    return {"policy": to_dict(preset(str(given.get("preset", PretrainStage.preset))))}
 
 
 _TRAIN = "policy.train"
@@ -148,8 +152,9 @@ class LifelongStage:
         require(self.stages is None or self.stages >= 1, "--stages", ">= 1", self.stages)
 
 
-def lifelong_preset(name: str) -> dict[str, Any]:
-    """The preset layer of a ``LifelongStage``: the named lifelong preset."""
+def lifelong_preset(given: dict[str, Any]) -> dict[str, Any]:
+    """The bottom layer of a ``LifelongStage``: the lifelong preset it names."""
+    name = str(given.get("preset", LifelongStage.preset))
     if name not in LIFELONG_PRESETS:
         raise InputError(f"--preset: unknown preset {name!r}; choose one of {sorted(LIFELONG_PRESETS)}")
     return {"lifelong": to_dict(copy.deepcopy(LIFELONG_PRESETS[name]))}
@@ -226,3 +231,269 @@ def _lifelong_options() -> tuple[Option, ...]:
 
 
 LIFELONG_OPTIONS = _lifelong_options()
+
+
+def demo_count(text: str) -> Any:
+    """A demo count option's value: ``N``, or ``all`` (every demo: the key set to None)."""
+    import argparse
+
+    if text == "all":
+        return SET_NONE
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'all', got {text!r}") from None
+
+
+def encode_defaults(given: dict[str, Any]) -> dict[str, Any]:
+    """The bottom layer of an ``EncodeConfig``: latents, the suite's demo counts (every base demo, the paper's
+    10 per lifelong task), one worker process per core."""
+    from pipeline.encode import default_workers
+    from train.protocols import get_protocol
+
+    suite = str(given.get("suite", "libero_object"))
+    return {
+        "encoder": {"kind": "latents"},
+        "suite": suite,
+        "demos": to_dict(get_protocol(suite).demos),
+        "workers": default_workers(),
+    }
+
+
+def _encode_options() -> tuple[Option, ...]:
+    from train.protocols import DemoCounts
+
+    counts = tuple(
+        Option(
+            f"--demos-{split}",
+            f"demos.{split}",
+            f"demos per {split} task, the first N of each file, or 'all' (default: the protocol's, "
+            f"{'all' if DemoCounts().of(split) is None else DemoCounts().of(split)})",
+            parse=demo_count,
+        )
+        for split in ("base", "lifelong")
+    )
+    return (
+        Option("--kind", "encoder.kind", "latents (default), backbone or frames"),
+        Option(
+            "--checkpoint", "encoder.checkpoint", "pretrained policy checkpoint (required for --kind latents)"
+        ),
+        Option(
+            "--preset", "encoder.preset", "policy preset for --kind backbone without a checkpoint (e.g. cpu)"
+        ),
+        Option("--data", "data", "demo directory (DIR/<suite>/<task>_demo.hdf5) or a LeRobot LIBERO dataset"),
+        Option("--store", "store", "output store path or URL"),
+        Option("--suite", "suite", SUITE_HELP),
+        Option("--tasks", "tasks", "comma list of task names or protocol positions (default all)"),
+        Option("--workers", "workers", "worker processes (default: cores; 0 or 1: in this process)"),
+        Option(
+            "--backbone-store",
+            "backbone_stores",
+            "--kind latents: a backbone store of the same frozen backbone (e.g. pretraining's RUN/backbone.zarr) "
+            "whose cached features are used for the demos it holds, instead of running the backbone on their "
+            "frames (repeatable)",
+            repeat=True,
+        ),
+        Option("--scheduler", "scheduler", "dask scheduler address (default: a LocalCluster)"),
+        Option("--batch", "encoder.batch", "frames per encoder call (default 32)"),
+        Option("--torch-threads", "encoder.torch_threads", "torch threads per worker (default 1)"),
+        *counts,
+    )
+
+
+ENCODE_OPTIONS = _encode_options()
+
+
+@dataclass(frozen=True)
+class EvalStage:
+    """`pipeline eval`: rollouts of every stage of a lifelong run, or of one checkpoint."""
+
+    run: str | None = None  # lifelong run directory
+    checkpoint: str | None = None  # a policy checkpoint, evaluated on --suite's tasks
+    suite: str | None = None  # the protocol of --checkpoint (a run records its own)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    only: tuple[str, ...] = ()  # evaluate only these of the chosen tasks; () all of them
+    scheduler: str | None = None  # dask scheduler address
+    lod: Literal["fast", "full"] | None = None  # render level of detail; None: the training frames' LOD
+    out: str | None = None  # None: RUN/eval, or CKPT_DIR/eval_<ckpt name>
+
+    def __post_init__(self) -> None:
+        if (self.run is None) == (self.checkpoint is None):
+            raise InputError("give one of --run (a lifelong run) and --checkpoint (a policy checkpoint)")
+        if self.run is not None and self.suite is not None:
+            raise InputError("--suite is for --checkpoint; a run directory records its own suite")
+        if self.checkpoint is not None and self.suite is None:
+            raise InputError("--checkpoint needs --suite (libero_object, libero_goal or libero_50)")
+
+
+def eval_defaults(given: dict[str, Any]) -> dict[str, Any]:
+    """The bottom layer of an ``EvalStage``: a run's lifelong tasks, a checkpoint's base tasks."""
+    return {"eval": {"tasks": "base" if given.get("checkpoint") is not None else "lifelong"}}
+
+
+def _eval_options() -> tuple[Option, ...]:
+    from eval.plan import CELL_CHOICES, TASK_CHOICES
+    from train.config import ACT_MODES
+
+    return (
+        Option("--run", "run", "lifelong run directory (train.lifelong.rundir layout)"),
+        Option("--checkpoint", "checkpoint", "a policy checkpoint (e.g. the pretrain checkpoint)"),
+        Option("--suite", "suite", "protocol for --checkpoint: libero_object, libero_goal, libero_50"),
+        Option(
+            "--tasks",
+            "eval.tasks",
+            f"which tasks, of {', '.join(TASK_CHOICES)} (default: lifelong for --run, base for --checkpoint)",
+        ),
+        Option("--only", "only", "comma-separated task names: evaluate only these of the chosen tasks"),
+        Option(
+            "--cells",
+            "eval.cells",
+            f"for --run, of {', '.join(CELL_CHOICES)}: every (stage, task) cell (default), each task at the stage"
+            " that learned it only (own: the cells FWT reads), or the last stage only (last); records are shared,"
+            " so a later --cells all evaluates only what is missing",
+        ),
+        Option("--episodes", "eval.episodes", "episodes per task and stage (default 20)"),
+        Option("--workers", "eval.workers", "parallel worker processes (default 1)"),
+        Option(
+            "--batch",
+            "eval.batch",
+            "envs each worker steps in lockstep, with one batched policy forward per step (default 1)",
+        ),
+        Option("--scheduler", "scheduler", "dask scheduler address: run the episodes on that cluster"),
+        Option(
+            "--max-steps",
+            "eval.max_steps",
+            "max env steps per episode (default per suite: 280 OBJECT, 300 GOAL, 400 LIBERO-90, 520 LIBERO-10)",
+        ),
+        Option("--seed", "eval.seed", "eval seed (per-episode seeds derive from it; default 0)"),
+        Option(
+            "--mode",
+            "eval.mode",
+            f"GMM action, of {', '.join(ACT_MODES)}: the most likely mode's mean (default), a sample, the mean of"
+            " a mode drawn by the mixture weights (mode_sample, robomimic's low-noise evaluation), or the most"
+            " likely mode's mean on the gripper side (open/close) whose modes weigh more in total (gripper_vote)",
+        ),
+        Option("--env-cache", "eval.env_cache", "envs kept per worker (one per task; default 4)"),
+        Option(
+            "--render-lod",
+            "lod",
+            "render level of detail (default: the one the policy's training frames were rendered at)",
+        ),
+        Option("--out", "out", "output directory (default RUN/eval, or CKPT_DIR/eval_<ckpt name>)"),
+    )
+
+
+EVAL_OPTIONS = _eval_options()
+
+
+def demos_defaults(given: dict[str, Any]) -> dict[str, Any]:
+    """The bottom layer of a ``DemoGenConfig``: every task of the suite that has a scripted expert."""
+    return {"tasks": ["all"]}
+
+
+DEMOS_OPTIONS = (
+    Option("--suite", "suite", "LIBERO suite: libero_object, libero_goal, ..."),
+    Option("--tasks", "tasks", "comma-separated task indices or names, or 'all' (default: all supported)"),
+    Option("--per-task", "per_task", "demos per task (default 20)"),
+    Option(
+        "--per-task-lifelong",
+        "per_task_lifelong",
+        "demos per lifelong task (a protocol's lifelong tasks: 6-9 of LIBERO-OBJECT and LIBERO-GOAL); default "
+        "--per-task",
+    ),
+    Option("--out", "out", "output data directory"),
+    Option("--workers", "workers", "parallel worker processes (default 1)"),
+    Option("--seed", "seed", "base seed of the experts' perturbations (default 0)"),
+    Option(
+        "--init-offset",
+        "init_offset",
+        "first fixed init state used (default 20: states 0-19 stay unseen for evaluation)",
+    ),
+    Option("--max-steps", "max_steps", "episode step limit (default: the suite's)"),
+    Option("--multisamples", "env.render.multisamples", "render multisampling (default 0)"),
+    Option(
+        "--render-lod",
+        "env.render.lod",
+        "visual mesh/texture level of detail, fast (default) or full (as shipped); recorded in the files",
+    ),
+    Option(
+        "--push-rate",
+        "push.rate",
+        "per-step probability of starting an execution push while the gripper is open: the expert's action is "
+        "recorded, a pushed one executed (DART; default 0 = clean demonstrations)",
+    ),
+    Option(
+        "--push-magnitude",
+        "push.magnitude",
+        "push speed in action units, 1.0 = 0.05 m per step (default 0.5)",
+    ),
+)
+
+
+@dataclass(frozen=True)
+class ReportStage:
+    """`pipeline report`: tables, plots and statistics of evaluated lifelong runs."""
+
+    runs: tuple[str, ...]  # evaluated lifelong run directories
+    out: str = "report"
+    no_umap: bool = False
+    umap_run: str | None = None  # None: the first run whose front is frozen
+    umap_stage: int | None = None  # 1-based; None: the last
+    umap_store: str | None = None  # None: the store the run recorded
+    umap_per_task: int = 200
+    seed: int = 0  # of the UMAP sampling and embedding
+    video: tuple[str, ...] = ()  # STAGE:TASK:EPISODE of the first run, each saved as a GIF
+
+    def __post_init__(self) -> None:
+        require(len(self.runs) > 0, "RUN", "at least one run directory", list(self.runs))
+        if self.umap_stage is not None and self.umap_stage < 1:
+            raise InputError(f"--umap-stage is 1-based, got {self.umap_stage}")
+        require(self.umap_per_task >= 1, "--umap-per-task", ">= 1", self.umap_per_task)
+        require(self.seed >= 0, "--seed", ">= 0", self.seed)
+
+
+REPORT_OPTIONS = (
+    Option("runs", "runs", "evaluated lifelong run directories"),
+    Option("--out", "out", "output directory (default ./report)"),
+    Option("--no-umap", "no_umap", "skip the UMAP plot"),
+    Option(
+        "--umap-run",
+        "umap_run",
+        "run whose decoder embeds the latents (default: the first RUN whose front is frozen)",
+    ),
+    Option("--umap-stage", "umap_stage", "stage (1-based) whose decoder is used (default: last)"),
+    Option("--umap-store", "umap_store", "latent store (default: the store recorded in the run)"),
+    Option("--umap-per-task", "umap_per_task", "windows sampled per task (default 200)"),
+    Option("--seed", "seed", "seed of the UMAP sampling and embedding (default 0)"),
+    Option(
+        "--video",
+        "video",
+        "re-run a recorded episode of the first RUN and save it as a GIF, STAGE:TASK:EPISODE (stage 1-based; TASK"
+        " a name or T<j> for lifelong task j); repeatable",
+        repeat=True,
+    ),
+)
+
+
+@dataclass(frozen=True)
+class StageCommand:
+    """A `pipeline` subcommand's config tree: its schema, named options and bottom layer."""
+
+    schema: type
+    options: tuple[Option, ...]
+    defaults: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+
+    def build(self, values: dict[str, Any], source: str = "pipeline run") -> Any:
+        """The stage config of ``values`` (a nested dict of keys of the tree) over the defaults."""
+        return build(self.schema, [(source, values)], self.defaults, {o.key: o.flag for o in self.options})
+
+
+#: The subcommands `pipeline run` composes, by name.
+STAGE_COMMANDS = {
+    "demos": StageCommand(DemoGenConfig, DEMOS_OPTIONS, demos_defaults),
+    "pretrain": StageCommand(PretrainStage, PRETRAIN_OPTIONS, pretrain_preset),
+    "encode": StageCommand(EncodeConfig, ENCODE_OPTIONS, encode_defaults),
+    "lifelong": StageCommand(LifelongStage, LIFELONG_OPTIONS, lifelong_preset),
+    "eval": StageCommand(EvalStage, EVAL_OPTIONS, eval_defaults),
+    "report": StageCommand(ReportStage, REPORT_OPTIONS),
+}

@@ -1,23 +1,28 @@
 """`pipeline run`: demos -> pretrain -> encode -> lifelong (per algorithm and seed) -> eval -> report.
 
-Each stage is the corresponding `pipeline` subcommand, run as a subprocess (``pipeline.stage_runner``) with
-arguments derived from one ``RunConfig``; stages that do not depend on each other run side by side, up to
-``--workers`` at once. Each stage resumes on its own when interrupted. ``OUT/progress.json`` records finished
-stages with the exact arguments and wall time, so a re-run skips them. An OUT made with other settings is
+Each stage is the corresponding `pipeline` subcommand, run as a subprocess (``pipeline.stage_runner``) on its
+config tree (``pipeline.configs``), composed from one ``RunConfig`` and written to ``OUT/configs/<stage>.yaml``
+(``pipeline <command> --config FILE`` runs it alone); stages that do not depend on each other run side by side,
+up to ``--workers`` at once. Each stage resumes on its own when interrupted. ``OUT/progress.json`` records
+finished stages with their config tree and wall time, so a re-run skips them (a stage recorded by its argv,
+before the config tree, is compared by the tree that argv resolves to). An OUT made with other settings is
 refused, except for other algorithms or seeds, which only add runs.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
-from pipeline.stage_runner import Launcher, Stage, launch_subprocess, run_stages
+from pipeline.config_layers import comma_list, write_config
+from pipeline.stage_runner import Launcher, Stage, launch_subprocess, log_name, run_stages
 from train.lifelong.algorithms import ALGORITHMS, get_algorithm
 from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
 
@@ -157,11 +162,30 @@ class RunConfig:
 PAPER_EVAL_EPISODES = 20  # paper Sec. 4
 
 
-def plan_stages(config: RunConfig) -> list[Stage]:
-    """The run's subcommand invocations, in order, with what each must wait for. With ``--workers 2`` or
-    more, what needs no trained policy (the lifelong tasks' demos and their backbone store) runs beside
-    pretraining, whose training loop uses one core, and the lifelong runs and their evaluations run side by
-    side, one core each."""
+@dataclass(frozen=True)
+class PlannedStage:
+    """One stage of the run: the subcommand, its resolved config tree, and the stages it waits for."""
+
+    name: str
+    command: str  # a key of pipeline.configs.STAGE_COMMANDS
+    config: Any  # that command's schema instance
+    after: tuple[str, ...] = ()
+
+    def work(self) -> dict[str, Any]:
+        """The config as a plain dict, without the settings that only size its processes (``_work``)."""
+        return _work(to_dict(self.config))
+
+
+def plan_stages(config: RunConfig) -> list[PlannedStage]:
+    """The run's stages, each a subcommand's config tree composed from ``config``, in order, with what each
+    must wait for. With ``--workers 2`` or more, what needs no trained policy (the lifelong tasks' demos and
+    their backbone store) runs beside pretraining, whose training loop uses one core, and the lifelong runs and
+    their evaluations run side by side, one core each."""
+    from pipeline.configs import STAGE_COMMANDS
+
+    def stage(name: str, command: str, values: dict[str, Any], after: tuple[str, ...] = ()) -> PlannedStage:
+        return PlannedStage(name, command, STAGE_COMMANDS[command].build(values, f"stage {name}"), after)
+
     protocol, covered = covered_protocol(config)
     out = Path(config.out)
     data = config.data or str(out / "demos")
@@ -172,115 +196,115 @@ def plan_stages(config: RunConfig) -> list[Stage]:
     side_workers = max(1, config.workers - 1)  # beside pretraining's one training core
     # one core per run while several runs share the machine, all of them for a single run
     run_cores = max(1, config.workers // min(config.workers, len(config.algos) * len(config.seeds)))
+    demos = {"lifelong": lifelong_demos}  # the count generated, or the protocol's from --data
     stages = []
     if config.data is None:
-        generate = ["demos", "--suite", config.suite, "--out", data, "--seed", "0"]
+        generate = {"suite": config.suite, "out": data, "seed": 0}
         stages.append(
-            Stage(
+            stage(
                 "demos",
-                [*generate, "--tasks", _names(covered.base), "--per-task", str(config.base_demos())]
-                + ["--workers", str(config.workers)],
+                "demos",
+                {
+                    **generate,
+                    "tasks": _names(covered.base),
+                    "per_task": config.base_demos(),
+                    "workers": config.workers,
+                },
             )
         )
         stages.append(
-            Stage(
+            stage(
                 "demos:lifelong",
-                [*generate, "--tasks", _names(covered.lifelong), "--per-task", str(lifelong_demos)]
-                + ["--workers", str(side_workers)],
+                "demos",
+                {
+                    **generate,
+                    "tasks": _names(covered.lifelong),
+                    "per_task": lifelong_demos,
+                    "workers": side_workers,
+                },
                 after=("demos",),
             )
         )
-    pretrain = [
-        "pretrain",
-        "--suite",
-        config.suite,
-        "--data",
-        data,
-        "--preset",
-        config.preset,
-        "--out",
-        str(pretrain_dir),
-        "--workers",
-        str(config.workers),
-        "--no-progress",
-        "--resume",  # a run killed mid-pretraining continues from the last epoch's checkpoint
-    ]
-    if covered.base != protocol.base:
-        pretrain += ["--tasks", _names(covered.base)]
+    policy: dict[str, Any] = {}
     if (epochs := config.pretraining_epochs()) is not None:
-        pretrain += ["--epochs", str(epochs)]
+        policy["train"] = {"epochs": epochs}
     if config.clip is not None:
-        pretrain += ["--clip", config.clip]
+        policy["vision"] = {"clip_model": config.clip}
     if config.state_inputs is not None:
-        pretrain += ["--state-inputs", config.state_inputs]
-    stages.append(Stage("pretrain", pretrain, after=("demos",)))
-    inputs = _input_store_stage(config, covered, data, lifelong_demos, side_workers)
+        policy["state"] = {"inputs": list(comma_list(config.state_inputs))}
+    pretrain = {
+        "suite": config.suite,
+        "data": data,
+        "preset": config.preset,
+        "out": str(pretrain_dir),
+        "workers": config.workers,
+        "no_progress": True,
+        "resume": True,  # a run killed mid-pretraining continues from the last epoch's checkpoint
+        "policy": policy,
+    }
+    if covered.base != protocol.base:
+        pretrain["tasks"] = _names(covered.base)
+    stages.append(stage("pretrain", "pretrain", pretrain, after=("demos",)))
+    inputs = _input_store_stage(config, covered, data, demos, side_workers, stage)
     if inputs is not None:  # before the latents: they reuse its cached features
         stages.append(inputs)
-    encode = ["encode", "--kind", "latents", "--checkpoint", checkpoint, "--data", data, "--store", store]
-    encode += ["--suite", config.suite, "--workers", str(config.workers)]
-    # the count generated, or the protocol's from --data
-    encode += ["--demos-lifelong", "all" if lifelong_demos is None else str(lifelong_demos)]
-    for backbone_store in _backbone_stores(config, pretrain_dir, inputs):
-        encode += ["--backbone-store", backbone_store]
+    encode = {
+        "encoder": {"kind": "latents", "checkpoint": checkpoint},
+        "data": data,
+        "store": store,
+        "suite": config.suite,
+        "workers": config.workers,
+        "demos": demos,
+        "backbone_stores": _backbone_stores(config, pretrain_dir, inputs),
+    }
     encode_after = ("pretrain", "demos:lifelong") + ((inputs.name,) if inputs is not None else ())
-    stages.append(Stage("encode", encode, after=encode_after))
+    stages.append(stage("encode", "encode", encode, after=encode_after))
     # Seeds outermost and each run's evaluation right after its training: among ready stages the plan's order
     # decides, so an interrupted comparison has whole seeds of every method, not every run trained and none
     # evaluated.
     for seed in config.seeds:
         for algo in config.algos:
             run = str(out / "lifelong" / f"{algo}_seed{seed}")
-            lifelong = [
-                "lifelong",
-                "--store",
-                store,
-                "--checkpoint",
-                checkpoint,
-                "--algo",
-                algo,
-                "--out",
-                run,
-                "--suite",
-                config.suite,
-                "--preset",
-                config.preset,
-                "--seed",
-                str(seed),
-                "--data",
-                data,
-                "--threads",
-                str(run_cores),
-            ]
+            lifelong: dict[str, Any] = {
+                "store": store,
+                "checkpoint": checkpoint,
+                "out": run,
+                "preset": config.preset,
+                "data": data,
+                "threads": run_cores,
+                "lifelong": {"algo": algo, "suite": config.suite, "seed": seed},
+            }
             if inputs is not None and get_algorithm(algo).trains_front:
-                lifelong += ["--input-store", _option(inputs.argv, "--store")]
+                lifelong["input_store"] = inputs.config.store
             if covered != protocol:
-                lifelong += ["--tasks", _names(covered.base + covered.lifelong)]
+                lifelong["tasks"] = _names(covered.base + covered.lifelong)
             if (epochs := config.lifelong_stage_epochs()) is not None:
-                lifelong += ["--epochs", str(epochs)]
+                lifelong["lifelong"]["epochs"] = epochs
             if config.stages is not None:
-                lifelong += ["--stages", str(config.stages)]
+                lifelong["stages"] = config.stages
             trained = f"lifelong:{algo}:seed{seed}"
-            stages.append(Stage(trained, lifelong, after=("encode",)))
-            stages.append(_eval_stage(config, run, run_cores, after=trained))
+            stages.append(stage(trained, "lifelong", lifelong, after=("encode",)))
+            evaluate = {"episodes": config.eval_episodes(), "workers": run_cores}
+            evaluate["tasks"] = "all" if config.eval_base else "lifelong"
+            if config.max_steps is not None:
+                evaluate["max_steps"] = config.max_steps
+            stages.append(
+                stage(f"eval:{Path(run).name}", "eval", {"run": run, "eval": evaluate}, after=(trained,))
+            )
     evals = tuple(s.name for s in stages if s.name.startswith("eval:"))
     runs = [str(out / "lifelong" / f"{algo}_seed{seed}") for algo in config.algos for seed in config.seeds]
-    stages.append(Stage("report", ["report", *runs, "--out", str(out / "report")], after=evals))
+    stages.append(stage("report", "report", {"runs": runs, "out": str(out / "report")}, after=evals))
     return stages
 
 
-def _eval_stage(config: RunConfig, run: str, cores: int, after: str) -> Stage:
-    """Evaluate the lifelong run ``run`` once ``after`` (its training) has finished."""
-    evaluate = ["eval", "--run", run, "--episodes", str(config.eval_episodes()), "--workers", str(cores)]
-    evaluate += ["--tasks", "all" if config.eval_base else "lifelong"]
-    if config.max_steps is not None:
-        evaluate += ["--max-steps", str(config.max_steps)]
-    return Stage(f"eval:{Path(run).name}", evaluate, after=(after,))
-
-
 def _input_store_stage(
-    config: RunConfig, covered: Protocol, data: str, lifelong_demos: int | None, workers: int
-) -> Stage | None:
+    config: RunConfig,
+    covered: Protocol,
+    data: str,
+    demos: dict[str, Any],
+    workers: int,
+    stage: Callable[..., PlannedStage],
+) -> PlannedStage | None:
     """When an algorithm trains the front (sequential, er): encode the lifelong tasks' demos into the store of
     the front's inputs, cached backbone features (a frozen backbone) or frames (a LoRA backbone). It needs the
     preset's backbone, not the trained policy, so it runs beside pretraining."""
@@ -288,16 +312,20 @@ def _input_store_stage(
 
     if not any(get_algorithm(algo).trains_front for algo in config.algos):
         return None
-    vision = preset(config.preset).vision
-    kind = "backbone" if vision.frozen else "frames"
-    argv = ["encode", "--kind", kind, "--preset", config.preset, "--data", data]
-    argv += ["--store", str(Path(config.out) / f"lifelong_{kind}.zarr"), "--suite", config.suite]
-    argv += ["--workers", str(workers), "--tasks", _names(covered.lifelong)]
-    argv += ["--demos-lifelong", "all" if lifelong_demos is None else str(lifelong_demos)]
-    return Stage(f"encode:{kind}", argv, after=("demos:lifelong",))
+    kind = "backbone" if preset(config.preset).vision.frozen else "frames"
+    values = {
+        "encoder": {"kind": kind, "preset": config.preset},
+        "data": data,
+        "store": str(Path(config.out) / f"lifelong_{kind}.zarr"),
+        "suite": config.suite,
+        "workers": workers,
+        "tasks": _names(covered.lifelong),
+        "demos": demos,
+    }
+    return stage(f"encode:{kind}", "encode", values, after=("demos:lifelong",))
 
 
-def _backbone_stores(config: RunConfig, pretrain_dir: Path, inputs: Stage | None) -> list[str]:
+def _backbone_stores(config: RunConfig, pretrain_dir: Path, inputs: PlannedStage | None) -> list[str]:
     """The backbone stores the latents can reuse: pretraining's cache of the base tasks and the lifelong
     tasks' input store, when the backbone is frozen (a LoRA backbone caches frames, not features)."""
     from pipeline.commands.pretrain import default_step_store
@@ -307,33 +335,49 @@ def _backbone_stores(config: RunConfig, pretrain_dir: Path, inputs: Stage | None
         return []
     stores = [str(default_step_store(pretrain_dir, frozen_backbone=True))]
     if inputs is not None:  # a frozen backbone's input store is backbone features too
-        stores.append(_option(inputs.argv, "--store"))
+        stores.append(inputs.config.store)
     return stores
 
 
-#: Options that size a stage's processes, not its results: a stage that finished with other values is done.
-RESOURCE_OPTIONS = ("--workers", "--threads")
+#: Keys of a stage's config tree that size its processes, not its results: a stage that finished with other
+#: values is done (the cores a stage got depend on what runs beside it).
+RESOURCE_KEYS = ("workers", "threads", "eval.workers")
 
 
-def _work(argv: list[str]) -> list[str]:
-    """``argv`` without its ``RESOURCE_OPTIONS`` (the cores a stage got depend on what runs beside it)."""
-    kept, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg in RESOURCE_OPTIONS:
-            skip = True
-        else:
-            kept.append(arg)
+def _work(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` (a stage's tree as a dict) without its ``RESOURCE_KEYS``."""
+    kept = copy.deepcopy(config)
+    for key in RESOURCE_KEYS:
+        *parents, leaf = key.split(".")
+        node = kept
+        for parent in parents:
+            node = node.get(parent, {})
+        node.pop(leaf, None)
     return kept
 
 
-def _option(argv: list[str], flag: str) -> str:
-    return argv[argv.index(flag) + 1]
+def _recorded_work(done: dict[str, Any], stage: PlannedStage) -> dict[str, Any] | None:
+    """What a finished stage of ``progress.json`` ran: its config tree, or for a stage recorded before the
+    config tree, the tree its argv resolves to (None where it no longer resolves: run it again)."""
+    if "config" in done:
+        return _work(done["config"])
+    from pipeline.cli import build_parser
+    from pipeline.config_layers import resolve
+    from pipeline.configs import STAGE_COMMANDS
+
+    argv = done.get("argv") or []
+    if not argv or argv[0] != stage.command:
+        return None
+    command = STAGE_COMMANDS[stage.command]
+    try:
+        args = build_parser().parse_args(argv)
+        return _work(to_dict(resolve(command.schema, args, command.options, command.defaults)))
+    except (InputError, SystemExit):
+        return None
 
 
-def _names(refs: tuple[TaskRef, ...]) -> str:
-    return ",".join(task_name(ref) for ref in refs)
+def _names(refs: tuple[TaskRef, ...]) -> list[str]:
+    return [task_name(ref) for ref in refs]
 
 
 def covered_protocol(config: RunConfig) -> tuple[Protocol, Protocol]:
@@ -417,10 +461,11 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
             ", ".join(left_out),
         )
     number = {stage.name: n for n, stage in enumerate(stages, 1)}
+    planned = {stage.name: stage for stage in stages}
     todo = []
     for stage in stages:
         done = progress.get(stage.name)
-        if done and _work(done["argv"]) == _work(stage.argv):
+        if done and _recorded_work(done, stage) == stage.work():
             log.info(
                 "[%d/%d] %s: finished earlier (%.0f s), skipped",
                 number[stage.name],
@@ -429,14 +474,24 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
                 done["seconds"],
             )
         else:
-            todo.append(stage)
+            # the stage's command reads its whole tree from OUT/configs (written now: the plan is accepted)
+            path = out / "configs" / log_name(stage.name).removesuffix(".log")
+            path = path.with_suffix(".yaml")
+            write_config(stage.config, path)
+            todo.append(Stage(stage.name, [stage.command, "--config", str(path)], stage.after))
 
     def started(stage: Stage) -> None:
         log.info("[%d/%d] %s: pipeline %s", number[stage.name], len(stages), stage.name, " ".join(stage.argv))
 
     def finished(stage: Stage, began: float, ended: float) -> None:
         seconds = round(ended - began, 1)
-        progress[stage.name] = {"argv": stage.argv, "seconds": seconds, "started": began, "ended": ended}
+        progress[stage.name] = {
+            "command": stage.argv[0],
+            "config": to_dict(planned[stage.name].config),
+            "seconds": seconds,
+            "started": began,
+            "ended": ended,
+        }
         write_json_atomic(progress_file, progress)
         log.info("[%d/%d] %s: finished (%.0f s)", number[stage.name], len(stages), stage.name, seconds)
 

@@ -52,7 +52,7 @@ def tiny_demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("tiny_demos")
     summary = generate_demos(
         DemoGenConfig(
-            suite=TINY_SUITE, tasks=(TINY_TASK,), out_dir=str(out), per_task=TINY_DEMOS, workers=1, seed=0
+            suite=TINY_SUITE, tasks=(TINY_TASK,), out=str(out), per_task=TINY_DEMOS, workers=1, seed=0
         )
     )
     status = next(iter(summary["tasks"].values()))["status"]

@@ -7,32 +7,38 @@ import dataclasses
 import pytest
 
 from featurestore.errors import InputError
+from pipeline.commands.run import RUN_OPTIONS
 from pipeline.config_layers import add_config_arguments, field_type, resolve, write_config
-from pipeline.configs import (
-    LIFELONG_OPTIONS,
-    PRETRAIN_OPTIONS,
-    LifelongStage,
-    PretrainStage,
-    lifelong_preset,
-    pretrain_preset,
-)
+from pipeline.configs import STAGE_COMMANDS
+from pipeline.run import RunConfig
 from train.lifelong.config import LIFELONG_PRESETS
 
 COMMANDS = {
-    "lifelong": (LifelongStage, LIFELONG_OPTIONS, lifelong_preset),
-    "pretrain": (PretrainStage, PRETRAIN_OPTIONS, pretrain_preset),
+    name: (command.schema, command.options, command.defaults) for name, command in STAGE_COMMANDS.items()
 }
+COMMANDS["run"] = (RunConfig, RUN_OPTIONS, None)
 REQUIRED = {
     "lifelong": ["--store", "s.zarr", "--checkpoint", "p.pt", "--out", "run"],
     "pretrain": ["--data", "demos", "--out", "run"],
+    "encode": ["--data", "demos", "--store", "s.zarr", "--checkpoint", "p.pt"],
+    "eval": ["--run", "runs/x"],
+    "demos": ["--suite", "libero_goal", "--out", "demos"],
+    "report": ["runs/a", "runs/b"],
+    "run": [],
 }
 
 
 def _resolve(command: str, argv: list[str]):
-    schema, options, presets = COMMANDS[command]
+    schema, options, defaults = COMMANDS[command]
     parser = argparse.ArgumentParser()
     add_config_arguments(parser, schema, options)
-    return resolve(schema, parser.parse_args(argv), options, presets)
+    return resolve(schema, parser.parse_args(argv), options, defaults or _run_defaults(command))
+
+
+def _run_defaults(command: str):
+    from pipeline.commands.run import _defaults
+
+    return _defaults if command == "run" else None
 
 
 def test_layers_apply_preset_then_file_then_options_then_set(tmp_path) -> None:
@@ -55,13 +61,38 @@ def test_a_files_preset_is_the_base_of_its_values(tmp_path) -> None:
     assert stage.lifelong.epochs == LIFELONG_PRESETS["tiny"].epochs and stage.lifelong.seed == 4
 
 
-@pytest.mark.parametrize("command", sorted(COMMANDS))
+@pytest.mark.parametrize("command", ["lifelong", "pretrain"])
 @pytest.mark.parametrize("preset", ["cpu", "paper", "tiny"])
 def test_the_written_config_reads_back_to_the_same_stage(tmp_path, command, preset) -> None:
     first = _resolve(command, [*REQUIRED[command], "--preset", preset, "--seed", "3", "--tasks", "a, b"])
     write_config(first, tmp_path / "config.yaml")
     again = _resolve(command, ["--config", str(tmp_path / "config.yaml")])
     assert again == first and dataclasses.is_dataclass(again) and again.tasks == ("a", "b")
+
+
+@pytest.mark.parametrize(
+    ("command", "argv"),
+    [
+        ("encode", ["--demos-lifelong", "all", "--backbone-store", "a.zarr", "--backbone-store", "b.zarr"]),
+        ("eval", ["--episodes", "3", "--mode", "gripper_vote", "--render-lod", "full", "--only", "t1,t2"]),
+        ("demos", ["--tasks", "0,put_the_bowl_on_the_plate", "--push-rate", "0.1", "--render-lod", "full"]),
+        ("report", ["--no-umap", "--video", "1:T1:0", "--video", "2:T2:1", "--umap-stage", "2"]),
+        ("run", ["--suite", "libero_goal", "--algos", "mlr,er", "--seeds", "0,2", "--scale", "comparison"]),
+    ],
+)
+def test_every_command_reads_its_written_config_back(tmp_path, command, argv) -> None:
+    first = _resolve(command, [*REQUIRED[command], *argv])
+    write_config(first, tmp_path / "config.yaml")
+    assert _resolve(command, ["--config", str(tmp_path / "config.yaml")]) == first
+
+
+def test_defaults_that_follow_other_keys() -> None:
+    assert _resolve("run", ["--suite", "libero_goal"]).out == "runs/libero_goal"
+    assert _resolve("eval", ["--checkpoint", "p.pt", "--suite", "libero_object"]).eval.tasks == "base"
+    assert _resolve("eval", ["--run", "r"]).eval.tasks == "lifelong"
+    goal = _resolve("encode", [*REQUIRED["encode"], "--suite", "libero_goal"])
+    assert (goal.demos.base, goal.demos.lifelong) == (None, 10)  # the protocol's: every base demo, 10
+    assert _resolve("encode", [*REQUIRED["encode"], "--demos-lifelong", "all"]).demos.lifelong is None
 
 
 def test_a_pretrain_key_nested_deep_is_set_by_its_dotted_name() -> None:
@@ -122,6 +153,8 @@ def test_named_options_are_keys_of_their_tree_and_one_name_each_across_commands(
         for option in options:
             field_type(schema, option.key)  # KeyError for a key that is not in the tree
             assert option.help.strip(), f"{command} {option.flag} has no help"
+            if command == "run":  # its keys size several stages at once (demos_per_base_task, ...)
+                continue
             leaf = option.key.rsplit(".", 1)[-1]
             assert flag_of_leaf.setdefault(leaf, option.flag) == option.flag, f"{leaf}: two flags"
             assert leaf_of_flag.setdefault(option.flag, leaf) == leaf, f"{option.flag}: two settings"

@@ -314,7 +314,7 @@ def test_demos_past_the_fixed_states_start_from_sampled_placements(tmp_path: Pat
 
     summary = generate_demos(
         DemoGenConfig(
-            suite="libero_object", tasks=(0,), out_dir=str(tmp_path), per_task=2, seed=0, init_offset=49
+            suite="libero_object", tasks=(0,), out=str(tmp_path), per_task=2, seed=0, init_offset=49
         )
     )
     assert next(iter(summary["tasks"].values()))["status"] == "done"
@@ -339,7 +339,7 @@ def test_pushed_demo_records_expert_labels_and_its_executed_actions(tmp_path: Pa
 
     push = PushConfig(rate=0.1, magnitude=0.5)
     summary = generate_demos(
-        DemoGenConfig(suite="libero_object", tasks=(0,), out_dir=str(tmp_path), per_task=1, seed=0, push=push)
+        DemoGenConfig(suite="libero_object", tasks=(0,), out=str(tmp_path), per_task=1, seed=0, push=push)
     )
     assert next(iter(summary["tasks"].values()))["status"] == "done"
     path = next(iter(find_demo_files(tmp_path, "libero_object").values()))

@@ -1,26 +1,63 @@
-"""`pipeline run`: every planned stage is a valid subcommand invocation; finished stages are skipped."""
+"""`pipeline run`: every planned stage is a subcommand's config tree, written where the subcommand reads it
+back; finished stages are skipped, including those recorded by argv before the config tree."""
 
+import json
 from pathlib import Path
 
 import pytest
+import yaml
 from stage_fakes import recording_launcher
 
 from featurestore.errors import InputError
+from featurestore.persist import from_dict, to_dict
 from pipeline import cli
-from pipeline.run import RunConfig, plan_stages, run_pipeline
+from pipeline.config_layers import resolve
+from pipeline.configs import STAGE_COMMANDS
+from pipeline.run import RunConfig, _recorded_work, plan_stages, run_pipeline
 from pipeline.stage_runner import StageFailed
 from train.protocols import get_protocol, task_name
 
+LEGACY_PLANS = Path(__file__).parent / "data" / "argv_plans_before_config_tree.json"
 
-def test_every_planned_stage_parses_as_a_subcommand():
-    parser = cli.build_parser()
-    stages = plan_stages(RunConfig(algos=("mlr", "mlr_ifa"), seeds=(0, 1)))
+
+def _planned(**kw):
+    """The plan of ``RunConfig(**kw)``, by stage name."""
+    return {s.name: s for s in plan_stages(RunConfig(**kw))}
+
+
+def _read_back(stage, tmp_path):
+    """What the stage's command resolves its written config file to."""
+    from pipeline.config_layers import write_config
+
+    path = tmp_path / f"{stage.name.replace(':', '_')}.yaml"
+    write_config(stage.config, path)
+    command = STAGE_COMMANDS[stage.command]
+    args = cli.build_parser().parse_args([stage.command, "--config", str(path)])
+    return resolve(command.schema, args, command.options, command.defaults)
+
+
+def test_every_planned_stage_reads_back_from_its_config_file(tmp_path):
+    stages = plan_stages(RunConfig(algos=("mlr", "mlr_ifa", "sequential"), seeds=(0, 1)))
     names = [s.name for s in stages]
-    assert names[:4] == ["demos", "demos:lifelong", "pretrain", "encode"] and names[-1] == "report"
-    assert sum(n.startswith("lifelong:") for n in names) == 4
+    assert names[:4] == ["demos", "demos:lifelong", "pretrain", "encode:backbone"] and names[-1] == "report"
+    assert sum(n.startswith("lifelong:") for n in names) == 6
     for stage in stages:
-        parser.parse_args(stage.argv)
+        assert _read_back(stage, tmp_path) == stage.config, stage.name
     assert "demos" not in [s.name for s in plan_stages(RunConfig(data="official/"))]
+
+
+def test_stages_recorded_by_argv_before_the_config_tree_are_the_same_stages():
+    """Plans made before the config tree (their argv, tests/data) resolve to the config trees planned now, so a
+    run directory of that time resumes with its finished stages skipped."""
+    for case in json.loads(LEGACY_PLANS.read_text()):
+        planned = {s.name: s for s in plan_stages(from_dict(RunConfig, case["run_config"]))}
+        assert list(planned) == [s["name"] for s in case["stages"]]
+        for old in case["stages"]:
+            stage = planned[old["name"]]
+            assert stage.after == tuple(old["after"])
+            assert _recorded_work({"argv": old["argv"]}, stage) == stage.work(), old["name"]
+            other = [*old["argv"], "--set" if old["argv"][0] != "report" else "--out", "x=1"]
+            assert _recorded_work({"argv": other}, stage) != stage.work()
 
 
 def test_rerun_skips_finished_stages_and_refuses_other_settings(tmp_path):
@@ -42,13 +79,20 @@ def test_rerun_with_more_algorithms_and_seeds_runs_only_the_new_ones(tmp_path):
     run_pipeline(
         RunConfig(out=str(tmp_path), algos=("mlr", "er"), seeds=(0, 1)), launch=recording_launcher(calls)
     )
-    ran = [(argv[0], argv[argv.index("--out") + 1] if argv[0] == "lifelong" else None) for argv in calls]
+    ran = [(argv[0], _written(argv)["out"] if argv[0] == "lifelong" else None) for argv in calls]
     new_runs = {str(tmp_path / "lifelong" / r) for r in ("er_seed0", "er_seed1", "mlr_seed1")}
     assert sorted(r for kind, r in ran if kind == "lifelong") == sorted(new_runs)
     assert [kind for kind, _ in ran].count("eval") == 3 and ran[-1][0] == "report"
     assert "demos" not in [kind for kind, _ in ran]
-    report = calls[-1]
-    assert len(report) == 1 + 4 + 2  # report, the four runs, --out DIR
+    assert len(_written(calls[-1])["runs"]) == 4
+    progress = json.loads((tmp_path / "progress.json").read_text())
+    assert progress["report"]["config"] == _written(calls[-1]) and progress["report"]["command"] == "report"
+
+
+def _written(argv: list[str]) -> dict:
+    """The config tree a stage was launched with (``COMMAND --config FILE``)."""
+    assert argv[1] == "--config"
+    return yaml.safe_load(Path(argv[2]).read_text())
 
 
 def test_plan_trains_and_evaluates_whole_seeds_first():
@@ -64,8 +108,7 @@ def test_plan_trains_and_evaluates_whole_seeds_first():
         "lifelong:mlr:seed1",
         "eval:mlr_seed1",
     ]
-    report = stages[-1].argv
-    assert [Path(r).name for r in report[1:-2]] == [
+    assert [Path(r).name for r in stages[-1].config.runs] == [
         "sequential_seed0",
         "sequential_seed1",
         "mlr_seed0",
@@ -84,50 +127,46 @@ def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path):
 
 
 def test_paper_preset_takes_clip_and_twenty_episodes_cpu_five():
-    parser = cli.build_parser()
-    paper = {
-        s.name: s.argv
-        for s in plan_stages(RunConfig(preset="paper", clip="/models/clip-b16", algos=("mlr",)))
-    }
-    assert paper["pretrain"][-2:] == ["--clip", "/models/clip-b16"] and "--preset" in paper["pretrain"]
-    episodes = paper["eval:mlr_seed0"]
-    assert episodes[episodes.index("--episodes") + 1] == "20"
-    for argv in paper.values():
-        parser.parse_args(argv)
-    cpu = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",)))}
-    assert cpu["eval:mlr_seed0"][cpu["eval:mlr_seed0"].index("--episodes") + 1] == "5"
-    assert "--clip" not in cpu["pretrain"]
+    paper = _planned(preset="paper", clip="/models/clip-b16", algos=("mlr",))
+    pretrain = paper["pretrain"].config
+    assert pretrain.policy.vision.clip_model == "/models/clip-b16" and pretrain.preset == "paper"
+    assert pretrain.policy.vision.backbone == "clip" and paper["lifelong:mlr:seed0"].config.preset == "paper"
+    assert paper["eval:mlr_seed0"].config.eval.episodes == 20
+    cpu = _planned(algos=("mlr",))
+    assert cpu["eval:mlr_seed0"].config.eval.episodes == 5
+    assert cpu["pretrain"].config.policy.vision.clip_model is None
 
 
 def test_scales_size_generated_cpu_runs_and_explicit_options_win():
     """`hour` (the default) and `comparison` set the demo counts, the cpu pretraining epochs and the episodes;
     an explicit option overrides its scale; other presets keep their own epochs."""
-
-    def planned(**kw) -> dict[str, list[str]]:
-        return {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), **kw))}
-
     for scale, (base, lifelong, epochs, stage_epochs, episodes) in {
-        "hour": ("10", "10", "16", None, "5"),
-        "comparison": ("20", "10", None, None, "10"),
+        "hour": (10, 10, 16, 10, 5),
+        "comparison": (20, 10, 24, 10, 10),  # the cpu presets' own 24 pretraining and 10 lifelong epochs
     }.items():
-        stages = planned(scale=scale)
-        assert _option(stages["demos"], "--per-task") == base
-        assert _option(stages["demos:lifelong"], "--per-task") == lifelong
-        assert _option(stages["encode"], "--demos-lifelong") == lifelong
-        assert _option(stages["pretrain"], "--epochs") == epochs  # None: the cpu preset's 24
-        assert _option(stages["lifelong:mlr:seed0"], "--epochs") == stage_epochs  # None: the preset's 10
-        assert _option(stages["eval:mlr_seed0"], "--episodes") == episodes
-    explicit = planned(
-        scale="comparison", demos_per_base_task=3, pretrain_epochs=2, lifelong_epochs=3, episodes=4
+        stages = _planned(algos=("mlr",), scale=scale)
+        assert stages["demos"].config.per_task == base
+        assert stages["demos:lifelong"].config.per_task == lifelong
+        assert stages["encode"].config.demos.lifelong == lifelong
+        assert stages["pretrain"].config.policy.train.epochs == epochs
+        assert stages["lifelong:mlr:seed0"].config.lifelong.epochs == stage_epochs
+        assert stages["eval:mlr_seed0"].config.eval.episodes == episodes
+    explicit = _planned(
+        algos=("mlr",),
+        scale="comparison",
+        demos_per_base_task=3,
+        pretrain_epochs=2,
+        lifelong_epochs=3,
+        episodes=4,
     )
-    assert _option(explicit["demos"], "--per-task") == "3"
-    assert _option(explicit["pretrain"], "--epochs") == "2"
-    assert _option(explicit["lifelong:mlr:seed0"], "--epochs") == "3"
-    assert _option(explicit["eval:mlr_seed0"], "--episodes") == "4"
-    tiny = planned(preset="tiny")
+    assert explicit["demos"].config.per_task == 3
+    assert explicit["pretrain"].config.policy.train.epochs == 2
+    assert explicit["lifelong:mlr:seed0"].config.lifelong.epochs == 3
+    assert explicit["eval:mlr_seed0"].config.eval.episodes == 4
+    tiny = _planned(algos=("mlr",), preset="tiny")
     assert (
-        _option(tiny["pretrain"], "--epochs") is None
-        and _option(tiny["lifelong:mlr:seed0"], "--epochs") is None
+        tiny["pretrain"].config.policy.train.epochs == 2
+        and tiny["lifelong:mlr:seed0"].config.lifelong.epochs == 2
     )
     with pytest.raises(InputError, match="--scale: unknown size 'day'"):
         RunConfig(scale="day")
@@ -139,39 +178,26 @@ def test_clip_flag_needs_a_clip_preset(tmp_path, capsys):
     assert "--clip" in capsys.readouterr().err
 
 
-def _option(argv: list[str], flag: str) -> str | None:
-    return argv[argv.index(flag) + 1] if flag in argv else None
-
-
-def _options(argv: list[str], flag: str) -> list[str]:
-    """Every value of a repeatable option."""
-    return [argv[i + 1] for i, arg in enumerate(argv) if arg == flag]
-
-
 def test_generated_protocols_cover_every_task_with_a_scripted_expert():
     """Every LIBERO-OBJECT and LIBERO-GOAL task has an expert (docs/demos.md): the whole protocol, no --tasks."""
     for suite in ("libero_object", "libero_goal"):
-        stages = {s.name: s.argv for s in plan_stages(RunConfig(suite=suite, algos=("mlr",)))}
+        stages = _planned(suite=suite, algos=("mlr",))
         protocol = get_protocol(suite)
-        generated = _option(stages["demos"], "--tasks").split(",")
-        assert generated == [task_name(t) for t in protocol.base]
-        assert "--tasks" not in stages["pretrain"] and "--tasks" not in stages["lifelong:mlr:seed0"]
-        for argv in stages.values():
-            cli.build_parser().parse_args(argv)
-    official = {s.name: s.argv for s in plan_stages(RunConfig(suite="libero_goal", data="official/"))}
-    assert "--tasks" not in official["pretrain"] and "--tasks" not in official["lifelong:sequential:seed0"]
+        assert list(stages["demos"].config.tasks) == [task_name(t) for t in protocol.base]
+        assert stages["pretrain"].config.tasks == () and stages["lifelong:mlr:seed0"].config.tasks == ()
+    official = _planned(suite="libero_goal", data="official/")
+    assert (
+        official["pretrain"].config.tasks == () and official["lifelong:sequential:seed0"].config.tasks == ()
+    )
 
 
 def test_generated_demos_of_chosen_tasks_cover_only_those():
-    stages = {
-        s.name: s.argv
-        for s in plan_stages(RunConfig(suite="libero_goal", algos=("mlr",), demo_tasks="1,6,8"))
-    }
+    stages = _planned(suite="libero_goal", algos=("mlr",), demo_tasks="1,6,8")
     names = {
         t.index: task_name(t) for t in get_protocol("libero_goal").base + get_protocol("libero_goal").lifelong
     }
-    assert _option(stages["pretrain"], "--tasks") == names[1]
-    assert _option(stages["lifelong:mlr:seed0"], "--tasks").split(",") == [names[i] for i in (1, 6, 8)]
+    assert stages["pretrain"].config.tasks == (names[1],)
+    assert list(stages["lifelong:mlr:seed0"].config.tasks) == [names[i] for i in (1, 6, 8)]
 
 
 def test_generated_libero50_is_refused_and_points_at_official_data():
@@ -188,20 +214,12 @@ def test_tasks_without_a_lifelong_task_are_refused_by_name():
 def test_lifelong_demo_count_is_generated_and_encoded_alike():
     """Generated: the count made is the count encoded (default 10); with --data the protocol's (the paper's 10)
     unless given; a bad count is refused by option name before any stage."""
-    generated = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",)))}
-    assert _option(generated["demos:lifelong"], "--per-task") == "10"
-    assert _option(generated["encode"], "--demos-lifelong") == "10"
-    chosen = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), demos_per_lifelong_task=8))}
-    assert (
-        _option(chosen["demos:lifelong"], "--per-task")
-        == _option(chosen["encode"], "--demos-lifelong")
-        == "8"
-    )
-    official = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr",), data="official/"))}
-    assert (
-        _option(official["encode"], "--demos-lifelong") == "10" and "--demos-base" not in official["encode"]
-    )
-    cli.build_parser().parse_args(official["encode"])
+    generated = _planned(algos=("mlr",))
+    assert generated["demos:lifelong"].config.per_task == generated["encode"].config.demos.lifelong == 10
+    chosen = _planned(algos=("mlr",), demos_per_lifelong_task=8)
+    assert chosen["demos:lifelong"].config.per_task == chosen["encode"].config.demos.lifelong == 8
+    official = _planned(algos=("mlr",), data="official/")
+    assert official["encode"].config.demos == get_protocol("libero_object").demos  # every base demo, 10
     with pytest.raises(InputError, match="--demos-lifelong must be >= 1"):
         RunConfig(demos_per_lifelong_task=0)
 
@@ -210,29 +228,37 @@ def test_input_store_is_encoded_only_for_algorithms_that_train_the_front():
     """sequential and er train the front: one backbone store of the lifelong tasks' demos is encoded for
     them (the counts the latent store has) and passed as their --input-store; mlr never sees it. The latents
     reuse the cached features of pretraining's store and of that one (`--backbone-store`)."""
-    frozen = {s.name: s.argv for s in plan_stages(RunConfig(algos=("mlr", "sequential_frozen")))}
+    frozen = _planned(algos=("mlr", "sequential_frozen"))
     assert not any(name.startswith("encode:") for name in frozen)
-    assert _options(frozen["encode"], "--backbone-store") == ["runs/libero_object/pretrain/backbone.zarr"]
-    stages = {s.name: s.argv for s in plan_stages(RunConfig(algos=("sequential", "er", "mlr")))}
+    assert frozen["encode"].config.backbone_stores == ("runs/libero_object/pretrain/backbone.zarr",)
+    stages = _planned(algos=("sequential", "er", "mlr"))
     names = list(stages)
     assert names.index("encode:backbone") < names.index("encode") < names.index("lifelong:sequential:seed0")
-    encode = stages["encode:backbone"]
-    assert _options(stages["encode"], "--backbone-store") == [
+    encode = stages["encode:backbone"].config
+    assert stages["encode"].config.backbone_stores == (
         "runs/libero_object/pretrain/backbone.zarr",
-        _option(encode, "--store"),
-    ]
-    paper = {s.name: s.argv for s in plan_stages(RunConfig(preset="paper", algos=("sequential", "mlr")))}
-    assert "--backbone-store" not in paper["encode"]  # a LoRA backbone caches frames, not features
-    assert (
-        _option(encode, "--kind") == "backbone" and _option(encode, "--preset") == "cpu"
-    )  # no policy needed
+        encode.store,
+    )
+    paper = _planned(preset="paper", algos=("sequential", "mlr"))
+    assert paper["encode"].config.backbone_stores == ()  # a LoRA backbone caches frames, not features
+    assert paper["encode:frames"].config.encoder.kind == "frames"
+    assert encode.encoder.kind == "backbone" and encode.encoder.preset == "cpu"  # no policy needed
     lifelong = [task_name(t) for t in get_protocol("libero_object").lifelong]
-    assert _option(encode, "--tasks") == ",".join(lifelong)
-    assert _option(encode, "--demos-lifelong") == _option(stages["encode"], "--demos-lifelong")
+    assert list(encode.tasks) == lifelong and encode.demos == stages["encode"].config.demos
     for algo in ("sequential", "er"):
-        assert _option(stages[f"lifelong:{algo}:seed0"], "--input-store") == _option(encode, "--store")
-    assert "--input-store" not in stages["lifelong:mlr:seed0"]
-    for argv in stages.values():
-        cli.build_parser().parse_args(argv)
+        assert stages[f"lifelong:{algo}:seed0"].config.input_store == encode.store
+    assert stages["lifelong:mlr:seed0"].config.input_store is None
     with pytest.raises(InputError, match="unknown algorithm 'bogus'"):
         plan_stages(RunConfig(algos=("bogus",)))
+
+
+def test_run_config_json_reads_back_to_the_same_run(tmp_path):
+    """`pipeline run --config OUT/run_config.json` is the run that wrote it (and resumes it)."""
+    config = RunConfig(out=str(tmp_path), algos=("mlr", "er"), seeds=(0, 2), scale="comparison", episodes=3)
+    run_pipeline(config, launch=recording_launcher([]))
+    args = cli.build_parser().parse_args(["run", "--config", str(tmp_path / "run_config.json")])
+    from pipeline.commands.run import run_config
+
+    assert run_config(args) == config and to_dict(run_config(args)) == json.loads(
+        (tmp_path / "run_config.json").read_text()
+    )

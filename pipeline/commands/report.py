@@ -10,57 +10,49 @@ stages; --no-umap to skip).
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from pipeline.configs import ReportStage
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("runs", nargs="+", metavar="RUN", help="evaluated lifelong run directories")
-    parser.add_argument("--out", default="report", help="output directory (default ./report)")
-    parser.add_argument("--no-umap", action="store_true", help="skip the UMAP plot")
-    parser.add_argument(
-        "--umap-run",
-        help="run whose decoder embeds the latents (default: the first RUN whose front is frozen)",
-    )
-    parser.add_argument(
-        "--umap-stage", type=int, help="stage (1-based) whose decoder is used (default: last)"
-    )
-    parser.add_argument("--umap-store", help="latent store (default: the store recorded in the run)")
-    parser.add_argument(
-        "--umap-per-task", type=int, default=200, help="windows sampled per task (default 200)"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the UMAP sampling and embedding")
-    parser.add_argument(
-        "--video",
-        action="append",
-        metavar="STAGE:TASK:EPISODE",
-        help="re-run a recorded episode of the first RUN and save it as a GIF (stage 1-based; TASK a name or "
-        "T<j> for lifelong task j); repeatable",
-    )
+    from pipeline.config_layers import add_config_arguments
+    from pipeline.configs import REPORT_OPTIONS, ReportStage
+
+    add_config_arguments(parser, ReportStage, REPORT_OPTIONS)
 
 
 def main(args: argparse.Namespace) -> int:
+    from pipeline.config_layers import resolve
+    from pipeline.configs import REPORT_OPTIONS, ReportStage
+
+    return run_report(resolve(ReportStage, args, REPORT_OPTIONS))
+
+
+def run_report(stage: ReportStage) -> int:
+    """Write the report of ``stage.runs`` to ``stage.out`` (report.md, JSON, PNGs, tables) and its resolved
+    config to OUT/config.yaml."""
     from pathlib import Path
 
     from eval.report import write_report
-    from featurestore.errors import InputError, require
+    from pipeline.config_layers import CONFIG_FILE, write_config
 
-    if args.umap_stage is not None and args.umap_stage < 1:
-        raise InputError(f"--umap-stage is 1-based, got {args.umap_stage}")
-    require(args.umap_per_task >= 1, "--umap-per-task", ">= 1", args.umap_per_task)
-    require(args.seed >= 0, "--seed", ">= 0", args.seed)
     umap = None
-    umap_run = None if args.no_umap else args.umap_run or _first_frozen_front_run(args.runs)
+    umap_run = None if stage.no_umap else stage.umap_run or _first_frozen_front_run(list(stage.runs))
     if umap_run is not None:
         umap = {
             "run": umap_run,
-            "stage": None if args.umap_stage is None else args.umap_stage - 1,
-            "store": args.umap_store,
-            "per_task": args.umap_per_task,
-            "seed": args.seed,
+            "stage": None if stage.umap_stage is None else stage.umap_stage - 1,
+            "store": stage.umap_store,
+            "per_task": stage.umap_per_task,
+            "seed": stage.seed,
         }
-    videos = [_parse_video(v) for v in args.video or []]
-    doc = write_report([Path(r) for r in args.runs], Path(args.out), umap, videos)
+    videos = [_parse_video(v) for v in stage.video]
+    doc = write_report([Path(r) for r in stage.runs], Path(stage.out), umap, videos)
+    write_config(stage, Path(stage.out) / CONFIG_FILE)
     print(doc["table_markdown"])
-    print(f"\nreport written to {Path(args.out) / 'report.md'}")
+    print(f"\nreport written to {Path(stage.out) / 'report.md'}")
     return 0
 
 

@@ -26,6 +26,7 @@ from featurestore.processes import process_pool
 from pipeline.demos import schema
 from pipeline.demos.perturb import ActionPusher, PushConfig
 from pipeline.demos.writer import GENERATION_ATTR, DemoFileWriter, Episode
+from sim.envs import EnvConfig
 from sim.render_lod import lod_identity
 from train.protocols import lifelong_indices
 
@@ -34,20 +35,14 @@ log = logging.getLogger(__name__)
 SUMMARY_NAME = "demos_summary.json"
 
 
-def _default_env_config() -> Any:
-    from sim.envs import EnvConfig
-
-    return EnvConfig()
-
-
 @dataclass(frozen=True)
 class DemoGenConfig:
     """What ``pipeline demos`` generates. ``per_task_lifelong`` (the protocols' lifelong tasks,
     ``train.protocols.lifelong_indices``) defaults to ``per_task``."""
 
     suite: str
-    tasks: tuple[int, ...]
-    out_dir: str
+    tasks: tuple[int | str, ...]  # task indices or names of the suite, or "all": every one with an expert
+    out: str  # data directory: OUT/<suite>/<task>_demo.hdf5
     per_task: int = 20
     per_task_lifelong: int | None = None
     workers: int = 1
@@ -55,7 +50,7 @@ class DemoGenConfig:
     init_offset: int = 20
     max_steps: int | None = None
     max_attempt_factor: float = 2.0
-    env: Any = field(default_factory=_default_env_config)
+    env: EnvConfig = field(default_factory=EnvConfig)
     push: PushConfig = field(default_factory=PushConfig)
 
     def __post_init__(self) -> None:
@@ -75,6 +70,17 @@ class DemoGenConfig:
         require(self.init_offset >= 0, "--init-offset", ">= 0", self.init_offset)
         require(self.max_steps is None or self.max_steps >= 1, "--max-steps", ">= 1", self.max_steps)
         require(self.max_attempt_factor >= 1, "max_attempt_factor", ">= 1", self.max_attempt_factor)
+
+    def task_indices(self) -> tuple[int, ...]:
+        """``tasks`` as indices into the suite (LIBERO's task list)."""
+        from sim.envs import resolve_task
+        from sim.experts import supported_tasks
+
+        if any(str(t).strip() == "all" for t in self.tasks):
+            return tuple(supported_tasks(self.suite))
+        return tuple(
+            t if isinstance(t, int) else resolve_task(self.suite, t.strip()).index for t in self.tasks
+        )
 
     def wanted(self, task_index: int) -> int:
         if self.per_task_lifelong is not None and task_index in lifelong_indices(self.suite):
@@ -111,7 +117,7 @@ class AttemptResult:
 _ENVS: LRUCache[tuple[str, int], Any] = LRUCache(capacity=2, on_evict=lambda env: env.close())
 
 
-def _worker_env(suite: str, task_index: int, env_config: Any) -> Any:
+def _worker_env(suite: str, task_index: int, env_config: EnvConfig) -> Any:
     from sim.envs import make_env
 
     return _ENVS.get((suite, task_index), lambda: make_env(suite, task_index, env_config))
@@ -286,9 +292,9 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
 
     specs = suite_tasks(cfg.suite)
     max_steps = cfg.max_steps or DEFAULT_MAX_STEPS[cfg.suite]
-    folder = Path(cfg.out_dir) / cfg.suite
+    folder = Path(cfg.out) / cfg.suite
     runs: list[_TaskRun] = []
-    for i in cfg.tasks:
+    for i in cfg.task_indices():
         if not 0 <= i < len(specs):
             raise InputError(f"--tasks: index {i} out of range for {cfg.suite} (0..{len(specs) - 1})")
         make_expert(specs[i], 0)  # raises UnsupportedTaskError before any work starts
