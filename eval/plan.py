@@ -53,7 +53,7 @@ TASK_CHOICES = ("base", "lifelong", "all")
 CELL_CHOICES = ("all", "own", "last")
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Eval settings. ``max_steps`` None = the per-suite default above."""
 

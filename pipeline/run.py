@@ -55,7 +55,7 @@ RUN_SCALES = {
 }
 
 
-@dataclass
+@dataclass(frozen=True)
 class RunConfig:
     """Everything `pipeline run` needs; saved to OUT/run_config.json."""
 

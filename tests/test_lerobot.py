@@ -744,8 +744,9 @@ def test_pipeline_run_passes_state_inputs_to_pretraining(datasets):
 
     stages = plan_stages(RunConfig(data=str(datasets["v2.1"]), state_inputs="gripper_states,ee_pos"))
     pretrain = next(s for s in stages if s.name == "pretrain")
-    assert pretrain.argv[pretrain.argv.index("--state-inputs") + 1] == "gripper_states,ee_pos"
-    assert "--state-inputs" not in next(s for s in plan_stages(RunConfig()) if s.name == "pretrain").argv
+    assert pretrain.config.policy.state.inputs == ("gripper_states", "ee_pos")
+    default = next(s for s in plan_stages(RunConfig()) if s.name == "pretrain")
+    assert default.config.policy.state.inputs == ("joint_states", "gripper_states")  # the preset's
     with pytest.raises(InputError, match=r"--state-inputs"):
         RunConfig(state_inputs="joint_angles")
 

@@ -24,7 +24,7 @@ import torch
 from e2e_common import ENV, MAX_STEPS, REPO, TIMEOUT_S, cli_command, pretrained_checkpoint, run_cli
 
 from eval.metrics import compute_metrics
-from featurestore.persist import from_dict
+from featurestore.persist import from_dict, to_dict
 from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages
 from train.lifelong.rundir import read_stage_checkpoint
 
@@ -123,7 +123,10 @@ def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
     assert STAGE_START.findall(first.stderr) == names  # every stage ran, in order
     progress = _progress(out)
     assert sorted(progress) == sorted(names)
-    assert all(progress[s.name]["argv"] == s.argv for s in planned)
+    assert all(progress[s.name]["config"] == to_dict(s.config) for s in planned)
+    assert sorted(p.stem for p in (out / "configs").glob("*.yaml")) == sorted(
+        n.replace(":", "_") for n in names
+    )
     assert pretrained_checkpoint(out)["meta"]["task_names"] == [BASE_TASK]  # the base task that has demos
 
     report = out / "report" / "report.md"

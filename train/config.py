@@ -21,7 +21,7 @@ SCHEDULES = ("linear", "cosine", "constant")
 LOSS_STEPS = ("last", "all")
 
 
-@dataclass
+@dataclass(frozen=True)
 class VisionConfig:
     """Image backbone (frozen, cacheable) and the trainable pooling head of the front."""
 
@@ -48,7 +48,7 @@ class VisionConfig:
         return self.backbone == "efficientnet_lite0" or self.lora_rank == 0
 
 
-@dataclass
+@dataclass(frozen=True)
 class LanguageConfig:
     """Sentence encoder (frozen, or CLIP text with LoRA); its output is projected to E by the front head."""
 
@@ -92,7 +92,7 @@ def proprio_columns(part: str) -> range:
     return range(start, start + PROPRIO_PARTS[part])
 
 
-@dataclass
+@dataclass(frozen=True)
 class StateConfig:
     """2-layer MLP over the ``inputs`` parts of the proprio vector (``PROPRIO_PARTS``)."""
 
@@ -108,14 +108,14 @@ class StateConfig:
         return [d for name in PROPRIO_PARTS if name in self.inputs for d in proprio_columns(name)]
 
 
-@dataclass
+@dataclass(frozen=True)
 class FilmConfig:
     """FiLM (1 + gamma) * x + beta; gamma and beta from 2-layer GELU MLPs of the language feature."""
 
     hidden: int = 128
 
 
-@dataclass
+@dataclass(frozen=True)
 class DecoderConfig:
     """GPT-2 temporal decoder over the L*M flattened tokens."""
 
@@ -126,7 +126,7 @@ class DecoderConfig:
     mlp_ratio: int = 4
 
 
-@dataclass
+@dataclass(frozen=True)
 class HeadConfig:
     """Gaussian-mixture action head read from the global latent g."""
 
@@ -136,7 +136,7 @@ class HeadConfig:
     action_dim: int = ACTION_DIM
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings of multi-task pretraining."""
 
@@ -170,7 +170,7 @@ class TrainConfig:
     gripper_hold_weight: float = 1.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class PolicyConfig:
     """The whole policy: front (backbone, language, state, FiLM) and back (decoder, head)."""
 

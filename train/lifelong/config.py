@@ -12,7 +12,7 @@ from train.protocols import get_protocol
 DEFAULT_ALPHA = {"libero_object": 0.3, "libero_goal": 0.7, "libero_50": 0.1}
 
 
-@dataclass
+@dataclass(frozen=True)
 class IFAConfig:
     """Incremental Feature Adjustment settings (paper defaults)."""
 
@@ -46,7 +46,7 @@ class IFAConfig:
         return self.alpha if self.alpha is not None else DEFAULT_ALPHA.get(suite, 0.3)
 
 
-@dataclass
+@dataclass(frozen=True)
 class LifelongConfig:
     """Optimisation and replay settings of the lifelong stages (what trains is the algorithm's: the decoder and
     head, or for sequential and er everything pretraining trains)."""
