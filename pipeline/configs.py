@@ -15,7 +15,7 @@ from typing import Any, Literal
 from eval.plan import EvalConfig
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict
-from pipeline.config_layers import SET_NONE, Option, build
+from pipeline.config_layers import SET_NONE, Option, add_config_arguments, build, resolve
 from pipeline.demos.generate import DemoGenConfig
 from pipeline.encode import EncodeConfig
 from train.config import PolicyConfig
@@ -482,6 +482,14 @@ class StageCommand:
     schema: type
     options: tuple[Option, ...]
     defaults: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+
+    def add_arguments(self, parser: Any) -> None:
+        """The command's ``--config``, ``--set`` and named options."""
+        add_config_arguments(parser, self.schema, self.options)
+
+    def from_args(self, args: Any) -> Any:
+        """The stage config the parsed command line describes (``pipeline.config_layers.resolve``)."""
+        return resolve(self.schema, args, self.options, self.defaults)
 
     def build(self, values: dict[str, Any], source: str = "pipeline run") -> Any:
         """The stage config of ``values`` (a nested dict of keys of the tree) over the defaults."""

@@ -362,16 +362,13 @@ def _recorded_work(done: dict[str, Any], stage: PlannedStage) -> dict[str, Any] 
     if "config" in done:
         return _work(done["config"])
     from pipeline.cli import build_parser
-    from pipeline.config_layers import resolve
     from pipeline.configs import STAGE_COMMANDS
 
     argv = done.get("argv") or []
     if not argv or argv[0] != stage.command:
         return None
-    command = STAGE_COMMANDS[stage.command]
     try:
-        args = build_parser().parse_args(argv)
-        return _work(to_dict(resolve(command.schema, args, command.options, command.defaults)))
+        return _work(to_dict(STAGE_COMMANDS[stage.command].from_args(build_parser().parse_args(argv))))
     except (InputError, SystemExit):
         return None
 

@@ -11,7 +11,6 @@ from stage_fakes import recording_launcher
 from featurestore.errors import InputError
 from featurestore.persist import from_dict, to_dict
 from pipeline import cli
-from pipeline.config_layers import resolve
 from pipeline.configs import STAGE_COMMANDS
 from pipeline.run import RunConfig, _recorded_work, plan_stages, run_pipeline
 from pipeline.stage_runner import StageFailed
@@ -31,9 +30,8 @@ def _read_back(stage, tmp_path):
 
     path = tmp_path / f"{stage.name.replace(':', '_')}.yaml"
     write_config(stage.config, path)
-    command = STAGE_COMMANDS[stage.command]
     args = cli.build_parser().parse_args([stage.command, "--config", str(path)])
-    return resolve(command.schema, args, command.options, command.defaults)
+    return STAGE_COMMANDS[stage.command].from_args(args)
 
 
 def test_every_planned_stage_reads_back_from_its_config_file(tmp_path):

@@ -19,21 +19,17 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.config_layers import add_config_arguments
-    from pipeline.configs import DEMOS_OPTIONS
-    from pipeline.demos.generate import DemoGenConfig
+    from pipeline.configs import STAGE_COMMANDS
 
-    add_config_arguments(parser, DemoGenConfig, DEMOS_OPTIONS)
+    STAGE_COMMANDS["demos"].add_arguments(parser)
 
 
 def stage_config(args: argparse.Namespace) -> DemoGenConfig:
     """What to generate: every option range-checked (``DemoGenConfig``, ``PushConfig``, ``RenderConfig``)
     before the tasks are looked up in LIBERO and anything is written."""
-    from pipeline.config_layers import resolve
-    from pipeline.configs import DEMOS_OPTIONS, demos_defaults
-    from pipeline.demos.generate import DemoGenConfig
+    from pipeline.configs import STAGE_COMMANDS
 
-    return resolve(DemoGenConfig, args, DEMOS_OPTIONS, demos_defaults)
+    return STAGE_COMMANDS["demos"].from_args(args)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -19,21 +19,17 @@ if TYPE_CHECKING:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.config_layers import add_config_arguments
-    from pipeline.configs import ENCODE_OPTIONS
-    from pipeline.encode import EncodeConfig
+    from pipeline.configs import STAGE_COMMANDS
 
-    add_config_arguments(parser, EncodeConfig, ENCODE_OPTIONS)
+    STAGE_COMMANDS["encode"].add_arguments(parser)
 
 
 def stage_config(args: argparse.Namespace) -> EncodeConfig:
     """The job's ``EncodeConfig``: the suite's demo counts and this machine's cores, ``--config``, the named
     options, ``--set``; checked by ``EncodeConfig`` and ``EncoderSpec`` before anything is read or written."""
-    from pipeline.config_layers import resolve
-    from pipeline.configs import ENCODE_OPTIONS, encode_defaults
-    from pipeline.encode import EncodeConfig
+    from pipeline.configs import STAGE_COMMANDS
 
-    return resolve(EncodeConfig, args, ENCODE_OPTIONS, encode_defaults)
+    return STAGE_COMMANDS["encode"].from_args(args)
 
 
 def main(args: argparse.Namespace) -> int:

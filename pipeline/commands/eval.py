@@ -23,19 +23,17 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.config_layers import add_config_arguments
-    from pipeline.configs import EVAL_OPTIONS, EvalStage
+    from pipeline.configs import STAGE_COMMANDS
 
-    add_config_arguments(parser, EvalStage, EVAL_OPTIONS)
+    STAGE_COMMANDS["eval"].add_arguments(parser)
 
 
 def stage_config(args: argparse.Namespace) -> EvalStage:
     """The eval's ``EvalStage``: every option range-checked (``EvalStage``, ``EvalConfig``) before any file is
     read or written."""
-    from pipeline.config_layers import resolve
-    from pipeline.configs import EVAL_OPTIONS, EvalStage, eval_defaults
+    from pipeline.configs import STAGE_COMMANDS
 
-    return resolve(EvalStage, args, EVAL_OPTIONS, eval_defaults)
+    return STAGE_COMMANDS["eval"].from_args(args)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -20,19 +20,17 @@ if TYPE_CHECKING:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.config_layers import add_config_arguments
-    from pipeline.configs import LIFELONG_OPTIONS, LifelongStage
+    from pipeline.configs import STAGE_COMMANDS
 
-    add_config_arguments(parser, LifelongStage, LIFELONG_OPTIONS)
+    STAGE_COMMANDS["lifelong"].add_arguments(parser)
 
 
 def stage_config(args: argparse.Namespace) -> LifelongStage:
     """The run's ``LifelongStage``: the preset, ``--config``, the named options, ``--set``; every value is
     checked here (``LifelongStage``, ``LifelongConfig``, ``IFAConfig``), before anything is read or written."""
-    from pipeline.config_layers import resolve
-    from pipeline.configs import LIFELONG_OPTIONS, LifelongStage, lifelong_preset
+    from pipeline.configs import STAGE_COMMANDS
 
-    return resolve(LifelongStage, args, LIFELONG_OPTIONS, lifelong_preset)
+    return STAGE_COMMANDS["lifelong"].from_args(args)
 
 
 def _log_demo_counts(store: FeatureStore, protocol_count: int | None, preset: str) -> None:

@@ -19,10 +19,9 @@ if TYPE_CHECKING:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.config_layers import add_config_arguments
-    from pipeline.configs import PRETRAIN_OPTIONS, PretrainStage
+    from pipeline.configs import STAGE_COMMANDS
 
-    add_config_arguments(parser, PretrainStage, PRETRAIN_OPTIONS)
+    STAGE_COMMANDS["pretrain"].add_arguments(parser)
 
 
 def stage_config(args: argparse.Namespace) -> PretrainStage:
@@ -30,10 +29,9 @@ def stage_config(args: argparse.Namespace) -> PretrainStage:
     checks are ``PretrainStage``'s and ``PolicyConfig``'s (``train.config.validate``), before anything is
     written."""
     from featurestore.errors import InputError
-    from pipeline.config_layers import resolve
-    from pipeline.configs import PRETRAIN_OPTIONS, PretrainStage, pretrain_preset
+    from pipeline.configs import STAGE_COMMANDS
 
-    stage = resolve(PretrainStage, args, PRETRAIN_OPTIONS, pretrain_preset)
+    stage = STAGE_COMMANDS["pretrain"].from_args(args)
     if args.feature_block is not None and stage.policy.vision.backbone != "efficientnet_lite0":
         raise InputError(f"--feature-block: preset {stage.preset!r} has no EfficientNet backbone")
     return stage

@@ -17,17 +17,15 @@ if TYPE_CHECKING:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.config_layers import add_config_arguments
-    from pipeline.configs import REPORT_OPTIONS, ReportStage
+    from pipeline.configs import STAGE_COMMANDS
 
-    add_config_arguments(parser, ReportStage, REPORT_OPTIONS)
+    STAGE_COMMANDS["report"].add_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
-    from pipeline.config_layers import resolve
-    from pipeline.configs import REPORT_OPTIONS, ReportStage
+    from pipeline.configs import STAGE_COMMANDS
 
-    return run_report(resolve(ReportStage, args, REPORT_OPTIONS))
+    return run_report(STAGE_COMMANDS["report"].from_args(args))
 
 
 def run_report(stage: ReportStage) -> int:
