@@ -22,7 +22,7 @@ from train.config import PolicyConfig
 from train.lifelong.config import LIFELONG_PRESETS, LifelongConfig
 
 SUITE_HELP = "protocol: libero_object, libero_goal, libero_50"
-THREADS_HELP = "torch threads for training (default 1)"
+THREADS_HELP = "torch threads for training (default: 1)"
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ PRETRAIN_OPTIONS = (
     Option("--suite", "suite", SUITE_HELP),
     Option("--preset", "preset", "policy preset: cpu (default), paper, tiny"),
     Option("--tasks", "tasks", "comma list of base task names or positions 0..5 (default: every base task)"),
-    Option("--store", "store", "step store to train from (default RUN/backbone.zarr or RUN/frames.zarr)"),
+    Option("--store", "store", "step store to train from (default: RUN/backbone.zarr or RUN/frames.zarr)"),
     Option("--epochs", f"{_TRAIN}.epochs", "override the preset's epochs"),
     Option("--seed", f"{_TRAIN}.seed", "override the preset's seed"),
     Option("--batch-size", f"{_TRAIN}.batch_size", "override the preset's batch size"),
@@ -91,12 +91,12 @@ PRETRAIN_OPTIONS = (
         "--proprio-noise",
         f"{_TRAIN}.proprio_noise",
         "std (in standard deviations of each dimension) of Gaussian noise on the proprio inputs while training"
-        " (default 0: none)",
+        " (default: 0: none)",
     ),
     Option(
         "--gripper-switch-weight",
         f"{_TRAIN}.gripper_switch_weight",
-        "loss weight of the steps where the demonstrated gripper command flips (default 1: plain mean)",
+        "loss weight of the steps where the demonstrated gripper command flips (default: 1: plain mean)",
     ),
     Option(
         "--gripper-hold-steps",
@@ -112,8 +112,8 @@ PRETRAIN_OPTIONS = (
     Option(
         "--state-inputs",
         "policy.state.inputs",
-        "comma list of the proprio parts the state token reads: joint_states, gripper_states, ee_pos (default"
-        " joint_states,gripper_states; gripper_states alone leaves the arm's joint angles out)",
+        "comma list of the proprio parts the state token reads: joint_states, gripper_states, ee_pos (default: "
+        "joint_states,gripper_states; gripper_states alone leaves the arm's joint angles out)",
     ),
     Option(
         "--feature-block",
@@ -174,7 +174,7 @@ def _lifelong_options() -> tuple[Option, ...]:
         Option("--out", "out", "run directory"),
         Option("--suite", "lifelong.suite", SUITE_HELP),
         Option("--preset", "preset", "optimisation preset: cpu, paper, tiny"),
-        Option("--seed", "lifelong.seed", "seed of the run (default 0)"),
+        Option("--seed", "lifelong.seed", "seed of the run (default: 0)"),
         Option(
             "--data",
             "data",
@@ -190,7 +190,7 @@ def _lifelong_options() -> tuple[Option, ...]:
         Option(
             "--tasks",
             "tasks",
-            "comma-separated LIBERO names of the protocol tasks to keep (default all): base and lifelong tasks "
+            "comma-separated LIBERO names of the protocol tasks to keep (default: all): base and lifelong tasks "
             "left out are dropped, with the stages they leave empty",
         ),
         Option("--stages", "stages", "train only the first N stages (after --tasks)"),
@@ -213,7 +213,7 @@ def _lifelong_options() -> tuple[Option, ...]:
             "lifelong.gripper_hold_weight",
             "loss weight of the held steps (default: the preset's; cpu 3)",
         ),
-        Option("--alpha", "lifelong.ifa.alpha", "IFA margin scale (default per suite: 0.3 / 0.7 / 0.1)"),
+        Option("--alpha", "lifelong.ifa.alpha", "IFA margin scale (default: per suite, 0.3 / 0.7 / 0.1)"),
         Option("--lam", "lifelong.ifa.lam", "IFA loss weight (0.1)"),
         Option("--distance", "lifelong.ifa.distance", "IFA distance between features"),
         Option("--reference", "lifelong.ifa.reference", "IFA reference feature"),
@@ -284,7 +284,7 @@ def _encode_options() -> tuple[Option, ...]:
         Option("--data", "data", "demo directory (DIR/<suite>/<task>_demo.hdf5) or a LeRobot LIBERO dataset"),
         Option("--store", "store", "output store path or URL"),
         Option("--suite", "suite", SUITE_HELP),
-        Option("--tasks", "tasks", "comma list of task names or protocol positions (default all)"),
+        Option("--tasks", "tasks", "comma list of task names or protocol positions (default: all)"),
         Option("--workers", "workers", "worker processes (default: cores; 0 or 1: in this process)"),
         Option(
             "--backbone-store",
@@ -295,8 +295,8 @@ def _encode_options() -> tuple[Option, ...]:
             repeat=True,
         ),
         Option("--scheduler", "scheduler", "dask scheduler address (default: a LocalCluster)"),
-        Option("--batch", "encoder.batch", "frames per encoder call (default 32)"),
-        Option("--torch-threads", "encoder.torch_threads", "torch threads per worker (default 1)"),
+        Option("--batch", "encoder.batch", "frames per encoder call (default: 32)"),
+        Option("--torch-threads", "encoder.torch_threads", "torch threads per worker (default: 1)"),
         *counts,
     )
 
@@ -352,18 +352,18 @@ def _eval_options() -> tuple[Option, ...]:
             " that learned it only (own: the cells FWT reads), or the last stage only (last); records are shared,"
             " so a later --cells all evaluates only what is missing",
         ),
-        Option("--episodes", "eval.episodes", "episodes per task and stage (default 20)"),
-        Option("--workers", "eval.workers", "parallel worker processes (default 1)"),
+        Option("--episodes", "eval.episodes", "episodes per task and stage (default: 20)"),
+        Option("--workers", "eval.workers", "parallel worker processes (default: 1)"),
         Option(
             "--batch",
             "eval.batch",
-            "envs each worker steps in lockstep, with one batched policy forward per step (default 1)",
+            "envs each worker steps in lockstep, with one batched policy forward per step (default: 1)",
         ),
         Option("--scheduler", "scheduler", "dask scheduler address: run the episodes on that cluster"),
         Option(
             "--max-steps",
             "eval.max_steps",
-            "max env steps per episode (default per suite: 280 OBJECT, 300 GOAL, 400 LIBERO-90, 520 LIBERO-10)",
+            "max env steps per episode (default: per suite, 280 OBJECT, 300 GOAL, 400 LIBERO-90, 520 LIBERO-10)",
         ),
         Option("--seed", "eval.seed", "eval seed (per-episode seeds derive from it; default 0)"),
         Option(
@@ -379,7 +379,7 @@ def _eval_options() -> tuple[Option, ...]:
             "lod",
             "render level of detail (default: the one the policy's training frames were rendered at)",
         ),
-        Option("--out", "out", "output directory (default RUN/eval, or CKPT_DIR/eval_<ckpt name>)"),
+        Option("--out", "out", "output directory (default: RUN/eval, or CKPT_DIR/eval_<ckpt name>)"),
     )
 
 
@@ -394,7 +394,7 @@ def demos_defaults(given: dict[str, Any]) -> dict[str, Any]:
 DEMOS_OPTIONS = (
     Option("--suite", "suite", "LIBERO suite: libero_object, libero_goal, ..."),
     Option("--tasks", "tasks", "comma-separated task indices or names, or 'all' (default: all supported)"),
-    Option("--per-task", "per_task", "demos per task (default 20)"),
+    Option("--per-task", "per_task", "demos per task (default: 20)"),
     Option(
         "--per-task-lifelong",
         "per_task_lifelong",
@@ -402,15 +402,15 @@ DEMOS_OPTIONS = (
         "--per-task",
     ),
     Option("--out", "out", "output data directory"),
-    Option("--workers", "workers", "parallel worker processes (default 1)"),
-    Option("--seed", "seed", "base seed of the experts' perturbations (default 0)"),
+    Option("--workers", "workers", "parallel worker processes (default: 1)"),
+    Option("--seed", "seed", "base seed of the experts' perturbations (default: 0)"),
     Option(
         "--init-offset",
         "init_offset",
-        "first fixed init state used (default 20: states 0-19 stay unseen for evaluation)",
+        "first fixed init state used (default: 20: states 0-19 stay unseen for evaluation)",
     ),
     Option("--max-steps", "max_steps", "episode step limit (default: the suite's)"),
-    Option("--multisamples", "env.render.multisamples", "render multisampling (default 0)"),
+    Option("--multisamples", "env.render.multisamples", "render multisampling (default: 0)"),
     Option(
         "--render-lod",
         "env.render.lod",
@@ -425,7 +425,7 @@ DEMOS_OPTIONS = (
     Option(
         "--push-magnitude",
         "push.magnitude",
-        "push speed in action units, 1.0 = 0.05 m per step (default 0.5)",
+        "push speed in action units, 1.0 = 0.05 m per step (default: 0.5)",
     ),
 )
 
@@ -454,7 +454,7 @@ class ReportStage:
 
 REPORT_OPTIONS = (
     Option("runs", "runs", "evaluated lifelong run directories"),
-    Option("--out", "out", "output directory (default ./report)"),
+    Option("--out", "out", "output directory (default: ./report)"),
     Option("--no-umap", "no_umap", "skip the UMAP plot"),
     Option(
         "--umap-run",
@@ -463,8 +463,8 @@ REPORT_OPTIONS = (
     ),
     Option("--umap-stage", "umap_stage", "stage (1-based) whose decoder is used (default: last)"),
     Option("--umap-store", "umap_store", "latent store (default: the store recorded in the run)"),
-    Option("--umap-per-task", "umap_per_task", "windows sampled per task (default 200)"),
-    Option("--seed", "seed", "seed of the UMAP sampling and embedding (default 0)"),
+    Option("--umap-per-task", "umap_per_task", "windows sampled per task (default: 200)"),
+    Option("--seed", "seed", "seed of the UMAP sampling and embedding (default: 0)"),
     Option(
         "--video",
         "video",

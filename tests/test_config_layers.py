@@ -3,6 +3,7 @@ named options' consistency across commands."""
 
 import argparse
 import dataclasses
+import re
 
 import pytest
 
@@ -153,6 +154,8 @@ def test_named_options_are_keys_of_their_tree_and_one_name_each_across_commands(
         for option in options:
             field_type(schema, option.key)  # KeyError for a key that is not in the tree
             assert option.help.strip(), f"{command} {option.flag} has no help"
+            # one style for a stated default: "(default: X)", or "X (default)" in a list of choices
+            assert not re.search(r"\(default [^(]", option.help), f"{command} {option.flag}: say (default: X)"
             if command == "run":  # its keys size several stages at once (demos_per_base_task, ...)
                 continue
             leaf = option.key.rsplit(".", 1)[-1]

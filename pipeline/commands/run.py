@@ -29,17 +29,17 @@ def _options() -> tuple[Option, ...]:
         Option(
             "--algos",
             "algos",
-            f"comma list of lifelong algorithms, of {', '.join(algorithm_names())} (default "
+            f"comma list of lifelong algorithms, of {', '.join(algorithm_names())} (default: "
             f"{','.join(RunConfig.algos)}; er is opt-in: slow)",
         ),
-        Option("--seeds", "seeds", "comma list of seeds (default 0)", parse=comma_ints),
-        Option("--out", "out", "output directory (default runs/<suite>)"),
+        Option("--seeds", "seeds", "comma list of seeds (default: 0)", parse=comma_ints),
+        Option("--out", "out", "output directory (default: runs/<suite>)"),
         Option("--data", "data", "use these demos (e.g. official LIBERO files) instead of generating"),
         Option(
             "--scale",
             "scale",
             "named size of the run, the defaults of --demos-base, --demos-lifelong, --pretrain-epochs, "
-            f"--lifelong-epochs and --episodes: {scales} (default {RunConfig.scale})",
+            f"--lifelong-epochs and --episodes: {scales} (default: {RunConfig.scale})",
         ),
         Option("--demos-base", "demos_per_base_task", "generated demos per base task (default: the scale's)"),
         Option(
@@ -54,7 +54,7 @@ def _options() -> tuple[Option, ...]:
             "tasks to generate demos for: comma-separated indices or names, or 'all' (default); pretraining "
             "uses the base tasks among them",
         ),
-        Option("--workers", "workers", "stages run side by side, and the cores they share (default 2)"),
+        Option("--workers", "workers", "stages run side by side, and the cores they share (default: 2)"),
         Option(
             "--episodes",
             "episodes",
@@ -65,7 +65,7 @@ def _options() -> tuple[Option, ...]:
             "clip",
             "CLIP model (local directory or cached hub id) for --preset paper; never downloads",
         ),
-        Option("--max-steps", "max_steps", "eval episode step limit (default per suite)"),
+        Option("--max-steps", "max_steps", "eval episode step limit (default: per suite)"),
         Option(
             "--pretrain-epochs",
             "pretrain_epochs",
