@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from pipeline.demos.generate import DemoGenConfig
@@ -33,12 +33,16 @@ def stage_config(args: argparse.Namespace) -> DemoGenConfig:
 
 
 def main(args: argparse.Namespace) -> int:
-    return run_demos(stage_config(args))
+    summary = run_demos(stage_config(args))
+    bad = [
+        n for n, e in summary["tasks"].items() if e["status"] != "done" and not e["status"].startswith("skip")
+    ]
+    return 1 if bad else 0
 
 
-def run_demos(cfg: DemoGenConfig) -> int:
-    """Generate (or complete) ``cfg``'s demo files and print a line per task; the resolved config is in
-    OUT/<suite>/demos_summary.json (``config``), and in every file's generation record."""
+def run_demos(cfg: DemoGenConfig) -> dict[str, Any]:
+    """Generate (or complete) ``cfg``'s demo files, print a line per task and return the summary; the resolved
+    config is in OUT/<suite>/demos_summary.json (``config``), and in every file's generation record."""
     from pipeline.demos.generate import generate_demos
 
     summary = generate_demos(cfg)
@@ -49,9 +53,4 @@ def run_demos(cfg: DemoGenConfig) -> int:
     ]
     print("\n".join(rows))
     print(json.dumps(summary["run"]))
-    bad = [
-        n
-        for n, e in summary["tasks"].items()
-        if e["status"] not in ("done",) and not e["status"].startswith("skip")
-    ]
-    return 1 if bad else 0
+    return summary

@@ -15,6 +15,7 @@ import argparse
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from featurestore.store import FeatureStore
     from pipeline.encode import EncodeConfig
 
 
@@ -33,12 +34,13 @@ def stage_config(args: argparse.Namespace) -> EncodeConfig:
 
 
 def main(args: argparse.Namespace) -> int:
-    return run_encode_stage(stage_config(args))
+    run_encode_stage(stage_config(args))
+    return 0
 
 
-def run_encode_stage(config: EncodeConfig) -> int:
-    """Encode the job (resumable) and print the store's size; the config is recorded in the store's
-    ``encode`` attribute (``pipeline store info`` shows it)."""
+def run_encode_stage(config: EncodeConfig) -> FeatureStore:
+    """Encode the job (resumable), print the store's size and return it; the config is recorded in the
+    store's ``encode`` attribute (``pipeline store info`` shows it)."""
     from featurestore.verify import summary
     from pipeline.encode import run_encode
 
@@ -48,4 +50,4 @@ def run_encode_stage(config: EncodeConfig) -> int:
         f"{config.store}: {info['episodes']} episodes, {info['steps']} steps, "
         f"{info['stored_bytes_per_step']:.0f} stored bytes/step, {info['total_stored_bytes'] / 2**20:.1f} MiB"
     )
-    return 0
+    return store

@@ -37,12 +37,14 @@ def stage_config(args: argparse.Namespace) -> EvalStage:
 
 
 def main(args: argparse.Namespace) -> int:
-    return run_eval(stage_config(args))
+    run_eval(stage_config(args))
+    return 0
 
 
-def run_eval(stage: EvalStage) -> int:
-    """Roll out ``stage``'s episodes (resuming from the records already written) and write the results; the
-    resolved config is written to OUT/config.yaml (the eval's own settings also to eval_config.json)."""
+def run_eval(stage: EvalStage) -> Path:
+    """Roll out ``stage``'s episodes (resuming from the records already written), write the results and return
+    their directory; the resolved config is written to OUT/config.yaml (the eval's own settings also to
+    eval_config.json)."""
     from eval.plan import check_settings, checkpoint_plan, run_plan
     from eval.workers import run_episodes
     from featurestore.errors import InputError
@@ -76,7 +78,7 @@ def run_eval(stage: EvalStage) -> int:
     summary = plan.write_results(records)
     write_config(stage, Path(plan.out) / CONFIG_FILE)
     _print(summary)
-    return 0
+    return Path(plan.out)
 
 
 def _render_lod(stage: EvalStage) -> str:

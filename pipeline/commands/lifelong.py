@@ -12,6 +12,7 @@ with the same arguments.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -57,14 +58,13 @@ def _log_demo_counts(store: FeatureStore, protocol_count: int | None, preset: st
 
 
 def main(args: argparse.Namespace) -> int:
-    return run_lifelong(stage_config(args))
+    run_lifelong(stage_config(args))
+    return 0
 
 
-def run_lifelong(stage: LifelongStage) -> int:
-    """Train ``stage``'s lifelong run; its resolved config is written to OUT/config.yaml once the trainer has
-    accepted the run directory."""
-    from pathlib import Path
-
+def run_lifelong(stage: LifelongStage) -> Path:
+    """Train ``stage``'s lifelong run (resumable) and return its run directory; the resolved config is written
+    to OUT/config.yaml when the run has finished."""
     import torch
 
     from featurestore.errors import InputError
@@ -128,4 +128,4 @@ def run_lifelong(stage: LifelongStage) -> int:
             f"{last.parameters.get('frozen', 0):,} frozen)"
         )
     print(f"run directory: {stage.out} (settings: {CONFIG_FILE}, which --config reads back)")
-    return 0
+    return Path(stage.out)

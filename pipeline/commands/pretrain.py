@@ -38,12 +38,13 @@ def stage_config(args: argparse.Namespace) -> PretrainStage:
 
 
 def main(args: argparse.Namespace) -> int:
-    return run_pretrain(stage_config(args))
+    run_pretrain(stage_config(args))
+    return 0
 
 
-def run_pretrain(stage: PretrainStage) -> int:
+def run_pretrain(stage: PretrainStage) -> Path:
     """Encode ``stage``'s base-task demos into its step store (resumable) and pretrain the policy on them;
-    the resolved config is written to OUT/config.yaml when pretraining ends."""
+    returns the checkpoint. The resolved config is written to OUT/config.yaml when pretraining ends."""
     import logging
 
     import torch
@@ -102,7 +103,7 @@ def run_pretrain(stage: PretrainStage) -> int:
         f"{result.checkpoint}: {len(result.epoch_losses)} epochs, final mean NLL {result.epoch_losses[-1]:.4f}, "
         f"training wall time {result.wall_s:.0f} s; loss curve {out / 'loss.png'}; settings {out / CONFIG_FILE}"
     )
-    return 0
+    return result.checkpoint
 
 
 def default_step_store(out: Path, frozen_backbone: bool) -> Path:

@@ -10,6 +10,7 @@ stages; --no-umap to skip).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -25,14 +26,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from pipeline.configs import STAGE_COMMANDS
 
-    return run_report(STAGE_COMMANDS["report"].from_args(args))
+    run_report(STAGE_COMMANDS["report"].from_args(args))
+    return 0
 
 
-def run_report(stage: ReportStage) -> int:
+def run_report(stage: ReportStage) -> Path:
     """Write the report of ``stage.runs`` to ``stage.out`` (report.md, JSON, PNGs, tables) and its resolved
-    config to OUT/config.yaml."""
-    from pathlib import Path
-
+    config to OUT/config.yaml; returns report.md's path."""
     from eval.report import write_report
     from pipeline.config_layers import CONFIG_FILE, write_config
 
@@ -51,7 +51,7 @@ def run_report(stage: ReportStage) -> int:
     write_config(stage, Path(stage.out) / CONFIG_FILE)
     print(doc["table_markdown"])
     print(f"\nreport written to {Path(stage.out) / 'report.md'}")
-    return 0
+    return Path(stage.out) / "report.md"
 
 
 def _first_frozen_front_run(runs: list[str]) -> str | None:
