@@ -86,6 +86,15 @@ def _without_none(hint: Any) -> Any:
     return hint
 
 
+def _dotted_keys(layer: dict[str, Any], prefix: str = "") -> set[str]:
+    keys = set()
+    for key, value in layer.items():
+        keys.add(prefix + key)
+        if isinstance(value, dict):
+            keys |= _dotted_keys(value, f"{prefix}{key}.")
+    return keys
+
+
 def _required(schema: type, key: str) -> bool:
     """Whether the dotted ``key`` is a field without a default (in a dataclass that has one itself)."""
     *parents, leaf = key.split(".")
@@ -94,9 +103,16 @@ def _required(schema: type, key: str) -> bool:
     return found.default is dataclasses.MISSING and found.default_factory is dataclasses.MISSING
 
 
-def add_config_arguments(parser: argparse.ArgumentParser, schema: type, options: Sequence[Option]) -> None:
+def add_config_arguments(
+    parser: argparse.ArgumentParser,
+    schema: type,
+    options: Sequence[Option],
+    base: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+) -> None:
     """``--config``, ``--set`` and the named ``options`` of ``schema``, each typed from its field. A named
-    option defaults to None (not given: the layers below it decide)."""
+    option defaults to None (not given: the layers below it decide); one whose key has no default, in the
+    schema or in ``base`` (the bottom layer, ``resolve``), says it is required."""
+    filled = _dotted_keys(base({})) if base is not None else set()
     parser.add_argument(
         "--config",
         metavar="FILE",
@@ -114,7 +130,9 @@ def add_config_arguments(parser: argparse.ArgumentParser, schema: type, options:
     for option in options:
         hint = field_type(schema, option.key)
         text = option.help + (
-            " (required: here, in --config or with --set)" if _required(schema, option.key) else ""
+            " (required: here, in --config or with --set)"
+            if option.key not in filled and _required(schema, option.key)
+            else ""
         )
         if hint is bool:
             parser.add_argument(option.flag, action="store_true", default=None, help=text)

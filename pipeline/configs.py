@@ -485,7 +485,7 @@ class StageCommand:
 
     def add_arguments(self, parser: Any) -> None:
         """The command's ``--config``, ``--set`` and named options."""
-        add_config_arguments(parser, self.schema, self.options)
+        add_config_arguments(parser, self.schema, self.options, self.defaults)
 
     def from_args(self, args: Any) -> Any:
         """The stage config the parsed command line describes (``pipeline.config_layers.resolve``)."""
