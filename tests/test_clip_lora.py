@@ -127,7 +127,8 @@ def test_clip_lora_trains_only_lora_and_the_trainable_modules(clip_dir, tmp_path
 
 def test_tiny_tokenizer_is_refused(clip_dir):
     config = _config(clip_dir)
-    config.language.min_vocab_size = 1000  # the default: a 514-entry vocab is not a real CLIP tokenizer
+    # the default: a 514-entry vocab is not a real CLIP tokenizer
+    config = dataclasses.replace(config, language=dataclasses.replace(config.language, min_vocab_size=1000))
     with pytest.raises(InputError, match="tokenizer has only 514 entries"):
         Policy(config)
 
