@@ -1,8 +1,11 @@
-"""The config trees of the training stages and their named command-line options (``pipeline.config_layers``).
+"""The config trees of the stage commands and their named command-line options (``pipeline.config_layers``).
 
-Each stage is a frozen dataclass: where its inputs and outputs are, what it may use of the machine, and the
-domain config it runs (``PolicyConfig`` for pretraining, ``LifelongConfig`` for the lifelong stages). A named
-option is a shorthand for one key of the tree; every key can also be set with ``--set`` or in ``--config``.
+Each command's tree is a frozen dataclass: where its inputs and outputs are, what it may use of the machine,
+and the domain config it runs (``DemoGenConfig``; ``PolicyConfig`` inside ``PretrainStage``; ``EncodeConfig``;
+``LifelongConfig`` inside ``LifelongStage``; ``EvalConfig`` inside ``EvalStage``; ``ReportStage``).
+``STAGE_COMMANDS`` maps each command to its tree, options and bottom layer: the CLI resolves a command line
+with it, `pipeline run` builds each stage's tree with it. A named option is a shorthand for one key of the
+tree; every key can also be set with ``--set`` or in ``--config`` (docs/configuration.md).
 """
 
 from __future__ import annotations
