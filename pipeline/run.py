@@ -11,7 +11,9 @@ refused, except for other algorithms or seeds, which only add runs.
 
 from __future__ import annotations
 
+import argparse
 import copy
+import functools
 import json
 import logging
 from collections.abc import Callable
@@ -361,16 +363,23 @@ def _recorded_work(done: dict[str, Any], stage: PlannedStage) -> dict[str, Any] 
     config tree, the tree its argv resolves to (None where it no longer resolves: run it again)."""
     if "config" in done:
         return _work(done["config"])
-    from pipeline.cli import build_parser
     from pipeline.configs import STAGE_COMMANDS
 
     argv = done.get("argv") or []
     if not argv or argv[0] != stage.command:
         return None
     try:
-        return _work(to_dict(STAGE_COMMANDS[stage.command].from_args(build_parser().parse_args(argv))))
+        return _work(to_dict(STAGE_COMMANDS[stage.command].from_args(_cli_parser().parse_args(argv))))
     except (InputError, SystemExit):
         return None
+
+
+@functools.cache
+def _cli_parser() -> argparse.ArgumentParser:
+    """`pipeline`'s parser, built once for every legacy stage a run compares (~40 ms each build)."""
+    from pipeline.cli import build_parser
+
+    return build_parser()
 
 
 def _names(refs: tuple[TaskRef, ...]) -> list[str]:
@@ -472,8 +481,7 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
             )
         else:
             # the stage's command reads its whole tree from OUT/configs (written now: the plan is accepted)
-            path = out / "configs" / log_name(stage.name).removesuffix(".log")
-            path = path.with_suffix(".yaml")
+            path = (out / "configs" / log_name(stage.name)).with_suffix(".yaml")
             write_config(stage.config, path)
             todo.append(Stage(stage.name, [stage.command, "--config", str(path)], stage.after))
 

@@ -11,6 +11,7 @@ import sys
 from typing import Any
 
 from pipeline.config_layers import Option, add_config_arguments, comma_ints, resolve
+from pipeline.configs import SUITE_HELP
 from pipeline.run import RUN_SCALES, RunConfig, run_pipeline
 from pipeline.stage_runner import StageFailed
 from train.lifelong.algorithms import algorithm_names
@@ -24,7 +25,7 @@ def _options() -> tuple[Option, ...]:
         for name, s in RUN_SCALES.items()
     )
     return (
-        Option("--suite", "suite", "protocol: libero_object, libero_goal, libero_50"),
+        Option("--suite", "suite", SUITE_HELP),
         Option("--preset", "preset", "cpu (default, this machine) or paper (GPU, official data)"),
         Option(
             "--algos",
