@@ -68,9 +68,9 @@ def run_pretrain(stage: PretrainStage) -> Path:
         raise InputError(
             f"{out / CHECKPOINT_NAME} exists: pass --resume to continue it or choose another --out"
         )
-    store_path = stage.store or str(default_step_store(out, config.vision.frozen))
     # A frozen backbone's features are cached once; a LoRA backbone changes in every step, so its frames are.
     frozen = config.vision.frozen
+    store_path = stage.store or str(default_step_store(out, frozen))
     run_encode(
         EncodeConfig(
             EncoderSpec(
