@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from train.config import SCHEDULES
 from train.schedules import warmup_schedule
 
 
@@ -55,3 +56,14 @@ def test_unknown_schedule_is_refused() -> None:
     optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
     with pytest.raises(ValueError, match="step"):
         warmup_schedule(optimizer, "step", 0, 10)
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+def test_every_configurable_schedule_builds(schedule: str) -> None:
+    """Every value ``TrainConfig.schedule`` accepts maps to a transformers scheduler."""
+    assert len(_rates(schedule, warmup=2, total=6, steps=6)) == 6
+
+
+def test_unknown_schedule_names_the_choices() -> None:
+    with pytest.raises(ValueError, match="unknown learning-rate schedule 'step'.*cosine"):
+        warmup_schedule(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0), "step", 0, 4)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, get_args
 
 from featurestore.errors import InputError
 from featurestore.persist import from_dict
@@ -17,8 +17,11 @@ from featurestore.persist import from_dict
 BACKBONES = ("efficientnet_lite0", "clip")
 LANGUAGE_ENCODERS = ("minilm", "clip")
 ORIENTATIONS = ("flip_vertical", "rotate_180", "none")
-SCHEDULES = ("linear", "cosine", "constant")
-LOSS_STEPS = ("last", "all")
+Schedule = Literal["linear", "cosine", "constant"]
+SCHEDULES: tuple[str, ...] = get_args(Schedule)
+# Which steps of a window the BC loss covers; one type for pretraining and the lifelong stages.
+LossSteps = Literal["last", "all"]
+LOSS_STEPS: tuple[str, ...] = get_args(LossSteps)
 
 
 @dataclass(frozen=True)
@@ -145,14 +148,14 @@ class TrainConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     warmup_steps: int = 200
-    schedule: str = "cosine"
+    schedule: Schedule = "cosine"
     grad_clip: float = 100.0
     seed: int = 0
     # At most this many windows per epoch (0 = every window once).
     max_windows_per_epoch: int = 0
     # Which steps of a window the BC loss covers: the last (the acting position) or every step, each from its
     # causal prefix (LIBERO's BC-Transformer loss; L targets per window at the same decoder cost).
-    loss_steps: str = "all"
+    loss_steps: LossSteps = "all"
     # Std of Gaussian noise added to each standardised proprio input while pretraining (0 = none): a policy
     # that can read the step of a trajectory off the arm's joints need not look; noise makes it look.
     proprio_noise: float = 0.0

@@ -7,6 +7,8 @@ from __future__ import annotations
 import torch
 from transformers import get_scheduler
 
+from train.config import SCHEDULES
+
 #: ``TrainConfig.schedule`` -> transformers' scheduler name.
 _TRANSFORMERS_NAMES = {"linear": "linear", "cosine": "cosine", "constant": "constant_with_warmup"}
 
@@ -16,9 +18,7 @@ def warmup_schedule(
 ) -> torch.optim.lr_scheduler.LRScheduler:
     """``warmup_steps`` of linear warm-up, then ``schedule`` over the rest of ``total_steps`` optimizer steps."""
     if schedule not in _TRANSFORMERS_NAMES:
-        raise ValueError(
-            f"unknown learning-rate schedule {schedule!r}; choose from {sorted(_TRANSFORMERS_NAMES)}"
-        )
+        raise ValueError(f"unknown learning-rate schedule {schedule!r}; choose from {SCHEDULES}")
     return get_scheduler(
         _TRANSFORMERS_NAMES[schedule],
         optimizer,

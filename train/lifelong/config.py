@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from featurestore.errors import require
+from train.config import LOSS_STEPS, LossSteps
 from train.protocols import get_protocol
 
 # Paper, supplementary "Influence of the Angular Scaling Parameter": best alpha per suite.
@@ -64,7 +65,7 @@ class LifelongConfig:
     # BC targets of a current-task window: its last step, or every step from its causal prefix (as in
     # pretraining). A replayed window is always supervised at its stored (last) step only: the buffer holds one
     # action per stored step.
-    loss_steps: Literal["last", "all"] = "all"
+    loss_steps: LossSteps = "all"
     # Pretraining's grasp-decision augmentation (``train.gripper_hold``) on the current tasks' windows: for
     # 0..N steps after each gripper flip the state token sees the fingers held at the flip, and those steps
     # weigh ``gripper_hold_weight``. 0 = plain BC (the paper's loss). Replayed windows stay as stored.
@@ -80,7 +81,7 @@ class LifelongConfig:
         require(self.batch_size >= 1, "--batch-size", ">= 1", self.batch_size)
         require(self.lr > 0, "--lr", "> 0", self.lr)
         require(0.0 < self.replay_probability <= 1.0, "--replay-p", "in (0, 1]", self.replay_probability)
-        require(self.loss_steps in ("last", "all"), "--loss-steps", "last or all", self.loss_steps)
+        require(self.loss_steps in LOSS_STEPS, "--loss-steps", " or ".join(LOSS_STEPS), self.loss_steps)
         require(self.gripper_hold_steps >= 0, "--gripper-hold-steps", ">= 0", self.gripper_hold_steps)
         require(self.gripper_hold_weight > 0, "--gripper-hold-weight", "> 0", self.gripper_hold_weight)
         require(self.weight_decay >= 0, "lifelong weight_decay", ">= 0", self.weight_decay)
