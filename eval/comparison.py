@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from eval.claims import CLAIMS, PAPER_TABLE1, judge, resolution_text
-from eval.labels import suite_title
+from eval.labels import in_suite_order, suite_title
 from eval.metrics import stage_of_task_from_stages
 from eval.stats import DRAWS, Difference, RunCounts, method_interval, metric_weights, paired_difference
 from eval.tables import run_dataset
@@ -145,7 +145,8 @@ def comparison_doc(results: list[RunResult], draws: int = DRAWS) -> dict[str, An
     groups = method_groups(results)
     diffs = differences(groups, draws)
     pairs, verdicts = [], []
-    for suite, by_metric in diffs.items():
+    for suite in in_suite_order(set(diffs)):
+        by_metric = diffs[suite]
         for a, b in PAIRS:
             found = {m: by_metric[m][(a, b)] for m in METRICS if (a, b) in by_metric.get(m, {})}
             if found:
@@ -178,7 +179,7 @@ def comparison_doc(results: list[RunResult], draws: int = DRAWS) -> dict[str, An
                     },
                 }
             )
-    suites = sorted({s for _, s in groups})
+    suites = in_suite_order({s for _, s in groups})
     return {
         "intervals": intervals(groups, draws),
         "pairs": pairs,
@@ -238,7 +239,7 @@ def comparison_markdown(doc: dict[str, Any], costs: list[dict[str, Any]], algo_o
     lines: list[str] = []
     table = doc["intervals"]
     if table:
-        suites = sorted({s for cells in table.values() for s in cells})
+        suites = in_suite_order({s for cells in table.values() for s in cells})
         header = ["Method"] + [f"{suite_title(s)} {m.upper()}" for s in suites for m in METRICS]
         lines += [
             "## 95% intervals",
@@ -320,7 +321,10 @@ def comparison_markdown(doc: dict[str, Any], costs: list[dict[str, Any]], algo_o
             "|---|---|---:|---:|---:|---:|---:|---:|",
         ]
         order = {a: k for k, a in enumerate(algo_order)}
-        for c in sorted(costs, key=lambda c: (c["suite"], order.get(c["algo"], len(order)), c["algo"])):
+        suite_rank = {s: k for k, s in enumerate(in_suite_order({c["suite"] for c in costs}))}
+        for c in sorted(
+            costs, key=lambda c: (suite_rank[c["suite"]], order.get(c["algo"], len(order)), c["algo"])
+        ):
             per_episode = f"{c['eval_s'] / c['episodes']:.1f}" if c["episodes"] else "n/a"
             buffer = "n/a" if c["buffer_bytes"] is None else f"{c['buffer_bytes'] / 2**20:.1f}"
             lines.append(

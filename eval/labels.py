@@ -8,6 +8,20 @@ from collections.abc import Sequence
 SUITE_TITLES = {"libero_object": "LIBERO-OBJECT", "libero_goal": "LIBERO-GOAL", "libero_50": "LIBERO-50"}
 
 
+#: Column order of the tables (the paper's), then any other suite alphabetically.
+SUITE_ORDER = ("libero_object", "libero_goal", "libero_50")
+
+
+def ordered(values: set[str], order: tuple[str, ...]) -> list[str]:
+    """``values`` in ``order``, then any others alphabetically."""
+    return [v for v in order if v in values] + sorted(values - set(order))
+
+
+def in_suite_order(suites: set[str]) -> list[str]:
+    """``suites`` in the paper's column order (``SUITE_ORDER``), then any others alphabetically."""
+    return ordered(suites, SUITE_ORDER)
+
+
 def suite_title(suite: str) -> str:
     """The paper's name of a protocol (``libero_object`` -> ``LIBERO-OBJECT``); other names as given."""
     return SUITE_TITLES.get(suite, suite)

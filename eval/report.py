@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from eval.comparison import comparison_doc, comparison_markdown, complete_runs_by_method, cost_rows
-from eval.labels import short_task_names, suite_title, wrapped
+from eval.labels import in_suite_order, ordered, short_task_names, suite_title, wrapped
 from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
 from eval.tables import (
     RUN_TABLES,
@@ -36,8 +36,6 @@ from featurestore.persist import atomic_path, save_figure_png, write_json_atomic
 
 log = logging.getLogger(__name__)
 
-#: Column order of the table (the paper's), then any other suite alphabetically.
-SUITE_ORDER = ("libero_object", "libero_goal", "libero_50")
 #: Row order of the table: the paper's Table 1 rows, the multitask reference, the frozen-front ablations, then any other alphabetically.
 ALGO_ORDER = ("sequential", "er", "mlr", "mlr_ifa", "multitask", "sequential_frozen", "er_frozen")
 METRICS = (("fwt", "FWT ↑"), ("nbt", "NBT ↓"), ("auc", "AUC ↑"))
@@ -152,10 +150,6 @@ def results_from_tables(runs: list[Path]) -> list[RunResult]:
     return results
 
 
-def _ordered(values: set[str], order: tuple[str, ...]) -> list[str]:
-    return [v for v in order if v in values] + sorted(values - set(order))
-
-
 def aggregate(results: list[RunResult]) -> dict[str, dict[str, dict[str, dict[str, float | int | None]]]]:
     """``table[algo][suite][metric] = {"mean", "std", "n", "seeds"}`` in percent over the complete runs."""
     groups = complete_runs_by_method(results)
@@ -180,8 +174,8 @@ def aggregate(results: list[RunResult]) -> dict[str, dict[str, dict[str, dict[st
 
 def table_markdown(table: dict[str, Any]) -> str:
     """The paper's Table 1 layout: one row per algorithm; per suite FWT, NBT, AUC as mean ± std (n seeds)."""
-    suites = _ordered({s for cells in table.values() for s in cells}, SUITE_ORDER)
-    algos = _ordered(set(table), ALGO_ORDER)
+    suites = in_suite_order({s for cells in table.values() for s in cells})
+    algos = ordered(set(table), ALGO_ORDER)
     header = ["Method"] + [f"{suite_title(s)} {name}" for s in suites for _, name in METRICS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for algo in algos:
@@ -201,7 +195,7 @@ def protocol_coverage(results: list[RunResult]) -> dict[str, dict[str, Any]]:
     from train.protocols import get_protocol, task_name
 
     coverage = {}
-    for suite in _ordered({r.suite for r in results}, SUITE_ORDER):
+    for suite in in_suite_order({r.suite for r in results}):
         protocol = [task_name(ref) for ref in get_protocol(suite).lifelong]
         evaluated = {t for r in results if r.suite == suite for t in r.tasks}
         missing = [t for t in protocol if t not in evaluated]
@@ -281,8 +275,8 @@ def mean_matrices(results: list[RunResult]) -> dict[tuple[str, str], tuple[np.nd
     """(algorithm, suite) -> (success matrix in percent averaged over its complete runs, number of runs), in the
     table's order; cells no run evaluated stay NaN."""
     groups = complete_runs_by_method(results)
-    suites = _ordered({suite for _, suite in groups}, SUITE_ORDER)
-    algos = _ordered({algo for algo, _ in groups}, ALGO_ORDER)
+    suites = in_suite_order({suite for _, suite in groups})
+    algos = ordered({algo for algo, _ in groups}, ALGO_ORDER)
     keys = [(algo, suite) for suite in suites for algo in algos if (algo, suite) in groups]
     return {k: (_nanmean([_matrix_percent(r.r) for r in groups[k]]), len(groups[k])) for k in keys}
 
@@ -325,7 +319,7 @@ def plot_lifelong_losses(runs: list[Path], path: Path) -> Path | None:
     by_run: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
         by_run[row["algo"], row["run"], row["seed"]].append(row)
-    algos = _ordered({algo for algo, _, _ in by_run}, ALGO_ORDER)
+    algos = ordered({algo for algo, _, _ in by_run}, ALGO_ORDER)
     colours = {algo: plt.get_cmap("tab10")(k % 10) for k, algo in enumerate(algos)}
     has_ifa = any(r["ifa_loss"] is not None for r in rows)
     fig, axes = plt.subplots(
@@ -445,7 +439,7 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
     ]
     if doc["coverage"]:
         parts += [*coverage_markdown(doc["coverage"]), ""]
-    algos = _ordered({r.algo for r in results}, ALGO_ORDER)
+    algos = ordered({r.algo for r in results}, ALGO_ORDER)
     parts += comparison_markdown(doc["comparison"], doc["cost"], algos)
     if doc["mean_heatmap"]:
         parts += [

@@ -16,9 +16,9 @@ TASKS = ["butter", "milk", "pudding", "juice"]
 EPISODES = 10
 
 
-def _write_run(root: Path, algo: str, seed: int, own: int, kept: int) -> Path:
-    """A LIBERO-OBJECT run whose every task scores ``own`` of 10 at its stage and ``kept`` of 10 later."""
-    run = root / f"{algo}_seed{seed}"
+def _write_run(root: Path, algo: str, seed: int, own: int, kept: int, suite: str = "libero_object") -> Path:
+    """A run of ``suite`` whose every task scores ``own`` of 10 at its stage and ``kept`` of 10 later."""
+    run = root / suite / f"{algo}_seed{seed}"
     (run / "eval").mkdir(parents=True)
     r = [[None if j > i else (own if j == i else kept) / EPISODES for j in range(4)] for i in range(4)]
     doc = {
@@ -26,7 +26,7 @@ def _write_run(root: Path, algo: str, seed: int, own: int, kept: int) -> Path:
         "tasks": TASKS,
         "stages": [[0], [1], [2], [3]],
         "algo": algo,
-        "suite": "libero_object",
+        "suite": suite,
         "seed": seed,
         "episodes": {f"{i}/{t}": EPISODES for i in range(4) for j, t in enumerate(TASKS) if j <= i},
     }
@@ -82,6 +82,21 @@ def test_comparison_judges_the_papers_claims(runs):
 def test_claims_need_every_method_they_compare():
     claim = next(c for c in CLAIMS if c.key == "ifa_lowest_nbt")
     assert judge(claim, {}) is None
+
+
+def test_two_suites_come_in_the_papers_order(runs, tmp_path):
+    """LIBERO-OBJECT before LIBERO-GOAL in every section, as in the Table-1 layout, whatever the run order."""
+    goal = [_write_run(tmp_path, algo, 0, own=8, kept=6, suite="libero_goal") for algo in ("mlr", "mlr_ifa")]
+    out = tmp_path / "report"
+    doc = write_report(goal + runs, out)
+    comparison = doc["comparison"]
+    assert [p["suite"] for p in comparison["pairs"]][0] == "libero_object"
+    assert [v["suite"] for v in comparison["verdicts"]][-1] == "libero_goal"
+    assert list(comparison["paper_table1"]) == ["libero_object", "libero_goal"]
+    intervals_header = next(
+        line for line in (out / "report.md").read_text().splitlines() if "GOAL FWT |" in line
+    )
+    assert intervals_header.index("LIBERO-OBJECT") < intervals_header.index("LIBERO-GOAL")
 
 
 def test_report_has_intervals_claims_and_costs(runs, tmp_path):
