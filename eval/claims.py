@@ -128,16 +128,14 @@ def resolution_text(claim: Claim, comparison: Comparison) -> str:
     r = d.resolution(threshold(claim))
     if r is None:
         return "the observed difference is at the threshold: no sample size resolves it"
+    seeds = f"~{r.seeds} seeds at {d.episodes_per_cell} episodes per cell"
     episodes = (
-        f"{r.episodes} episodes per cell at {len(d.seeds)} seed{'s' * (len(d.seeds) > 1)}"
+        f", or {r.episodes} episodes per cell at {len(d.seeds)} seed{'s' * (len(d.seeds) > 1)}"
         if r.episodes is not None
-        else "no episode count at these seeds (the seed-to-seed spread dominates)"
+        else "; more episodes at these seeds would not (the seed-to-seed spread dominates)"
     )
     toward = "confirmed" if comparison.advantage[0] > -claim.margin else "refuted"
     caveat = (
         "; one seed measures no seed-to-seed spread, so these are lower bounds" if len(d.seeds) == 1 else ""
     )
-    return (
-        f"~{r.seeds} seeds at {d.episodes_per_cell} episodes per cell, or {episodes} (the observed difference "
-        f"points to {toward}{caveat})"
-    )
+    return f"{seeds}{episodes}; the observed difference points to {toward}{caveat}"
