@@ -23,6 +23,7 @@ import numpy as np
 from eval.comparison import comparison_doc, comparison_markdown, complete_runs_by_method, cost_rows
 from eval.labels import in_suite_order, ordered, short_task_names, suite_title, wrapped
 from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
+from eval.seed_tables import seed_tables_markdown
 from eval.tables import (
     RUN_TABLES,
     RunKey,
@@ -448,6 +449,7 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
             f"![mean success matrices]({doc['mean_heatmap']})",
             "",
         ]
+    parts += ["## Every seed side by side", "", *seed_tables_markdown(results, ALGO_ORDER)]
     parts += [
         "## Success matrices",
         "",
