@@ -273,7 +273,9 @@ _INTERRUPTED = textwrap.dedent(
 @pytest.mark.sim
 def test_interrupted_eval_resumes_without_rerunning(tmp_path):
     """SIGKILL a 2-worker eval after its first records, re-run on dask: only the missing episodes run."""
-    out, total = tmp_path / "eval", 6
+    # 3-step episodes take ~0.15 s: 30 of them keep the run going ~2 s after its first records, room to kill
+    # it mid-way even when this poll loop is slowed by a loaded machine
+    out, total = tmp_path / "eval", 30
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen(
         [sys.executable, "-c", _INTERRUPTED, str(out), str(total), TASK0, "2"],
@@ -284,7 +286,7 @@ def test_interrupted_eval_resumes_without_rerunning(tmp_path):
     log = EpisodeLog(out / "episodes.jsonl")
     deadline = time.monotonic() + 400  # generous: worker start-up is slow on a loaded 2-core machine
     while time.monotonic() < deadline and proc.poll() is None and len(log.read()) < 2:
-        time.sleep(0.2)
+        time.sleep(0.05)
     still_running = proc.poll() is None
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
