@@ -30,8 +30,7 @@ def task_nll(store: FeatureStore, back: torch.nn.Module, window: int, task: str,
         H = torch.from_numpy(store.read_windows("latents", chunk, window).astype(np.float32))
         actions = torch.from_numpy(store.read("actions", chunk).astype(np.float32))
         with torch.inference_mode():
-            loss, _ = back.bc_loss(H, actions)
-        total += float(loss) * len(chunk)
+            total += float(back.nll(H, actions)) * len(chunk)
     return total / len(steps)
 
 

@@ -7,12 +7,11 @@ from __future__ import annotations
 from collections import defaultdict
 from typing import TYPE_CHECKING
 
+from eval.comparison import METRICS
 from eval.labels import in_suite_order, ordered, short_task_names, suite_title
 
 if TYPE_CHECKING:
     from eval.report import RunResult
-
-METRIC_KEYS = ("fwt", "nbt", "auc")
 
 
 def _by_suite_and_method(
@@ -94,4 +93,4 @@ def _metrics_cell(res: RunResult | None) -> str:
         return "n/a"
     if res.metrics is None:
         return "incomplete"
-    return " / ".join("n/a" if res.metrics[k] is None else f"{100 * res.metrics[k]:.1f}" for k in METRIC_KEYS)
+    return " / ".join("n/a" if res.metrics[k] is None else f"{100 * res.metrics[k]:.1f}" for k in METRICS)

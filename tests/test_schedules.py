@@ -54,7 +54,7 @@ def test_resumes_from_state_dict() -> None:
 
 def test_unknown_schedule_is_refused() -> None:
     optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
-    with pytest.raises(ValueError, match="step"):
+    with pytest.raises(ValueError, match="unknown learning-rate schedule 'step'.*cosine"):
         warmup_schedule(optimizer, "step", 0, 10)
 
 
@@ -62,8 +62,3 @@ def test_unknown_schedule_is_refused() -> None:
 def test_every_configurable_schedule_builds(schedule: str) -> None:
     """Every value ``TrainConfig.schedule`` accepts maps to a transformers scheduler."""
     assert len(_rates(schedule, warmup=2, total=6, steps=6)) == 6
-
-
-def test_unknown_schedule_names_the_choices() -> None:
-    with pytest.raises(ValueError, match="unknown learning-rate schedule 'step'.*cosine"):
-        warmup_schedule(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0), "step", 0, 4)
