@@ -283,8 +283,9 @@ def mean_matrices(results: list[RunResult]) -> dict[tuple[str, str], tuple[np.nd
 
 
 def plot_mean_heatmaps(results: list[RunResult], path: Path) -> Path | None:
-    """One PNG, one panel per (algorithm, suite) of ``mean_matrices``; None when fewer than two runs are
-    complete (nothing to compare)."""
+    """One PNG of ``mean_matrices``: a row of panels per suite, one panel per algorithm (columns in the
+    table's order, blank where a suite lacks the algorithm); None when fewer than two runs are complete
+    (nothing to compare)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -293,15 +294,23 @@ def plot_mean_heatmaps(results: list[RunResult], path: Path) -> Path | None:
     means = mean_matrices(results)
     if sum(n for _, n in means.values()) < 2:
         return None
-    rows, cols = next(iter(means.values()))[0].shape
-    size = (0.4 + (1.0 * cols + 0.8) * len(means), 1.8 + 0.7 * rows)
-    fig, axes = plt.subplots(1, len(means), figsize=size, layout="constrained")
-    axes = np.atleast_1d(axes)
+    suites = list(dict.fromkeys(suite for _, suite in means))
+    algos = ordered({algo for algo, _ in means}, ALGO_ORDER)
+    rows = max(r.shape[0] for r, _ in means.values())
+    cols = max(r.shape[1] for r, _ in means.values())
+    size = (0.4 + (1.0 * cols + 0.8) * len(algos), (1.8 + 0.7 * rows) * len(suites))
+    fig, axes = plt.subplots(len(suites), len(algos), figsize=size, layout="constrained", squeeze=False)
     groups = complete_runs_by_method(results)
-    for ax, ((algo, suite), (r, n)) in zip(axes, means.items(), strict=True):
-        title = f"{algo} ({suite_title(suite)}), {n} seed{'s' * (n > 1)}"
-        image = _draw_matrix(ax, r, title, groups[algo, suite][0].tasks)
-    fig.colorbar(image, ax=list(axes), label="mean success %")
+    for row, suite in enumerate(suites):
+        for col, algo in enumerate(algos):
+            ax = axes[row, col]
+            if (algo, suite) not in means:
+                ax.set_axis_off()
+                continue
+            r, n = means[algo, suite]
+            title = f"{algo} ({suite_title(suite)}), {n} seed{'s' * (n > 1)}"
+            image = _draw_matrix(ax, r, title, groups[algo, suite][0].tasks)
+    fig.colorbar(image, ax=axes.ravel().tolist(), label="mean success %")
     return save_figure_png(fig, path)
 
 

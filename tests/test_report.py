@@ -15,6 +15,7 @@ from eval.report import (
     coverage_markdown,
     load_run_result,
     mean_matrices,
+    plot_mean_heatmaps,
     protocol_coverage,
     table_markdown,
 )
@@ -88,6 +89,17 @@ def test_mean_matrices_average_complete_runs_per_algorithm(runs):
     assert n == 2  # the unfinished seed 2 is left out
     assert er[0, 0] == pytest.approx(70.0) and er[3, 0] == pytest.approx(25.0)  # (30 + 20) / 2
     assert np.isnan(er[0, 1])  # never evaluated: not learned yet at stage 1
+
+
+def test_mean_heatmaps_put_each_suite_on_its_own_row(runs, tmp_path):
+    from matplotlib.image import imread
+
+    results = [load_run_result(r) for r in runs]
+    one = imread(plot_mean_heatmaps([r for r in results if r.suite == "libero_object"], tmp_path / "one.png"))
+    both = imread(plot_mean_heatmaps(results, tmp_path / "both.png"))
+    # the same two algorithm columns; LIBERO-GOAL adds a second row of panels, not two more columns
+    assert both.shape[1] == one.shape[1]
+    assert both.shape[0] == pytest.approx(2 * one.shape[0], rel=0.05)
 
 
 def test_report_cli_writes_markdown_json_heatmaps(runs, tmp_path, capsys):
