@@ -230,8 +230,8 @@ def cost_rows(runs: list[Path]) -> list[dict[str, Any]]:
 def _fmt_interval(c: dict[str, Any] | None, signed: bool = False) -> str:
     if c is None:
         return "n/a"
-    sign = "+" if signed else ""
-    return f"{c['mean']:{sign}.1f} [{c['low']:{sign}.1f}, {c['high']:{sign}.1f}]"
+    sign = "+" if signed else ""  # z: a mean of -0.0 prints as 0.0
+    return f"{c['mean']:{sign}z.1f} [{c['low']:{sign}z.1f}, {c['high']:{sign}z.1f}]"
 
 
 def comparison_markdown(doc: dict[str, Any], costs: list[dict[str, Any]], algo_order: list[str]) -> list[str]:

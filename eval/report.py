@@ -225,7 +225,7 @@ def coverage_markdown(coverage: dict[str, dict[str, Any]]) -> list[str]:
 def _fmt_cell(c: dict[str, Any]) -> str:
     if c["mean"] is None:
         return "n/a"
-    return f"{c['mean']:.1f} ± {c['std']:.1f} (n={c['n']})"
+    return f"{c['mean']:z.1f} ± {c['std']:.1f} (n={c['n']})"
 
 
 def matrix_markdown(res: RunResult) -> str:

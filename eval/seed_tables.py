@@ -93,4 +93,4 @@ def _metrics_cell(res: RunResult | None) -> str:
         return "n/a"
     if res.metrics is None:
         return "incomplete"
-    return " / ".join("n/a" if res.metrics[k] is None else f"{100 * res.metrics[k]:.1f}" for k in METRICS)
+    return " / ".join("n/a" if res.metrics[k] is None else f"{100 * res.metrics[k]:z.1f}" for k in METRICS)

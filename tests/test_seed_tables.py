@@ -53,3 +53,9 @@ def test_suites_in_the_papers_order_and_unreached_stages_marked():
     assert text.index("LIBERO-OBJECT, every seed") < text.index("LIBERO-GOAL, every seed")
     assert "| 2 | 5 / 10 \\| - |" in text
     assert "| mlr | 50.0 / 10.0 / 45.0 | incomplete |" in text
+
+
+def test_a_rounding_negative_zero_prints_as_zero():
+    run = _run("multitask", 1, [[4, None], [4, 10]])
+    run.metrics = {"fwt": 0.425, "nbt": -1e-17, "auc": 0.45}  # NBT summed to -1e-17 in floating point
+    assert "| multitask | 42.5 / 0.0 / 45.0 |" in seed_tables_markdown([run], ALGO_ORDER)
