@@ -227,11 +227,16 @@ def cost_rows(runs: list[Path]) -> list[dict[str, Any]]:
     return rows
 
 
+def _fmt_points(mean: float, low: float, high: float, signed: bool = False) -> str:
+    """``mean [low, high]`` to one decimal; z: a value that rounds to -0.0 prints as 0.0."""
+    sign = "+" if signed else ""
+    return f"{mean:{sign}z.1f} [{low:{sign}z.1f}, {high:{sign}z.1f}]"
+
+
 def _fmt_interval(c: dict[str, Any] | None, signed: bool = False) -> str:
     if c is None:
         return "n/a"
-    sign = "+" if signed else ""  # z: a mean of -0.0 prints as 0.0
-    return f"{c['mean']:{sign}z.1f} [{c['low']:{sign}z.1f}, {c['high']:{sign}z.1f}]"
+    return _fmt_points(c["mean"], c["low"], c["high"], signed)
 
 
 def comparison_markdown(doc: dict[str, Any], costs: list[dict[str, Any]], algo_order: list[str]) -> list[str]:
@@ -288,7 +293,6 @@ def comparison_markdown(doc: dict[str, Any], costs: list[dict[str, Any]], algo_o
         for v in doc["verdicts"]:
             better = next(iter(v["paper"]))
             for k, c in enumerate(v["comparisons"]):
-                mean, low, high = c["advantage"]
                 paper_a, paper_b = v["paper"][better], v["paper"][c["than"]]
                 paper = (
                     "n/a" if paper_a is None or paper_b is None else f"{paper_a[0]:.1f} / {paper_b[0]:.1f}"
@@ -297,7 +301,7 @@ def comparison_markdown(doc: dict[str, Any], costs: list[dict[str, Any]], algo_o
                 lines.append(
                     "| "
                     + " | ".join(
-                        [*head, c["than"], f"{mean:+.1f} [{low:+.1f}, {high:+.1f}]", paper, c["to_resolve"]]
+                        [*head, c["than"], _fmt_points(*c["advantage"], signed=True), paper, c["to_resolve"]]
                     )
                     + " |"
                 )

@@ -470,7 +470,7 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
             "incomplete: metrics not computed"
             if metrics is None
             else ", ".join(
-                f"{key.upper()} {'n/a' if metrics[key] is None else f'{100 * metrics[key]:.1f}'}"
+                f"{key.upper()} {'n/a' if metrics[key] is None else f'{100 * metrics[key]:z.1f}'}"
                 for key, _ in METRICS
             )
         )

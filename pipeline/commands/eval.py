@@ -119,5 +119,5 @@ def _print(summary: dict) -> None:
             print(f"  stage {i + 1}: " + " ".join("   -  " if x is None else f"{100 * x:5.1f}" for x in row))
         if matrix.get("metrics"):
             m = matrix["metrics"]
-            nbt = "n/a" if m["nbt"] is None else f"{100 * m['nbt']:.1f}"
-            print(f"FWT {100 * m['fwt']:.1f}  NBT {nbt}  AUC {100 * m['auc']:.1f}")
+            nbt = "n/a" if m["nbt"] is None else f"{100 * m['nbt']:z.1f}"
+            print(f"FWT {100 * m['fwt']:z.1f}  NBT {nbt}  AUC {100 * m['auc']:z.1f}")

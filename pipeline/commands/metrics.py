@@ -40,4 +40,4 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _fmt(x: float | None) -> str:
-    return f"{'n/a':>8}" if x is None or math.isnan(x) else f"{100 * x:8.1f}"
+    return f"{'n/a':>8}" if x is None or math.isnan(x) else f"{100 * x:z8.1f}"
