@@ -237,14 +237,21 @@ def run_episode(env: Any, actor: Actor, spec: EpisodeSpec, max_steps: int) -> Ep
     np.random.seed(spec.seed % 2**32)
     torch.manual_seed(spec.seed)
     obs = env.reset(spec.init_index, seed=spec.seed % 2**32)
+    success, steps = roll_out(env, actor, obs, max_steps)
+    wall = time.perf_counter() - start
+    log.debug("%s: %s in %d steps, %.1f s", spec.key, "success" if success else "failure", steps, wall)
+    return EpisodeRecord.of(spec, steps=steps, success=bool(success), wall_s=round(wall, 3), worker=_worker())
+
+
+def roll_out(env: Any, actor: Actor, obs: dict[str, np.ndarray], max_steps: int) -> tuple[bool, int]:
+    """Step ``actor`` from the reset ``env``'s first observation ``obs`` until success or ``max_steps``:
+    (success, steps)."""
     actor.begin(env, obs)
     success, steps = False, 0
     while steps < max_steps and not success:
         obs, success = env.step(actor.act(obs))
         steps += 1
-    wall = time.perf_counter() - start
-    log.debug("%s: %s in %d steps, %.1f s", spec.key, "success" if success else "failure", steps, wall)
-    return EpisodeRecord.of(spec, steps=steps, success=bool(success), wall_s=round(wall, 3), worker=_worker())
+    return bool(success), steps
 
 
 class SlotActors:

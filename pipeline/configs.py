@@ -216,6 +216,23 @@ def _lifelong_options() -> tuple[Option, ...]:
             "lifelong.gripper_hold_weight",
             "loss weight of the held steps (default: the preset's; cpu 3)",
         ),
+        Option(
+            "--keep",
+            "lifelong.selection.rule",
+            "which epoch of each stage is kept: last, or best (LIBERO's rule: the stage's new tasks rolled out on "
+            "validation placements every --select-every epochs from --select-start of the stage on, the best kept)",
+        ),
+        Option("--select-every", "lifelong.selection.every", "--keep best: epochs between validations (5)"),
+        Option(
+            "--select-start",
+            "lifelong.selection.start",
+            "--keep best: first validated epoch as a fraction of the stage's epochs (0.7; the last is always one)",
+        ),
+        Option(
+            "--select-episodes",
+            "lifelong.selection.episodes",
+            "--keep best: validation episodes per new task (5)",
+        ),
         Option("--alpha", "lifelong.ifa.alpha", "IFA margin scale (default: per suite, 0.3 / 0.7 / 0.1)"),
         Option("--lam", "lifelong.ifa.lam", "IFA loss weight (0.1)"),
         Option("--distance", "lifelong.ifa.distance", "IFA distance between features"),

@@ -84,23 +84,32 @@ def run_eval(stage: EvalStage) -> Path:
 def _render_lod(stage: EvalStage) -> str:
     """``--render-lod``, else the LOD of the frames the policy was trained on; a mismatch is logged, since
     data rendered one way must never be evaluated the other way without saying so."""
-    from featurestore.errors import InputError
-    from sim.render_lod import level_of_identity, lod_identity, recorded_identity
+    from sim.render_lod import lod_identity, recorded_identity
     from train.checkpoint import trained_render_lod
     from train.lifelong.rundir import LifelongRunDir
 
     checkpoint = stage.checkpoint or LifelongRunDir(stage.run).meta["pretrain_checkpoint"]
-    trained = recorded_identity(trained_render_lod(checkpoint)) if Path(checkpoint).is_file() else None
     if stage.lod is None:
-        if trained is None:
-            raise InputError(
-                f"no checkpoint {checkpoint} to read the training frames' LOD from: pass --render-lod"
-            )
-        log.info("rendering at LOD %r, the policy's training frames' (%s)", trained, checkpoint)
-        return level_of_identity(trained)
+        return trained_lod(checkpoint)
+    trained = recorded_identity(trained_render_lod(checkpoint)) if Path(checkpoint).is_file() else None
     if trained is not None and lod_identity(stage.lod) != trained:
         log.warning("--render-lod %s: the policy was trained on frames rendered at %s", stage.lod, trained)
     return stage.lod
+
+
+def trained_lod(checkpoint: str | Path) -> str:
+    """The render LOD of the frames ``checkpoint``'s policy was trained on (it is evaluated at the same)."""
+    from featurestore.errors import InputError
+    from sim.render_lod import level_of_identity, recorded_identity
+    from train.checkpoint import trained_render_lod
+
+    if not Path(checkpoint).is_file():
+        raise InputError(
+            f"no checkpoint {checkpoint} to read the training frames' LOD from: pass --render-lod"
+        )
+    trained = recorded_identity(trained_render_lod(checkpoint))
+    log.info("rendering at LOD %r, the policy's training frames' (%s)", trained, checkpoint)
+    return level_of_identity(trained)
 
 
 def _print(summary: dict) -> None:

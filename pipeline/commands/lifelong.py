@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from eval.validation import RolloutValidator
     from featurestore.store import FeatureStore
     from pipeline.configs import LifelongStage
 
@@ -100,17 +101,23 @@ def run_lifelong(stage: LifelongStage) -> Path:
     policy, _pcfg, _meta = load_checkpoint(stage.checkpoint)
     _log_demo_counts(store, protocol.demos.lifelong, stage.preset)
     loader = HDF5FrameLoader(stage.data) if algorithm.raw_buffer else None
-    summaries = train_lifelong(
-        store,
-        policy,
-        stage.checkpoint,
-        config,
-        stage.out,
-        stages,
-        [task_name(t) for t in protocol.base],
-        frame_loader=loader,
-        input_store=input_store,
-    )
+    validator = _validator(stage) if config.selection.rule == "best" else None
+    try:
+        summaries = train_lifelong(
+            store,
+            policy,
+            stage.checkpoint,
+            config,
+            stage.out,
+            stages,
+            [task_name(t) for t in protocol.base],
+            frame_loader=loader,
+            input_store=input_store,
+            validator=validator,
+        )
+    finally:
+        if validator is not None:
+            validator.close()
     write_config(stage, Path(stage.out) / CONFIG_FILE)
     print(
         f"{'stage':>5}  {'new tasks':<48} {'steps':>6} {'replay':>6} {'buffer MiB':>10} {'BC':>8}  IFA pairs"
@@ -121,6 +128,11 @@ def run_lifelong(stage: LifelongStage) -> Path:
             f"{s.stage + 1:>5}  {', '.join(s.new_tasks)[:48]:<48} {s.current_steps:>6} {s.replay_steps:>6} "
             f"{s.buffer_bytes / 2**20:>10.2f} {s.epoch_bc_loss[-1]:>8.3f}  {pairs}"
         )
+        if s.validation_epochs:
+            tried = ", ".join(
+                f"{e}: {100 * v:.0f}%" for e, v in zip(s.validation_epochs, s.validation_success, strict=True)
+            )
+            print(f"       validation success by epoch ({tried}); kept epoch {s.kept_epoch}")
     if summaries:
         last = summaries[-1]
         print(
@@ -129,3 +141,23 @@ def run_lifelong(stage: LifelongStage) -> Path:
         )
     print(f"run directory: {stage.out} (settings: {CONFIG_FILE}, which --config reads back)")
     return Path(stage.out)
+
+
+def _validator(stage: LifelongStage) -> RolloutValidator:
+    """Rollouts on validation placements of the protocol's tasks, rendered as the policy's training frames were
+    and stopped at the evaluation's horizon (``--keep best``)."""
+    from eval.plan import EvalConfig, task_suites
+    from eval.validation import RolloutValidator
+    from pipeline.commands.eval import trained_lod
+    from sim.envs import EnvConfig, RenderConfig
+
+    suites = task_suites(stage.lifelong.suite)
+    horizon = EvalConfig()
+    env_config = EnvConfig(render=RenderConfig(lod=trained_lod(stage.checkpoint)))
+    return RolloutValidator(
+        suites,
+        env_config,
+        episodes=stage.lifelong.selection.episodes,
+        seed=stage.lifelong.selection.seed,
+        max_steps={suite: horizon.steps_for(suite) for suite in set(suites.values())},
+    )

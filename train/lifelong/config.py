@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 from featurestore.errors import require
 from train.config import LOSS_STEPS, LossSteps
 from train.protocols import get_protocol
 
 # Paper, supplementary "Influence of the Angular Scaling Parameter": best alpha per suite.
+CheckpointRule = Literal["last", "best"]
+CHECKPOINT_RULES: tuple[str, ...] = get_args(CheckpointRule)
 DEFAULT_ALPHA = {"libero_object": 0.3, "libero_goal": 0.7, "libero_50": 0.1}
 
 
@@ -48,6 +51,36 @@ class IFAConfig:
 
 
 @dataclass(frozen=True)
+class SelectionConfig:
+    """Which checkpoint of a stage is kept: its last epoch, or LIBERO's rule (``best``): the stage's new tasks
+    are rolled out every ``every`` epochs from ``start`` x the stage's epochs on (the authors' release: epochs 70-95
+    of 100) and at its last epoch, on ``episodes`` placements per task that LIBERO's samplers draw under
+    validation seeds (never a fixed init state, which the final evaluation uses, nor a demonstration's
+    placement), and the epoch with the highest success is kept (the earliest of ties)."""
+
+    rule: CheckpointRule = "last"
+    every: int = 5
+    start: float = 0.7
+    episodes: int = 5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        """The range checks, naming the `pipeline lifelong` option that sets each field."""
+        require(self.rule in CHECKPOINT_RULES, "--keep", " or ".join(CHECKPOINT_RULES), self.rule)
+        require(self.every >= 1, "--select-every", ">= 1", self.every)
+        require(0.0 <= self.start <= 1.0, "--select-start", "in [0, 1]", self.start)
+        require(self.episodes >= 1, "--select-episodes", ">= 1", self.episodes)
+        require(self.seed >= 0, "--select-seed", ">= 0", self.seed)
+
+    def epochs(self, total: int) -> list[int]:
+        """The 1-based epochs of a ``total``-epoch stage after which the policy is validated (none for ``last``)."""
+        if self.rule == "last":
+            return []
+        first = math.ceil(self.start * total)
+        return sorted({e for e in range(max(1, first), total + 1) if e % self.every == 0} | {total})
+
+
+@dataclass(frozen=True)
 class LifelongConfig:
     """Optimisation and replay settings of the lifelong stages (what trains is the algorithm's: the decoder and
     head, or for sequential and er everything pretraining trains)."""
@@ -72,6 +105,7 @@ class LifelongConfig:
     gripper_hold_steps: int = 0
     gripper_hold_weight: float = 1.0
     ifa: IFAConfig = field(default_factory=IFAConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline lifelong` option that sets each field."""

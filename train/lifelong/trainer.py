@@ -33,6 +33,7 @@ from train.lifelong.algorithms import Batch, LifelongAlgorithm, Stage, StagePlan
 from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, FrontWindows, LatentWindows, RawFrameWindows, raw_step_bytes
 from train.lifelong.rundir import RUN_FILE, read_stage_checkpoint, stage_checkpoint_path, stage_summary_path
+from train.lifelong.selection import EpochSelection, StageValidator
 from train.policy import Back, Policy
 from train.policy.front import is_pretrained_key
 from train.schedules import warmup_schedule
@@ -68,6 +69,13 @@ class StageSummary:
     optimizer_steps: int = 0
     data_seconds: float = 0.0
     wall_seconds: float = 0.0
+    # Checkpoint selection (``--keep best``): the validated epochs (1-based), their success on the validation
+    # placements, the epoch whose weights the stage kept (its last with ``--keep last``) and the rollouts' time
+    # (included in wall_seconds).
+    validation_epochs: list[int] = field(default_factory=list)
+    validation_success: list[float] = field(default_factory=list)
+    kept_epoch: int = 0
+    validation_seconds: float = 0.0
 
 
 @dataclass
@@ -85,6 +93,7 @@ class LifelongContext:
     front_windows: FrontWindows | None = None  # the trainable-front algorithms' windows
     # language features [T, D_lang] per store task id, for the state tokens of held fingers (frozen front)
     hold_language: torch.Tensor | None = None
+    validator: StageValidator | None = None  # closed-loop validation for ``--keep best``
 
 
 def train_lifelong(
@@ -97,15 +106,19 @@ def train_lifelong(
     base_tasks: list[str],
     frame_loader: FrameLoader | None = None,
     input_store: FeatureStore | None = None,
+    validator: StageValidator | None = None,
 ) -> list[StageSummary]:
     """Run (or resume) every stage of ``stages`` (task names) and return the stage summaries.
 
     ``store`` is the latent store of ``policy``'s front: the run's step index, and the frozen-front algorithms'
     windows. ``input_store`` (the trainable-front algorithms only): a backbone or frames store of the same
     lifelong demonstrations, from which the trainable front builds every window. ``frame_loader``: raw frames
-    of the demonstration files (``er_frozen``'s replay, and the size of a raw buffer's frames).
+    of the demonstration files (``er_frozen``'s replay, and the size of a raw buffer's frames). ``validator``:
+    the closed-loop rollouts that ``config.selection`` (``--keep best``) chooses each stage's epoch by.
     """
     algorithm = get_algorithm(config.algo)
+    if config.selection.rule == "best" and validator is None:
+        raise InputError("--keep best validates each stage in the simulator: no validator was given")
     if algorithm.replay_source == "raw" and frame_loader is None:
         raise InputError(
             f"--algo {config.algo} replays raw frames: it needs the demonstration files (--data DIR)"
@@ -163,6 +176,7 @@ def train_lifelong(
         frame_loader=frame_loader,
         front_windows=front_windows,
         hold_language=hold_language,
+        validator=validator,
     )
     buffer = ReplayBuffer(ReplayConfig(p=config.replay_probability, seed=config.seed), store.fingerprint)
     summaries = []
@@ -420,10 +434,11 @@ def _fit(
     back.train()
     if trains_front:
         ctx.policy.front.train()  # the frozen encoders keep themselves in eval mode
+    selection = EpochSelection(config.selection, config.epochs, ctx.validator, summary)
     progress = tqdm(
         total=total, desc=f"stage {summary.stage + 1} ({config.algo})", unit="step", leave=False, disable=None
     )
-    for _epoch in range(config.epochs):
+    for epoch in range(config.epochs):
         order = rng.permutation(len(steps))
         bc_sum, extra_sum, extra_n, replayed = 0.0, 0.0, 0, 0
         algorithm.start_epoch(stage)
@@ -467,7 +482,9 @@ def _fit(
         summary.epoch_lr.append(lr)
         summary.epoch_replay_share.append(replayed / len(steps))
         progress.set_postfix(bc=f"{summary.epoch_bc_loss[-1]:.3f}")
+        selection.after_epoch(epoch + 1, ctx.policy, summary.new_tasks)
     progress.close()
+    selection.finish(ctx.policy, config.epochs)
     ctx.policy.eval()
     log.info(
         "stage %d: %d steps (%d replayed, %s), final BC %.4f%s",
