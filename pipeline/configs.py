@@ -233,6 +233,11 @@ def _lifelong_options() -> tuple[Option, ...]:
             "lifelong.selection.episodes",
             "--keep best: validation episodes per new task (5)",
         ),
+        Option(
+            "--select-max-steps",
+            "lifelong.selection.max_steps",
+            "--keep best: steps per validation episode (default: the suite's evaluation horizon)",
+        ),
         Option("--alpha", "lifelong.ifa.alpha", "IFA margin scale (default: per suite, 0.3 / 0.7 / 0.1)"),
         Option("--lam", "lifelong.ifa.lam", "IFA loss weight (0.1)"),
         Option("--distance", "lifelong.ifa.distance", "IFA distance between features"),

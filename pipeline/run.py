@@ -42,6 +42,7 @@ class RunScale:
     pretrain_epochs: int | None  # None: the preset's
     lifelong_epochs: int | None  # epochs per lifelong stage; None: the preset's
     episodes: int  # eval episodes per (stage, task)
+    keep: str = "last"  # which epoch of each lifelong stage is kept (train.lifelong.config.SelectionConfig)
 
 
 #: ``hour``: the default, sized to end within an hour on 2 cores (README "Main job: sizes and times"): 16
@@ -85,6 +86,7 @@ class RunConfig:
     # Pretraining's --state-inputs (None: the preset's); LeRobot LIBERO data has no joint angles (docs/lerobot.md).
     state_inputs: str | None = None
     lifelong_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
+    keep: str | None = None  # lifelong --keep (last or best); None: the scale's
     stages: int | None = None
     eval_base: bool = False
 
@@ -116,6 +118,10 @@ class RunConfig:
             ("--stages", self.stages),
         ):
             require(value is None or value >= 1, option, ">= 1", value)
+        if self.keep is not None:
+            from train.lifelong.config import CHECKPOINT_RULES
+
+            require(self.keep in CHECKPOINT_RULES, "--keep", " or ".join(CHECKPOINT_RULES), self.keep)
         if self.clip is not None and preset(self.preset).vision.backbone != "clip":
             raise InputError(f"--clip: preset {self.preset!r} has no CLIP backbone (use --preset paper)")
         if self.state_inputs is not None:
@@ -159,6 +165,10 @@ class RunConfig:
         if self.lifelong_epochs is not None or self.preset != "cpu":
             return self.lifelong_epochs
         return self.sizes.lifelong_epochs
+
+    def checkpoint_rule(self) -> str:
+        """Lifelong --keep: the option, else the scale's."""
+        return self.keep if self.keep is not None else self.sizes.keep
 
 
 PAPER_EVAL_EPISODES = 20  # paper Sec. 4
@@ -284,6 +294,8 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
                 lifelong["lifelong"]["epochs"] = epochs
             if config.stages is not None:
                 lifelong["stages"] = config.stages
+            if (keep := config.checkpoint_rule()) != "last":  # validation episodes as long as the eval's
+                lifelong["lifelong"]["selection"] = {"rule": keep, "max_steps": config.max_steps}
             trained = f"lifelong:{algo}:seed{seed}"
             stages.append(stage(trained, "lifelong", lifelong, after=("encode",)))
             evaluate = {"episodes": config.eval_episodes(), "workers": run_cores}

@@ -151,13 +151,14 @@ def _validator(stage: LifelongStage) -> RolloutValidator:
     from pipeline.commands.eval import trained_lod
     from sim.envs import EnvConfig, RenderConfig
 
+    selection = stage.lifelong.selection
     suites = task_suites(stage.lifelong.suite)
-    horizon = EvalConfig()
+    horizon = EvalConfig(max_steps=selection.max_steps)
     env_config = EnvConfig(render=RenderConfig(lod=trained_lod(stage.checkpoint)))
     return RolloutValidator(
         suites,
         env_config,
-        episodes=stage.lifelong.selection.episodes,
-        seed=stage.lifelong.selection.seed,
+        episodes=selection.episodes,
+        seed=selection.seed,
         max_steps={suite: horizon.steps_for(suite) for suite in set(suites.values())},
     )

@@ -21,7 +21,8 @@ def _options() -> tuple[Option, ...]:
     scales = "; ".join(
         f"{name}: {s.demos_base}/{s.demos_lifelong} demos per base/lifelong task, "
         f"{s.pretrain_epochs or 'the preset default'} pretraining and "
-        f"{s.lifelong_epochs or 'the preset default'} lifelong epochs (cpu), {s.episodes} episodes per cell"
+        f"{s.lifelong_epochs or 'the preset default'} lifelong epochs (cpu) keeping the {s.keep} epoch, "
+        f"{s.episodes} episodes per cell"
         for name, s in RUN_SCALES.items()
     )
     return (
@@ -81,6 +82,12 @@ def _options() -> tuple[Option, ...]:
             "--lifelong-epochs",
             "lifelong_epochs",
             "epochs per lifelong stage (default: the scale's for --preset cpu, else the preset's)",
+        ),
+        Option(
+            "--keep",
+            "keep",
+            "which epoch of each lifelong stage is kept: last, or best by closed-loop validation on sampled "
+            "placements (pipeline lifelong --keep; default: the scale's)",
         ),
         Option("--stages", "stages", "only the first N lifelong stages"),
         Option("--eval-base", "eval_base", "also evaluate the base tasks"),

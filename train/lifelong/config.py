@@ -63,9 +63,11 @@ class SelectionConfig:
     start: float = 0.7
     episodes: int = 5
     seed: int = 0
+    max_steps: int | None = None  # an episode's horizon; None: the suite's evaluation horizon
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline lifelong` option that sets each field."""
+        require(self.max_steps is None or self.max_steps >= 1, "--select-max-steps", ">= 1", self.max_steps)
         require(self.rule in CHECKPOINT_RULES, "--keep", " or ".join(CHECKPOINT_RULES), self.rule)
         require(self.every >= 1, "--select-every", ">= 1", self.every)
         require(0.0 <= self.start <= 1.0, "--select-start", "in [0, 1]", self.start)
