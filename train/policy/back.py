@@ -62,6 +62,9 @@ class Back(nn.Module):
             resid_pdrop=d.dropout,
             embd_pdrop=d.dropout,
             attn_pdrop=d.dropout,
+            # GPT-2's tanh-approximated GELU as one fused kernel: the same function as its default "gelu_new"
+            # (to 2.4e-7) at a third of the cost; the eager chain was ~20% of a CPU training step.
+            activation_function="gelu_pytorch_tanh",
             use_cache=False,
         )
         self.decoder = GPT2Model(gpt2_config)
