@@ -295,7 +295,7 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
             if config.stages is not None:
                 lifelong["stages"] = config.stages
             if (keep := config.checkpoint_rule()) != "last":  # validation episodes as long as the eval's
-                lifelong["lifelong"]["selection"] = {"rule": keep, "max_steps": config.max_steps}
+                lifelong["lifelong"]["selection"] = {"rule": keep, "validate_max_steps": config.max_steps}
             trained = f"lifelong:{algo}:seed{seed}"
             stages.append(stage(trained, "lifelong", lifelong, after=("encode",)))
             evaluate = {"episodes": config.eval_episodes(), "workers": run_cores}

@@ -24,12 +24,16 @@ def test_validated_epochs_follow_libero_and_the_authors_release():
     assert best.epochs(100) == [70, 75, 80, 85, 90, 95, 100]
     assert best.epochs(30) == [25, 30]
     assert best.epochs(3) == [3]
-    assert SelectionConfig(rule="best", every=1, start=0.0).epochs(3) == [1, 2, 3]
+    assert SelectionConfig(rule="best", validate_every=1, validate_from=0.0).epochs(3) == [1, 2, 3]
 
 
 @pytest.mark.parametrize(
     ("field", "value", "option"),
-    [("rule", "first", "--keep"), ("every", 0, "--select-every"), ("start", 1.5, "--select-start")],
+    [
+        ("rule", "first", "--keep"),
+        ("validate_every", 0, "--validate-every"),
+        ("validate_from", 1.5, "--validate-from"),
+    ],
 )
 def test_bad_selection_settings_name_their_option(field, value, option):
     with pytest.raises(InputError, match=option):
@@ -64,7 +68,7 @@ def _train(tmp_path, policy, ckpt, name, selection, validator):
 
 def test_best_keeps_the_best_epoch_and_its_last_epoch_is_the_last_run(tmp_path, tiny_policy_ckpt):
     policy, _config_, ckpt = tiny_policy_ckpt
-    every_epoch = SelectionConfig(rule="best", every=1, start=0.0)
+    every_epoch = SelectionConfig(rule="best", validate_every=1, validate_from=0.0)
     validator = ScriptedValidator([0.2, 0.8, 0.8, 0.0, 0.4, 1.0])  # stage 1: epoch 2 best; stage 2: epoch 3
     best = _train(tmp_path, policy, ckpt, "best", every_epoch, validator)
     last = _train(tmp_path, policy, ckpt, "last", SelectionConfig(), None)

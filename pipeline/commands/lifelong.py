@@ -153,12 +153,12 @@ def _validator(stage: LifelongStage) -> RolloutValidator:
 
     selection = stage.lifelong.selection
     suites = task_suites(stage.lifelong.suite)
-    horizon = EvalConfig(max_steps=selection.max_steps)
+    horizon = EvalConfig(max_steps=selection.validate_max_steps)
     env_config = EnvConfig(render=RenderConfig(lod=trained_lod(stage.checkpoint)))
     return RolloutValidator(
         suites,
         env_config,
-        episodes=selection.episodes,
+        episodes=selection.validate_episodes,
         seed=selection.seed,
         max_steps={suite: horizon.steps_for(suite) for suite in set(suites.values())},
     )

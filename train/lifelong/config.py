@@ -53,33 +53,38 @@ class IFAConfig:
 @dataclass(frozen=True)
 class SelectionConfig:
     """Which checkpoint of a stage is kept: its last epoch, or LIBERO's rule (``best``): the stage's new tasks
-    are rolled out every ``every`` epochs from ``start`` x the stage's epochs on (the authors' release: epochs 70-95
-    of 100) and at its last epoch, on ``episodes`` placements per task that LIBERO's samplers draw under
+    are rolled out every ``validate_every`` epochs from ``validate_from`` x the stage's epochs on (the authors' release: epochs 70-95
+    of 100) and at its last epoch, on ``validate_episodes`` placements per task that LIBERO's samplers draw under
     validation seeds (never a fixed init state, which the final evaluation uses, nor a demonstration's
     placement), and the epoch with the highest success is kept (the earliest of ties)."""
 
     rule: CheckpointRule = "last"
-    every: int = 5
-    start: float = 0.7
-    episodes: int = 5
+    validate_every: int = 5
+    validate_from: float = 0.7
+    validate_episodes: int = 5
+    validate_max_steps: int | None = None  # an episode's horizon; None: the suite's evaluation horizon
     seed: int = 0
-    max_steps: int | None = None  # an episode's horizon; None: the suite's evaluation horizon
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline lifelong` option that sets each field."""
-        require(self.max_steps is None or self.max_steps >= 1, "--select-max-steps", ">= 1", self.max_steps)
+        require(
+            self.validate_max_steps is None or self.validate_max_steps >= 1,
+            "--validate-max-steps",
+            ">= 1",
+            self.validate_max_steps,
+        )
         require(self.rule in CHECKPOINT_RULES, "--keep", " or ".join(CHECKPOINT_RULES), self.rule)
-        require(self.every >= 1, "--select-every", ">= 1", self.every)
-        require(0.0 <= self.start <= 1.0, "--select-start", "in [0, 1]", self.start)
-        require(self.episodes >= 1, "--select-episodes", ">= 1", self.episodes)
-        require(self.seed >= 0, "--select-seed", ">= 0", self.seed)
+        require(self.validate_every >= 1, "--validate-every", ">= 1", self.validate_every)
+        require(0.0 <= self.validate_from <= 1.0, "--validate-from", "in [0, 1]", self.validate_from)
+        require(self.validate_episodes >= 1, "--validate-episodes", ">= 1", self.validate_episodes)
+        require(self.seed >= 0, "lifelong.selection.seed", ">= 0", self.seed)
 
     def epochs(self, total: int) -> list[int]:
         """The 1-based epochs of a ``total``-epoch stage after which the policy is validated (none for ``last``)."""
         if self.rule == "last":
             return []
-        first = math.ceil(self.start * total)
-        return sorted({e for e in range(max(1, first), total + 1) if e % self.every == 0} | {total})
+        first = math.ceil(self.validate_from * total)
+        return sorted({e for e in range(max(1, first), total + 1) if e % self.validate_every == 0} | {total})
 
 
 @dataclass(frozen=True)
