@@ -43,10 +43,11 @@ from train.config import ACT_MODES
 
 log = logging.getLogger(__name__)
 
-#: Max env steps per episode: ``sim.envs.DEFAULT_MAX_STEPS`` (280 OBJECT, 300 GOAL, 220 SPATIAL, 520 LIBERO-10,
-#: 400 LIBERO-90). LIBERO's own eval allows 600; later work (OpenVLA's LIBERO eval and followers) uses these,
-#: each a margin above the suite's longest human demonstration, which stops a stuck policy from burning render
-#: time. Our scripted OBJECT demos take 140-232 steps (< 280).
+#: Max env steps per evaluation episode: LIBERO's lifelong evaluation allows 600 in every suite, and LOTUS and the
+#: paper evaluate with LIBERO's code. ``sim.envs.DEFAULT_MAX_STEPS`` holds the shorter limits of later work
+#: (OpenVLA's LIBERO eval and followers: 280 OBJECT, 300 GOAL, ...), which `pipeline run --scale hour` passes to
+#: stay within the hour; what the shorter one costs in success: docs/lifelong.md ("Horizon").
+LIBERO_MAX_STEPS = 600
 TASK_CHOICES = ("base", "lifelong", "all")
 # which (stage, task) cells of a run: every one, each task at the stage that learned it (the cells FWT reads),
 # or the last stage only (what a multitask upper bound is judged by)
@@ -55,7 +56,7 @@ CELL_CHOICES = ("all", "own", "last")
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """Eval settings. ``max_steps`` None = the per-suite default above."""
+    """Eval settings. ``max_steps`` None = LIBERO's horizon (above)."""
 
     episodes: int = 20
     max_steps: int | None = None
@@ -80,13 +81,8 @@ class EvalConfig:
         require(self.cells in CELL_CHOICES, "--cells", f"one of {CELL_CHOICES}", self.cells)
 
     def steps_for(self, suite: str) -> int:
-        if self.max_steps is not None:
-            return self.max_steps
-        from sim.envs import DEFAULT_MAX_STEPS
-
-        if suite not in DEFAULT_MAX_STEPS:
-            raise InputError(f"no default max steps for suite {suite!r}: pass --max-steps")
-        return DEFAULT_MAX_STEPS[suite]
+        """The horizon of an episode of ``suite``: ``max_steps``, else LIBERO's (every suite alike)."""
+        return self.max_steps if self.max_steps is not None else LIBERO_MAX_STEPS
 
 
 def episode_seed(seed: int, stage: int, task: str, episode: int) -> int:

@@ -392,7 +392,7 @@ def _eval_options() -> tuple[Option, ...]:
         Option(
             "--max-steps",
             "eval.max_steps",
-            "max env steps per episode (default: per suite, 280 OBJECT, 300 GOAL, 400 LIBERO-90, 520 LIBERO-10)",
+            "max env steps per episode (default: LIBERO's 600 in every suite)",
         ),
         Option("--seed", "eval.seed", "eval seed (per-episode seeds derive from it; default 0)"),
         Option(

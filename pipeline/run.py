@@ -43,6 +43,9 @@ class RunScale:
     lifelong_epochs: int | None  # epochs per lifelong stage; None: the preset's
     episodes: int  # eval episodes per (stage, task)
     keep: str = "last"  # which epoch of each lifelong stage is kept (train.lifelong.config.SelectionConfig)
+    # True: episodes stop at the shorter limits of later LIBERO work (sim.envs.DEFAULT_MAX_STEPS) instead of
+    # LIBERO's 600 steps (eval.plan.LIBERO_MAX_STEPS)
+    short_horizon: bool = False
 
 
 #: ``hour``: the default, sized to end within an hour on 2 cores (README "Main job: sizes and times"): 16
@@ -51,7 +54,14 @@ class RunScale:
 #: ``comparison``: the policy that does the base tasks (the `cpu` preset's 24 epochs on 20 demos per base task,
 #: docs/policy.md), the paper's 10 demos per lifelong task, 10 episodes per cell (several hours on 2 cores).
 RUN_SCALES = {
-    "hour": RunScale(demos_base=10, demos_lifelong=10, pretrain_epochs=16, lifelong_epochs=None, episodes=5),
+    "hour": RunScale(
+        demos_base=10,
+        demos_lifelong=10,
+        pretrain_epochs=16,
+        lifelong_epochs=None,
+        episodes=5,
+        short_horizon=True,
+    ),
     "comparison": RunScale(
         demos_base=20, demos_lifelong=10, pretrain_epochs=None, lifelong_epochs=None, episodes=10
     ),
@@ -165,6 +175,14 @@ class RunConfig:
         if self.lifelong_epochs is not None or self.preset != "cpu":
             return self.lifelong_epochs
         return self.sizes.lifelong_epochs
+
+    def eval_max_steps(self) -> int | None:
+        """Steps per evaluation (and validation) episode: --max-steps, else the scale's (None: LIBERO's)."""
+        if self.max_steps is not None or not self.sizes.short_horizon:
+            return self.max_steps
+        from sim.envs import DEFAULT_MAX_STEPS
+
+        return max(DEFAULT_MAX_STEPS[suite] for suite in get_protocol(self.suite).suites)
 
     def checkpoint_rule(self) -> str:
         """Lifelong --keep: the option, else the scale's."""
@@ -295,13 +313,16 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
             if config.stages is not None:
                 lifelong["stages"] = config.stages
             if (keep := config.checkpoint_rule()) != "last":  # validation episodes as long as the eval's
-                lifelong["lifelong"]["selection"] = {"rule": keep, "validate_max_steps": config.max_steps}
+                lifelong["lifelong"]["selection"] = {
+                    "rule": keep,
+                    "validate_max_steps": config.eval_max_steps(),
+                }
             trained = f"lifelong:{algo}:seed{seed}"
             stages.append(stage(trained, "lifelong", lifelong, after=("encode",)))
             evaluate = {"episodes": config.eval_episodes(), "workers": run_cores}
             evaluate["tasks"] = "all" if config.eval_base else "lifelong"
-            if config.max_steps is not None:
-                evaluate["max_steps"] = config.max_steps
+            if (max_steps := config.eval_max_steps()) is not None:
+                evaluate["max_steps"] = max_steps
             stages.append(
                 stage(f"eval:{Path(run).name}", "eval", {"run": run, "eval": evaluate}, after=(trained,))
             )

@@ -97,8 +97,7 @@ def test_eval_config_checks():
     with pytest.raises(InputError, match="--max-steps"):
         EvalConfig(max_steps=0)
     assert EvalConfig(max_steps=7).steps_for("libero_object") == 7
-    assert EvalConfig().steps_for("libero_object") == 280
-    assert EvalConfig().steps_for("libero_goal") == 300
+    assert EvalConfig().steps_for("libero_object") == EvalConfig().steps_for("libero_goal") == 600  # LIBERO's
 
 
 def test_pending_and_settings_guard(tmp_path):

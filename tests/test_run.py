@@ -267,5 +267,10 @@ def test_keep_best_validates_each_lifelong_stage_at_the_evals_horizon():
     best = _planned(algos=("mlr",), keep="best", max_steps=123)["lifelong:mlr:seed0"].config.lifelong
     assert (best.selection.rule, best.selection.validate_max_steps) == ("best", 123)
     assert _planned(algos=("mlr",))["lifelong:mlr:seed0"].config.lifelong.selection.rule == "last"
+    hour = _planned(algos=("mlr",), keep="best")  # the hour scale's horizon: the shorter limits
+    assert hour["lifelong:mlr:seed0"].config.lifelong.selection.validate_max_steps == 280
+    assert hour["eval:mlr_seed0"].config.eval.max_steps == 280
+    assert _planned(algos=("mlr",), suite="libero_goal")["eval:mlr_seed0"].config.eval.max_steps == 300
+    assert _planned(algos=("mlr",), scale="comparison")["eval:mlr_seed0"].config.eval.max_steps is None  # 600
     with pytest.raises(InputError, match="--keep"):
         RunConfig(keep="first")

@@ -67,7 +67,12 @@ def _options() -> tuple[Option, ...]:
             "clip",
             "CLIP model (local directory or cached hub id) for --preset paper; never downloads",
         ),
-        Option("--max-steps", "max_steps", "eval episode step limit (default: per suite)"),
+        Option(
+            "--max-steps",
+            "max_steps",
+            "eval (and --keep best validation) episode step limit (default: the scale's: hour the shorter limits "
+            "of later LIBERO work, 280 OBJECT / 300 GOAL; comparison LIBERO's 600)",
+        ),
         Option(
             "--pretrain-epochs",
             "pretrain_epochs",
