@@ -50,9 +50,10 @@ class RunScale:
 
 #: ``hour``: the default, sized to end within an hour on 2 cores (README "Main job: sizes and times"): 16
 #: pretraining epochs on 10 demos per base task, the paper's 10 demos per lifelong task at the preset's 10
-#: epochs per stage (5 left milk at 0-1 of 5 at its own stage through 16- and 24-epoch fronts);
-#: ``comparison``: the policy that does the base tasks (the `cpu` preset's 24 epochs on 20 demos per base task,
-#: docs/policy.md), the paper's 10 demos per lifelong task, 10 episodes per cell (several hours on 2 cores).
+#: epochs per stage, the shorter horizons of later LIBERO work; ``comparison``: the policy that does the base
+#: tasks (the `cpu` preset's 24 epochs on 20 demos per base task, docs/policy.md), the paper's 10 demos per
+#: lifelong task at 40 epochs per stage (where the learning curve reaches the paper's FWT, docs/lifelong.md),
+#: 10 episodes per cell at LIBERO's 600 steps (many hours on 2 cores).
 RUN_SCALES = {
     "hour": RunScale(
         demos_base=10,
@@ -63,7 +64,7 @@ RUN_SCALES = {
         short_horizon=True,
     ),
     "comparison": RunScale(
-        demos_base=20, demos_lifelong=10, pretrain_epochs=None, lifelong_epochs=None, episodes=10
+        demos_base=20, demos_lifelong=10, pretrain_epochs=None, lifelong_epochs=40, episodes=10
     ),
 }
 

@@ -140,7 +140,7 @@ def test_scales_size_generated_cpu_runs_and_explicit_options_win():
     an explicit option overrides its scale; other presets keep their own epochs."""
     for scale, (base, lifelong, epochs, stage_epochs, episodes) in {
         "hour": (10, 10, 16, 10, 5),
-        "comparison": (20, 10, 24, 10, 10),  # the cpu presets' own 24 pretraining and 10 lifelong epochs
+        "comparison": (20, 10, 24, 40, 10),  # the cpu preset's own 24 pretraining epochs, 40 lifelong
     }.items():
         stages = _planned(algos=("mlr",), scale=scale)
         assert stages["demos"].config.per_task == base
