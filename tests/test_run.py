@@ -46,14 +46,21 @@ def test_every_planned_stage_reads_back_from_its_config_file(tmp_path):
 
 def test_stages_recorded_by_argv_before_the_config_tree_are_the_same_stages():
     """Plans made before the config tree (their argv, tests/data) resolve to the config trees planned now, so a
-    run directory of that time resumes with its finished stages skipped."""
+    run directory of that time resumes with its finished stages skipped; except what has changed since: an
+    evaluation's default horizon was then 280 steps for LIBERO-OBJECT (LIBERO's 600 now, the hour scale states
+    its 280), and the comparison scale's lifelong stages trained the preset's 10 epochs (40 now)."""
+    changed_since = {"eval": ("eval", "max_steps"), "lifelong": ("lifelong", "epochs")}
     for case in json.loads(LEGACY_PLANS.read_text()):
         planned = {s.name: s for s in plan_stages(from_dict(RunConfig, case["run_config"]))}
         assert list(planned) == [s["name"] for s in case["stages"]]
         for old in case["stages"]:
             stage = planned[old["name"]]
             assert stage.after == tuple(old["after"])
-            assert _recorded_work({"argv": old["argv"]}, stage) == stage.work(), old["name"]
+            recorded, now = _recorded_work({"argv": old["argv"]}, stage), stage.work()
+            if stage.command in changed_since:  # compared without the setting whose default moved
+                part, key = changed_since[stage.command]
+                recorded[part].pop(key), now[part].pop(key)
+            assert recorded == now, old["name"]
             other = [*old["argv"], "--set" if old["argv"][0] != "report" else "--out", "x=1"]
             assert _recorded_work({"argv": other}, stage) != stage.work()
 
