@@ -428,7 +428,7 @@ def _fit(
     task_of_step = _task_of_steps(store, steps)
     batches_per_epoch = int(np.ceil(len(steps) / config.batch_size))
     total = max(1, batches_per_epoch * config.epochs)
-    # fused: one kernel for all parameters (the per-tensor loop costs ~6x as much at this model's 63 tensors)
+    # fused: one kernel over all parameters instead of a loop per tensor (bench/results/lifelong_steps.md)
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay, fused=True)
     warmup = max(0, min(config.warmup_steps, total // 2))
     scheduler = warmup_schedule(optimizer, "linear", warmup, total)  # the paper's linear schedule

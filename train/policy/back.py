@@ -63,7 +63,7 @@ class Back(nn.Module):
             embd_pdrop=d.dropout,
             attn_pdrop=d.dropout,
             # GPT-2's tanh-approximated GELU as one fused kernel: the same function as its default "gelu_new"
-            # (to 2.4e-7) at a third of the cost; the eager chain was ~20% of a CPU training step.
+            # (to float rounding), without the eager chain of elementwise ops (bench/results/lifelong_steps.md).
             activation_function="gelu_pytorch_tanh",
             use_cache=False,
         )
