@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eval.rollout import PolicyRunner  # noqa: E402
 from featurestore.persist import write_lines_atomic  # noqa: E402
-from pipeline.demos.reader import find_demo_files, open_demo_file  # noqa: E402
+from pipeline.demos.sources import find_demo_files, open_demo_file  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
 from train.config import PROPRIO_PARTS  # noqa: E402
 

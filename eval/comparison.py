@@ -19,7 +19,7 @@ from eval.stats import DRAWS, Difference, RunCounts, method_interval, metric_wei
 from eval.tables import run_dataset
 
 if TYPE_CHECKING:
-    from eval.report import RunResult
+    from eval.run_result import RunResult
 
 log = logging.getLogger(__name__)
 

@@ -23,6 +23,7 @@ import numpy as np
 from eval.comparison import comparison_doc, comparison_markdown, complete_runs_by_method, cost_rows
 from eval.labels import in_suite_order, ordered, short_task_names, suite_title, wrapped
 from eval.metrics import MatrixError, compute_metrics, mean_std, stage_of_task_from_stages
+from eval.run_result import RunResult
 from eval.seed_tables import seed_tables_markdown
 from eval.tables import (
     RUN_TABLES,
@@ -40,27 +41,6 @@ log = logging.getLogger(__name__)
 #: Row order of the table: the paper's Table 1 rows, the multitask reference, the frozen-front ablations, then any other alphabetically.
 ALGO_ORDER = ("sequential", "er", "mlr", "mlr_ifa", "multitask", "sequential_frozen", "er_frozen")
 METRICS = (("fwt", "FWT ↑"), ("nbt", "NBT ↓"), ("auc", "AUC ↑"))
-
-
-@dataclasses.dataclass
-class RunResult:
-    """One evaluated run: where it is, what it is, its success matrix and metrics (None if incomplete)."""
-
-    path: Path
-    algo: str
-    suite: str
-    seed: int
-    tasks: list[str]
-    r: list[list[float | None]]
-    stages: list[list[int]]
-    metrics: dict[str, float | None] | None
-    # successes and episodes per cell (None inside: not evaluated); None where the files recorded no counts
-    successes: list[list[int | None]] | None = None
-    episodes: list[list[int | None]] | None = None
-
-    @property
-    def label(self) -> str:
-        return f"{self.algo}/{self.suite}/seed{self.seed}"
 
 
 def load_run_result(run: str | Path) -> RunResult:

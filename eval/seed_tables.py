@@ -11,7 +11,7 @@ from eval.comparison import METRICS
 from eval.labels import in_suite_order, ordered, short_task_names, suite_title
 
 if TYPE_CHECKING:
-    from eval.report import RunResult
+    from eval.run_result import RunResult
 
 
 def _by_suite_and_method(

@@ -438,7 +438,7 @@ class SourceTask:
 
 def render_lod_of(tasks: Sequence[SourceTask]) -> str:
     """The one render LOD the tasks' demo files were made at; a mix is refused, naming a file of each."""
-    from pipeline.demos.reader import open_demo_file
+    from pipeline.demos.sources import open_demo_file
 
     lods: dict[str, Path] = {}
     for task in tasks:
@@ -464,7 +464,7 @@ def check_render_lod(store: FeatureStore, lod: str) -> None:
 def demo_format_of(tasks: Sequence[SourceTask]) -> dict[str, Any]:
     """The one ``source_record`` of the tasks' demo sources (format, real proprio parts, frame orientation);
     HDF5 and LeRobot sources mixed in one job are refused, naming a source of each."""
-    from pipeline.demos.reader import source_record
+    from pipeline.demos.sources import source_record
 
     records: dict[str, tuple[dict[str, Any], Path]] = {}
     for task in tasks:
@@ -678,7 +678,7 @@ def prepare_store(
 ) -> tuple[FeatureStore, list[EncodeJob]]:
     """Create/open the store, record sources, tasks and demo counts, un-commit damaged episodes, plan every
     episode; returns the pending jobs. Bad demo counts are refused before anything is written."""
-    from pipeline.demos.reader import source_sha256
+    from pipeline.demos.sources import source_sha256
 
     fingerprint = encoder.fingerprint
     record = demo_format_of(tasks)

@@ -44,7 +44,7 @@ class HDF5FrameLoader:
 
     def _lerobot(self, source: str, demo_key: str, t: np.ndarray) -> dict[str, np.ndarray]:
         """Rows ``t`` of a LeRobot task source's episode (decoded whole, a few episodes kept: LRU)."""
-        from pipeline.demos.reader import open_demo_file
+        from pipeline.demos.sources import open_demo_file
 
         obs = self._episodes.get(
             f"{source}\0{demo_key}", lambda: open_demo_file(source).demo(demo_key, obs_keys=OBS_KEYS).obs

@@ -315,7 +315,7 @@ def test_state_maps_to_ee_pos_and_gripper_and_joints_are_zero(datasets, episodes
     np.testing.assert_array_equal(demo.obs["gripper_states"], state[:, 6:8])
     np.testing.assert_array_equal(demo.obs["joint_states"], np.zeros((4, 7)))
     assert task.proprio_parts == ("gripper_states", "ee_pos")
-    from pipeline.demos.reader import source_record
+    from pipeline.demos.sources import source_record
 
     assert source_record(task.path) == {
         "format": "lerobot",

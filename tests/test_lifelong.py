@@ -21,7 +21,8 @@ from train.config import PROPRIO_WIDTH, preset
 from train.lifelong.algorithms import ALGORITHMS
 from train.lifelong.config import LIFELONG_PRESETS
 from train.lifelong.rundir import LifelongRunDir
-from train.lifelong.trainer import StageSummary, train_lifelong
+from train.lifelong.summary import StageSummary
+from train.lifelong.trainer import train_lifelong
 from train.policy import NUM_TOKENS, Policy, proprio_from_obs
 from train.protocols import get_protocol, task_name
 

@@ -166,7 +166,7 @@ def test_demo_files_record_render_lod_and_mixes_are_refused(tiny_demo_dir: Path,
     from test_demo_files import write_official_file
 
     from featurestore.store import TaskInfo
-    from pipeline.demos.reader import find_demo_files, open_demo_file
+    from pipeline.demos.sources import find_demo_files, open_demo_file
     from pipeline.demos.writer import GENERATION_ATTR
     from pipeline.encode import SourceTask, render_lod_of
     from sim.envs import suite_tasks

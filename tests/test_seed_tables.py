@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from eval.report import ALGO_ORDER, RunResult
+from eval.report import ALGO_ORDER
+from eval.run_result import RunResult
 from eval.seed_tables import seed_tables_markdown
 
 TASKS = ["pick_up_the_butter_and_place_it_in_the_basket", "pick_up_the_milk_and_place_it_in_the_basket"]

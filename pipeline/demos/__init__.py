@@ -1,4 +1,5 @@
-"""Demonstrations in LIBERO's HDF5 format: schema, reader, writer, and generation with scripted experts.
+"""Demonstrations in LIBERO's HDF5 format (and LeRobot datasets read as such): schema, reader, writer, and
+generation with scripted experts.
 
 Public API::
 
@@ -9,7 +10,8 @@ Public API::
     DemoGenConfig, generate_demos(cfg)        # `pipeline demos`
 """
 
-from pipeline.demos.reader import Demo, DemoFile, DemoFormatError, find_demo_files, open_demo_file
+from pipeline.demos.reader import Demo, DemoFile, DemoFormatError
+from pipeline.demos.sources import find_demo_files, open_demo_file
 from pipeline.demos.writer import DemoFileWriter, Episode
 
 __all__ = [

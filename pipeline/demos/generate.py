@@ -224,7 +224,7 @@ class _TaskRun:
 def _existing_complete(final: Path, wanted: int) -> bool:
     if not final.is_file():
         return False
-    from pipeline.demos.reader import open_demo_file
+    from pipeline.demos.sources import open_demo_file
 
     try:
         return open_demo_file(final).num_demos >= wanted

@@ -244,15 +244,9 @@ def _dtype_ok(spec: schema.Field, dtype: np.dtype) -> bool:
     return dtype.kind in "uib"
 
 
-def open_demo_file(path: str | Path) -> DemoFile:
-    """Open and validate a LIBERO demo file (every demo's keys, shapes, dtypes, lengths; no data is read).
-
-    A LeRobot task source (``<dataset>#<suite>/<task>``, from ``find_demo_files`` on a LeRobot directory)
-    opens as a ``pipeline.demos.lerobot.LeRobotTaskFile``, which reads the same ``Demo`` objects."""
-    from pipeline.demos import lerobot
-
-    if lerobot.is_lerobot_source(path):
-        return lerobot.open_task_source(path)
+def open_hdf5_demo_file(path: str | Path) -> DemoFile:
+    """Open and validate a LIBERO HDF5 demo file (every demo's keys, shapes, dtypes, lengths; no data is read).
+    ``pipeline.demos.sources.open_demo_file`` opens any demo source, LeRobot task sources too."""
     path = Path(path)
     if not path.is_file():
         raise DemoFormatError(f"{path}: no such file")
@@ -299,14 +293,9 @@ def _demo_sort_key(path: Path) -> Any:
     return key
 
 
-def find_demo_files(data_dir: str | Path, suite: str) -> dict[str, Path]:
+def find_hdf5_demo_files(data_dir: str | Path, suite: str) -> dict[str, Path]:
     """``{task_name: path}`` for ``data_dir/<suite>/*_demo.hdf5``, in the suite's task order when known
-    (files of tasks not in the suite follow, sorted by name). A LeRobot dataset at ``data_dir`` (or
-    ``data_dir/<suite>``) gives a task source per suite task it has episodes of (``pipeline.demos.lerobot``)."""
-    from pipeline.demos import lerobot
-
-    if lerobot.lerobot_root(data_dir, suite) is not None:
-        return lerobot.find_task_sources(data_dir, suite)
+    (files of tasks not in the suite follow, sorted by name)."""
     folder = Path(data_dir) / suite
     if not folder.is_dir():
         raise InputError(f"no demo folder {folder} (expected {data_dir}/<suite>/<task>_demo.hdf5)")
@@ -321,29 +310,3 @@ def find_demo_files(data_dir: str | Path, suite: str) -> dict[str, Path]:
         order = []
     ranked = [n for n in order if n in found] + sorted(n for n in found if n not in order)
     return {n: found[n] for n in ranked}
-
-
-def source_sha256(path: str | Path) -> str:
-    """SHA-256 of a demo source as the store's ``sources`` records it: the HDF5 file's bytes, or for a LeRobot
-    task source a digest over the dataset files its episodes are read from."""
-    from featurestore.persist import file_sha256
-    from pipeline.demos import lerobot
-
-    return lerobot.source_sha256(path) if lerobot.is_lerobot_source(path) else file_sha256(path)
-
-
-def source_record(path: str | Path) -> dict[str, Any]:
-    """What a store records about the kind of demonstrations it was made from (``demo_format`` attribute):
-    the format, the proprio parts the data really holds (``proprio_parts``; the other parts' columns are
-    zeros) and, for LeRobot, the assumed orientation of its frames."""
-    from pipeline.demos import lerobot
-    from train.config import PROPRIO_PARTS
-
-    if lerobot.is_lerobot_source(path):
-        task = lerobot.open_task_source(path)
-        return {
-            "format": "lerobot",
-            "proprio_parts": list(task.proprio_parts),
-            "orientation": task.orientation,
-        }
-    return {"format": "hdf5", "proprio_parts": list(PROPRIO_PARTS)}

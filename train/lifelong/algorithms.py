@@ -48,7 +48,7 @@ if TYPE_CHECKING:
     from featurestore.replay import ReplayBuffer
     from featurestore.store import FeatureStore
     from train.lifelong.config import LifelongConfig
-    from train.lifelong.trainer import StageSummary
+    from train.lifelong.summary import StageSummary
     from train.policy import Policy
 
 log = logging.getLogger(__name__)

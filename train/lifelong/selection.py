@@ -12,7 +12,7 @@ import torch
 
 if TYPE_CHECKING:
     from train.lifelong.config import SelectionConfig
-    from train.lifelong.trainer import StageSummary
+    from train.lifelong.summary import StageSummary
     from train.policy import Policy
 
 log = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ import copy
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,48 +34,13 @@ from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, FrontWindows, LatentWindows, RawFrameWindows, raw_step_bytes
 from train.lifelong.rundir import RUN_FILE, read_stage_checkpoint, stage_checkpoint_path, stage_summary_path
 from train.lifelong.selection import EpochSelection, StageValidator
+from train.lifelong.summary import StageSummary
 from train.policy import Back, Policy
 from train.policy.front import is_pretrained_key
 from train.schedules import warmup_schedule
 from train.weights import save_weights
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class StageSummary:
-    """What a stage did, saved as stages/stage_KK.json."""
-
-    stage: int
-    new_tasks: list[str]
-    current_steps: int = 0
-    replay_steps: int = 0
-    replay_source: str = "latent"
-    current_source: str = "latent"  # where the new task's windows came from (``front``: the trainable front)
-    # Parts of the policy this stage trained (``front.<module>``, ``back.<module>``) and the parameter counts.
-    trainable: list[str] = field(default_factory=list)
-    parameters: dict[str, Any] = field(default_factory=dict)
-    ifa_pairs: list[list[str]] = field(default_factory=list)
-    epoch_bc_loss: list[float] = field(default_factory=list)
-    # mean of the algorithm's extra loss term over the epoch's batches that had one (IFA's hinge for mlr_ifa)
-    epoch_ifa_loss: list[float | None] = field(default_factory=list)
-    epoch_lr: list[float] = field(default_factory=list)  # learning rate of the epoch's last optimizer step
-    epoch_replay_share: list[float] = field(default_factory=list)  # replayed fraction of the epoch's windows
-    buffer_steps: int = 0
-    buffer_bytes: int = 0
-    # Steps encoded from raw data by the front: er_frozen's re-read frames; trainable-front algorithms: distinct
-    # input-store steps run through the front (summed over batches).
-    frames_encoded: int = 0
-    optimizer_steps: int = 0
-    data_seconds: float = 0.0
-    wall_seconds: float = 0.0
-    # Checkpoint selection (``--keep best``): the validated epochs (1-based), their success on the validation
-    # placements, the epoch whose weights the stage kept (its last with ``--keep last``) and the rollouts' time
-    # (included in wall_seconds).
-    validation_epochs: list[int] = field(default_factory=list)
-    validation_success: list[float] = field(default_factory=list)
-    kept_epoch: int = 0
-    validation_seconds: float = 0.0
 
 
 @dataclass
