@@ -85,9 +85,10 @@ class EvalConfig:
         return self.max_steps if self.max_steps is not None else LIBERO_MAX_STEPS
 
 
-def episode_seed(seed: int, stage: int, task: str, episode: int) -> int:
-    """A reproducible per-episode seed from the eval seed, stage, task name and episode number."""
-    entropy = [seed, stage + 1, zlib.crc32(task.encode()), episode]
+def episode_seed(seed: int, stage: int, task: str, episode: int, stream: int | None = None) -> int:
+    """A reproducible per-episode seed from the eval seed, stage, task name and episode number; ``stream``, a
+    leading entropy word, keeps another kind of episode's seeds apart (``eval.validation``)."""
+    entropy = [*([] if stream is None else [stream]), seed, stage + 1, zlib.crc32(task.encode()), episode]
     return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint32)[0])
 
 

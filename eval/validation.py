@@ -8,17 +8,12 @@ validated epoch, so epochs are compared on the same placements.
 
 from __future__ import annotations
 
-import logging
-import time
-import zlib
 from typing import Any
 
-import numpy as np
 import torch
 
+from eval.plan import episode_seed
 from eval.rollout import PolicyRunner, roll_out
-
-log = logging.getLogger(__name__)
 
 #: First entropy word of every validation seed ("val"), which keeps them apart from evaluation's and demos'.
 VALIDATION_STREAM = 0x76616C
@@ -26,8 +21,7 @@ VALIDATION_STREAM = 0x76616C
 
 def validation_seed(seed: int, stage: int, task: str, episode: int) -> int:
     """The placement seed of validation episode ``episode`` of ``task`` at ``stage``."""
-    entropy = [VALIDATION_STREAM, seed, stage + 1, zlib.crc32(task.encode()), episode]
-    return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint32)[0])
+    return episode_seed(seed, stage, task, episode, stream=VALIDATION_STREAM)
 
 
 class RolloutValidator:
@@ -52,7 +46,6 @@ class RolloutValidator:
         self._envs: dict[str, Any] = {}
 
     def __call__(self, policy: Any, stage: int, tasks: list[str]) -> float:
-        started = time.perf_counter()
         successes = 0
         for task in tasks:
             env = self._env(task)
@@ -63,7 +56,6 @@ class RolloutValidator:
                 actor = PolicyRunner(policy, policy.config.window, mode=self.mode)
                 success, _steps = roll_out(env, actor, obs, self.max_steps[self.suites[task]])
                 successes += success
-        log.debug("validated %s in %.0f s", tasks, time.perf_counter() - started)
         return successes / (self.episodes * len(tasks))
 
     def _env(self, task: str) -> Any:

@@ -42,7 +42,6 @@ class RunScale:
     pretrain_epochs: int | None  # None: the preset's
     lifelong_epochs: int | None  # epochs per lifelong stage; None: the preset's
     episodes: int  # eval episodes per (stage, task)
-    keep: str = "last"  # which epoch of each lifelong stage is kept (train.lifelong.config.SelectionConfig)
     # True: episodes stop at the shorter limits of later LIBERO work (sim.envs.DEFAULT_MAX_STEPS) instead of
     # LIBERO's 600 steps (eval.plan.LIBERO_MAX_STEPS)
     short_horizon: bool = False
@@ -97,7 +96,9 @@ class RunConfig:
     # Pretraining's --state-inputs (None: the preset's); LeRobot LIBERO data has no joint angles (docs/lerobot.md).
     state_inputs: str | None = None
     lifelong_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
-    keep: str | None = None  # lifelong --keep (last or best); None: the scale's
+    # lifelong --keep: which epoch of each stage is kept (train.lifelong.config.SelectionConfig); None: the last
+    # (a run_config.json written before the option reads back the same)
+    keep: str | None = None
     stages: int | None = None
     eval_base: bool = False
 
@@ -184,10 +185,6 @@ class RunConfig:
         from sim.envs import DEFAULT_MAX_STEPS
 
         return max(DEFAULT_MAX_STEPS[suite] for suite in get_protocol(self.suite).suites)
-
-    def checkpoint_rule(self) -> str:
-        """Lifelong --keep: the option, else the scale's."""
-        return self.keep if self.keep is not None else self.sizes.keep
 
 
 PAPER_EVAL_EPISODES = 20  # paper Sec. 4
@@ -313,9 +310,9 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
                 lifelong["lifelong"]["epochs"] = epochs
             if config.stages is not None:
                 lifelong["stages"] = config.stages
-            if (keep := config.checkpoint_rule()) != "last":  # validation episodes as long as the eval's
+            if config.keep not in (None, "last"):  # validation episodes as long as the eval's
                 lifelong["lifelong"]["selection"] = {
-                    "rule": keep,
+                    "rule": config.keep,
                     "validate_max_steps": config.eval_max_steps(),
                 }
             trained = f"lifelong:{algo}:seed{seed}"

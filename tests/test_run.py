@@ -270,7 +270,7 @@ def test_run_config_json_reads_back_to_the_same_run(tmp_path):
 
 
 def test_keep_best_validates_each_lifelong_stage_at_the_evals_horizon():
-    """--keep best reaches every lifelong stage with the eval's --max-steps; the hour scale keeps the last."""
+    """--keep best reaches every lifelong stage with the eval's --max-steps; the default keeps the last."""
     best = _planned(algos=("mlr",), keep="best", max_steps=123)["lifelong:mlr:seed0"].config.lifelong
     assert (best.selection.rule, best.selection.validate_max_steps) == ("best", 123)
     assert _planned(algos=("mlr",))["lifelong:mlr:seed0"].config.lifelong.selection.rule == "last"

@@ -21,8 +21,7 @@ def _options() -> tuple[Option, ...]:
     scales = "; ".join(
         f"{name}: {s.demos_base}/{s.demos_lifelong} demos per base/lifelong task, "
         f"{s.pretrain_epochs or 'the preset default'} pretraining and "
-        f"{s.lifelong_epochs or 'the preset default'} lifelong epochs (cpu) keeping the {s.keep} epoch, "
-        f"{s.episodes} episodes per cell"
+        f"{s.lifelong_epochs or 'the preset default'} lifelong epochs (cpu), {s.episodes} episodes per cell"
         for name, s in RUN_SCALES.items()
     )
     return (
@@ -92,7 +91,7 @@ def _options() -> tuple[Option, ...]:
             "--keep",
             "keep",
             "which epoch of each lifelong stage is kept: last, or best by closed-loop validation on sampled "
-            "placements (pipeline lifelong --keep; default: the scale's)",
+            "placements (pipeline lifelong --keep; default: last)",
         ),
         Option("--stages", "stages", "only the first N lifelong stages"),
         Option("--eval-base", "eval_base", "also evaluate the base tasks"),

@@ -53,9 +53,9 @@ class IFAConfig:
 @dataclass(frozen=True)
 class SelectionConfig:
     """Which checkpoint of a stage is kept: its last epoch, or LIBERO's rule (``best``): the stage's new tasks
-    are rolled out every ``validate_every`` epochs from ``validate_from`` x the stage's epochs on (the authors' release: epochs 70-95
-    of 100) and at its last epoch, on ``validate_episodes`` placements per task that LIBERO's samplers draw under
-    validation seeds (never a fixed init state, which the final evaluation uses, nor a demonstration's
+    are rolled out every ``validate_every`` epochs from ``validate_from`` x the stage's epochs on (the authors'
+    release: epochs 70-95 of 100) and at its last epoch, on ``validate_episodes`` placements per task that
+    LIBERO's samplers draw under validation seeds (never a fixed init state, which the final evaluation uses, nor a demonstration's
     placement), and the epoch with the highest success is kept (the earliest of ties)."""
 
     rule: CheckpointRule = "last"
