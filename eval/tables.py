@@ -403,7 +403,9 @@ def write_matrix_tables(eval_dir: str | os.PathLike, key: RunKey, matrix: Mappin
 def write_training_tables(run_dir: str | os.PathLike, key: RunKey) -> None:
     """``RUN/tables/``: losses (pretraining and every finished stage), each stage's cost, the IFA pairs each stage used and, for
     algorithms with IFA, the similarity matrices their selection ranked (recomputed from the store and the
-    replay buffers, as the trainer computed them; left out when the store is gone)."""
+    replay buffers, as the trainer computed them; left out when the store is gone). The losses also as
+    TensorBoard event files in ``RUN/tensorboard`` when ``tensorboard`` is installed (``eval.loss_events``)."""
+    from eval.loss_events import EVENTS_DIR, write_loss_events
     from train.lifelong.rundir import LifelongRunDir
 
     run = LifelongRunDir(run_dir)
@@ -414,7 +416,8 @@ def write_training_tables(run_dir: str | os.PathLike, key: RunKey) -> None:
         for index, summary in summaries
         for old, new in summary["ifa_pairs"]
     ]
-    write_table(out / "losses.parquet", "losses", _loss_rows(run, summaries, key))
+    losses = write_table(out / "losses.parquet", "losses", _loss_rows(run, summaries, key))
+    write_loss_events(read_table(losses, "losses"), run.path / EVENTS_DIR)
     write_table(
         out / "stages.parquet", "stages", [_stage_row(index, summary, key) for index, summary in summaries]
     )
