@@ -355,12 +355,14 @@ def write_report(
     out: Path,
     umap: dict[str, Any] | None = None,
     videos: list[tuple[int, str, int]] | None = None,
+    films: bool = False,
 ) -> dict[str, Any]:
-    """Heatmaps, the Table-1 table and optionally the UMAP and episode GIFs (of the first run) into ``out``;
-    returns the report document.
+    """Heatmaps, the Table-1 table and optionally the UMAP, episode GIFs (of the first run) and films into
+    ``out``; returns the report document.
 
     ``umap``: {"run", "stage" (0-based or None), "store" (or None), "per_task", "seed"};
-    ``videos``: (stage 0-based, task name or "T<j>", episode) of recorded episodes to re-run and film.
+    ``videos``: (stage 0-based, task name or "T<j>", episode) of recorded episodes to re-run and film;
+    ``films``: one failing and one succeeding episode of each method's last stage as mp4 (``eval.films``).
     """
     for run in runs:
         write_run_tables(run)
@@ -411,6 +413,8 @@ def write_report(
         doc["umap"] = info
     if videos:
         doc["videos"] = [episode_video(runs[0], *v, out) for v in videos]
+    if films:
+        doc["films"], doc["film_notes"], doc["films_seconds"] = film_episodes(results, out)
     write_json_atomic(out / "report.json", doc)
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text(_markdown(doc, results))
@@ -477,6 +481,7 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
             "",
             f"![umap]({u['png']})",
         ]
+    parts += films_markdown(doc)
     for v in doc.get("videos", []):
         outcome = "success" if v["success"] else "failure"
         check = "" if v["matches_record"] else " (differs from its record!)"
@@ -485,14 +490,58 @@ def _markdown(doc: dict[str, Any], results: list[RunResult]) -> str:
             f"Episode {v['episode']} of {v['task']} after stage {v['stage'] + 1}: {outcome} in "
             f"{v['steps']} steps{check}",
             "",
-            f"![episode]({v['gif']})",
+            f"![episode]({v['file']})",
         ]
     return "\n".join(parts) + "\n"
 
 
-def episode_video(run_dir: Path, stage: int, task: str, episode: int, out: Path) -> dict[str, Any]:
+def film_episodes(results: list[RunResult], out: Path) -> tuple[list[dict[str, Any]], list[str], float]:
+    """Film ``eval.films.choose_films``' episodes into ``out``: (one ``episode_video`` entry per film, with its
+    method, suite and seed; the notes on methods not filmed; the seconds filming took)."""
+    import time
+
+    from eval.films import choose_films
+
+    start = time.perf_counter()
+    choices, notes = choose_films(results)
+    films = []
+    for c in choices:
+        r = c.record
+        video = episode_video(c.run, r.stage, r.task, r.episode, out, file_name=c.file_name)
+        films.append({"algo": c.algo, "suite": c.suite, "seed": c.seed, **video})
+    return films, notes, round(time.perf_counter() - start, 1)
+
+
+def films_markdown(doc: dict[str, Any]) -> list[str]:
+    """The report's section linking each film (none without films)."""
+    if "films" not in doc:
+        return []
+    parts = [
+        "",
+        "## Episodes on film",
+        "",
+        "One failing and one succeeding episode of each method's last stage (its lowest seed), re-run from "
+        "their records with both cameras (agent view left, eye in hand right).",
+        "",
+        "| method | suite | seed | stage | task | episode | outcome | steps | video |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for f in doc["films"]:
+        outcome = ("success" if f["success"] else "failure") + ("" if f["matches_record"] else " (differs!)")
+        parts.append(
+            f"| {f['algo']} | {f['suite']} | {f['seed']} | {f['stage'] + 1} | {f['task']} | {f['episode']} | "
+            f"{outcome} | {f['steps']} | [{f['file']}]({f['file']}) |"
+        )
+    parts += [f"- {note}" for note in doc["film_notes"]]
+    return parts
+
+
+def episode_video(
+    run_dir: Path, stage: int, task: str, episode: int, out: Path, file_name: str | None = None
+) -> dict[str, Any]:
     """Re-run a recorded episode of ``run_dir`` (same policy, init state, seed and settings) with both cameras
-    and write it as a GIF; the replay's outcome is checked against the record."""
+    and write it to ``out/file_name`` (default a GIF named by the episode; the suffix picks GIF or MP4); the
+    replay's outcome is checked against the record."""
     from eval.records import EpisodeLog, EpisodeSpec
     from eval.rollout import write_video
     from eval.workers import ActorSource, EpisodeJob, close_cached_envs, run_job
@@ -521,11 +570,11 @@ def episode_video(run_dir: Path, stage: int, task: str, episode: int, out: Path)
         replay = run_job(job, frames)
     finally:
         close_cached_envs()
-    path = write_video(frames, out / f"episode_stage{stage + 1}_{name[:40]}_{episode}.gif")
+    path = write_video(frames, out / (file_name or f"episode_stage{stage + 1}_{name[:40]}_{episode}.gif"))
     if replay.success != record.success or replay.steps != record.steps:
         log.warning("replay of %s differs from its record: %s vs %s", record.key, replay, record)
     return {
-        "gif": path.name,
+        "file": path.name,
         "stage": stage,
         "task": name,
         "episode": episode,

@@ -218,16 +218,24 @@ class FrameRecorder:
 
 
 def write_video(frames: list[dict[str, np.ndarray]], path: str | os.PathLike, fps: int = 20) -> Path:
-    """Both cameras side by side, upright (LIBERO renders them upside down), as a GIF or MP4 (by suffix)."""
+    """Both cameras side by side, upright (LIBERO renders them upside down), as a GIF or an H.264 MP4 (by
+    suffix)."""
     import imageio.v3 as iio
 
+    from eval.video import VideoWriter
     from featurestore.persist import atomic_path
 
     path = Path(path)
-    images = [np.concatenate([f["agentview_rgb"][::-1], f["eye_in_hand_rgb"][::-1]], axis=1) for f in frames]
-    options = {"duration": 1000 / fps, "loop": 0} if path.suffix == ".gif" else {"fps": fps}
+    images = np.stack(
+        [np.concatenate([f["agentview_rgb"][::-1], f["eye_in_hand_rgb"][::-1]], axis=1) for f in frames]
+    )
     with atomic_path(path) as tmp:
-        iio.imwrite(tmp, np.stack(images), extension=path.suffix, **options)
+        if path.suffix == ".gif":
+            iio.imwrite(tmp, images, extension=".gif", duration=1000 / fps, loop=0)
+        else:
+            writer = VideoWriter(tmp, fps, *images.shape[1:3])
+            writer.write(images)
+            writer.close()
     return path
 
 

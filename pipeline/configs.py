@@ -472,6 +472,7 @@ class ReportStage:
     umap_per_task: int = 200
     seed: int = 0  # of the UMAP sampling and embedding
     video: tuple[str, ...] = ()  # STAGE:TASK:EPISODE of the first run, each saved as a GIF
+    no_video: bool = False  # True: no films of each method's last stage (eval.films)
 
     def __post_init__(self) -> None:
         require(len(self.runs) > 0, "RUN", "at least one run directory", list(self.runs))
@@ -500,6 +501,12 @@ REPORT_OPTIONS = (
         "re-run a recorded episode of the first RUN and save it as a GIF, STAGE:TASK:EPISODE (stage 1-based; TASK"
         " a name or T<j> for lifelong task j); repeatable",
         repeat=True,
+    ),
+    Option(
+        "--no-video",
+        "no_video",
+        "skip the films of one failing and one succeeding episode of each method's last stage (mp4, linked "
+        "from report.md)",
     ),
 )
 

@@ -377,7 +377,7 @@ def test_pipeline_eval_run_and_resume(tiny_run, capsys):
     assert video["task"] == lifelong[1] and video["matches_record"]
     import imageio.v3 as iio
 
-    gif = iio.imread(out / video["gif"], index=None)
+    gif = iio.imread(out / video["file"], index=None)
     assert gif.shape[0] == 3 and gif.shape[1:3] == (128, 256)
 
 

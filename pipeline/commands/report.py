@@ -4,7 +4,8 @@ seeds per algorithm and suite) and a UMAP of the global latents per task.
 Each RUN must have been evaluated (`pipeline eval --run RUN`). Writes OUT/report.md, OUT/report.json and PNGs.
 The UMAP uses the store recorded in the run (or --umap-store) and one stage's decoder (default: the last
 finished stage of the first run whose front is frozen: a run that trains the front has no latent store for its
-stages; --no-umap to skip).
+stages; --no-umap to skip). It also films one failing and one succeeding episode of each method's last stage
+(mp4, linked from report.md; --no-video to skip).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def run_report(stage: ReportStage) -> Path:
             "seed": stage.seed,
         }
     videos = [_parse_video(v) for v in stage.video]
-    doc = write_report([Path(r) for r in stage.runs], Path(stage.out), umap, videos)
+    doc = write_report([Path(r) for r in stage.runs], Path(stage.out), umap, videos, films=not stage.no_video)
     write_config(stage, Path(stage.out) / CONFIG_FILE)
     print(doc["table_markdown"])
     print(f"\nreport written to {Path(stage.out) / 'report.md'}")

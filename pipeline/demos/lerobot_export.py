@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from eval.video import VideoWriter
 from featurestore.errors import InputError, require
-from pipeline.demos.lerobot_video import DEFAULT_GOP, VIDEO_CODECS, VideoCodec, VideoWriter
+from pipeline.demos.lerobot_video import DEFAULT_GOP, VIDEO_CODECS, VideoCodec
 from pipeline.demos.reader import DemoFile, DemoFormatError, find_hdf5_demo_files, open_hdf5_demo_file
 
 log = logging.getLogger(__name__)
@@ -198,7 +199,9 @@ def _write_data(
         for feature in CAMERAS:
             path = root / VIDEO_PATH.format(video_key=feature, **where)
             path.parent.mkdir(parents=True, exist_ok=True)
-            writers[feature] = VideoWriter(path, codec, fps, *size, gop=gop)
+            writers[feature] = VideoWriter(
+                path, fps, *size, codec.encoder, codec.pix_fmt, {**dict(codec.options), "g": str(gop)}
+            )
         rows: dict[str, list[Any]] = {}
         for key in task.demos.demo_keys:
             demo = task.demos.demo(key)

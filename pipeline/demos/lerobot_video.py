@@ -1,5 +1,5 @@
 """Frames of a LeRobot video feature: an mp4 file (AV1 as LeRobot writes it, H.264, ...) decoded with PyAV's
-FFmpeg, and the frame at each requested timestamp picked out; and written (``VideoWriter``, the export).
+FFmpeg, and the frame at each requested timestamp picked out; and the codecs the export writes them with.
 
 LeRobot finds a row's frame by its ``timestamp`` (plus, in v3.0 files holding several episodes, the episode's
 ``from_timestamp``), not by counting frames, so this does the same: each requested time gets the decoded frame
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -39,38 +38,6 @@ VIDEO_CODECS = {
 #: LeRobot's key-frame interval: a training sample decodes from the key frame before it, so every other frame
 #: is one and random access stays cheap.
 DEFAULT_GOP = 2
-
-
-class VideoWriter:
-    """An mp4 file written frame by frame at ``fps``, frame ``n`` at time ``n / fps`` (``frames_at`` reads it),
-    a key frame every ``gop`` frames."""
-
-    def __init__(
-        self, path: Path, codec: VideoCodec, fps: int, height: int, width: int, gop: int = DEFAULT_GOP
-    ) -> None:
-        import av
-
-        self.container: Any = av.open(str(path), "w")
-        self.stream = self.container.add_stream(codec.encoder, rate=fps)
-        self.stream.width, self.stream.height = width, height
-        self.stream.pix_fmt = codec.pix_fmt
-        self.stream.options = {**dict(codec.options), "g": str(gop)}
-        self.frames = 0
-
-    def write(self, frames: np.ndarray) -> None:
-        """Append uint8 RGB frames [T, H, W, 3]."""
-        import av
-
-        for frame in frames:
-            video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
-            video_frame.pts = self.frames
-            self.frames += 1
-            self.container.mux(self.stream.encode(video_frame))
-
-    def close(self) -> None:
-        """Flush the encoder and close the file."""
-        self.container.mux(self.stream.encode())
-        self.container.close()
 
 
 def frames_at(path: Path, times: np.ndarray, fps: float, where: str) -> np.ndarray:
