@@ -156,6 +156,15 @@ def test_bad_input_is_refused_naming_the_file_and_nothing_is_written(tmp_path):
     partial.write_bytes(b"")
     refused(f"{partial}: half-written demo file")
     partial.unlink()
+    cheese = data / SUITE / f"{TASKS[1][0]}_demo.hdf5"
+    with h5py.File(cheese, "a") as f:
+        frames = f["data/demo_2/obs/eye_in_hand_rgb"][()]
+        del f["data/demo_2/obs/eye_in_hand_rgb"]
+        f["data/demo_2/obs/eye_in_hand_rgb"] = frames[:, ::2, ::2]
+    refused(f"{cheese}: demo_2: frames eye_in_hand_rgb \\(64, 64\\), the dataset's are \\(128, 128\\)")
+    with h5py.File(cheese, "a") as f:
+        del f["data/demo_2/obs/eye_in_hand_rgb"]
+        f["data/demo_2/obs/eye_in_hand_rgb"] = frames
     with h5py.File(soup, "a") as f:
         del f["data/demo_1/obs/ee_pos"]
     refused(f"{soup}: demo_1: missing obs key\\(s\\) \\['ee_pos'\\]")

@@ -80,17 +80,18 @@ class TaskFile:
     demos: DemoFile
 
 
-def task_files(config: ExportConfig) -> list[TaskFile]:
-    """The demo files to export, each opened and validated (every demo's datasets, shapes and lengths, and the
-    observations the state is made of); a half-written file left by an interrupted ``pipeline demos`` is
-    refused by name, not skipped."""
+def task_files(config: ExportConfig) -> tuple[list[TaskFile], tuple[int, int]]:
+    """The demo files to export, each opened and validated (every demo's datasets, shapes and lengths, the
+    observations the state is made of, one frame size throughout), and that frame size (H, W); a half-written
+    file left by an interrupted ``pipeline demos`` is refused by name, not skipped."""
     from sim.envs import SUITES
 
     data = Path(config.data)
     suites = config.suites or tuple(s for s in SUITES if (data / s).is_dir())
     if not suites:
         raise InputError(f"DATA: {data} holds no suite folder ({', '.join(SUITES)})")
-    files = []
+    files: list[TaskFile] = []
+    size: tuple[int, int] | None = None
     for suite in suites:
         partial = sorted((data / suite).glob(".*.partial"))
         if partial:
@@ -100,22 +101,33 @@ def task_files(config: ExportConfig) -> list[TaskFile]:
             )
         for path in find_hdf5_demo_files(data, suite).values():
             demos = open_hdf5_demo_file(path)
-            _check_state_keys(demos)
+            size = _check_demos(demos, size)
             files.append(TaskFile(suite, demos))
-    return files
+    assert size is not None  # find_hdf5_demo_files and open_hdf5_demo_file refuse empty folders and files
+    return files, size
 
 
-def _check_state_keys(demos: DemoFile) -> None:
+def _check_demos(demos: DemoFile, size: tuple[int, int] | None) -> tuple[int, int]:
+    """Every demo of ``demos`` has the observations the state is made of and camera frames of ``size`` (H, W;
+    None: the first demo's); returns the size."""
     import h5py
 
     with h5py.File(demos.path, "r") as f:
         for key in demos.demo_keys:
-            missing = [k for k in STATE_KEYS if k not in f["data"][key]["obs"]]
+            obs = f["data"][key]["obs"]
+            missing = [k for k in STATE_KEYS if k not in obs]
             if missing:
                 raise DemoFormatError(
                     f"{demos.path}: {key}: missing obs key(s) {missing} (the exported state is made of "
                     f"{', '.join(STATE_KEYS)})"
                 )
+            size = size or tuple(obs["agentview_rgb"].shape[1:3])
+            bad = [f"{k} {obs[k].shape[1:3]}" for k in CAMERAS.values() if tuple(obs[k].shape[1:3]) != size]
+            if bad:
+                raise DemoFormatError(
+                    f"{demos.path}: {key}: frames {', '.join(bad)}, the dataset's are {size} (one size throughout)"
+                )
+    return size
 
 
 class Stats:
@@ -159,10 +171,9 @@ def export_lerobot(config: ExportConfig) -> Path:
     from sim.envs import EnvConfig
 
     fps = EnvConfig().control_freq  # a row is one control step
-    files = task_files(config)  # every input checked before anything is written
+    files, size = task_files(config)  # every input checked before anything is written
     codec = VIDEO_CODECS[config.codec]
     out = Path(config.out)
-    size = _frame_size(files[0])
     with atomic_path(out) as tmp:
         episodes, tasks, stats = _write_data(tmp, files, codec, fps, size, config.gop)
         _write_meta(tmp, episodes, tasks, stats, codec, fps, size)
@@ -170,19 +181,11 @@ def export_lerobot(config: ExportConfig) -> Path:
     return out
 
 
-def _frame_size(task: TaskFile) -> tuple[int, int]:
-    import h5py
-
-    with h5py.File(task.demos.path, "r") as f:
-        shape = f["data"][task.demos.demo_keys[0]]["obs"]["agentview_rgb"].shape
-    return int(shape[1]), int(shape[2])
-
-
 def _write_data(
     root: Path, files: Sequence[TaskFile], codec: VideoCodec, fps: int, size: tuple[int, int], gop: int
 ) -> tuple[list[dict[str, Any]], list[str], Stats]:
     """The data and video files, one of each per task file; returns the episodes table's rows, the task
-    strings in task-index order and the features' statistics. Every frame must be ``size`` (H, W)."""
+    strings in task-index order and the features' statistics (frames of ``size``, checked by ``task_files``)."""
     import pyarrow.parquet as pq
 
     episodes: list[dict[str, Any]] = []
@@ -206,11 +209,6 @@ def _write_data(
         for key in task.demos.demo_keys:
             demo = task.demos.demo(key)
             frames = {feature: demo.obs[obs_key][:, ::-1, ::-1] for feature, obs_key in CAMERAS.items()}
-            bad = [f"{k} {v.shape[1:3]}" for k, v in frames.items() if tuple(v.shape[1:3]) != size]
-            if bad:
-                raise DemoFormatError(
-                    f"{task.demos.path}: {key}: frames {', '.join(bad)}, the dataset's are {size}"
-                )
             episode = _episode_row(len(episodes), demo.key, task, start, len(demo), where, writers, fps)
             for feature, writer in writers.items():
                 writer.write(frames[feature])
