@@ -11,6 +11,7 @@ output file, not a chunk or temporary file: ``featurestore.errors.naming``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import importlib
 import logging
@@ -24,6 +25,7 @@ from typing import Any
 from featurestore.errors import InputError, file_in_the_way
 from featurestore.processes import die_with_parent, exit_code, interrupts, signal_name, stop_children
 from pipeline import commands
+from pipeline.output_lock import command_output, output_lock
 from pipeline.stage_runner import DIE_WITH_PARENT_ENV
 
 
@@ -91,11 +93,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def run_command(command: Callable[[Any], int | None], args: Any) -> int:
-    """Run ``command(args)`` and return its exit code: an ``InputError`` gives 2; SIGTERM/SIGINT stop every
-    worker process of the command (for `pipeline run`, every stage process) and give 143/130."""
+    """Run ``command(args)`` and return its exit code: an ``InputError`` gives 2 (an output another command is
+    writing is one: ``pipeline.output_lock``); SIGTERM/SIGINT stop every worker process of the command (for
+    `pipeline run`, every stage process) and give 143/130."""
     try:
         with interrupts():
-            return int(command(args) or 0)
+            output = command_output(args)  # held while the command runs: a second one is refused
+            with output_lock(output) if output is not None else contextlib.nullcontext():
+                return int(command(args) or 0)
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
