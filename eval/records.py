@@ -1,7 +1,8 @@
 """Append-only episode records (JSON lines) from which eval results are derived, and resume bookkeeping.
 
-One line per finished episode. A line is written with a single ``write`` and fsync'd, so a crash loses at most
-the episode in flight; a torn last line (no newline) is cut off when the file is next opened for appending.
+One line per finished episode. A line is written whole (a short write on a nearly full disk is continued until
+the disk refuses) and fsync'd, so a crash or a full disk loses at most the episode in flight; a torn last line
+(no newline) is cut off when the file is next opened for appending.
 The success matrix and per-task rates are computed from the records, never kept separately, so any result
 can be audited back to its episodes.
 """
@@ -16,7 +17,7 @@ from collections import defaultdict
 from collections.abc import Iterable
 from pathlib import Path
 
-from featurestore.errors import InputError
+from featurestore.errors import InputError, naming
 
 log = logging.getLogger(__name__)
 
@@ -111,15 +112,20 @@ class EpisodeLog:
         return {r.key for r in self.read()}
 
     def append(self, record: EpisodeRecord) -> None:
-        """Append one record durably (single write + fsync)."""
+        """Append one record durably (one write + fsync). On a nearly full disk ``write`` may take part of the
+        line: the rest is written until the disk refuses with ENOSPC (an ``OSError`` naming this file), so a
+        record that is not whole is never taken as written; its torn part is cut by the next append."""
         self._cut_torn_tail()
-        line = json.dumps(dataclasses.asdict(record), sort_keys=True) + "\n"
-        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        try:
-            os.write(fd, line.encode())
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        line = (json.dumps(dataclasses.asdict(record), sort_keys=True) + "\n").encode()
+        with naming(self.path, "appending an episode record"):
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            try:
+                written = 0
+                while written < len(line):
+                    written += os.write(fd, line[written:])
+                os.fsync(fd)
+            finally:
+                os.close(fd)
 
     def _cut_torn_tail(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)

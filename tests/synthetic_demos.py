@@ -46,3 +46,10 @@ def write_demo_file(
         data.attrs["num_demos"] = demos
         data.attrs["total"] = demos * steps
     return path
+
+
+def write_demo_dir(root: Path, tasks: tuple[str, ...], demos: int, steps: int) -> Path:
+    """A data directory, ``root/libero_object/<task>_demo.hdf5`` for each task (seeds 0, 1, ...)."""
+    for seed, task in enumerate(tasks):
+        write_demo_file(root / "libero_object" / f"{task}_demo.hdf5", demos, seed, steps)
+    return root

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 from stage_fakes import recording_launcher
-from synthetic_demos import write_demo_file
+from synthetic_demos import write_demo_dir, write_demo_file
 
 from featurestore.store import EpisodeMeta, FeatureStore, StoreError
 from pipeline import cli
@@ -37,10 +37,7 @@ def demo_path(data: Path, task: str) -> Path:
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("demos")
-    for seed, task in enumerate((BASE, LIFELONG)):
-        write_demo_file(demo_path(root, task), DEMOS, seed, STEPS)
-    return root
+    return write_demo_dir(tmp_path_factory.mktemp("demos"), (BASE, LIFELONG), DEMOS, STEPS)
 
 
 @pytest.fixture(scope="module")
