@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
             name, help=summary(module.__doc__), description=(module.__doc__ or "").strip(), parents=[verbose]
         )
         module.add_arguments(p)
-        p.set_defaults(_main=module.main)
+        p.set_defaults(_main=module.main, _output=getattr(module, "output", None))
     return parser
 
 

@@ -48,13 +48,10 @@ def command_output(args: Any) -> Path | None:
 
 
 def _output(args: Any) -> str | None:
+    own = getattr(args, "_output", None)  # a command module's own ``output(args)`` (`run`, `store`)
+    if own is not None:
+        return own(args)
     command = getattr(args, "command", None)
-    if command == "run":
-        from pipeline.commands.run import run_config
-
-        return run_config(args).out
-    if command == "store":
-        return args.store if args.store_command == "repair" else None
     if command not in ("demos", "pretrain", "encode", "lifelong", "eval", "report"):
         return None
     from pipeline.configs import STAGE_COMMANDS

@@ -121,6 +121,11 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def output(args: argparse.Namespace) -> str:
+    """The run directory this command writes (``pipeline.output_lock`` holds it)."""
+    return run_config(args).out
+
+
 def run_config(args: argparse.Namespace) -> RunConfig:
     """The RunConfig the layers describe: the defaults, ``--config`` (e.g. an earlier run's run_config.json),
     the named options, ``--set``."""

@@ -49,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     export.add_argument("out", help="directory for store_episodes.parquet and store_tasks.parquet")
 
 
+def output(args: argparse.Namespace) -> str | None:
+    """The store `store repair` rewrites (``pipeline.output_lock`` holds it); the other actions write none."""
+    return args.store if args.store_command == "repair" else None
+
+
 def main(args: argparse.Namespace) -> int:
     import json
 
