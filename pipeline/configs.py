@@ -206,6 +206,12 @@ def _lifelong_options() -> tuple[Option, ...]:
             "--replay-p", "lifelong.replay_probability", "probability a finished task's step is kept (0.5)"
         ),
         Option(
+            "--replay-share",
+            "lifelong.replay_share",
+            "replayed fraction of every batch, an epoch then a pass over the new task's windows (0.5: LIBERO's "
+            "ER); default: unset, batches drawn from the pooled new and replayed windows",
+        ),
+        Option(
             "--gripper-hold-steps",
             "lifelong.gripper_hold_steps",
             "hold the fingers in the state token for 0..N steps after each gripper flip of the current tasks' "

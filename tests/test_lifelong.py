@@ -4,6 +4,7 @@ tests/test_lifelong_front.py."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 from pathlib import Path
@@ -163,6 +164,27 @@ def test_every_step_loss_with_replay_and_ifa(tmp_path, tiny_policy_ckpt):
         3,
         3.0,
     )
+
+
+def test_a_replay_share_sets_each_batchs_replayed_fraction(tmp_path, tiny_policy_ckpt):
+    """``replay_share=0.5``: stage 2's batches are half replayed (LIBERO's ER) and its epochs pass over the new
+    task's windows, so its step count follows them; stage 1, without a buffer, is the pooled run's."""
+    policy, config, ckpt = tiny_policy_ckpt
+    store = _make_store(tmp_path / "store.zarr", policy, config)
+    stages = [["task_a"], ["task_b"]]
+    pooled = train_lifelong(
+        store, copy.deepcopy(policy), ckpt, _config("mlr"), tmp_path / "pooled", stages, []
+    )
+    shared = train_lifelong(
+        store, copy.deepcopy(policy), ckpt, _config("mlr", replay_share=0.5), tmp_path / "shared", stages, []
+    )
+    assert shared[0].epoch_bc_loss == pooled[0].epoch_bc_loss
+    stage2, batch = shared[1], LIFELONG_PRESETS["tiny"].batch_size
+    assert stage2.epoch_replay_share == pytest.approx([0.5] * len(stage2.epoch_replay_share), abs=0.1)
+    assert stage2.optimizer_steps == LIFELONG_PRESETS["tiny"].epochs * int(
+        np.ceil(stage2.current_steps / (batch // 2))
+    )
+    assert LifelongRunDir(tmp_path / "shared").config["replay_share"] == 0.5
 
 
 def _overwrite_actions(url, actions: np.ndarray) -> None:

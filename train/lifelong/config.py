@@ -102,6 +102,10 @@ class LifelongConfig:
     warmup_steps: int = 50
     grad_clip: float = 100.0
     replay_probability: float = 0.5
+    # Replayed fraction of every batch (``train.lifelong.batches``): None pools the current and replayed windows
+    # (an epoch is a pass over both); 0.5 is LIBERO's ER (a replay batch as large as the new-task batch, an epoch
+    # a pass over the new task's windows).
+    replay_share: float | None = None
     # BC targets of a current-task window: its last step, or every step from its causal prefix (as in
     # pretraining). A replayed window is always supervised at its stored (last) step only: the buffer holds one
     # action per stored step.
@@ -122,6 +126,12 @@ class LifelongConfig:
         require(self.batch_size >= 1, "--batch-size", ">= 1", self.batch_size)
         require(self.lr > 0, "--lr", "> 0", self.lr)
         require(0.0 < self.replay_probability <= 1.0, "--replay-p", "in (0, 1]", self.replay_probability)
+        require(
+            self.replay_share is None or 0.0 < self.replay_share < 1.0,
+            "--replay-share",
+            "in (0, 1) (or unset: pooled batches)",
+            self.replay_share,
+        )
         require(self.loss_steps in LOSS_STEPS, "--loss-steps", " or ".join(LOSS_STEPS), self.loss_steps)
         require(self.gripper_hold_steps >= 0, "--gripper-hold-steps", ">= 0", self.gripper_hold_steps)
         require(self.gripper_hold_weight > 0, "--gripper-hold-weight", "> 0", self.gripper_hold_weight)

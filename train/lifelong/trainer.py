@@ -30,6 +30,7 @@ from featurestore.replay import ReplayBuffer, ReplayConfig
 from featurestore.store import FeatureStore, target_steps
 from train.checkpoint import load_trained_front_state, trained_front_state
 from train.lifelong.algorithms import Batch, LifelongAlgorithm, Stage, StagePlan, get_algorithm
+from train.lifelong.batches import StageBatches
 from train.lifelong.config import LifelongConfig
 from train.lifelong.data import FrameLoader, FrontWindows, LatentWindows, RawFrameWindows, raw_step_bytes
 from train.lifelong.rundir import RUN_FILE, read_stage_checkpoint, stage_checkpoint_path, stage_summary_path
@@ -391,7 +392,10 @@ def _fit(
             f"stage {summary.stage + 1}: no steps to train on (are its tasks encoded in the store?)"
         )
     task_of_step = _task_of_steps(store, steps)
-    batches_per_epoch = int(np.ceil(len(steps) / config.batch_size))
+    batches = StageBatches(
+        len(plan.current_steps), len(plan.replay_steps), config.batch_size, config.replay_share, rng
+    )
+    batches_per_epoch = batches.batches_per_epoch
     total = max(1, batches_per_epoch * config.epochs)
     # fused: one kernel over all parameters instead of a loop per tensor (bench/results/lifelong_steps.md)
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay, fused=True)
@@ -405,11 +409,9 @@ def _fit(
         total=total, desc=f"stage {summary.stage + 1} ({config.algo})", unit="step", leave=False, disable=None
     )
     for epoch in range(config.epochs):
-        order = rng.permutation(len(steps))
-        bc_sum, extra_sum, extra_n, replayed = 0.0, 0.0, 0, 0
+        bc_sum, extra_sum, extra_n, replayed, drawn = 0.0, 0.0, 0, 0, 0
         algorithm.start_epoch(stage)
-        for b in range(batches_per_epoch):
-            pick = order[b * config.batch_size : (b + 1) * config.batch_size]
+        for pick in batches.epoch():
             loaded = time.perf_counter()
             index = store.window_index(steps[pick], latent.window)  # [B, L] global steps
             replay = is_replay[pick]
@@ -424,7 +426,7 @@ def _fit(
                     H = latent.with_held_fingers(ctx.policy.front, index, H, held, ctx.hold_language)
             targets = bc_targets(index, replay, config.loss_steps, latent, held, config.gripper_hold_weight)
             tasks = torch.from_numpy(task_of_step[pick])
-            replayed += int(replay.sum())
+            replayed, drawn = replayed + int(replay.sum()), drawn + len(pick)
             summary.data_seconds += time.perf_counter() - loaded
             loss, g = batch_bc_loss(back, H, targets)
             bc_sum += float(loss.detach())
@@ -446,7 +448,7 @@ def _fit(
         summary.epoch_bc_loss.append(bc_sum / batches_per_epoch)
         summary.epoch_ifa_loss.append(extra_sum / extra_n if extra_n else None)
         summary.epoch_lr.append(lr)
-        summary.epoch_replay_share.append(replayed / len(steps))
+        summary.epoch_replay_share.append(replayed / drawn)
         progress.set_postfix(bc=f"{summary.epoch_bc_loss[-1]:.3f}")
         selection.after_epoch(epoch + 1, ctx.policy, summary.new_tasks)
     progress.close()
