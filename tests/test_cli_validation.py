@@ -95,6 +95,8 @@ CASES = [
     (LIFELONG + ["--seed", "-1"], "--seed"),
     (LIFELONG + ["--replay-p", "0"], "--replay-p"),
     (LIFELONG + ["--replay-p", "1.5"], "--replay-p"),
+    (LIFELONG + ["--replay-share", "0"], "--replay-share"),
+    (LIFELONG + ["--replay-share", "1"], "--replay-share"),
     (LIFELONG + ["--gripper-hold-steps", "-1"], "--gripper-hold-steps"),
     (LIFELONG + ["--gripper-hold-weight", "0"], "--gripper-hold-weight"),
     (LIFELONG + ["--alpha", "-1"], "--alpha"),
