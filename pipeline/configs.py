@@ -206,10 +206,16 @@ def _lifelong_options() -> tuple[Option, ...]:
             "--replay-p", "lifelong.replay_probability", "probability a finished task's step is kept (0.5)"
         ),
         Option(
+            "--batch-mix",
+            "lifelong.batch_mix",
+            "how batches mix the new task's windows with replayed ones: pooled (default: drawn from both, an epoch a"
+            " pass over both) or fixed (--replay-share of every batch replayed, an epoch a pass over the new task's:"
+            " LIBERO's ER)",
+        ),
+        Option(
             "--replay-share",
             "lifelong.replay_share",
-            "replayed fraction of every batch, an epoch then a pass over the new task's windows (0.5: LIBERO's "
-            "ER); default: unset, batches drawn from the pooled new and replayed windows",
+            "--batch-mix fixed: replayed fraction of every batch (0.5)",
         ),
         Option(
             "--gripper-hold-steps",

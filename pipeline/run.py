@@ -45,14 +45,17 @@ class RunScale:
     # True: episodes stop at the shorter limits of later LIBERO work (sim.envs.DEFAULT_MAX_STEPS) instead of
     # LIBERO's 600 steps (eval.plan.LIBERO_MAX_STEPS)
     short_horizon: bool = False
+    # lifelong --batch-mix of the `cpu` preset's runs; None: the preset's (pooled)
+    batch_mix: str | None = None
 
 
 #: ``hour``: the default, sized to end within an hour on 2 cores (README "Main job: sizes and times"): 16
 #: pretraining epochs on 10 demos per base task, the paper's 10 demos per lifelong task at the preset's 10
 #: epochs per stage, the shorter horizons of later LIBERO work; ``comparison``: the policy that does the base
 #: tasks (the `cpu` preset's 24 epochs on 20 demos per base task, docs/policy.md), the paper's 10 demos per
-#: lifelong task at 40 epochs per stage (where the learning curve reaches the paper's FWT, docs/lifelong.md),
-#: 10 episodes per cell at LIBERO's 600 steps (many hours on 2 cores).
+#: lifelong task at 40 epochs per stage (where the learning curve reaches the paper's FWT, docs/lifelong.md)
+#: with half-replayed batches (LIBERO's ER mix: the last task 6.0 of 10 at its stage over 3 seeds, against 3.7
+#: pooled), 10 episodes per cell at LIBERO's 600 steps (many hours on 2 cores).
 RUN_SCALES = {
     "hour": RunScale(
         demos_base=10,
@@ -63,7 +66,12 @@ RUN_SCALES = {
         short_horizon=True,
     ),
     "comparison": RunScale(
-        demos_base=20, demos_lifelong=10, pretrain_epochs=None, lifelong_epochs=40, episodes=10
+        demos_base=20,
+        demos_lifelong=10,
+        pretrain_epochs=None,
+        lifelong_epochs=40,
+        episodes=10,
+        batch_mix="fixed",
     ),
 }
 
@@ -99,6 +107,9 @@ class RunConfig:
     # lifelong --keep: which epoch of each stage is kept (train.lifelong.config.SelectionConfig); None: the last
     # (a run_config.json written before the option reads back the same)
     keep: str | None = None
+    # lifelong --batch-mix (train.lifelong.config.LifelongConfig); None: the scale's for the cpu preset, else the
+    # preset's
+    batch_mix: str | None = None
     stages: int | None = None
     eval_base: bool = False
 
@@ -134,6 +145,10 @@ class RunConfig:
             from train.lifelong.config import CHECKPOINT_RULES
 
             require(self.keep in CHECKPOINT_RULES, "--keep", " or ".join(CHECKPOINT_RULES), self.keep)
+        if self.batch_mix is not None:
+            from train.lifelong.config import BATCH_MIXES
+
+            require(self.batch_mix in BATCH_MIXES, "--batch-mix", " or ".join(BATCH_MIXES), self.batch_mix)
         if self.clip is not None and preset(self.preset).vision.backbone != "clip":
             raise InputError(f"--clip: preset {self.preset!r} has no CLIP backbone (use --preset paper)")
         if self.state_inputs is not None:
@@ -177,6 +192,12 @@ class RunConfig:
         if self.lifelong_epochs is not None or self.preset != "cpu":
             return self.lifelong_epochs
         return self.sizes.lifelong_epochs
+
+    def lifelong_batch_mix(self) -> str | None:
+        """Lifelong --batch-mix (None: the preset's); a scale sets the `cpu` preset's only."""
+        if self.batch_mix is not None or self.preset != "cpu":
+            return self.batch_mix
+        return self.sizes.batch_mix
 
     def eval_max_steps(self) -> int | None:
         """Steps per evaluation (and validation) episode: --max-steps, else the scale's (None: LIBERO's)."""
@@ -308,6 +329,8 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
                 lifelong["tasks"] = _names(covered.base + covered.lifelong)
             if (epochs := config.lifelong_stage_epochs()) is not None:
                 lifelong["lifelong"]["epochs"] = epochs
+            if (mix := config.lifelong_batch_mix()) is not None:
+                lifelong["lifelong"]["batch_mix"] = mix
             if config.stages is not None:
                 lifelong["stages"] = config.stages
             if config.keep not in (None, "last"):  # validation episodes as long as the eval's

@@ -166,8 +166,8 @@ def test_every_step_loss_with_replay_and_ifa(tmp_path, tiny_policy_ckpt):
     )
 
 
-def test_a_replay_share_sets_each_batchs_replayed_fraction(tmp_path, tiny_policy_ckpt):
-    """``replay_share=0.5``: stage 2's batches are half replayed (LIBERO's ER) and its epochs pass over the new
+def test_a_fixed_batch_mix_sets_each_batchs_replayed_fraction(tmp_path, tiny_policy_ckpt):
+    """``batch_mix="fixed"`` at ``replay_share=0.5``: stage 2's batches are half replayed (LIBERO's ER) and its epochs pass over the new
     task's windows, so its step count follows them; stage 1, without a buffer, is the pooled run's."""
     policy, config, ckpt = tiny_policy_ckpt
     store = _make_store(tmp_path / "store.zarr", policy, config)
@@ -176,7 +176,7 @@ def test_a_replay_share_sets_each_batchs_replayed_fraction(tmp_path, tiny_policy
         store, copy.deepcopy(policy), ckpt, _config("mlr"), tmp_path / "pooled", stages, []
     )
     shared = train_lifelong(
-        store, copy.deepcopy(policy), ckpt, _config("mlr", replay_share=0.5), tmp_path / "shared", stages, []
+        store, copy.deepcopy(policy), ckpt, _config("mlr", batch_mix="fixed"), tmp_path / "shared", stages, []
     )
     assert shared[0].epoch_bc_loss == pooled[0].epoch_bc_loss
     stage2, batch = shared[1], LIFELONG_PRESETS["tiny"].batch_size
@@ -184,7 +184,7 @@ def test_a_replay_share_sets_each_batchs_replayed_fraction(tmp_path, tiny_policy
     assert stage2.optimizer_steps == LIFELONG_PRESETS["tiny"].epochs * int(
         np.ceil(stage2.current_steps / (batch // 2))
     )
-    assert LifelongRunDir(tmp_path / "shared").config["replay_share"] == 0.5
+    assert LifelongRunDir(tmp_path / "shared").config["batch_mix"] == "fixed"
 
 
 def _overwrite_actions(url, actions: np.ndarray) -> None:

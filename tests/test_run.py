@@ -48,8 +48,9 @@ def test_stages_recorded_by_argv_before_the_config_tree_are_the_same_stages():
     """Plans made before the config tree (their argv, tests/data) resolve to the config trees planned now, so a
     run directory of that time resumes with its finished stages skipped; except what has changed since: an
     evaluation's default horizon was then 280 steps for LIBERO-OBJECT (LIBERO's 600 now, the hour scale states
-    its 280), and the comparison scale's lifelong stages trained the preset's 10 epochs (40 now)."""
-    changed_since = {"eval": ("eval", "max_steps"), "lifelong": ("lifelong", "epochs")}
+    its 280), and the comparison scale's lifelong stages trained the preset's 10 epochs (40 now) from pooled
+    batches (half-replayed ones now)."""
+    changed_since = {"eval": ("eval", ("max_steps",)), "lifelong": ("lifelong", ("epochs", "batch_mix"))}
     for case in json.loads(LEGACY_PLANS.read_text()):
         planned = {s.name: s for s in plan_stages(from_dict(RunConfig, case["run_config"]))}
         assert list(planned) == [s["name"] for s in case["stages"]]
@@ -58,8 +59,9 @@ def test_stages_recorded_by_argv_before_the_config_tree_are_the_same_stages():
             assert stage.after == tuple(old["after"])
             recorded, now = _recorded_work({"argv": old["argv"]}, stage), stage.work()
             if stage.command in changed_since:  # compared without the setting whose default moved
-                part, key = changed_since[stage.command]
-                recorded[part].pop(key), now[part].pop(key)
+                part, keys = changed_since[stage.command]
+                for key in keys:
+                    recorded[part].pop(key, None), now[part].pop(key, None)
             assert recorded == now, old["name"]
             other = [*old["argv"], "--set" if old["argv"][0] != "report" else "--out", "x=1"]
             assert _recorded_work({"argv": other}, stage) != stage.work()
@@ -145,9 +147,10 @@ def test_paper_preset_takes_clip_and_twenty_episodes_cpu_five():
 def test_scales_size_generated_cpu_runs_and_explicit_options_win():
     """`hour` (the default) and `comparison` set the demo counts, the cpu pretraining epochs and the episodes;
     an explicit option overrides its scale; other presets keep their own epochs."""
-    for scale, (base, lifelong, epochs, stage_epochs, episodes) in {
-        "hour": (10, 10, 16, 10, 5),
-        "comparison": (20, 10, 24, 40, 10),  # the cpu preset's own 24 pretraining epochs, 40 lifelong
+    for scale, (base, lifelong, epochs, stage_epochs, episodes, mix) in {
+        "hour": (10, 10, 16, 10, 5, "pooled"),
+        # the cpu preset's own 24 pretraining epochs, 40 lifelong from half-replayed batches
+        "comparison": (20, 10, 24, 40, 10, "fixed"),
     }.items():
         stages = _planned(algos=("mlr",), scale=scale)
         assert stages["demos"].config.per_task == base
@@ -155,6 +158,7 @@ def test_scales_size_generated_cpu_runs_and_explicit_options_win():
         assert stages["encode"].config.demos.lifelong == lifelong
         assert stages["pretrain"].config.policy.train.epochs == epochs
         assert stages["lifelong:mlr:seed0"].config.lifelong.epochs == stage_epochs
+        assert stages["lifelong:mlr:seed0"].config.lifelong.batch_mix == mix
         assert stages["eval:mlr_seed0"].config.eval.episodes == episodes
     explicit = _planned(
         algos=("mlr",),
@@ -163,10 +167,12 @@ def test_scales_size_generated_cpu_runs_and_explicit_options_win():
         pretrain_epochs=2,
         lifelong_epochs=3,
         episodes=4,
+        batch_mix="pooled",
     )
     assert explicit["demos"].config.per_task == 3
     assert explicit["pretrain"].config.policy.train.epochs == 2
     assert explicit["lifelong:mlr:seed0"].config.lifelong.epochs == 3
+    assert explicit["lifelong:mlr:seed0"].config.lifelong.batch_mix == "pooled"
     assert explicit["eval:mlr_seed0"].config.eval.episodes == 4
     tiny = _planned(algos=("mlr",), preset="tiny")
     assert (
@@ -281,3 +287,5 @@ def test_keep_best_validates_each_lifelong_stage_at_the_evals_horizon():
     assert _planned(algos=("mlr",), scale="comparison")["eval:mlr_seed0"].config.eval.max_steps is None  # 600
     with pytest.raises(InputError, match="--keep"):
         RunConfig(keep="first")
+    with pytest.raises(InputError, match="--batch-mix"):
+        RunConfig(batch_mix="even")

@@ -93,6 +93,12 @@ def _options() -> tuple[Option, ...]:
             "which epoch of each lifelong stage is kept: last, or best by closed-loop validation on sampled "
             "placements (pipeline lifelong --keep; default: last)",
         ),
+        Option(
+            "--batch-mix",
+            "batch_mix",
+            "how lifelong batches mix new and replayed windows, pooled or fixed (pipeline lifelong --batch-mix; "
+            "default: the scale's for --preset cpu: hour pooled, comparison fixed)",
+        ),
         Option("--stages", "stages", "only the first N lifelong stages"),
         Option("--eval-base", "eval_base", "also evaluate the base tasks"),
     )

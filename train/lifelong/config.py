@@ -13,6 +13,8 @@ from train.protocols import get_protocol
 # Paper, supplementary "Influence of the Angular Scaling Parameter": best alpha per suite.
 CheckpointRule = Literal["last", "best"]
 CHECKPOINT_RULES: tuple[str, ...] = get_args(CheckpointRule)
+BatchMix = Literal["pooled", "fixed"]
+BATCH_MIXES: tuple[str, ...] = get_args(BatchMix)
 DEFAULT_ALPHA = {"libero_object": 0.3, "libero_goal": 0.7, "libero_50": 0.1}
 
 
@@ -102,10 +104,12 @@ class LifelongConfig:
     warmup_steps: int = 50
     grad_clip: float = 100.0
     replay_probability: float = 0.5
-    # Replayed fraction of every batch (``train.lifelong.batches``): None pools the current and replayed windows
-    # (an epoch is a pass over both); 0.5 is LIBERO's ER (a replay batch as large as the new-task batch, an epoch
-    # a pass over the new task's windows).
-    replay_share: float | None = None
+    # How a stage's batches mix its current-task and replayed windows (``train.lifelong.batches``): ``pooled``
+    # draws them from the union (an epoch is a pass over both); ``fixed`` gives every batch ``replay_share``
+    # replayed windows and makes an epoch a pass over the current ones (0.5: LIBERO's ER, a replay batch as large
+    # as the new-task batch).
+    batch_mix: BatchMix = "pooled"
+    replay_share: float = 0.5
     # BC targets of a current-task window: its last step, or every step from its causal prefix (as in
     # pretraining). A replayed window is always supervised at its stored (last) step only: the buffer holds one
     # action per stored step.
@@ -126,12 +130,8 @@ class LifelongConfig:
         require(self.batch_size >= 1, "--batch-size", ">= 1", self.batch_size)
         require(self.lr > 0, "--lr", "> 0", self.lr)
         require(0.0 < self.replay_probability <= 1.0, "--replay-p", "in (0, 1]", self.replay_probability)
-        require(
-            self.replay_share is None or 0.0 < self.replay_share < 1.0,
-            "--replay-share",
-            "in (0, 1) (or unset: pooled batches)",
-            self.replay_share,
-        )
+        require(self.batch_mix in BATCH_MIXES, "--batch-mix", " or ".join(BATCH_MIXES), self.batch_mix)
+        require(0.0 < self.replay_share < 1.0, "--replay-share", "in (0, 1)", self.replay_share)
         require(self.loss_steps in LOSS_STEPS, "--loss-steps", " or ".join(LOSS_STEPS), self.loss_steps)
         require(self.gripper_hold_steps >= 0, "--gripper-hold-steps", ">= 0", self.gripper_hold_steps)
         require(self.gripper_hold_weight > 0, "--gripper-hold-weight", "> 0", self.gripper_hold_weight)

@@ -393,7 +393,11 @@ def _fit(
         )
     task_of_step = _task_of_steps(store, steps)
     batches = StageBatches(
-        len(plan.current_steps), len(plan.replay_steps), config.batch_size, config.replay_share, rng
+        len(plan.current_steps),
+        len(plan.replay_steps),
+        config.batch_size,
+        config.replay_share if config.batch_mix == "fixed" else None,
+        rng,
     )
     batches_per_epoch = batches.batches_per_epoch
     total = max(1, batches_per_epoch * config.epochs)
