@@ -53,9 +53,9 @@ class RunScale:
 #: pretraining epochs on 10 demos per base task, the paper's 10 demos per lifelong task at the preset's 10
 #: epochs per stage, the shorter horizons of later LIBERO work; ``comparison``: the policy that does the base
 #: tasks (the `cpu` preset's 24 epochs on 20 demos per base task, docs/policy.md), the paper's 10 demos per
-#: lifelong task at 40 epochs per stage (where the learning curve reaches the paper's FWT, docs/lifelong.md)
-#: with half-replayed batches (LIBERO's ER mix: the last task 6.0 of 10 at its stage over 3 seeds, against 3.7
-#: pooled), 10 episodes per cell at LIBERO's 600 steps (many hours on 2 cores).
+#: lifelong task at 40 epochs per stage (where the learning curve reaches the paper's FWT) from half-replayed
+#: batches (LIBERO's ER mix; both measured in docs/lifelong.md), 10 episodes per cell at LIBERO's 600 steps
+#: (many hours on 2 cores).
 RUN_SCALES = {
     "hour": RunScale(
         demos_base=10,

@@ -2,11 +2,11 @@
 
 Two compositions of a stage's batches from its current-task windows and its replayed ones:
 
-- ``pooled``: one shuffled pass over the union per epoch, so each batch's replayed fraction
-  is, on average, the buffer's share of the stage's windows (61% at LIBERO-OBJECT's fourth stage);
-- ``fixed``, with a replayed share ``s``: every batch holds ``round(s * B)`` replayed windows beside ``B - round(s * B)`` current
-  ones; an epoch is one shuffled pass over the current windows, and the replayed ones are drawn from a shuffled
-  cycle that reshuffles when spent. ``s = 0.5`` is LIBERO's ER (an equal-size replay batch concatenated to each
+- ``pooled``: one shuffled pass over the union per epoch, so each batch's replayed fraction is, on average, the
+  buffer's share of the stage's windows;
+- ``fixed``, with a replayed share ``s``: every batch holds ``round(s * B)`` replayed windows beside the rest
+  current ones; an epoch is one shuffled pass over the current windows, and the replayed ones are drawn from a
+  shuffled cycle that reshuffles when spent. ``s = 0.5`` is LIBERO's ER (an equal-size replay batch concatenated to each
   new-task batch, epochs counted over the new task's data).
 
 A stage without replayed windows (the first, ``multitask``) draws pooled batches either way.
