@@ -1,0 +1,276 @@
+"""Kill harness (issue 42): the tiny protocol's `pipeline run` SIGKILLed at N seeded points across its whole
+duration, resumed after each kill by the same command, and its final results compared with an uninterrupted
+run's, array by array.
+
+1. An uninterrupted reference run (``WORK/run``, then moved to ``WORK/reference``) gives the duration and every
+   stage's span (its ``progress.json``) and each stage's last log line.
+2. Kill points are drawn from that timeline (bench/kill_plan.py, seeded): per stage one in its middle, one
+   bunched around its end, one when its last line is logged, one when its process has exited but the run has
+   not yet recorded it done; plus ``--uniform`` times over the whole run.
+3. The killed run (``WORK/run`` again: the same path, so recorded paths compare as they are) is started, its
+   process group SIGKILLed at the next point (bench/kill_attempt.py), started again, ... until the plan is done
+   or ``--time-limit`` nears; then resumed to the end, and run once more (every stage must be skipped).
+4. Its results are compared with the reference's (bench/kill_compare.py) and everything goes to ``--results``.
+
+    nice -n 19 .venv/bin/python bench/kill_harness.py --seed 0 --uniform 10
+
+The same settings as tests/test_run_e2e.py's tiny protocol (``TINY_RUN``); tests/test_kill_harness.py runs a
+short version (``--kills 3``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import shutil
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from kill_attempt import Outcome, attempt, last_line  # noqa: E402
+from kill_compare import compare_runs  # noqa: E402
+from kill_plan import Kill, StageSpan, draw_kills, timeline  # noqa: E402
+
+from featurestore.persist import write_lines_atomic  # noqa: E402
+from pipeline.stage_runner import log_name  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+#: tests/test_run_e2e.py's tiny protocol: task 0 as the base task, task 6 as the one lifelong stage, one demo
+#: each, the tiny preset, sequential and mlr, one 40-step eval episode, one stage at a time.
+TINY_RUN = [
+    "run",
+    "--suite",
+    "libero_object",
+    "--preset",
+    "tiny",
+    "--tasks",
+    "0,6",
+    "--demos-base",
+    "1",
+    "--demos-lifelong",
+    "1",
+    "--stages",
+    "1",
+    "--algos",
+    "sequential,mlr",
+    "--seeds",
+    "0",
+    "--episodes",
+    "1",
+    "--max-steps",
+    "40",
+    "--workers",
+    "1",
+]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+MAX_FAILED_IN_A_ROW = 3  # resumes that fail by themselves before the harness gives up
+
+
+@dataclass
+class Report:
+    """What the harness did and found."""
+
+    command: list[str]
+    reference_seconds: float
+    spans: list[StageSpan]
+    planned: list[Kill]
+    attempts: list[Outcome] = field(default_factory=list)
+    final: Outcome | None = None  # the resume after the last kill, run to the end
+    rerun: Outcome | None = None  # one more run of the command: every stage skipped
+    differences: list[str] = field(default_factory=list)
+    compared: dict[str, int] = field(default_factory=dict)
+    not_run: list[Kill] = field(default_factory=list)  # planned kills left out by the time limit
+    seconds: float = 0.0
+
+    @property
+    def kills(self) -> list[Outcome]:
+        return [a for a in self.attempts if a.kill is not None]
+
+    @property
+    def failed(self) -> list[Outcome]:
+        """Attempts that ended by themselves with a non-zero exit, or hung past the attempt timeout."""
+        ended = [*self.attempts, *(a for a in (self.final, self.rerun) if a is not None)]
+        return [a for a in ended if _failed(a)]
+
+
+def _failed(outcome: Outcome) -> bool:
+    return outcome.timed_out or outcome.code not in (None, 0)
+
+
+def _command(out: Path) -> list[str]:
+    return [sys.executable, "-m", "pipeline.cli", *TINY_RUN, "--out", str(out)]
+
+
+def run_harness(
+    work: Path,
+    seed: int,
+    uniform: int,
+    count: int | None,
+    time_limit: float,
+    log_dir: Path | None = None,
+) -> Report:
+    """The whole harness in ``work`` (emptied first); logs of every attempt under ``log_dir`` (``work/logs``)."""
+    began = time.monotonic()
+    shutil.rmtree(work, ignore_errors=True)
+    logs = log_dir or work / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    out, reference = work / "run", work / "reference"
+    command = _command(out)
+    started = time.time()
+    first = attempt(command, out, logs / "reference.log", [], {}, ENV, REPO, timeout=time_limit)
+    if first.code != 0:
+        raise RuntimeError(f"the reference run failed (exit {first.code}); see {logs / 'reference.log'}")
+    spans = timeline(out, started)
+    last_lines = {s.name: last_line(out / "logs" / log_name(s.name), out) for s in spans}
+    out.rename(reference)
+    planned = draw_kills(spans, first.seconds, seed, uniform, count)
+    report = Report(command, first.seconds, spans, planned)
+    pending = list(planned)
+    attempt_timeout = max(600.0, 4 * first.seconds)
+    reserve = 2.5 * first.seconds  # the final resume, the re-run and the comparison
+    while pending:
+        if time.monotonic() - began > time_limit - reserve:
+            report.not_run = pending
+            break
+        log = logs / f"attempt_{len(report.attempts) + 1:03d}.log"
+        outcome = attempt(command, out, log, pending, last_lines, ENV, REPO, attempt_timeout)
+        report.attempts.append(outcome)
+        print(_line(len(report.attempts), outcome), flush=True)
+        if outcome.code == 0:  # finished before the next kill: nothing is left to kill
+            report.not_run = pending
+            break
+        recent = report.attempts[-MAX_FAILED_IN_A_ROW:]
+        if len(recent) == MAX_FAILED_IN_A_ROW and all(_failed(a) for a in recent):
+            raise RuntimeError(f"{MAX_FAILED_IN_A_ROW} resumes in a row failed; see {log}")
+    report.final = attempt(command, out, logs / "final.log", [], {}, ENV, REPO, attempt_timeout)
+    report.rerun = attempt(command, out, logs / "rerun.log", [], {}, ENV, REPO, attempt_timeout)
+    report.differences, report.compared = compare_runs(out, reference)
+    report.seconds = time.monotonic() - began
+    return report
+
+
+def _line(number: int, o: Outcome) -> str:
+    """One attempt as a progress line on stdout."""
+    if o.kill is None:
+        return f"attempt {number}: ended by itself, exit {o.code}{' (timed out)' if o.timed_out else ''}"
+    into = "" if o.into is None else f" +{o.into:.2f} s"
+    return f"attempt {number}: {o.kill.describe()} -> killed at {o.at:.2f} s in {o.hit}{into}"
+
+
+def write_results(report: Report, path: Path, argv: list[str], load_before: tuple[float, ...]) -> None:
+    """The results file: command, machine, the reference timeline, every kill and resume, the differences."""
+    kills = report.kills
+    hits = Counter(k.hit for k in kills)
+    stage_names = [s.name for s in report.spans]
+    lines = [
+        "# Kill harness: `pipeline run` SIGKILLed at seeded points, resumed, compared with an uninterrupted run",
+        "",
+        f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} cores, load average "
+        f"{' / '.join(f'{x:.1f}' for x in load_before)} before and "
+        f"{' / '.join(f'{x:.1f}' for x in os.getloadavg())} after (1 / 5 / 15 min).",
+        "",
+        f"Harness: `{shlex.join(argv)}` ({report.seconds:.0f} s wall in all).",
+        "",
+        f"Run (each attempt, from the repository root): `{shlex.join(report.command[2:])}` "
+        f"(`{Path(report.command[0]).name} -m pipeline.cli` ...).",
+        "",
+        "## Summary",
+        "",
+        "| kills | stages hit | resumes | failed or stuck resumes | processes left after a kill | differences |",
+        "|---:|---:|---:|---:|---:|---:|",
+        f"| {len(kills)} | {sum(1 for s in stage_names if hits[s])} of {len(stage_names)} | "
+        f"{len(report.attempts)} | {len(report.failed)} | {sum(len(k.survivors) for k in kills)} | "
+        f"{len(report.differences)} |",
+        "",
+        f"Resumes: every attempt after the first killed one, and the final one, ran the same command in the "
+        f"same directory. The final resume exited {_code(report.final)}; one more run of the "
+        f"command exited {_code(report.rerun)} and started "
+        f"{len(report.rerun.started) if report.rerun else '?'} stages (skipped "
+        f"{len(report.rerun.skipped) if report.rerun else '?'}).",
+        "",
+        "Kills per stage hit: " + ", ".join(f"{name} {n}" for name, n in hits.most_common()) + ".",
+        "",
+        "Kills right between a stage's exit and its done marker (kind `exited`, the stage not in progress.json "
+        f"after the kill): {sum(1 for k in kills if k.kill.kind == 'exited' and k.recorded is False)} of "
+        f"{sum(1 for k in kills if k.kill.kind == 'exited')} `exited` kills.",
+        "",
+        "Results compared: "
+        + ", ".join(f"{n} {kind}" for kind, n in sorted(report.compared.items()))
+        + " (zarr: every array, its metadata and the group attributes; checkpoints tensor by tensor; tables, "
+        "JSON, YAML and TensorBoard scalars by value; images and videos by decoded pixels; times, pids, workers "
+        "and logs left out: bench/kill_compare.py).",
+        "",
+        "## Differences from the uninterrupted run",
+        "",
+        *([f"- {d}" for d in report.differences] or ["None."]),
+        "",
+        f"## Reference run ({report.reference_seconds:.1f} s)",
+        "",
+        "| stage | start (s) | end (s) | seconds |",
+        "|---|---:|---:|---:|",
+        *[f"| {s.name} | {s.start:.1f} | {s.end:.1f} | {s.seconds:.1f} |" for s in report.spans],
+        "",
+        "## Kills",
+        "",
+        "Planned: the kind and its point (bench/kill_plan.py). Killed: seconds into the attempt. Hit: the stage "
+        "under way at the kill and seconds into it as the harness saw it start; done: whether progress.json "
+        "recorded that stage right after the kill. Each attempt after a kill is the resume of the one before.",
+        "",
+        "| attempt | planned | killed at (s) | stage hit | into it (s) | done recorded | left alive | "
+        "passed over before it |",
+        "|---:|---|---:|---|---:|---|---:|---|",
+    ]
+    for number, o in enumerate(report.attempts, 1):
+        missed = "; ".join(f"{k.describe()} ({why})" for k, why in o.missed)
+        if o.kill is None:
+            lines.append(f"| {number} | - | ended by itself, exit {o.code} | | | | | {missed} |")
+            continue
+        into = "" if o.into is None else f"{o.into:.2f}"
+        lines.append(
+            f"| {number} | {o.kill.describe()} | {o.at:.2f} | {o.hit} | {into} | "
+            f"{'yes' if o.recorded else 'no'} | {len(o.survivors)} | {missed} |"
+        )
+    if report.not_run:
+        lines += [
+            "",
+            f"Not run (time limit or run complete): {'; '.join(k.describe() for k in report.not_run)}.",
+        ]
+    write_lines_atomic(path, lines)
+
+
+def _code(outcome: Outcome | None) -> str:
+    return "?" if outcome is None else str(outcome.code)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--work", default="runs/kill_harness", help="working directory (emptied first)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--uniform", type=int, default=10, help="kill times drawn over the whole run")
+    p.add_argument("--kills", type=int, default=None, help="only this many of the planned kills, at random")
+    p.add_argument("--time-limit", type=float, default=75 * 60, help="seconds; the last kills are dropped")
+    p.add_argument("--results", default="bench/results/kill_harness.md")
+    args = p.parse_args()
+    load = os.getloadavg()
+    report = run_harness(Path(args.work).resolve(), args.seed, args.uniform, args.kills, args.time_limit)
+    write_results(report, Path(args.results), [Path(sys.argv[0]).as_posix(), *sys.argv[1:]], load)
+    summary = {
+        "kills": len(report.kills),
+        "differences": len(report.differences),
+        "failed": len(report.failed),
+    }
+    print(json.dumps(summary))
+    return 0 if not report.differences and not report.failed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
