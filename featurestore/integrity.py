@@ -29,11 +29,12 @@ from zarr.core.sync import sync
 
 #: Algorithm of the per-episode checksums (recorded in ``index/checksum``'s attributes).
 ALGORITHM = "crc32c"
-#: Checksum value of an episode with none recorded (planned, or committed by a version before checksums).
+#: Checksum value of an episode with none recorded (planned, not yet committed).
 NO_CHECKSUM = -1
 #: Root attribute holding the integrity record (reserved: only the store writes it).
 ATTR = "integrity"
-VERSION = 1
+#: Version 2: the record of a schema-2 store, whose every committed episode has checksums (no ``complete`` flag).
+VERSION = 2
 
 
 def checksum(values: np.ndarray) -> int:
@@ -58,30 +59,27 @@ def attr_digest(value: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def new_record(attrs: Mapping[str, Any], complete: bool) -> dict[str, Any]:
-    """An integrity record sealing every attribute of ``attrs``; ``complete``: every committed episode has a
-    checksum (true for a store made with checksums, false for an older store until it is rehashed)."""
+def new_record(attrs: Mapping[str, Any]) -> dict[str, Any]:
+    """An integrity record sealing every attribute of ``attrs``."""
     return {
         "version": VERSION,
         "episode_checksum": ALGORITHM,
-        "complete": bool(complete),
         "attrs": {k: attr_digest(v) for k, v in attrs.items() if k != ATTR},
     }
 
 
-def resealed(record: Mapping[str, Any] | None, values: Mapping[str, Any]) -> dict[str, Any]:
-    """``record`` with the digests of ``values`` (attributes the store is writing) updated; an older store
-    without a record gets one covering only those (``store repair --rehash`` seals the rest)."""
-    out = dict(record) if record else new_record({}, complete=False)
-    out["attrs"] = {**out.get("attrs", {}), **{k: attr_digest(v) for k, v in values.items() if k != ATTR}}
-    return out
+def resealed(record: Mapping[str, Any], values: Mapping[str, Any]) -> dict[str, Any]:
+    """``record`` with the digests of ``values`` (attributes the store is writing) updated."""
+    return {
+        **record,
+        "attrs": {**record["attrs"], **{k: attr_digest(v) for k, v in values.items() if k != ATTR}},
+    }
 
 
 def attr_problems(attrs: Mapping[str, Any]) -> tuple[list[str], list[str]]:
     """(attributes that differ from the digest the store recorded when it wrote them or were removed, as
-    messages; attributes without a digest). A store without a record gives ([], every attribute)."""
-    record = attrs.get(ATTR)
-    digests = record.get("attrs", {}) if isinstance(record, dict) else {}
+    messages; attributes without a digest)."""
+    digests = attrs[ATTR]["attrs"]
     changed = []
     for key in sorted(digests):
         if key not in attrs:

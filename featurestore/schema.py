@@ -12,9 +12,13 @@ import numpy as np
 import zarr
 
 from featurestore import integrity
-from featurestore.errors import InputError
+from featurestore.errors import InputError, StoreError
 
-SCHEMA_VERSION = 1
+#: The store layout this code writes and reads (root attribute ``schema_version``). Version 2 holds a checksum of
+#: every committed episode and a digest of every root attribute the store wrote; version 1 could lack both (a
+#: store made before checksums, or episodes committed before them). ``pipeline migrate`` upgrades
+#: (``featurestore.migrate``).
+SCHEMA_VERSION = 2
 SPLITS = ("base", "lifelong")
 #: Root attributes the store writes itself; creators' attrs may not set them.
 RESERVED_ATTRS = frozenset(
@@ -124,7 +128,29 @@ def build(
         "sources": {},
         "schema_version": SCHEMA_VERSION,
     }
-    group.attrs.update({**root, integrity.ATTR: integrity.new_record(root, complete=True)})
+    group.attrs.update({**root, integrity.ATTR: integrity.new_record(root)})
+
+
+def check_version(url: str, version: Any) -> None:
+    """``StoreError`` naming ``url`` unless ``version`` (the root's ``schema_version``) is ``SCHEMA_VERSION``: an
+    older one says how to upgrade the store, a newer one that a newer version of this code made it."""
+    if version == SCHEMA_VERSION:
+        return
+    if version is None:
+        raise StoreError(
+            f"{url}: not a feature store (no schema_version attribute; an interrupted creation?)"
+        )
+    if not isinstance(version, int):
+        raise StoreError(f"{url}: feature store of unknown schema version {version!r}")
+    if version < SCHEMA_VERSION:
+        raise StoreError(
+            f"{url}: feature store of schema version {version}, this code reads version {SCHEMA_VERSION}; "
+            f"upgrade it in place with `pipeline migrate {url}`"
+        )
+    raise StoreError(
+        f"{url}: feature store of schema version {version}, newer than this code's {SCHEMA_VERSION}: made by a "
+        "newer version of this code; use that version"
+    )
 
 
 def create_checksum_array(index: zarr.Group, names: list[str]) -> zarr.Array:

@@ -76,17 +76,14 @@ def _exists(url: str | os.PathLike) -> bool:
 class FeatureStore:
     """A store of per-step arrays with an episode index and a task table. Build with ``create`` or ``open``."""
 
-    def __init__(self, group: zarr.Group, url: str, mode: str) -> None:
+    def __init__(self, group: zarr.Group, url: str, mode: str, upgrading: bool = False) -> None:
         self._group = group
         self.url = url
         self.mode = mode
         self._cache: dict[str, np.ndarray] = {}
         attrs = dict(group.attrs)
-        if attrs.get("schema_version") != schema.SCHEMA_VERSION:
-            raise StoreError(
-                f"{url}: not a feature store of schema version {schema.SCHEMA_VERSION} "
-                f"(found schema_version={attrs.get('schema_version')!r}; incomplete creation?)"
-            )
+        if not upgrading:
+            schema.check_version(url, attrs.get("schema_version"))
         self.specs: dict[str, ArraySpec] = {
             name: ArraySpec(tuple(s["shape_tail"]), s["dtype"]) for name, s in attrs["arrays"].items()
         }
@@ -141,10 +138,19 @@ class FeatureStore:
         return cls.open(url_s, mode="a")
 
     @classmethod
-    def open(cls, url: str | os.PathLike, mode: str = "r", fingerprint: str | None = None) -> FeatureStore:
+    def open(
+        cls,
+        url: str | os.PathLike,
+        mode: str = "r",
+        fingerprint: str | None = None,
+        *,
+        upgrading: bool = False,
+    ) -> FeatureStore:
         """Open an existing store, read-only (``"r"``) or for appending (``"a"``).
 
-        With ``fingerprint``, refuse (``FingerprintMismatch``) a store made by another encoder.
+        With ``fingerprint``, refuse (``FingerprintMismatch``) a store made by another encoder. A store of
+        another schema version is refused (``schema.check_version``) unless ``upgrading``: for
+        ``featurestore.migrate``, which has given it the checksum table this class reads.
         """
         url_s = str(url)
         if mode not in ("r", "a"):
@@ -164,7 +170,7 @@ class FeatureStore:
             group = zarr.open_group(url_s, mode="r" if mode == "r" else "r+")
         except Exception as err:  # zarr raises several types for malformed metadata
             raise StoreError(f"{url_s}: cannot open as a zarr group: {err}") from err
-        store = cls(group, url_s, mode)
+        store = cls(group, url_s, mode, upgrading)
         if fingerprint is not None:
             store.check_fingerprint(fingerprint)
         return store
@@ -172,8 +178,7 @@ class FeatureStore:
     def check_fingerprint(self, fingerprint: str) -> None:
         """Raise ``FingerprintMismatch`` unless this store was made by the encoder with ``fingerprint``, and
         ``StoreDamaged`` if the store's fingerprint attribute is not the one it recorded."""
-        digests = (self._group.attrs.get(integrity.ATTR) or {}).get("attrs", {})
-        if "fingerprint" in digests and integrity.attr_digest(self.fingerprint) != digests["fingerprint"]:
+        if integrity.attr_digest(self.fingerprint) != self._integrity_record()["attrs"].get("fingerprint"):
             raise StoreDamaged(
                 f"{self.url}: the fingerprint attribute differs from the one the store recorded (edited by "
                 "hand?); its latents cannot be attributed to an encoder: re-encode into a new store"
@@ -190,6 +195,17 @@ class FeatureStore:
     def attrs(self) -> dict[str, Any]:
         """All root attributes (schema version, fingerprint, arrays, sources, and the creator's attrs)."""
         return dict(self._group.attrs)
+
+    def record(self, name: str) -> Any:
+        """Root attribute ``name``, one that the command which made the store records (`pipeline encode`:
+        ``render_lod``, ``proprio_parts``, ``demos``, ...); ``StoreError`` naming the store when it has none."""
+        attrs = self._group.attrs
+        if name not in attrs:
+            raise StoreError(
+                f"{self.url}: no {name!r} attribute: not a store `pipeline encode` made (kind "
+                f"{attrs.get('kind')!r})"
+            )
+        return attrs[name]
 
     @property
     def fingerprint(self) -> str:
@@ -220,12 +236,10 @@ class FeatureStore:
         with decoding(self.url, "the episode index"):
             self._index = {col: index[col][:n] for col in INDEX_COLUMNS}
             self._index["committed"] = self._index["committed"].astype(bool)
-            self._checksums: np.ndarray | None = None
-            if CHECKSUM_PATH in index:
-                table = index[CHECKSUM_PATH]
-                order = list(table.attrs["arrays"])
-                sums = table[:n]
-                self._checksums = np.stack([sums[:, order.index(name)] for name in self.specs], axis=1)
+            table = index[CHECKSUM_PATH]
+            order = list(table.attrs["arrays"])
+            sums = table[:n]
+            self._checksums = np.stack([sums[:, order.index(name)] for name in self.specs], axis=1)
         tasks = self._group["tasks"]
         t = tasks["name"].shape[0]
         with decoding(self.url, "the task table"):
@@ -280,15 +294,10 @@ class FeatureStore:
         return bool(self._index["committed"].all())
 
     @property
-    def checksums(self) -> np.ndarray | None:
+    def checksums(self) -> np.ndarray:
         """[n_planned, n_arrays] int64 checksum per planned episode and array (columns in ``specs`` order,
-        -1: none recorded); None for a store made before checksums (until it is written to or rehashed)."""
-        return None if self._checksums is None else self._checksums.copy()
-
-    @property
-    def checksums_complete(self) -> bool:
-        """The store records a checksum for every episode it commits (made with checksums, or rehashed)."""
-        return bool((self._group.attrs.get(integrity.ATTR) or {}).get("complete", False))
+        -1: none recorded, an episode not committed yet)."""
+        return self._checksums.copy()
 
     # ---------------------------------------------------------------- writing
     def _writable(self) -> None:
@@ -302,9 +311,19 @@ class FeatureStore:
             raise StoreError(f"{self.url}: attribute(s) {sorted(reserved)} are kept by the store itself")
         self._write_attrs(values)
 
+    def _integrity_record(self) -> dict[str, Any]:
+        """The root's integrity record; ``StoreDamaged`` when it was removed or is not a record."""
+        record = self._group.attrs.get(integrity.ATTR)
+        if not isinstance(record, dict) or not isinstance(record.get("attrs"), dict):
+            raise StoreDamaged(
+                f"{self.url}: the integrity record (attribute {integrity.ATTR!r}) is missing or malformed (edited by "
+                "hand?); the store's attributes cannot be checked: re-encode into a new store"
+            )
+        return record
+
     def _write_attrs(self, values: Mapping[str, Any]) -> None:
         """Write root attributes together with their digests (one write of the group's metadata)."""
-        record = integrity.resealed(self._group.attrs.get(integrity.ATTR), values)
+        record = integrity.resealed(self._integrity_record(), values)
         with self._writing("writing its attributes"):
             self._group.attrs.update({**dict(values), integrity.ATTR: record})
 
@@ -401,15 +420,8 @@ class FeatureStore:
         self.refresh()
 
     def _checksum_table(self) -> zarr.Array:
-        """``index/checksum``; a store made before checksums gets it now (its committed episodes: none)."""
-        index = self._group["index"]
-        if CHECKSUM_PATH not in index:
-            table = schema.create_checksum_array(index, list(self.specs))
-            table.resize((len(self._index["start"]), len(self.specs)))
-            self._checksums = np.full(table.shape, integrity.NO_CHECKSUM, dtype=np.int64)
-            self._write_attrs({})  # records that the store keeps checksums from now on (not complete)
-            return table
-        return index[CHECKSUM_PATH]
+        """``index/checksum``: the per-episode checksums, one column per array (order in its attributes)."""
+        return self._group["index"][CHECKSUM_PATH]
 
     def write_episode(self, episode_id: int, data: Mapping[str, np.ndarray]) -> None:
         """Write every array of a planned episode, then mark it committed."""
@@ -589,10 +601,8 @@ class FeatureStore:
         return self._missing[name]
 
     def _check_shards(self, name: str, steps: np.ndarray | None = None) -> None:
-        """``StoreDamaged`` if a shard holding committed rows (of ``steps``, default any) is missing. Only where
-        every shard was written with ``write_empty_chunks`` (stores with complete checksums)."""
-        if not self.checksums_complete:
-            return
+        """``StoreDamaged`` if a shard holding committed rows (of ``steps``, default any) is missing (every shard
+        is written with ``write_empty_chunks``, so none is missing for being all zeros)."""
         missing = self.missing_shards(name)
         if not missing:
             return
@@ -613,8 +623,6 @@ class FeatureStore:
 
     def _check_episodes(self, name: str, data: np.ndarray) -> None:
         """``StoreDamaged`` if a committed episode's rows of ``data`` (array ``name``) differ from its checksum."""
-        if self._checksums is None:
-            return
         column = list(self.specs).index(name)
         eps = self.episodes()
         bad = [
@@ -657,8 +665,8 @@ class FeatureStore:
         return ids
 
     def record_checksums(self, episode_ids: Sequence[int], sums: np.ndarray) -> None:
-        """Record checksums ([len(episode_ids), n_arrays], ``specs`` order) of committed episodes (rehash of a
-        store made before checksums)."""
+        """Record checksums ([len(episode_ids), n_arrays], ``specs`` order) of committed episodes hashed from their
+        data as it reads now (``featurestore.migrate``: episodes a version-1 store committed without them)."""
         self._writable()
         table = self._checksum_table()
         order = [list(self.specs).index(name) for name in table.attrs["arrays"]]
@@ -667,18 +675,6 @@ class FeatureStore:
             with self._writing("recording checksums"):
                 table.set_orthogonal_selection((np.asarray(episode_ids, dtype=np.int64),), sums[:, order])
         self.refresh()
-
-    def seal_attrs(self, complete: bool) -> None:
-        """Record a digest of every root attribute that has none, as it is now, and whether every committed
-        episode has a checksum (rehash of a store made before checksums). Digests already recorded are kept:
-        an attribute edited since the store wrote it stays reported."""
-        self._writable()
-        record = self._group.attrs.get(integrity.ATTR)
-        known = (record or {}).get("attrs", {})
-        unsealed = {k: v for k, v in self._group.attrs.items() if k != integrity.ATTR and k not in known}
-        record = {**integrity.resealed(record, unsealed), "complete": bool(complete)}
-        with self._writing("writing its attributes"):
-            self._group.attrs.update({integrity.ATTR: record})
 
     def read_windows(self, name: str, steps: np.ndarray, length: int) -> np.ndarray:
         """[B, L, ...] windows of array ``name`` ending at ``steps`` (padding rule of ``window_index``)."""

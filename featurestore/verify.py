@@ -2,9 +2,9 @@
 
 ``verify`` lists every problem: index vs arrays vs attributes, attributes that differ from the digests the
 store recorded, and (``check_data``) every damaged committed episode, by id, task and source file: a chunk
-that does not decode, a missing shard, data that differs from its checksum, non-finite values. ``scan`` is
-the episode-by-episode pass behind it (it also computes the checksums ``rehash`` records for a store made
-before checksums).
+that does not decode, a missing shard, data that differs from its checksum, or none recorded, non-finite values.
+``scan`` is the episode-by-episode pass behind it (it also computes the checksums ``featurestore.migrate``
+records for the episodes a version-1 store committed without them).
 """
 
 from __future__ import annotations
@@ -48,16 +48,22 @@ class Scan:
         return sorted({d.episode_id for d in self.damage})
 
 
-def scan(store: FeatureStore, decode: bool = True, block_bytes: int = BLOCK_BYTES) -> Scan:
+def scan(
+    store: FeatureStore,
+    decode: bool = True,
+    block_bytes: int = BLOCK_BYTES,
+    *,
+    unhashed_is_damage: bool = True,
+) -> Scan:
     """Check every committed episode of every array: its shards exist, and (``decode``) its rows decode, are
-    finite and match the checksum recorded at commit. Reads blocks of consecutive episodes, and an episode on
-    its own only where its block does not decode."""
+    finite and match the checksum recorded at commit; one without a checksum is damaged unless
+    ``unhashed_is_damage`` is false (a version-1 store being upgraded). Reads blocks of consecutive episodes, and
+    an episode on its own only where its block does not decode."""
     eps = store.episodes()
     recorded = store.checksums
     sums = np.full((len(store.committed), len(store.specs)), integrity.NO_CHECKSUM, dtype=np.int64)
     damage: list[Damage] = []
     order = np.argsort(eps.start, kind="stable")
-    complete = store.checksums_complete
     for column, (name, spec) in enumerate(store.specs.items()):
         arr = store.array(name)
         rows = integrity.shard_rows(arr)
@@ -92,10 +98,10 @@ def scan(store: FeatureStore, decode: bool = True, block_bytes: int = BLOCK_BYTE
                     damage.append(Damage(i, name, f"holds non-finite values (first at step {step})"))
                     continue
                 sums[i, column] = integrity.checksum(values)
-                want = integrity.NO_CHECKSUM if recorded is None else recorded[i, column]
+                want = recorded[i, column]
                 if want != integrity.NO_CHECKSUM and sums[i, column] != want:
                     damage.append(Damage(i, name, "differs from the checksum recorded at commit"))
-                elif want == integrity.NO_CHECKSUM and complete:
+                elif want == integrity.NO_CHECKSUM and unhashed_is_damage:
                     damage.append(Damage(i, name, "has no checksum (the index's checksum table is damaged?)"))
     damage.sort(key=lambda d: (d.episode_id, list(store.specs).index(d.array)))
     return Scan(damage, sums)
@@ -109,26 +115,6 @@ def _blocks(starts: np.ndarray, lengths: np.ndarray, row_bytes: int, block_bytes
         if j == len(starts) or (starts[j] + lengths[j] - starts[first]) * row_bytes > block_bytes:
             yield slice(first, j)
             first = j
-
-
-def rehash(store: FeatureStore) -> tuple[int, Scan]:
-    """Record checksums, from the data as it reads now, for committed episodes that have none and read intact
-    (a store made before checksums), then a digest of every attribute. Returns (episodes hashed, the scan):
-    damaged episodes are left without a checksum."""
-    found = scan(store)
-    recorded = store.checksums
-    eps = store.episodes()
-    damaged = set(found.episode_ids)
-    todo = [
-        int(i)
-        for i in eps.id
-        if int(i) not in damaged and (recorded is None or (recorded[i] == integrity.NO_CHECKSUM).any())
-    ]
-    store.record_checksums(todo, found.sums[todo])
-    after = store.checksums
-    complete = bool(len(eps) == 0 or (after[eps.id] != integrity.NO_CHECKSUM).all())
-    store.seal_attrs(complete=complete)
-    return len(todo), found
 
 
 def summary(store: FeatureStore) -> dict[str, Any]:
@@ -248,25 +234,15 @@ def verify(
 
 
 def _integrity_problems(store: FeatureStore) -> list[str]:
-    """Attributes that differ from their digests, and committed episodes without a checksum."""
+    """Attributes that differ from their digests or have none (committed episodes without a checksum are
+    ``scan``'s: damaged)."""
     attrs = store.attrs
-    rehash = f"run `pipeline store repair --rehash {store.url}` to record them from the data as it reads now"
-    if integrity.ATTR not in attrs:
-        return [
-            "no checksums recorded (store made by an older version): damage that still decodes cannot be "
-            f"detected; {rehash}, or re-encode into a new store"
-        ]
+    if not isinstance(attrs.get(integrity.ATTR), dict):
+        return ["attributes: the integrity record (attribute digests) is missing: removed or edited by hand?"]
     changed, unsealed = integrity.attr_problems(attrs)
     problems = [f"attributes: {p}" for p in changed]
-    complete = store.checksums_complete
     if unsealed:
-        why = "written outside the store" if complete else "store made by an older version"
-        problems.append(f"attributes: no digest recorded for {unsealed} ({why}); {rehash}")
-    sums, eps = store.checksums, store.episodes()
-    lacking = eps.id if sums is None else eps.id[(sums[eps.id] == integrity.NO_CHECKSUM).any(axis=1)]
-    if len(lacking) and not complete:  # in a complete store, ``scan`` reports them as damaged
         problems.append(
-            f"{len(lacking)} committed episode(s) without a checksum (committed by an older version), ids "
-            f"{lacking[:10].tolist()}: {rehash}"
+            f"attributes: no digest recorded for {unsealed}: written outside the store, not by it (edited by hand?)"
         )
     return problems

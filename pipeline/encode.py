@@ -455,11 +455,12 @@ def render_lod_of(tasks: Sequence[SourceTask]) -> str:
 
 
 def check_render_lod(store: FeatureStore, lod: str) -> None:
-    """Record ``lod`` in a new store's attributes; refuse to add data of another LOD to an existing one."""
+    """Record ``lod`` in a new store's attributes; refuse to add data of another LOD to an existing one (its
+    record read as every recorded LOD is, ``recorded_identity``)."""
     recorded = store.attrs.get("render_lod")
-    if recorded is None:
+    if recorded is None:  # a new store (or one whose creation was stopped before its records were written)
         store.set_attrs({"render_lod": lod})
-    elif recorded_identity(recorded) != lod:  # a bare name: a store written before revisions were recorded
+    elif recorded_identity(recorded) != lod:
         raise InputError(f"{store.url}: holds frames rendered at LOD {recorded!r}, these demos at {lod!r}")
 
 
@@ -489,24 +490,19 @@ def _describe_format(record: Mapping[str, Any]) -> str:
 def check_demo_format(store: FeatureStore, record: Mapping[str, Any]) -> None:
     """Record the demonstrations' format in a new store (attributes ``demo_format`` and ``proprio_parts``, sealed
     by the store's attribute digests); refuse to add demonstrations of another format (HDF5 and LeRobot mixed,
-    or LeRobot frames read under another orientation) to an existing one. A store made before the record holds
-    HDF5 demonstrations."""
+    or LeRobot frames read under another orientation) to an existing one."""
     fmt = {k: v for k, v in record.items() if k != "proprio_parts"}
     recorded = store.attrs.get("demo_format")
-    held = store.attrs.get("proprio_parts")
-    if recorded is None and len(store.episodes(committed_only=False)) > 0:
-        recorded, held = {"format": "hdf5"}, list(PROPRIO_PARTS)
-    if recorded is None:
+    if recorded is None:  # a new store (or one whose creation was stopped before its records were written)
         store.set_attrs({"demo_format": fmt, "proprio_parts": list(record["proprio_parts"])})
         return
-    if recorded != fmt or list(held or PROPRIO_PARTS) != list(record["proprio_parts"]):
-        mine = _describe_format({**recorded, "proprio_parts": held or list(PROPRIO_PARTS)})
+    held = store.record("proprio_parts")
+    if recorded != fmt or list(held) != list(record["proprio_parts"]):
         raise InputError(
-            f"--store {store.url}: holds {mine} demonstrations, these are {_describe_format(record)}; HDF5 and "
-            "LeRobot sources are not mixed in one store: use a new --store"
+            f"--store {store.url}: holds {_describe_format({**recorded, 'proprio_parts': held})} demonstrations, "
+            f"these are {_describe_format(record)}; HDF5 and LeRobot sources are not mixed in one store: use a "
+            "new --store"
         )
-    if store.attrs.get("demo_format") is None:
-        store.set_attrs({"demo_format": fmt, "proprio_parts": list(record["proprio_parts"])})
 
 
 def refuse_missing_parts(inputs: Sequence[str], held: Sequence[str], checkpoint: str | None) -> None:
@@ -640,10 +636,9 @@ def check_demos(
     tasks: Sequence[SourceTask],
     selected: Sequence[Sequence[tuple[str, int]]],
 ) -> None:
-    """Refuse (before writing anything) to add demos selected with other counts than the store's.
-
-    The store records its counts in the ``demos`` attribute; a store made before that record is checked by
-    content: a task it holds must hold exactly the demos this job selects.
+    """Refuse (before writing anything) to add demos selected with other counts than the store's (its ``demos``
+    attribute, absent only in a new store), or other demos: a task it holds must hold exactly the demos this job
+    selects, from the same files.
     """
     recorded = store.attrs.get("demos")
     if recorded is not None and recorded != to_dict(demos):

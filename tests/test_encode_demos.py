@@ -10,7 +10,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import zarr
 from encode_jobs import encode_frames
 from synthetic_demos import write_demo_file
 
@@ -69,16 +68,23 @@ def test_paper_counts_take_every_base_demo_and_the_first_ten_lifelong_ones(check
     assert _digest(path) == before
 
 
-def test_a_store_without_the_record_is_checked_by_what_it_holds(checkpoint, data_dir, tmp_path):
+def test_a_store_made_before_the_record_holds_every_demo_once_migrated(checkpoint, data_dir, tmp_path):
+    """A version-1 store without the ``demos`` record is refused with `pipeline migrate`; migrated, it records
+    what the code of that time encoded, every demo of each file, and a job with other counts is refused by them."""
+    from store_v1 import rewrite_as_v1
+
     path = tmp_path / "all.zarr"
-    run_encode(_config(checkpoint, data_dir, path, DemoCounts(lifelong=None)))
-    group = zarr.open_group(str(path), mode="r+")
-    group.attrs.put({k: v for k, v in group.attrs.asdict().items() if k != "demos"})  # as made before
-    with pytest.raises(InputError, match=f"holds 11 demonstrations of task '{LIFELONG}'"):
+    run_encode(_config(checkpoint, data_dir, path, DemoCounts(base=None, lifelong=None)))
+    rewrite_as_v1(path, without=("demos",))
+    with pytest.raises(InputError, match=f"`pipeline migrate {path}`"):
         run_encode(_config(checkpoint, data_dir, path, PROTOCOL.demos))
-    assert "demos" not in FeatureStore.open(path).attrs
-    store = run_encode(_config(checkpoint, data_dir, path, DemoCounts(lifelong=None)))
-    assert store.attrs["demos"] == {"base": None, "lifelong": None} and len(_keys(store, LIFELONG)) == 11
+    assert main(["migrate", str(path)]) == 0
+    assert FeatureStore.open(path).attrs["demos"] == {"base": None, "lifelong": None}
+    before = _digest(path)
+    with pytest.raises(InputError, match=r"holds all / all demonstrations .* selects all / 10"):
+        run_encode(_config(checkpoint, data_dir, path, PROTOCOL.demos))
+    store = run_encode(_config(checkpoint, data_dir, path, DemoCounts(base=None, lifelong=None)))
+    assert len(_keys(store, LIFELONG)) == 11 and _digest(path) == before
 
 
 def test_the_same_demo_files_given_by_a_relative_path_are_the_same_files(
@@ -86,8 +92,6 @@ def test_the_same_demo_files_given_by_a_relative_path_are_the_same_files(
 ):
     path = tmp_path / "rel.zarr"
     run_encode(_config(checkpoint, data_dir, path, DemoCounts(lifelong=None)))
-    group = zarr.open_group(str(path), mode="r+")
-    group.attrs.put({k: v for k, v in group.attrs.asdict().items() if k != "demos"})  # checked by content
     monkeypatch.chdir(data_dir.parent)
     store = run_encode(_config(checkpoint, Path(data_dir.name), path, DemoCounts(lifelong=None)))
     assert len(_keys(store, LIFELONG)) == 11

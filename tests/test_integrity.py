@@ -22,7 +22,7 @@ from featurestore.episodes import EpisodeMeta
 from featurestore.errors import InputError, StoreDamaged
 from featurestore.schema import ArraySpec, TaskInfo
 from featurestore.store import FeatureStore
-from featurestore.verify import rehash, scan, verify
+from featurestore.verify import scan, verify
 from pipeline.cli import main
 
 M, E = 4, 8
@@ -94,7 +94,7 @@ def repair_in_place(path: Path) -> list[int]:
 def test_a_clean_store_verifies_and_records_a_checksum_per_episode(store_path):
     store = FeatureStore.open(store_path)
     assert verify(store) == []
-    assert store.checksums_complete and (store.checksums != integrity.NO_CHECKSUM).all()
+    assert (store.checksums != integrity.NO_CHECKSUM).all()
     assert store.array("latents").shards[0] == 16 and store.array("latents").chunks[0] == 2
     expected = integrity.checksum(episode_data(3)["latents"].astype("float16"))
     assert store.checksums[3, 0] == expected
@@ -190,71 +190,18 @@ def test_attributes_written_by_the_store_keep_their_digests(store_path):
     assert verify(FeatureStore.open(store_path)) == []
     group = zarr.open_group(str(store_path), mode="r+")
     group.attrs["extra"] = 1  # not through the store
-    assert any("no digest recorded for ['extra']" in p for p in verify(FeatureStore.open(store_path)))
-
-
-def make_legacy(path: Path) -> Path:
-    """A store as the version before checksums left it: no checksum table, no attribute digests (its chunks keep
-    their crc32c codec: only the records are removed)."""
-    store = make_store(path)
-    group = zarr.open_group(str(path), mode="r+")
-    del group["index"]["checksum"]
-    attrs = {k: v for k, v in group.attrs.asdict().items() if k != integrity.ATTR}
-    group.attrs.put(attrs)
-    del store
-    return path
-
-
-def test_a_store_made_before_checksums_says_so_and_can_be_rehashed(tmp_path, capsys):
-    path = make_legacy(tmp_path / "old.zarr")
-    old = FeatureStore.open(path)
-    assert old.checksums is None and not old.checksums_complete
-    np.testing.assert_array_equal(old.load("actions")[:5], episode_data(0)["actions"].astype("float32"))
-    (problem,) = verify(old)
-    assert problem.startswith("no checksums recorded (store made by an older version)")
-    assert f"`pipeline store repair --rehash {path}`" in problem
-    assert main(["store", "repair", "--rehash", str(path)]) == 0
-    assert "recorded the checksums of 7 episode(s)" in capsys.readouterr().out
-    rehashed = FeatureStore.open(path)
-    assert verify(rehashed) == [] and rehashed.checksums_complete
-    np.testing.assert_array_equal(
-        rehashed.checksums, FeatureStore.open(make_store(tmp_path / "new.zarr").url).checksums
-    )
-
-
-def test_an_older_store_appended_to_records_checksums_from_then_on(tmp_path):
-    path = make_legacy(tmp_path / "old.zarr")
-    store = FeatureStore.open(path, mode="a")
-    store.append_episode(
-        EpisodeMeta(0, 3, "task0_demo.hdf5", "demo_99"), {k: v[:3] for k, v in episode_data(6).items()}
-    )
-    assert (store.checksums[:7] == integrity.NO_CHECKSUM).all() and (
-        store.checksums[7] != integrity.NO_CHECKSUM
-    ).all()
-    problems = verify(FeatureStore.open(path))
-    assert any(
-        "7 committed episode(s) without a checksum (committed by an older version)" in p for p in problems
-    )
-    n, found = rehash(FeatureStore.open(path, mode="a"))
-    assert n == 7 and found.damage == [] and verify(FeatureStore.open(path)) == []
-
-
-def test_rehash_leaves_damaged_episodes_unhashed_and_keeps_edited_attributes_reported(tmp_path):
-    path = make_legacy(tmp_path / "old.zarr")
-    flip(path / "actions" / "c" / "0" / "0", offset=8, count=8)
-    n, found = rehash(FeatureStore.open(path, mode="a"))
-    assert found.episode_ids == [0] and n == 6  # episodes 1..6 read intact
-    assert (FeatureStore.open(path).checksums[0] == integrity.NO_CHECKSUM).all()
-    assert any(p.startswith("episode 0 ") for p in verify(FeatureStore.open(path)))
-    new = make_store(tmp_path / "new.zarr").url
-    zarr.open_group(new, mode="r+").attrs["sources"] = {
-        "task0_demo.hdf5": "f" * 64,
-        "task1_demo.hdf5": "1" * 64,
-    }
-    rehash(FeatureStore.open(new, mode="a"))
-    assert verify(FeatureStore.open(new)) == [
-        "attributes: attribute 'sources' differs from the value the store wrote (edited by hand?)"
+    assert verify(FeatureStore.open(store_path)) == [
+        "attributes: no digest recorded for ['extra']: written outside the store, not by it (edited by hand?)"
     ]
+
+
+def test_a_removed_integrity_record_is_reported(store_path):
+    group = zarr.open_group(str(store_path), mode="r+")
+    group.attrs.put({k: v for k, v in group.attrs.asdict().items() if k != integrity.ATTR})
+    store = FeatureStore.open(store_path)
+    assert verify(store)[0].startswith("attributes: the integrity record (attribute digests) is missing")
+    with pytest.raises(StoreDamaged, match="the integrity record .* is missing or malformed"):
+        store.check_fingerprint("fp-a")
 
 
 def test_non_finite_values_never_enter_a_store(store_path):

@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 import pytest
 from encode_jobs import encode_frames
 from PIL import Image
+from synthetic_stores import ENCODE_RECORDS
 
 from featurestore.episodes import EpisodeMeta
 from featurestore.errors import InputError
@@ -450,7 +451,7 @@ def test_latents_of_a_front_reading_joints_are_refused():
 def _backbone_store(path: Path, parts: list[str] | None) -> FeatureStore:
     rng = np.random.default_rng(0)
     feature = (112, 8, 8)
-    attrs = {"kind": "backbone", **({"proprio_parts": parts} if parts else {})}
+    attrs = {"kind": "backbone", **ENCODE_RECORDS, **({"proprio_parts": parts} if parts else {})}
     store = FeatureStore.create(
         path,
         {
@@ -495,7 +496,7 @@ def test_pretraining_refuses_state_inputs_the_store_lacks(tmp_path, monkeypatch)
     check_state_inputs(store, ("gripper_states", "ee_pos"))
     state = dataclasses.replace(config.state, inputs=("gripper_states", "ee_pos"))
     assert dataclasses.replace(config, state=state).state.inputs == ("gripper_states", "ee_pos")
-    check_state_inputs(_backbone_store(tmp_path / "old.zarr", None), config.state.inputs)  # no record: all
+    check_state_inputs(_backbone_store(tmp_path / "hdf5.zarr", None), config.state.inputs)  # HDF5: all
 
 
 # ------------------------------------------------------------------------------------------- inspect
@@ -754,21 +755,19 @@ def test_pipeline_run_passes_state_inputs_to_pretraining(datasets):
         RunConfig(state_inputs="joint_angles")
 
 
-def test_a_store_made_before_the_record_counts_as_hdf5(tmp_path):
+def test_a_store_refuses_frames_read_under_another_orientation(tmp_path):
     from pipeline.encode import check_demo_format
 
-    old = _backbone_store(tmp_path / "old.zarr", None)  # episodes, no demo_format / proprio_parts attributes
     lerobot = {
         "format": "lerobot",
         "proprio_parts": ["gripper_states", "ee_pos"],
         "orientation": "rotate_180",
     }
+    hdf5 = _backbone_store(tmp_path / "hdf5.zarr", None)  # the records of an HDF5 store
     with pytest.raises(
         InputError, match=r"holds hdf5 \(proprio parts joint_states, gripper_states, ee_pos\)"
     ):
-        check_demo_format(old, lerobot)
-    check_demo_format(old, {"format": "hdf5", "proprio_parts": ["joint_states", "gripper_states", "ee_pos"]})
-    assert old.attrs["demo_format"] == {"format": "hdf5"}
+        check_demo_format(hdf5, lerobot)
     with pytest.raises(InputError, match=r"frames assumed flip_vertical"):  # another orientation assumption
         fresh = FeatureStore.create(
             tmp_path / "new.zarr",

@@ -40,7 +40,7 @@ def tiny_policy_ckpt(tmp_path_factory):
     config = preset("tiny")
     policy = Policy(config)
     path = tmp_path_factory.mktemp("pre") / "pretrain.pt"
-    save_checkpoint(path, policy, config, {"seed": 0})
+    save_checkpoint(path, policy, config, {"seed": 0}, render_lod="full")
     return policy, config, path
 
 
@@ -518,8 +518,8 @@ def test_cli_tasks_limit_the_protocol_to_the_tasks_kept(tmp_path, tiny_policy_ck
     run = LifelongRunDir(out)
     assert run.meta["stages"] == [[t] for t in lifelong] and run.base_tasks == base
     assert [s.new_tasks for s in run.stages] == [[t] for t in lifelong]
-    # what the lifelong tasks trained on: the store's demo counts (none recorded here) and demos per task
-    assert run.meta["demos"] is None
+    # what the lifelong tasks trained on: the store's demo counts and demos per task
+    assert run.meta["demos"] == store.attrs["demos"] == {"base": None, "lifelong": None}
     assert run.meta["demo_keys"] == {t: [f"demo_{e}" for e in range(EPISODES_PER_TASK)] for t in lifelong}
 
 
@@ -731,8 +731,8 @@ def test_migrate_refuses_unknown_versions_and_terms_it_cannot_split(tmp_path, ti
         and "train the run anew" in err
     )
     assert _files(run) == before
-    assert cli_main(["migrate", str(tmp_path / "store.zarr")]) == 2
-    assert "no lifelong run directory" in capsys.readouterr().err
+    assert cli_main(["migrate", str(tmp_path / "store.zarr")]) == 0  # a store: its own format, current
+    assert "feature store already current" in capsys.readouterr().out
 
 
 def test_the_reports_row_order_is_the_registrys():

@@ -40,7 +40,7 @@ def pretrained(tmp_path_factory):
     config = preset("tiny")
     policy = Policy(config)
     path = tmp_path_factory.mktemp("pre") / "policy.pt"
-    save_checkpoint(path, policy, config, {"seed": 0})
+    save_checkpoint(path, policy, config, {"seed": 0}, render_lod="full")
     return config, path
 
 

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from synthetic_stores import ENCODE_RECORDS
 
 from featurestore.episodes import EpisodeMeta
 from featurestore.errors import InputError
@@ -46,7 +47,7 @@ def _backbone_store(
             "proprio": ArraySpec((proprio_width,), "float32"),
             "actions": ArraySpec((7,), "float32"),
         },
-        {"kind": "backbone"},
+        {"kind": "backbone", **ENCODE_RECORDS},
         fingerprint="test",
         language_dim=384,
     )

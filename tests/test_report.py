@@ -158,7 +158,7 @@ def test_umap_of_global_latents_from_store(tmp_path):
     torch.manual_seed(0)
     policy = Policy(preset("tiny")).eval()
     E = policy.config.embed_dim
-    ckpt = save_checkpoint(tmp_path / "pretrain.pt", policy, policy.config, {})
+    ckpt = save_checkpoint(tmp_path / "pretrain.pt", policy, policy.config, {}, render_lod="full")
     store = FeatureStore.create(
         tmp_path / "latents.zarr",
         {"latents": ArraySpec((4, E), "float16"), "actions": ArraySpec((7,), "float32")},

@@ -325,7 +325,9 @@ def tiny_run(tmp_path_factory, tiny_policy):
     from train.weights import save_weights
 
     root = tmp_path_factory.mktemp("tiny_run")
-    ckpt = save_checkpoint(root / "pretrain.pt", tiny_policy, tiny_policy.config, {"seed": 0})
+    ckpt = save_checkpoint(
+        root / "pretrain.pt", tiny_policy, tiny_policy.config, {"seed": 0}, render_lod="full"
+    )
     protocol = get_protocol("libero_object")
     lifelong = [task_name(r) for r in protocol.lifelong]
     run = root / "run"

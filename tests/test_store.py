@@ -126,7 +126,7 @@ def test_malformed_inputs_fail_clearly(tmp_path):
     import zarr
 
     zarr.open_group(str(not_a_store), mode="w")
-    with pytest.raises(StoreError, match="schema version"):
+    with pytest.raises(StoreError, match=r"plain.zarr: not a feature store \(no schema_version"):
         FeatureStore.open(not_a_store)
 
 

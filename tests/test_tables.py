@@ -304,13 +304,15 @@ def _lifelong_run(
     tmp_path: Path, store: FeatureStore
 ) -> tuple[Path, list[tuple[int, int]], dict[int, np.ndarray]]:
     """An mlr_ifa run over task1 (stage 0) and task2 (stage 1) with the files the trainer writes."""
-    from train.checkpoint import FORMAT, VERSION
+    from train.checkpoint import FORMAT, SCHEMA_VERSION
     from train.lifelong.rundir import FORMAT_VERSION
 
     run = tmp_path / "run"
     (run / "stages").mkdir(parents=True)
     checkpoint = tmp_path / "policy.pt"
-    torch.save({"format": FORMAT, "version": VERSION, "meta": {"epoch_losses": [2.0, 1.5]}}, checkpoint)
+    torch.save(
+        {"format": FORMAT, "schema_version": SCHEMA_VERSION, "meta": {"epoch_losses": [2.0, 1.5]}}, checkpoint
+    )
     ifa = {"modalities": ["agentview", "language"], "pair_proportion": 0.5}
     meta = {
         "schema_version": FORMAT_VERSION,

@@ -3,9 +3,10 @@
 ``save_checkpoint(X.pt)`` writes two forms of one checkpoint: ``X.pt`` (torch, with the optimizer and scheduler
 state ``--resume`` needs) and, beside it, ``X.safetensors`` (the weights, with config, fingerprints and
 provenance in its header; read without unpickling) plus ``X.json`` (that header, readable). ``load_checkpoint``
-takes either file. The pretrained encoder weights (EfficientNet-Lite0, MiniLM, CLIP towers) are not stored:
-they are rebuilt from their packages/directories and checked against the digest recorded at save time. LoRA
-adapters are stored.
+takes either file; both carry the format's ``schema_version`` (``SCHEMA_VERSION``): ``read_checkpoint`` refuses
+another, ``pipeline migrate`` upgrades an older one (``train.checkpoint_migrate``). The pretrained encoder
+weights (EfficientNet-Lite0, MiniLM, CLIP towers) are not stored: they are rebuilt from their
+packages/directories and checked against the digest recorded at save time. LoRA adapters are stored.
 """
 
 from __future__ import annotations
@@ -28,23 +29,33 @@ from train.weights import load_weights, save_weights
 log = logging.getLogger(__name__)
 
 FORMAT = "mlr-ifa-policy"
-VERSION = 1
+#: The checkpoint format this code writes and reads (``schema_version``). Version 2 records the render LOD of the
+#: training frames in the header (``render_lod``) and the whole config; version 1 (``version: 1``) kept the LOD in
+#: ``meta``, or none (``train.checkpoint_migrate``).
+SCHEMA_VERSION = 2
 #: ``meta`` entries only ``--resume`` needs: kept in the .pt, left out of the safetensors header.
 RESUME_KEYS = ("optimizer", "scheduler")
 
 
 def save_checkpoint(
-    path: str | os.PathLike, policy: Policy, config: PolicyConfig, meta: dict[str, Any] | None = None
+    path: str | os.PathLike,
+    policy: Policy,
+    config: PolicyConfig,
+    meta: dict[str, Any] | None = None,
+    *,
+    render_lod: str,
 ) -> Path:
-    """Write ``policy`` (trained weights only), ``config`` and ``meta`` to ``path`` atomically.
+    """Write ``policy`` (trained weights only), ``config`` and ``meta`` to ``path`` atomically, with the render LOD
+    (``sim.render_lod.lod_identity``) of the frames the front was trained on: evaluation renders at it by default.
 
     ``meta`` is free-form (torch-serialisable: numbers, strings, lists, dicts, tensors), e.g. seed, epoch,
     step, ``optimizer``/``scheduler`` state dicts for ``--resume``, data provenance.
     """
     state = {
         "format": FORMAT,
-        "version": VERSION,
+        "schema_version": SCHEMA_VERSION,
         "config": to_dict(config),
+        "render_lod": render_lod,
         "state_dict": {f"front.{k}": v for k, v in trained_front_state(policy.front).items()}
         | {f"back.{k}": v for k, v in policy.back.state_dict().items()},
         "pretrained_digest": policy.front.pretrained_digest,
@@ -82,14 +93,38 @@ def load_trained_front_state(front: torch.nn.Module, state: dict[str, torch.Tens
 
 
 def trained_render_lod(path: str | os.PathLike) -> str:
-    """The render LOD of the frames the checkpoint's front was trained on, as recorded (``full`` for
-    checkpoints made before it was recorded: all their data was rendered at full detail)."""
-    return str(read_checkpoint(path)["meta"].get("render_lod", "full"))
+    """The render LOD of the frames the checkpoint's front was trained on, as recorded."""
+    return str(read_checkpoint(path)["render_lod"])
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """The raw checkpoint dict (``config``, ``state_dict``, ``meta``, digests) of a .pt or .safetensors
-    checkpoint, checked for format; ``InputError`` naming the file otherwise."""
+    checkpoint, checked for format and version; ``InputError`` naming the file otherwise."""
+    state = read_any_version(path)
+    check_schema_version(Path(path), state.get("schema_version", 1))
+    return state
+
+
+def check_schema_version(path: Path, version: Any) -> None:
+    """``InputError`` naming ``path`` unless ``version`` is ``SCHEMA_VERSION``: an older one says how to
+    upgrade the checkpoint, a newer one that a newer version of this code made it."""
+    if version == SCHEMA_VERSION:
+        return
+    if isinstance(version, int) and version < SCHEMA_VERSION:
+        raise InputError(
+            f"checkpoint {path}: format version {version}, this code reads version {SCHEMA_VERSION}; upgrade it "
+            f"in place with `pipeline migrate {path}`"
+        )
+    if isinstance(version, int):
+        raise InputError(
+            f"checkpoint {path}: format version {version}, newer than this code's {SCHEMA_VERSION}: made by a "
+            "newer version of this code; use that version"
+        )
+    raise InputError(f"checkpoint {path}: unknown format version {version!r}")
+
+
+def read_any_version(path: str | os.PathLike) -> dict[str, Any]:
+    """``read_checkpoint`` without the version check (``train.checkpoint_migrate`` reads older ones)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"checkpoint {path} does not exist")
@@ -103,8 +138,6 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
             raise InputError(f"{path}: not a policy checkpoint ({_load_failure(err)})") from err
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise InputError(f"{path}: not a policy checkpoint (no format {FORMAT!r} record)")
-    if state.get("version") != VERSION:
-        raise InputError(f"checkpoint {path}: version {state.get('version')} (expected {VERSION})")
     return state
 
 

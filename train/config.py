@@ -74,7 +74,8 @@ ACT_MODES = ("mean", "sample", "mode_sample", "gripper_vote")
 SAMPLED_ACT_MODES = ("sample", "mode_sample")
 
 #: The proprio vector every store and rollout carries, in order, and the width of each part. ee_pos (the
-#: gripper's position in the world frame) came last, so the first 9 columns are those of older stores.
+#: gripper's position in the world frame) came last: a store 9 columns wide holds the first two parts, which
+#: pretraining refuses (``train.pretrain.check_proprio_width``) and no migration can complete.
 PROPRIO_PARTS = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3}
 PROPRIO_WIDTH = sum(PROPRIO_PARTS.values())
 #: LIBERO's action: the OSC_POSE end-effector delta (3 position + 3 axis-angle) and the gripper command.
@@ -84,7 +85,7 @@ FRONT_INPUT_ARRAYS = {
     "backbone": ("backbone/agentview", "backbone/eye_in_hand"),
     "frames": ("frames/agentview", "frames/eye_in_hand"),
 }
-#: The state token's parts before ``state.inputs`` existed (fingerprints omit ``inputs`` when it is this).
+#: The state token's default parts (fingerprints omit ``inputs`` when it is this: ``Front.fingerprint``).
 JOINTS_AND_GRIPPER = ("joint_states", "gripper_states")
 
 

@@ -155,8 +155,8 @@ def check_proprio_width(store: FeatureStore, input_dim: int) -> None:
 def check_state_inputs(store: FeatureStore, inputs: tuple[str, ...]) -> None:
     """Refuse state inputs naming a proprio part the store's demonstrations do not have (``InputError``): its
     columns are zeros (LeRobot LIBERO data has no joint angles), which the state token would learn as real.
-    The store records the parts it really holds in ``proprio_parts``; a store without that record holds all."""
-    held = list(store.attrs.get("proprio_parts") or PROPRIO_PARTS)
+    The store records the parts it really holds in ``proprio_parts``."""
+    held = list(store.record("proprio_parts"))
     missing = [part for part in inputs if part not in held]
     if missing:
         raise InputError(
@@ -283,9 +283,8 @@ def pretrain(
                 "task_ids": list(task_ids),
                 "task_names": [store.tasks[i].name for i in task_ids],
                 "store": {"url": str(store.url), "fingerprint": store.fingerprint},
-                # The LOD the training frames were rendered at: evaluation renders at it by default.
-                "render_lod": store.attrs.get("render_lod", "full"),
             },
+            render_lod=store.record("render_lod"),
         )
         plot_losses(out_dir / "loss.png", epoch_losses, step_losses, batches_per_epoch)
     return PretrainResult(ckpt_path, epoch_losses, wall, len(step_losses))

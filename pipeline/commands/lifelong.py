@@ -42,7 +42,7 @@ def _log_demo_counts(store: FeatureStore, protocol_count: int | None, preset: st
 
     record = store.attrs.get("demos")
     if record is None:
-        held, text = "?", "an unrecorded number of demos (encoded before the record)"
+        held, text = "?", "an unrecorded number of demos (a store `pipeline encode` did not make)"
     else:
         held = record["lifelong"]
         text = "every demo" if held is None else f"{held} demos"

@@ -1,9 +1,14 @@
-"""Upgrade lifelong run directories in place to the format this code reads and writes.
+"""Upgrade lifelong run directories, feature stores and policy checkpoints in place to the formats this code reads.
 
-DIR is a lifelong run directory (it holds run.json) or a directory holding them, such as a `pipeline run`
-output, whose every lifelong run is upgraded. Each file is rewritten atomically; a run already in the current
-format is left as it is, so running the command twice changes nothing; a run in a version this code does not
-know, or one that cannot be upgraded, is refused with its path (train.lifelong.migrate; docs/lifelong.md).
+PATH is one of them (a run directory holding run.json, a store, either file of a checkpoint, X.pt or
+X.safetensors) or a directory holding them, such as a `pipeline run` output, whose every one is upgraded
+(pipeline.artefacts). A run directory gets its stage summaries' named loss terms (train.lifelong.migrate); a
+store the checksums of the episodes it committed without them, a digest of every attribute, and the records
+`pipeline encode` keeps that it lacks, with the values its code assumed (pipeline.store_migrate); a checkpoint
+its render LOD in the header and its whole config (train.checkpoint_migrate). Each is upgraded atomically (its
+version written last, or each file whole with its own), an artefact already current is left as it is, so running
+the command twice changes nothing; one in a version this code does not know, or one that cannot be upgraded, is
+refused with its path (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -13,27 +18,21 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "dir", help="a lifelong run directory, or a directory of them (a `pipeline run` --out)"
+        "dir",
+        metavar="PATH",
+        help="a lifelong run directory, a feature store, a policy checkpoint, or a directory of them (a "
+        "`pipeline run` --out)",
     )
 
 
 def output(args: argparse.Namespace) -> str:
-    """The directory this command rewrites (``pipeline.output_lock`` holds it)."""
+    """The path this command rewrites (``pipeline.output_lock`` holds it)."""
     return args.dir
 
 
 def main(args: argparse.Namespace) -> int:
-    from pathlib import Path
+    from pipeline.artefacts import artefacts_below
 
-    from featurestore.errors import InputError
-    from train.lifelong.migrate import migrate_run_dir, run_dirs_below
-
-    if not Path(args.dir).is_dir():
-        raise InputError(f"{args.dir}: not a directory")
-    runs = list(run_dirs_below(args.dir))
-    if not runs:
-        raise InputError(f"{args.dir}: no lifelong run directory (run.json) in it or below it")
-    for run in runs:
-        changed = migrate_run_dir(run)
-        print(f"{run}: {f'upgraded ({len(changed)} files)' if changed else 'already current'}")
+    for artefact in artefacts_below(args.dir):
+        print(f"{artefact.path}: {artefact.kind} {artefact.migrate()}")
     return 0

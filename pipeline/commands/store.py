@@ -4,7 +4,7 @@ info: episodes, steps, tasks, bytes per step, total bytes. verify: index vs arra
 attributes edited since the store wrote them, and every damaged episode by id, task and source file (a chunk
 that does not decode, a missing shard, data that differs from its checksum, non-finite values; with --sources
 the source files' hashes); exits 1 when it finds a problem. repair: re-encodes exactly the damaged episodes
-with the store's recorded encode job (--rehash first records checksums in a store made before them).
+with the store's recorded encode job (a store of an older schema version is upgraded by `pipeline migrate`).
 export-index: the committed episodes and the tasks as DIR/store_episodes.parquet and DIR/store_tasks.parquet
 (docs/tables.md). Damage and what each command prints: docs/reliability.md.
 """
@@ -33,12 +33,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "repair", help="re-encode the damaged episodes of a store (exit 1 if any is left)"
     )
     repair.add_argument("store", help="store path or URL")
-    repair.add_argument(
-        "--rehash",
-        action="store_true",
-        help="store made before checksums: first record checksums of the episodes that read intact, and "
-        "digests of the attributes, from the data as it is now",
-    )
     repair.add_argument("--dry-run", action="store_true", help="list the damaged episodes, change nothing")
     repair.add_argument(
         "--workers", type=int, default=0, help="encode worker processes (default 0: in this process)"
@@ -89,15 +83,12 @@ def _repair(args: argparse.Namespace) -> int:
     the same episodes and encodes the un-committed ones), or un-commit them for the command that made the
     store; then verify."""
     from featurestore.store import FeatureStore
-    from featurestore.verify import rehash, scan, verify
+    from featurestore.verify import scan, verify
     from pipeline.encode import config_of_store, run_encode
 
     if args.workers < 0:
         raise InputError(f"--workers must be >= 0, got {args.workers}")
     store = FeatureStore.open(args.store, mode="r" if args.dry_run else "a")
-    if args.rehash and not args.dry_run:
-        hashed, _ = rehash(store)
-        print(f"{args.store}: recorded the checksums of {hashed} episode(s) and the attributes' digests")
     found = scan(store)
     for d in found.damage:
         print(f"damaged: {store.describe(d.episode_id)}: array {d.array!r} {d.reason}")

@@ -28,8 +28,8 @@ NUM_TOKENS = len(TOKEN_LAYOUT)
 # State-dict prefixes of the pretrained encoders: rebuilt from their packages, not saved in checkpoints
 # (LoRA weights inside them are saved).
 PRETRAINED_PREFIXES = ("backbone.net.", "backbone.tower.", "language.model.")
-# LanguageConfig fields that only matter with text LoRA: left out of the fingerprints when it is off, so fronts
-# without it (the `cpu` preset, checkpoints and stores made before the fields existed) keep their identity.
+# LanguageConfig fields that only matter with text LoRA: left out of the fingerprints when it is off, since they
+# change nothing in such a front (the `cpu` preset's): fronts that differ only in them are the same front.
 TEXT_LORA_FIELDS = ("lora_rank", "lora_alpha", "lora_dropout", "lora_targets")
 
 
@@ -138,8 +138,10 @@ class Front(nn.Module):
     def fingerprint(self) -> str:
         """Hash of the front config and all front weights: equal fronts give equal fingerprints."""
         state = to_dict(self.config.state)
-        if tuple(state["inputs"]) == JOINTS_AND_GRIPPER:  # identified as before the option existed, so older
-            del state["inputs"]  # checkpoints and the latent stores they made keep their identity
+        # The default inputs are hashed by their absence: the fingerprints' form, which every checkpoint, store
+        # and run records (changing it would re-identify every front).
+        if tuple(state["inputs"]) == JOINTS_AND_GRIPPER:
+            del state["inputs"]
         config = {
             "embed_dim": self.config.embed_dim,
             **{k: to_dict(getattr(self.config, k)) for k in ("vision", "film")},
