@@ -4,7 +4,8 @@ Three kinds carry a schema version, each with its own upgrade: a lifelong run di
 ``train.lifelong.migrate``), a feature store (a zarr group whose root attributes have a ``schema_version``;
 ``pipeline.store_migrate``) and a policy checkpoint (``X.pt`` / ``X.safetensors`` in the ``mlr-ifa-policy``
 format, its two forms one artefact; ``train.checkpoint_migrate``). Below a directory, every one of them is found
-without walking into a run directory or a store (a run's stage checkpoints are its own).
+without walking into a run directory or a store (a run's stage checkpoints are its own); run directories come
+last, since upgrading one can read its pretrained checkpoint.
 """
 
 from __future__ import annotations
@@ -59,12 +60,13 @@ def artefact_at(path: Path) -> Artefact | None:
 
 
 def artefacts_below(root: str | os.PathLike) -> list[Artefact]:
-    """``root`` when it is an artefact, else every artefact below it, in sorted order; ``InputError`` when there
-    is none."""
+    """``root`` when it is an artefact, else every artefact below it, in sorted order, run directories last;
+    ``InputError`` when there is none."""
     root = Path(root)
     if not root.exists():
         raise InputError(f"{root}: no such file or directory")
     found = [own] if (own := artefact_at(root)) is not None else list(_walk(root)) if root.is_dir() else []
+    found.sort(key=lambda artefact: artefact.kind == RUN_DIR)
     if not found:
         raise InputError(
             f"{root}: no {RUN_DIR} (run.json), {STORE} (zarr) or {CHECKPOINT} (.pt / .safetensors) in it or "

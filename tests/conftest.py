@@ -71,5 +71,5 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    save_checkpoint(path, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 0}, render_lod="full")
+    save_checkpoint(path, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 0})
     return path

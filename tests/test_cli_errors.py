@@ -306,9 +306,7 @@ def test_disk_full_while_saving_a_policy_checkpoint_names_it(capsys, monkeypatch
     path = tmp_path / "run" / "policy.pt"
     policy = Policy(PRESETS["tiny"])
     capsys.readouterr()
-    code = cli.run_command(
-        lambda args: save_checkpoint(path, policy, PRESETS["tiny"], render_lod="full"), None
-    )
+    code = cli.run_command(lambda args: save_checkpoint(path, policy, PRESETS["tiny"]), None)
     err = capsys.readouterr().err
     assert code == 1 and "Traceback" not in err
     assert (

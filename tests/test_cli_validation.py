@@ -140,8 +140,8 @@ CASES = [
     (["metrics", "{tmp}/rate_high.json"], "r[0][0] = 1.5"),
     (["metrics", "{tmp}/rate_low.json"], "r[1][0] = -0.25"),
     (["metrics", "{tmp}/missing.json"], "no such file"),
-    # pipeline migrate: a directory holding lifelong run directories
-    (["migrate", "{out}"], "not a directory"),
+    # pipeline migrate: a run directory, store or checkpoint, or a directory holding them
+    (["migrate", "{out}"], "no such file or directory"),
     (["migrate", "{tmp}/demos"], "no lifelong run directory"),
 ]
 

@@ -116,7 +116,7 @@ def test_clip_lora_trains_only_lora_and_the_trainable_modules(clip_dir, tmp_path
 
     policy.eval()
     frames = _frames(2, 99)
-    path = save_checkpoint(tmp_path / "clip.pt", policy, policy.config, {"seed": 0}, render_lod="full")
+    path = save_checkpoint(tmp_path / "clip.pt", policy, policy.config, {"seed": 0})
     stored = torch.load(path, weights_only=True)["state_dict"]
     assert any("lora_" in k for k in stored)
     assert not any(k.startswith("front.backbone.tower.") and "lora_" not in k for k in stored)
@@ -339,7 +339,7 @@ def test_trainable_front_lifelong_stages_train_and_save_the_lora_adapters(clip_d
 
     torch.manual_seed(0)
     config = _config(clip_dir, lora_rank=8)
-    ckpt = save_checkpoint(tmp_path / "policy.pt", Policy(config), config, {}, render_lod="full")
+    ckpt = save_checkpoint(tmp_path / "policy.pt", Policy(config), config, {})
     policy = load_checkpoint(ckpt)[0]
     frames = _frames_store(tmp_path / "frames.zarr")
     latent = empty_latent_store(tmp_path / "latents.zarr", policy)

@@ -37,7 +37,7 @@ def checkpoint(tmp_path_factory) -> Path:
     torch.manual_seed(0)
     config = PRESETS["tiny"]
     path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    save_checkpoint(path, Policy(config), config, {"seed": 0}, render_lod="full")
+    save_checkpoint(path, Policy(config), config, {"seed": 0})
     return path
 
 
@@ -157,7 +157,7 @@ def test_rerun_skips_and_other_fingerprint_refused(latent_store, checkpoint, sho
     assert tree_digest(latent_store) == before
     torch.manual_seed(1)
     other = tmp_path / "other.pt"
-    save_checkpoint(other, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 1}, render_lod="full")
+    save_checkpoint(other, Policy(PRESETS["tiny"]), PRESETS["tiny"], {"seed": 1})
     with pytest.raises(FingerprintMismatch):
         run_encode(encode_config("latents", other, short_demo_dir, latent_store))
     assert tree_digest(latent_store) == before

@@ -42,6 +42,7 @@ def _run(root: Path, name: str, algo: str, seed: int, records: list[EpisodeRecor
         "lifelong_tasks": TASKS,
         "base_tasks": [],
         "pretrain_checkpoint": str(checkpoint),
+        "trainable": ["back.decoder", "back.head"],
     }
     (run / RUN_FILE).write_text(json.dumps(meta))
     for stage in (0, 1):

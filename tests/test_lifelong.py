@@ -40,7 +40,7 @@ def tiny_policy_ckpt(tmp_path_factory):
     config = preset("tiny")
     policy = Policy(config)
     path = tmp_path_factory.mktemp("pre") / "pretrain.pt"
-    save_checkpoint(path, policy, config, {"seed": 0}, render_lod="full")
+    save_checkpoint(path, policy, config, {"seed": 0})
     return policy, config, path
 
 
@@ -714,9 +714,9 @@ def test_migrate_refuses_unknown_versions_and_terms_it_cannot_split(tmp_path, ti
     run = tmp_path / "run"
     train_lifelong(store, policy, ckpt, _config("m2distill"), run, [["task_a"], ["task_b"]], [])
     meta = json.loads((run / "run.json").read_text())
-    (run / "run.json").write_text(json.dumps({**meta, "schema_version": 3}))
+    (run / "run.json").write_text(json.dumps({**meta, "schema_version": 4}))
     assert cli_main(["migrate", str(run)]) == 2
-    assert "format version 3 is not one this code knows" in capsys.readouterr().err
+    assert "format version 4 is not one this code knows" in capsys.readouterr().err
 
     (run / "run.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "schema_version"}))
     summary = json.loads((run / "stages" / "stage_01.json").read_text())

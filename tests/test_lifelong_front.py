@@ -40,7 +40,7 @@ def pretrained(tmp_path_factory):
     config = preset("tiny")
     policy = Policy(config)
     path = tmp_path_factory.mktemp("pre") / "policy.pt"
-    save_checkpoint(path, policy, config, {"seed": 0}, render_lod="full")
+    save_checkpoint(path, policy, config, {"seed": 0})
     return config, path
 
 
@@ -391,32 +391,31 @@ def test_cli_lifelong_trains_the_front_from_the_input_store(pretrained, tmp_path
     assert "front" in run.stage_state(0)
 
 
-def test_run_dirs_made_before_the_trainable_records(stores, pretrained, tmp_path):
-    """A frozen-front run made before run.json recorded what trains still resumes; a sequential run of that age
-    (it trained the back only) is refused by name instead of being continued with a training front."""
+def _files(run) -> dict[str, bytes]:
+    return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize(("algo", "then"), [("mlr", None), ("sequential_frozen", "sequential")])
+def test_run_dirs_made_before_the_trainable_records_are_migrated(
+    stores, pretrained, tmp_path, capsys, algo, then
+):
+    """A format-2 run made before run.json recorded what trains (then every algorithm froze the front; the
+    ``sequential`` of that time is ``sequential_frozen`` now) is refused with `pipeline migrate`; migrated, it
+    is byte for byte the directory this code writes (what trains counted on its pretrained policy, the algorithm
+    renamed), and resumes."""
+    from run_dir_v2 import rewrite_as_v2
+
+    from pipeline.cli import main as cli_main
+
     _config_, ckpt = pretrained
-    latent, backbone = stores
-    run_file = tmp_path / "run" / "run.json"
-    train_lifelong(latent, _policy(ckpt), ckpt, _config("mlr"), tmp_path / "run", [["task_a"]], [])
-    meta = json.loads(run_file.read_text())
-    for key in ("trainable", "parameters", "input_store"):
-        del meta[key]
-    run_file.write_text(json.dumps(meta))
-    assert len(
-        train_lifelong(latent, _policy(ckpt), ckpt, _config("mlr"), tmp_path / "run", [["task_a"]], [])
-    )
-    meta["algo"] = meta["config"]["algo"] = "sequential"
-    run_file.write_text(json.dumps(meta))
-    with pytest.raises(
-        InputError, match=r"trained only the decoder and head \(that is sequential_frozen now\)"
-    ):
-        train_lifelong(
-            latent,
-            _policy(ckpt),
-            ckpt,
-            _config("sequential"),
-            tmp_path / "run",
-            [["task_a"]],
-            [],
-            input_store=backbone,
-        )
+    latent, _backbone = stores
+    run = tmp_path / "run"
+    train_lifelong(latent, _policy(ckpt), ckpt, _config(algo), run, [["task_a"]], [])
+    current = _files(run)
+    rewrite_as_v2(run, algo=then)
+    with pytest.raises(InputError, match=rf"{run}: .*format version 2.*`pipeline migrate {run}`"):
+        train_lifelong(latent, _policy(ckpt), ckpt, _config(algo), run, [["task_a"]], [])
+    assert cli_main(["migrate", str(run)]) == 0
+    assert "lifelong run directory upgraded (3 files)" in capsys.readouterr().out
+    assert _files(run) == current
+    assert len(train_lifelong(latent, _policy(ckpt), ckpt, _config(algo), run, [["task_a"]], [])) == 1

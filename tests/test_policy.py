@@ -245,7 +245,7 @@ def test_checkpoint_round_trip_gives_identical_actions(tiny, tmp_path):
     lang = tiny.front.language_features(["open the drawer"]).expand(2, -1)
     H = tiny.front.encode_step(_obs(2), lang).unsqueeze(1).expand(-1, config.window, -1, -1)
     meta = {"seed": 7, "epoch": 3, "optimizer": {"state": {0: {"step": torch.tensor(3.0)}}}}
-    path = save_checkpoint(tmp_path / "ck.pt", tiny, config, meta, render_lod="full")
+    path = save_checkpoint(tmp_path / "ck.pt", tiny, config, meta)
     # nothing temporary left behind; the weights also as safetensors, with their header as JSON beside
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.json", "ck.pt", "ck.safetensors"]
     header = json.loads((tmp_path / "ck.json").read_text())

@@ -158,7 +158,7 @@ def test_umap_of_global_latents_from_store(tmp_path):
     torch.manual_seed(0)
     policy = Policy(preset("tiny")).eval()
     E = policy.config.embed_dim
-    ckpt = save_checkpoint(tmp_path / "pretrain.pt", policy, policy.config, {}, render_lod="full")
+    ckpt = save_checkpoint(tmp_path / "pretrain.pt", policy, policy.config, {})
     store = FeatureStore.create(
         tmp_path / "latents.zarr",
         {"latents": ArraySpec((4, E), "float16"), "actions": ArraySpec((7,), "float32")},
@@ -196,6 +196,7 @@ def test_umap_of_global_latents_from_store(tmp_path):
             "pretrain_checkpoint": str(ckpt),
             "store": str(tmp_path / "latents.zarr"),
             "store_fingerprint": store.fingerprint,
+            "trainable": ["back.decoder", "back.head"],
         },
     )
     (run / "stages").mkdir()
@@ -221,7 +222,7 @@ def test_umap_skips_runs_that_train_the_front(tmp_path):
     from pipeline.commands.report import _first_frozen_front_run
     from train.lifelong.rundir import LifelongRunDir
 
-    def run(name: str, algo: str, trainable: list[str] | None) -> str:
+    def run(name: str, algo: str, trainable: list[str]) -> str:
         meta = {
             "suite": "libero_object",
             "algo": algo,
@@ -230,16 +231,13 @@ def test_umap_skips_runs_that_train_the_front(tmp_path):
             "lifelong_tasks": TASKS,
             "base_tasks": [],
             "pretrain_checkpoint": str(tmp_path / "none.pt"),
+            "trainable": trainable,
         }
-        if trainable is not None:
-            meta["trainable"] = trainable
         return str(_write_run(tmp_path, name, algo, "libero_object", 0, _matrix(0.5, 0.1), meta))
 
     seq = run("seq", "sequential", ["front.agentview_head", "back.decoder"])
     mlr = run("mlr", "mlr", ["back.decoder"])
-    legacy = run("old", "mlr", None)  # made before run.json recorded what trains: the back only
     assert _first_frozen_front_run([seq, mlr]) == mlr
-    assert _first_frozen_front_run([seq, legacy]) == legacy
     assert _first_frozen_front_run([seq]) is None
     with pytest.raises(InputError, match="trains the front"):
         stage_back(LifelongRunDir(seq), 0)

@@ -325,9 +325,7 @@ def tiny_run(tmp_path_factory, tiny_policy):
     from train.weights import save_weights
 
     root = tmp_path_factory.mktemp("tiny_run")
-    ckpt = save_checkpoint(
-        root / "pretrain.pt", tiny_policy, tiny_policy.config, {"seed": 0}, render_lod="full"
-    )
+    ckpt = save_checkpoint(root / "pretrain.pt", tiny_policy, tiny_policy.config, {"seed": 0})
     protocol = get_protocol("libero_object")
     lifelong = [task_name(r) for r in protocol.lifelong]
     run = root / "run"
@@ -340,6 +338,7 @@ def tiny_run(tmp_path_factory, tiny_policy):
         "lifelong_tasks": lifelong,
         "base_tasks": [task_name(r) for r in protocol.base],
         "pretrain_checkpoint": str(ckpt),
+        "trainable": ["back.decoder", "back.head"],  # the stage checkpoints hold the back only
     }
     (run / "stages").mkdir(parents=True)
     (run / RUN_FILE).write_text(json.dumps(meta))

@@ -325,6 +325,7 @@ def _lifelong_run(
         "pretrain_checkpoint": str(checkpoint),
         "store": store.url,
         "store_fingerprint": store.fingerprint,
+        "trainable": ["back.decoder", "back.head"],
     }
     (run / "run.json").write_text(json.dumps(meta))
     buffer = ReplayBuffer(ReplayConfig(p=0.5, seed=3), store.fingerprint)

@@ -43,10 +43,11 @@ def save_checkpoint(
     config: PolicyConfig,
     meta: dict[str, Any] | None = None,
     *,
-    render_lod: str,
+    render_lod: str = "full",
 ) -> Path:
     """Write ``policy`` (trained weights only), ``config`` and ``meta`` to ``path`` atomically, with the render LOD
-    (``sim.render_lod.lod_identity``) of the frames the front was trained on: evaluation renders at it by default.
+    (``sim.render_lod.lod_identity``) of the frames the front was trained on, ``full`` (the assets as shipped)
+    unless said: evaluation renders at it by default.
 
     ``meta`` is free-form (torch-serialisable: numbers, strings, lists, dicts, tensors), e.g. seed, epoch,
     step, ``optimizer``/``scheduler`` state dicts for ``--resume``, data provenance.

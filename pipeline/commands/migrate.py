@@ -2,13 +2,14 @@
 
 PATH is one of them (a run directory holding run.json, a store, either file of a checkpoint, X.pt or
 X.safetensors) or a directory holding them, such as a `pipeline run` output, whose every one is upgraded
-(pipeline.artefacts). A run directory gets its stage summaries' named loss terms (train.lifelong.migrate); a
-store the checksums of the episodes it committed without them, a digest of every attribute, and the records
-`pipeline encode` keeps that it lacks, with the values its code assumed (pipeline.store_migrate); a checkpoint
-its render LOD in the header and its whole config (train.checkpoint_migrate). Each is upgraded atomically (its
-version written last, or each file whole with its own), an artefact already current is left as it is, so running
-the command twice changes nothing; one in a version this code does not know, or one that cannot be upgraded, is
-refused with its path (docs/reliability.md).
+(pipeline.artefacts). A run directory gets its named loss terms and the record of what trains
+(train.lifelong.migrate); a store the checksums of the episodes it committed without them, a digest of every
+attribute, and the records `pipeline encode` keeps that it lacks, with the values its code assumed
+(pipeline.store_migrate); a checkpoint its render LOD in the header and its whole config
+(train.checkpoint_migrate). Each is upgraded atomically (its version written last, or each file whole with its
+own), an artefact already current is left as it is, so running the command twice changes nothing; one in a
+version this code does not know, or one that cannot be upgraded, is refused with its path
+(docs/reliability.md).
 """
 
 from __future__ import annotations

@@ -12,8 +12,9 @@ Stage indices are 0-based in code (stage k learned ``stages[k]``); reports print
 
 The layout's format is versioned: ``schema_version`` in run.json and in every stage summary (the json and the
 checkpoint header's copy). Version 1 (no ``schema_version``) kept an algorithm's extra loss as one list,
-``epoch_ifa_loss``, whatever the algorithm; version 2 keeps each term under its name, ``epoch_extra_losses``.
-The trainer and the tables refuse another version; ``pipeline migrate`` (``train.lifelong.migrate``) upgrades.
+``epoch_ifa_loss``, whatever the algorithm; version 2 keeps each term under its name, ``epoch_extra_losses``,
+but could lack the record of what trains (a run made before it); version 3 always has it. The trainer and the
+tables refuse another version; ``pipeline migrate`` (``train.lifelong.migrate``) upgrades.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from train.weights import load_weights
 
 RUN_FILE = "run.json"
 #: The run directory format this code writes and reads (run.json's and each stage summary's ``schema_version``).
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -126,16 +127,16 @@ class LifelongRunDir:
         return self.meta["config"]
 
     @property
-    def trainable(self) -> list[str] | None:
-        """Modules the stages trained (``front.*``, ``back.*``); None for a run made before the record (its
-        algorithm trained the back only)."""
-        names = self.meta.get("trainable")
-        return None if names is None else list(names)
+    def trainable(self) -> list[str]:
+        """Modules the stages trained (``front.*``, ``back.*``)."""
+        if "trainable" not in self.meta:
+            raise InputError(f"{self.path / RUN_FILE}: missing key 'trainable'")
+        return list(self.meta["trainable"])
 
     @property
     def trains_front(self) -> bool:
         """True when the stages trained (part of) the front: each stage checkpoint then holds its front."""
-        return any(name.startswith("front.") for name in self.trainable or [])
+        return any(name.startswith("front.") for name in self.trainable)
 
     @property
     def lifelong_tasks(self) -> list[str]:

@@ -300,13 +300,6 @@ def _write_run_file(
     if run_file.is_file():
         LifelongRunDir(out).check_format()  # an older format is migrated first, not compared
         old = json.loads(run_file.read_text())
-        if "trainable" not in old:  # a run made before these records, when every algorithm froze the front
-            if algorithm.trains_front:
-                raise InputError(
-                    f"{run_file}: made when --algo {config.algo} trained only the decoder and head (that is "
-                    f"{config.algo}_frozen now); {config.algo} now trains the front: use a new --out"
-                )
-            meta = {k: v for k, v in meta.items() if k not in ("trainable", "parameters", "input_store")}
         if {k: old.get(k) for k in meta} != meta:
             changed = sorted(k for k in meta if old.get(k) != meta[k])
             raise InputError(
