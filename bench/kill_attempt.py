@@ -4,7 +4,8 @@ kill point (bench/kill_plan.py), and tell which stage the kill hit and whether a
 The run's own log lines (``[k/n] STAGE: pipeline ...``, ``... finished (``, ``... finished earlier``) tell when
 each stage starts and ends; a stage's log (``OUT/logs/STAGE.log``) tells when it printed its last line; its
 process, a child of the run, when it exited. A planned kill whose stage this attempt skips (finished earlier)
-or finishes before the event is seen is passed over (``missed``) and the next one is tried in the same attempt.
+or finishes before the kill is due (a resumed stage is often shorter) is passed over (``missed``), never carried
+into a later stage, and the next one is tried in the same attempt.
 """
 
 from __future__ import annotations
@@ -125,10 +126,15 @@ class _Trigger:
             return "its stage had finished earlier"
         if kill.anchor not in run.starts:
             return False
-        if kill.kind in ("uniform", "mid", "end"):
-            return now - run.starts[kill.anchor] >= kill.offset
-        if kill.anchor in run.finished:
-            return "the stage ended before the event was seen"
+        timed = kill.kind in ("uniform", "mid", "end")
+        if timed and now - run.starts[kill.anchor] >= kill.offset:
+            return True
+        if (
+            kill.anchor in run.finished
+        ):  # a resumed stage can be shorter: never carry a kill into the next one
+            return "the stage ended first" if timed else "the stage ended before the event was seen"
+        if timed:
+            return False
         return self._last_line_seen() if kill.kind == "last-line" else self._exited()
 
     def _last_line_seen(self) -> bool:

@@ -1,9 +1,9 @@
 """Two `pipeline run` output directories compared result by result (bench/kill_harness.py): each zarr store array
 by array with its metadata, each checkpoint tensor by tensor, each JSON, YAML, Parquet, HDF5, npz, PNG, video and
 TensorBoard result by value; the same files on both sides. What describes the machine and not the result is
-left out: the stages' logs, values under keys naming a time, a wall clock, a worker or a pid (VOLATILE), the
-report's cost section (times; its other numbers are in report.json) and TensorBoard's file names and event
-wall times.
+left out: the stages' logs and invocation logs (INVOCATION_LOGS), values under keys naming a time, a wall clock,
+a worker or a pid (VOLATILE_WORDS, a key ending in ``_s``), the report's cost section (times; its other numbers
+are in report.json) and TensorBoard's file names and event wall times.
 
 A store records digests of the files it was made from (``sources``: the demo files, ``checkpoint``: the policy),
 whose bytes hold wall times (a demo's episode record, a checkpoint's meta): those digests differ between any two
@@ -29,6 +29,10 @@ IGNORED_DIRS = ("logs",)
 #: Key words of values that are times, clocks or processes, not results (``wall_s``, ``seconds``, ``worker``,
 #: ``env_steps_per_s``, ``started``, ...).
 VOLATILE_WORDS = {"wall", "seconds", "started", "ended", "worker", "pid", "time", "date", "host", "hostname"}
+#: Invocation logs inside result files, left out as the logs are: `pipeline demos` appends what each invocation
+#: did (its attempts, steps, wall time: none after a resume that found the files complete) to the summary's
+#: ``runs``; the per-task results (``tasks``) are compared.
+INVOCATION_LOGS = {"demos_summary.json": ("runs",)}
 #: Store attributes that are digests of files (see above), and where they sit.
 FILE_DIGESTS = ("sources", "checkpoint")
 COST_HEADING = "## Cost"
@@ -294,5 +298,8 @@ def compare_runs(got: Path, want: Path) -> tuple[list[str], dict[str, int]]:
             reader = READERS[kind]
         else:
             reader = Path.read_bytes
-        differences += list(same(reader(got / rel), reader(want / rel), rel))
+        left_out = INVOCATION_LOGS.get(Path(rel).name, ())
+        pair = [reader(root / rel) for root in (got, want)]
+        pair = [{k: v for k, v in x.items() if k not in left_out} if left_out else x for x in pair]
+        differences += list(same(*pair, rel))
     return differences + store_problems(got), counts

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kill_attempt import Outcome, attempt, last_line  # noqa: E402
 from kill_compare import compare_runs  # noqa: E402
-from kill_plan import Kill, StageSpan, draw_kills, timeline  # noqa: E402
+from kill_plan import Kill, StageSpan, draw_kills, thinned, timeline  # noqa: E402
 
 from featurestore.persist import write_lines_atomic  # noqa: E402
 from pipeline.stage_runner import log_name  # noqa: E402
@@ -72,6 +72,8 @@ TINY_RUN = [
     "1",
 ]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+#: The reference run's start (``time.time()``) and duration, beside it in the working directory.
+REFERENCE_TIMING = "reference.json"
 MAX_FAILED_IN_A_ROW = 3  # resumes that fail by themselves before the harness gives up
 
 
@@ -88,7 +90,7 @@ class Report:
     rerun: Outcome | None = None  # one more run of the command: every stage skipped
     differences: list[str] = field(default_factory=list)
     compared: dict[str, int] = field(default_factory=dict)
-    not_run: list[Kill] = field(default_factory=list)  # planned kills left out by the time limit
+    not_run: list[Kill] = field(default_factory=list)  # planned kills dropped to fit the time limit
     seconds: float = 0.0
 
     @property
@@ -117,36 +119,51 @@ def run_harness(
     count: int | None,
     time_limit: float,
     log_dir: Path | None = None,
+    reuse_reference: bool = False,
 ) -> Report:
-    """The whole harness in ``work`` (emptied first); logs of every attempt under ``log_dir`` (``work/logs``)."""
+    """The whole harness in ``work`` (emptied first, but for a reference run kept with ``reuse_reference``);
+    logs of every attempt under ``log_dir`` (``work/logs``)."""
     began = time.monotonic()
-    shutil.rmtree(work, ignore_errors=True)
-    logs = log_dir or work / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
     out, reference = work / "run", work / "reference"
     command = _command(out)
-    started = time.time()
-    first = attempt(command, out, logs / "reference.log", [], {}, ENV, REPO, timeout=time_limit)
-    if first.code != 0:
-        raise RuntimeError(f"the reference run failed (exit {first.code}); see {logs / 'reference.log'}")
-    spans = timeline(out, started)
-    last_lines = {s.name: last_line(out / "logs" / log_name(s.name), out) for s in spans}
-    out.rename(reference)
-    planned = draw_kills(spans, first.seconds, seed, uniform, count)
-    report = Report(command, first.seconds, spans, planned)
+    timing = work / REFERENCE_TIMING
+    if not reuse_reference:
+        shutil.rmtree(work, ignore_errors=True)
+    shutil.rmtree(out, ignore_errors=True)
+    logs = log_dir or work / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    if not reuse_reference:
+        started = time.time()
+        first = attempt(command, out, logs / "reference.log", [], {}, ENV, REPO, timeout=time_limit)
+        if first.code != 0:
+            raise RuntimeError(f"the reference run failed (exit {first.code}); see {logs / 'reference.log'}")
+        out.rename(reference)
+        timing.write_text(json.dumps({"started": started, "seconds": first.seconds}))
+    recorded = json.loads(timing.read_text())
+    spans = timeline(reference, recorded["started"])
+    last_lines = {s.name: last_line(reference / "logs" / log_name(s.name), out) for s in spans}
+    planned = draw_kills(spans, recorded["seconds"], seed, uniform, count)
+    report = Report(command, recorded["seconds"], spans, planned)
     pending = list(planned)
-    attempt_timeout = max(600.0, 4 * first.seconds)
-    reserve = 2.5 * first.seconds  # the final resume, the re-run and the comparison
+    attempt_timeout = max(600.0, 4 * report.reference_seconds)
+    reserve = (
+        report.reference_seconds + 120.0
+    )  # the final resume (at most the whole run), the re-run, the comparison
     while pending:
-        if time.monotonic() - began > time_limit - reserve:
-            report.not_run = pending
+        left = time_limit - reserve - (time.monotonic() - began)
+        if len(report.attempts) >= 3:  # as many kills as the attempts so far say still fit
+            per_attempt = sum(a.seconds for a in report.attempts) / len(report.attempts)
+            pending[:], dropped = thinned(pending, int(left / per_attempt))
+            report.not_run += dropped
+        if left <= 0 or not pending:
+            report.not_run += pending
             break
         log = logs / f"attempt_{len(report.attempts) + 1:03d}.log"
         outcome = attempt(command, out, log, pending, last_lines, ENV, REPO, attempt_timeout)
         report.attempts.append(outcome)
         print(_line(len(report.attempts), outcome), flush=True)
         if outcome.code == 0:  # finished before the next kill: nothing is left to kill
-            report.not_run = pending
+            report.not_run += pending
             break
         recent = report.attempts[-MAX_FAILED_IN_A_ROW:]
         if len(recent) == MAX_FAILED_IN_A_ROW and all(_failed(a) for a in recent):
@@ -242,7 +259,7 @@ def write_results(report: Report, path: Path, argv: list[str], load_before: tupl
     if report.not_run:
         lines += [
             "",
-            f"Not run (time limit or run complete): {'; '.join(k.describe() for k in report.not_run)}.",
+            f"Not run (dropped to fit --time-limit, or the run was complete): {'; '.join(k.describe() for k in report.not_run)}.",
         ]
     write_lines_atomic(path, lines)
 
@@ -259,9 +276,21 @@ def main() -> int:
     p.add_argument("--kills", type=int, default=None, help="only this many of the planned kills, at random")
     p.add_argument("--time-limit", type=float, default=75 * 60, help="seconds; the last kills are dropped")
     p.add_argument("--results", default="bench/results/kill_harness.md")
+    p.add_argument(
+        "--reuse-reference",
+        action="store_true",
+        help="keep WORK/reference and WORK/reference.json from an earlier harness run instead of a new reference",
+    )
     args = p.parse_args()
     load = os.getloadavg()
-    report = run_harness(Path(args.work).resolve(), args.seed, args.uniform, args.kills, args.time_limit)
+    report = run_harness(
+        Path(args.work).resolve(),
+        args.seed,
+        args.uniform,
+        args.kills,
+        args.time_limit,
+        reuse_reference=args.reuse_reference,
+    )
     write_results(report, Path(args.results), [Path(sys.argv[0]).as_posix(), *sys.argv[1:]], load)
     summary = {
         "kills": len(report.kills),

@@ -25,6 +25,9 @@ RUN_START = "(run start)"
 KINDS = ("uniform", "mid", "end", "last-line", "exited")
 #: Per-stage kinds (``uniform`` draws are counted separately).
 STAGE_KINDS = ("mid", "end", "last-line", "exited")
+#: The kinds a time-bounded harness keeps longest when the remaining kills do not fit (``thinned``): every stage
+#: keeps its ``exited`` kill, then its ``mid`` kill, as long as possible.
+KEEP_ORDER = ("exited", "mid", "last-line", "end", "uniform")
 #: ``end`` kills fall in [end - 1.5 s, end + 0.3 s] of the stage's reference span.
 END_WINDOW_S = (-1.5, 0.3)
 
@@ -98,3 +101,16 @@ def draw_kills(
         return stage, kill.offset
 
     return sorted(kills, key=met_at)
+
+
+def thinned(pending: list[Kill], room: int) -> tuple[list[Kill], list[Kill]]:
+    """(kept, dropped): at most ``room`` of ``pending``, in their order, dropping the kinds last in KEEP_ORDER
+    first and, among one kind, the later stages' first."""
+    if len(pending) <= room:
+        return pending, []
+    ranked = sorted(range(len(pending)), key=lambda i: (KEEP_ORDER.index(pending[i].kind), i))
+    keep = set(ranked[: max(0, room)])
+    return (
+        [k for i, k in enumerate(pending) if i in keep],
+        [k for i, k in enumerate(pending) if i not in keep],
+    )
