@@ -14,7 +14,7 @@ run's, array by array.
 
     nice -n 19 .venv/bin/python bench/kill_harness.py --seed 0 --uniform 10
 
-The same settings as tests/test_run_e2e.py's tiny protocol (``TINY_RUN``); tests/test_kill_harness.py runs a
+The tiny protocol of the end-to-end tests (``TINY_RUN``, tests/e2e_common.py); tests/test_kill_harness.py runs a
 short version (``--kills 3``).
 """
 
@@ -35,7 +35,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
+from e2e_common import TINY_RUN  # noqa: E402  (tests/: the tiny protocol of the end-to-end tests)
 from kill_attempt import Outcome, attempt, last_line  # noqa: E402
 from kill_compare import compare_runs  # noqa: E402
 from kill_plan import Kill, StageSpan, draw_kills, thinned, timeline  # noqa: E402
@@ -44,33 +46,6 @@ from featurestore.persist import write_lines_atomic  # noqa: E402
 from pipeline.stage_runner import log_name  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-#: tests/test_run_e2e.py's tiny protocol: task 0 as the base task, task 6 as the one lifelong stage, one demo
-#: each, the tiny preset, sequential and mlr, one 40-step eval episode, one stage at a time.
-TINY_RUN = [
-    "run",
-    "--suite",
-    "libero_object",
-    "--preset",
-    "tiny",
-    "--tasks",
-    "0,6",
-    "--demos-base",
-    "1",
-    "--demos-lifelong",
-    "1",
-    "--stages",
-    "1",
-    "--algos",
-    "sequential,mlr",
-    "--seeds",
-    "0",
-    "--episodes",
-    "1",
-    "--max-steps",
-    "40",
-    "--workers",
-    "1",
-]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
 #: The reference run's start (``time.time()``) and duration, beside it in the working directory.
 REFERENCE_TIMING = "reference.json"

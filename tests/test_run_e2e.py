@@ -21,7 +21,17 @@ from pathlib import Path
 
 import pytest
 import torch
-from e2e_common import ENV, MAX_STEPS, REPO, TIMEOUT_S, cli_command, pretrained_checkpoint, run_cli
+from e2e_common import (
+    ALGOS,
+    ENV,
+    MAX_STEPS,
+    REPO,
+    TIMEOUT_S,
+    TINY_RUN,
+    cli_command,
+    pretrained_checkpoint,
+    run_cli,
+)
 
 from eval.metrics import compute_metrics
 from featurestore.persist import from_dict, to_dict
@@ -30,34 +40,8 @@ from train.lifelong.rundir import read_stage_checkpoint
 
 pytestmark = pytest.mark.sim
 
-ALGOS = ("sequential", "mlr")
 BASE_TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"  # LIBERO-OBJECT task 0
 LIFELONG_TASK = "pick_up_the_butter_and_place_it_in_the_basket"  # task 6, lifelong stage 1
-TINY_RUN = [
-    "run",
-    "--suite",
-    "libero_object",
-    "--preset",
-    "tiny",
-    "--tasks",
-    "0,6",
-    "--demos-base",
-    "1",
-    "--demos-lifelong",
-    "1",
-    "--stages",
-    "1",
-    "--algos",
-    ",".join(ALGOS),
-    "--seeds",
-    "0",
-    "--episodes",
-    "1",
-    "--max-steps",
-    str(MAX_STEPS),
-    "--workers",
-    "1",
-]
 STAGE_START = re.compile(r"\[\d+/\d+\] (\S+): pipeline ")
 STAGE_SKIPPED = re.compile(r"\[\d+/\d+\] (\S+): finished earlier \(\d+ s\), skipped")
 
