@@ -19,6 +19,26 @@ def require(ok: bool, option: str, rule: str, value: object) -> None:
         raise InputError(f"{option} must be {rule}, got {value!r}")
 
 
+def version_refusal(label: str, path: object, kind: str, version: object, current: int) -> str | None:
+    """Why an artefact whose recorded ``kind`` (e.g. "schema version") is ``version`` cannot be read by code that
+    reads ``current``, the message starting with ``label``: an older one is upgraded by `pipeline migrate PATH`,
+    a newer one was made by newer code; None when it is ``current``. One wording for stores, checkpoints and
+    run directories."""
+    if version == current:
+        return None
+    if not isinstance(version, int):
+        return f"{label}: {kind} {version!r} is not one this code knows"
+    if version < current:
+        return (
+            f"{label}: {kind} {version}, this code reads version {current}; upgrade it in place with "
+            f"`pipeline migrate {path}`"
+        )
+    return (
+        f"{label}: {kind} {version}, newer than this code's {current}: made by a newer version of this code; "
+        "use that version"
+    )
+
+
 def file_in_the_way(path: Path) -> Path | None:
     """``path`` or the first of its parents that exists, if that is not a directory (nothing can be made there)."""
     for p in (path, *path.parents):

@@ -12,7 +12,7 @@ import numpy as np
 import zarr
 
 from featurestore import integrity
-from featurestore.errors import InputError, StoreError
+from featurestore.errors import InputError, StoreError, version_refusal
 
 #: The store layout this code writes and reads (root attribute ``schema_version``). Version 2 holds a checksum of
 #: every committed episode and a digest of every root attribute the store wrote; version 1 could lack both (a
@@ -134,23 +134,12 @@ def build(
 def check_version(url: str, version: Any) -> None:
     """``StoreError`` naming ``url`` unless ``version`` (the root's ``schema_version``) is ``SCHEMA_VERSION``: an
     older one says how to upgrade the store, a newer one that a newer version of this code made it."""
-    if version == SCHEMA_VERSION:
-        return
     if version is None:
         raise StoreError(
             f"{url}: not a feature store (no schema_version attribute; an interrupted creation?)"
         )
-    if not isinstance(version, int):
-        raise StoreError(f"{url}: feature store of unknown schema version {version!r}")
-    if version < SCHEMA_VERSION:
-        raise StoreError(
-            f"{url}: feature store of schema version {version}, this code reads version {SCHEMA_VERSION}; "
-            f"upgrade it in place with `pipeline migrate {url}`"
-        )
-    raise StoreError(
-        f"{url}: feature store of schema version {version}, newer than this code's {SCHEMA_VERSION}: made by a "
-        "newer version of this code; use that version"
-    )
+    if why := version_refusal(url, url, "feature store of schema version", version, SCHEMA_VERSION):
+        raise StoreError(why)
 
 
 def create_checksum_array(index: zarr.Group, names: list[str]) -> zarr.Array:

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from featurestore.errors import InputError
+from featurestore.errors import InputError, version_refusal
 from featurestore.persist import atomic_path, to_dict
 from train.config import PolicyConfig, policy_config_from_dict
 from train.policy import Policy
@@ -109,19 +109,8 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 def check_schema_version(path: Path, version: Any) -> None:
     """``InputError`` naming ``path`` unless ``version`` is ``SCHEMA_VERSION``: an older one says how to
     upgrade the checkpoint, a newer one that a newer version of this code made it."""
-    if version == SCHEMA_VERSION:
-        return
-    if isinstance(version, int) and version < SCHEMA_VERSION:
-        raise InputError(
-            f"checkpoint {path}: format version {version}, this code reads version {SCHEMA_VERSION}; upgrade it "
-            f"in place with `pipeline migrate {path}`"
-        )
-    if isinstance(version, int):
-        raise InputError(
-            f"checkpoint {path}: format version {version}, newer than this code's {SCHEMA_VERSION}: made by a "
-            "newer version of this code; use that version"
-        )
-    raise InputError(f"checkpoint {path}: unknown format version {version!r}")
+    if why := version_refusal(f"checkpoint {path}", path, "format version", version, SCHEMA_VERSION):
+        raise InputError(why)
 
 
 def read_any_version(path: str | os.PathLike) -> dict[str, Any]:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from featurestore.errors import InputError
+from featurestore.errors import InputError, version_refusal
 from train.weights import load_weights
 
 RUN_FILE = "run.json"
@@ -43,16 +43,9 @@ class StageInfo:
 
 def check_format_version(run: Path, version: int) -> None:
     """``InputError`` naming ``run`` unless ``version`` is ``FORMAT_VERSION``: an older one says to migrate."""
-    if version < FORMAT_VERSION:
-        raise InputError(
-            f"{run}: lifelong run directory in format version {version}, this code reads version "
-            f"{FORMAT_VERSION}; upgrade it in place with `pipeline migrate {run}`"
-        )
-    if version > FORMAT_VERSION:
-        raise InputError(
-            f"{run}: lifelong run directory in format version {version}, newer than this code's "
-            f"{FORMAT_VERSION}; use the code that made it"
-        )
+    kind = "lifelong run directory in format version"
+    if why := version_refusal(str(run), run, kind, version, FORMAT_VERSION):
+        raise InputError(why)
 
 
 def stage_checkpoint_path(run: Path, index: int) -> Path:
