@@ -231,6 +231,69 @@ def test_writer_refuses_to_resume_a_partial_made_with_other_data_settings(tmp_pa
     assert json.loads(_partial_attrs(partial_path(final))[GENERATION_ATTR])["render_lod"] == "fast@1"
 
 
+def _fake_attempts(monkeypatch: pytest.MonkeyPatch, fail: set[tuple[int, int]], before=None) -> None:
+    """``generate_demos``'s attempts without a simulator: a 4-step random episode, or a failure for the
+    (task, attempt) pairs in ``fail``; ``before(attempt)`` is called first."""
+    from pipeline.demos import generate
+
+    def run_attempt(attempt: generate.Attempt, env_config: object) -> generate.AttemptResult:
+        if before is not None:
+            before(attempt)
+        if (attempt.task_index, attempt.attempt) in fail:
+            return generate.AttemptResult(attempt, False, 7, 9, 0.5, "expert gave up")
+        return generate.AttemptResult(attempt, True, 4, 6, 0.5, None, _episode(4, attempt.attempt))
+
+    monkeypatch.setattr(generate, "run_attempt", run_attempt)
+
+
+def test_demos_summary_holds_a_finished_task_before_the_command_ends(tmp_path: Path, monkeypatch):
+    """Issue 42: a task's summary entry is on disk once the task is finished, so a `pipeline demos` killed
+    while the next task runs keeps its attempt statistics (its file is complete); the end adds the run record."""
+    from pipeline.demos.generate import SUMMARY_NAME, Attempt, DemoGenConfig, generate_demos
+    from sim.envs import suite_tasks
+
+    path = tmp_path / "libero_object" / SUMMARY_NAME
+    on_disk: list[dict] = []  # the summary file as the first attempt of task 1 (of 0, 1) starts
+
+    def read_summary(attempt: Attempt) -> None:
+        if attempt.task_index == 1 and not on_disk:
+            on_disk.append(json.loads(path.read_text()))
+
+    _fake_attempts(monkeypatch, fail={(0, 1)}, before=read_summary)
+    summary = generate_demos(DemoGenConfig("libero_object", (0, 1), str(tmp_path), per_task=2))
+    first, second = (t.name for t in suite_tasks("libero_object")[:2])
+    assert [on_disk[0]["tasks"].keys(), on_disk[0]["runs"]] == [{first}, []]  # task 1 only, no run yet
+    assert on_disk[0]["tasks"][first] == summary["tasks"][first]
+    assert summary["tasks"][first]["status"] == "done" and summary["tasks"][first]["attempts"] == 3
+    assert [f["attempt"] for f in summary["tasks"][first]["failures"]] == [1]
+    final = json.loads(path.read_text())
+    assert final["tasks"] == summary["tasks"] and len(final["runs"]) == 1
+    assert final["runs"][0]["attempts"] == 5 and set(final) == {"suite", "tasks", "runs"}
+
+
+def test_demos_resume_publishes_a_partial_that_holds_every_demo(tmp_path: Path, monkeypatch):
+    """A command killed after a task's last demo was written but before its file was published (another
+    attempt of it still in flight): the rerun publishes the partial file without running an attempt."""
+    from pipeline.demos import generate
+    from sim.envs import suite_tasks
+
+    cfg = generate.DemoGenConfig("libero_object", (0,), str(tmp_path), per_task=2)
+    spec = suite_tasks("libero_object")[0]
+    final = tmp_path / "libero_object" / f"{spec.name}_demo.hdf5"
+    w = DemoFileWriter(final, generate._header(spec, cfg))
+    for attempt in range(2):
+        w.append(_episode(4, attempt))
+    w.close()
+
+    def no_attempt(attempt: generate.Attempt) -> None:
+        raise AssertionError(f"ran {attempt}")
+
+    _fake_attempts(monkeypatch, fail=set(), before=no_attempt)
+    summary = generate.generate_demos(cfg)
+    assert summary["tasks"][spec.name]["status"] == "done" and summary["tasks"][spec.name]["kept"] == 2
+    assert open_demo_file(final).num_demos == 2 and not partial_path(final).exists()
+
+
 def _partial_attrs(path: Path) -> dict:
     with h5py.File(path, "r") as f:
         return dict(f["data"].attrs)

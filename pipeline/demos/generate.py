@@ -300,6 +300,13 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
         make_expert(specs[i], 0)  # raises UnsupportedTaskError before any work starts
         runs.append(_TaskRun(specs[i], cfg.wanted(i), folder / schema.demo_file_name(specs[i].name)))
     folder.mkdir(parents=True, exist_ok=True)  # only once every task is known good
+    summary_path = folder / SUMMARY_NAME
+
+    def finish(r: _TaskRun) -> None:
+        """Finish ``r`` if it is due (``_maybe_finish``), its summary entry written at once: a command killed
+        later keeps its attempt statistics."""
+        if _maybe_finish(r, cfg):
+            _write_summary(summary_path, _summary(cfg, [r], 0.0, max_steps), record_run=False)
 
     n_init = {r.spec.index: len(r.spec.init_states()) for r in runs}
     for r in runs:
@@ -313,6 +320,8 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
         r.lengths = [int(m.get("steps", 0)) for m in done_meta]
         r.next_attempt = 1 + max((int(m.get("attempt", -1)) for m in done_meta), default=-1)
         r.status = "running"
+        # a partial holding every demo wanted (killed while another attempt was in flight): published now
+        finish(r)
 
     def next_attempt() -> Attempt | None:
         for r in runs:
@@ -368,7 +377,7 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
             attempts=sum(x.attempts for x in runs),
             failed=sum(len(x.failures) for x in runs),
         )
-        _maybe_finish(r, cfg)
+        finish(r)
 
     try:
         if cfg.workers <= 1:
@@ -394,13 +403,15 @@ def generate_demos(cfg: DemoGenConfig) -> dict[str, Any]:
                 r.writer.close()
     wall = time.perf_counter() - t_start
     summary = _summary(cfg, runs, wall, max_steps)
-    _write_summary(folder / SUMMARY_NAME, summary)
+    _write_summary(summary_path, summary)
     return summary
 
 
-def _maybe_finish(r: _TaskRun, cfg: DemoGenConfig) -> None:
+def _maybe_finish(r: _TaskRun, cfg: DemoGenConfig) -> bool:
+    """Publish ``r``'s file once it holds every demo wanted, or give up once its attempts are spent, both only
+    with none of its attempts in flight; return whether ``r`` finished now."""
     if r.status != "running" or r.in_flight:
-        return
+        return False
     if r.kept >= r.wanted:
         r.writer.finish()
         r.status = "done"
@@ -409,6 +420,9 @@ def _maybe_finish(r: _TaskRun, cfg: DemoGenConfig) -> None:
         r.writer.close()
         r.status = "gave up"
         log.error("%s: only %d/%d successes after %d attempts", r.spec.name, r.kept, r.wanted, r.next_attempt)
+    else:
+        return False
+    return True
 
 
 def _summary(cfg: DemoGenConfig, runs: list[_TaskRun], wall: float, max_steps: int) -> dict[str, Any]:
@@ -456,8 +470,10 @@ def _summary(cfg: DemoGenConfig, runs: list[_TaskRun], wall: float, max_steps: i
     }
 
 
-def _write_summary(path: Path, summary: dict[str, Any]) -> None:
-    """Merge this run's task entries into the summary beside the files (earlier runs' entries are kept)."""
+def _write_summary(path: Path, summary: dict[str, Any], record_run: bool = True) -> None:
+    """Merge this run's task entries into the summary beside the files (earlier runs' entries are kept); with
+    ``record_run`` append the run to the invocation log ``runs`` (left out when a task's entry is written as it
+    finishes)."""
     previous: dict[str, Any] = {}
     if path.is_file():
         try:
@@ -469,12 +485,7 @@ def _write_summary(path: Path, summary: dict[str, Any]) -> None:
         if entry["status"].startswith("skipped") and name in tasks:
             continue
         tasks[name] = entry
-    merged = {
-        "suite": summary["suite"],
-        "tasks": tasks,
-        "runs": [
-            *previous.get("runs", []),
-            summary["run"] | {"config": summary["config"], "max_steps": summary["max_steps"]},
-        ],
-    }
-    write_json_atomic(path, merged)
+    runs = previous.get("runs", [])
+    if record_run:
+        runs = [*runs, summary["run"] | {"config": summary["config"], "max_steps": summary["max_steps"]}]
+    write_json_atomic(path, {"suite": summary["suite"], "tasks": tasks, "runs": runs})
