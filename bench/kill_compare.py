@@ -8,10 +8,12 @@ are in report.json) and TensorBoard's file names and event wall times.
 A store records digests of the files it was made from (``sources``: the demo files, ``checkpoint``: the policy),
 whose bytes hold wall times (a demo's episode record, a checkpoint's meta): those digests differ between any two
 runs, so each store is instead checked against the files of its own run (featurestore's ``verify`` with the
-sources, the checkpoint's SHA-256), and compared across runs without them (FILE_DIGESTS).
+sources, the checkpoint's SHA-256), and compared across runs without them. The digests of the
+attributes themselves (``integrity.attrs``) are checked the same way, within each run (``verify``), and left
+out of the comparison: attributes hold the run's paths, and the attributes are compared relocated instead.
 
-Both runs must have been made at the same output path (the harness moves the reference aside), so recorded paths
-compare as they are.
+The runs may have been made at different output paths: the killed run's own path is replaced by the reference's
+in every string and byte string it recorded (``relocated``) before the values are compared.
 """
 
 from __future__ import annotations
@@ -33,8 +35,6 @@ VOLATILE_WORDS = {"wall", "seconds", "started", "ended", "worker", "pid", "time"
 #: did (its attempts, steps, wall time: none after a resume that found the files complete) to the summary's
 #: ``runs``; the per-task results (``tasks``) are compared.
 INVOCATION_LOGS = {"demos_summary.json": ("runs",)}
-#: Store attributes that are digests of files (see above), and where they sit.
-FILE_DIGESTS = ("sources", "checkpoint")
 COST_HEADING = "## Cost"
 EVENTS_NAME = re.compile(r"^events\.out\.tfevents\.")
 _MAX_SHOWN = 160
@@ -87,6 +87,25 @@ def same(got: Any, want: Any, where: str) -> Iterator[str]:
         yield f"{where}: {_short(got)} vs {_short(want)} (reference)"
 
 
+def relocated(value: Any, old: str, new: str) -> Any:
+    """``value`` with the path ``old`` replaced by ``new`` in every string, byte string and dictionary key."""
+    if isinstance(value, str):
+        return value.replace(old, new)
+    if isinstance(value, bytes):
+        return value.replace(old.encode(), new.encode())
+    if isinstance(value, dict):
+        return {relocated(k, old, new): relocated(v, old, new) for k, v in value.items()}
+    if isinstance(value, list):
+        return [relocated(v, old, new) for v in value]
+    if isinstance(value, tuple):
+        return tuple(relocated(v, old, new) for v in value)
+    if isinstance(value, np.ndarray) and value.dtype.kind in "TO":  # zarr's string arrays (an index's paths)
+        return np.array([relocated(v, old, new) for v in value.ravel()], dtype=value.dtype).reshape(
+            value.shape
+        )
+    return value
+
+
 def _json(text: str) -> Any:
     try:
         return json.loads(text)
@@ -123,9 +142,8 @@ def _without_file_digests(attrs: dict[str, Any]) -> dict[str, Any]:
         kept["sources"] = sorted(kept["sources"])
     if isinstance(kept.get("checkpoint"), dict):
         kept["checkpoint"] = {k: v for k, v in kept["checkpoint"].items() if k != "sha256"}
-    if isinstance(kept.get("integrity"), dict) and isinstance(kept["integrity"].get("attrs"), dict):
-        digests = {k: v for k, v in kept["integrity"]["attrs"].items() if k not in FILE_DIGESTS}
-        kept["integrity"] = {**kept["integrity"], "attrs": digests}
+    if isinstance(kept.get("integrity"), dict):  # digests of attributes that hold the run's paths
+        kept["integrity"] = {k: v for k, v in kept["integrity"].items() if k != "attrs"}
     return kept
 
 
@@ -299,7 +317,7 @@ def compare_runs(got: Path, want: Path) -> tuple[list[str], dict[str, int]]:
         else:
             reader = Path.read_bytes
         left_out = INVOCATION_LOGS.get(Path(rel).name, ())
-        pair = [reader(root / rel) for root in (got, want)]
+        pair = [relocated(reader(got / rel), str(got), str(want)), reader(want / rel)]
         pair = [{k: v for k, v in x.items() if k not in left_out} if left_out else x for x in pair]
         differences += list(same(*pair, rel))
     return differences + store_problems(got), counts

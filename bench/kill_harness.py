@@ -2,20 +2,20 @@
 duration, resumed after each kill by the same command, and its final results compared with an uninterrupted
 run's, array by array.
 
-1. An uninterrupted reference run (``WORK/run``, then moved to ``WORK/reference``) gives the duration and every
-   stage's span (its ``progress.json``) and each stage's last log line.
+1. An uninterrupted reference run (``WORK/reference``, or any finished run of the command: ``Reference``) gives
+   the duration and every stage's span (its ``progress.json``) and each stage's last log line.
 2. Kill points are drawn from that timeline (bench/kill_plan.py, seeded): per stage one in its middle, one
    bunched around its end, one when its last line is logged, one when its process has exited but the run has
    not yet recorded it done; plus ``--uniform`` times over the whole run.
-3. The killed run (``WORK/run`` again: the same path, so recorded paths compare as they are) is started, its
+3. The killed run (``WORK/run``; recorded paths are compared relative to each run's directory) is started, its
    process group SIGKILLed at the next point (bench/kill_attempt.py), started again, ... until the plan is done
    or ``--time-limit`` nears; then resumed to the end, and run once more (every stage must be skipped).
 4. Its results are compared with the reference's (bench/kill_compare.py) and everything goes to ``--results``.
 
     nice -n 19 .venv/bin/python bench/kill_harness.py --seed 0 --uniform 10
 
-The tiny protocol of the end-to-end tests (``TINY_RUN``, tests/e2e_common.py); tests/test_kill_harness.py runs a
-short version (``--kills 3``).
+The tiny protocol of the end-to-end tests (``TINY_RUN``, tests/e2e_common.py); tests/test_run_e2e.py runs a
+short version (three kills) against its own uninterrupted run.
 """
 
 from __future__ import annotations
@@ -87,38 +87,64 @@ def _command(out: Path) -> list[str]:
     return [sys.executable, "-m", "pipeline.cli", *TINY_RUN, "--out", str(out)]
 
 
+@dataclass(frozen=True)
+class Reference:
+    """An uninterrupted run of the command: its output directory, when its command was started
+    (``time.time()``) and how long it took."""
+
+    path: Path
+    started: float
+    seconds: float
+
+    def spans(self) -> list[StageSpan]:
+        return timeline(self.path, self.started)
+
+    def last_lines(self) -> dict[str, str]:
+        """Each stage's last log line (its key), which the ``last-line`` kills wait for."""
+        return {s.name: last_line(self.path / "logs" / log_name(s.name), self.path) for s in self.spans()}
+
+    def save(self, path: Path) -> None:
+        path.write_text(
+            json.dumps({"path": str(self.path), "started": self.started, "seconds": self.seconds})
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> Reference:
+        recorded = json.loads(path.read_text())
+        return cls(Path(recorded["path"]), recorded["started"], recorded["seconds"])
+
+
+def run_reference(work: Path, time_limit: float) -> Reference:
+    """The uninterrupted run in ``work/reference`` (``work`` emptied first), recorded in ``work/reference.json``."""
+    shutil.rmtree(work, ignore_errors=True)
+    (work / "logs").mkdir(parents=True)
+    out = work / "reference"
+    started = time.time()
+    first = attempt(
+        _command(out), out, work / "logs" / "reference.log", [], {}, ENV, REPO, timeout=time_limit
+    )
+    if first.code != 0:
+        raise RuntimeError(
+            f"the reference run failed (exit {first.code}); see {work / 'logs' / 'reference.log'}"
+        )
+    reference = Reference(out, started, first.seconds)
+    reference.save(work / REFERENCE_TIMING)
+    return reference
+
+
 def run_harness(
-    work: Path,
-    seed: int,
-    uniform: int,
-    count: int | None,
-    time_limit: float,
-    log_dir: Path | None = None,
-    reuse_reference: bool = False,
+    work: Path, reference: Reference, planned: list[Kill], time_limit: float, log_dir: Path | None = None
 ) -> Report:
-    """The whole harness in ``work`` (emptied first, but for a reference run kept with ``reuse_reference``);
-    logs of every attempt under ``log_dir`` (``work/logs``)."""
+    """The killed run in ``work/run`` (emptied first), SIGKILLed at ``planned`` (bench/kill_plan.py) and resumed
+    after each kill, then compared with ``reference``; logs of every attempt under ``log_dir`` (``work/logs``)."""
     began = time.monotonic()
-    out, reference = work / "run", work / "reference"
+    out = work / "run"
     command = _command(out)
-    timing = work / REFERENCE_TIMING
-    if not reuse_reference:
-        shutil.rmtree(work, ignore_errors=True)
     shutil.rmtree(out, ignore_errors=True)
     logs = log_dir or work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    if not reuse_reference:
-        started = time.time()
-        first = attempt(command, out, logs / "reference.log", [], {}, ENV, REPO, timeout=time_limit)
-        if first.code != 0:
-            raise RuntimeError(f"the reference run failed (exit {first.code}); see {logs / 'reference.log'}")
-        out.rename(reference)
-        timing.write_text(json.dumps({"started": started, "seconds": first.seconds}))
-    recorded = json.loads(timing.read_text())
-    spans = timeline(reference, recorded["started"])
-    last_lines = {s.name: last_line(reference / "logs" / log_name(s.name), out) for s in spans}
-    planned = draw_kills(spans, recorded["seconds"], seed, uniform, count)
-    report = Report(command, recorded["seconds"], spans, planned)
+    last_lines = reference.last_lines()
+    report = Report(command, reference.seconds, reference.spans(), list(planned))
     pending = list(planned)
     attempt_timeout = max(600.0, 4 * report.reference_seconds)
     reserve = (
@@ -145,7 +171,7 @@ def run_harness(
             raise RuntimeError(f"{MAX_FAILED_IN_A_ROW} resumes in a row failed; see {log}")
     report.final = attempt(command, out, logs / "final.log", [], {}, ENV, REPO, attempt_timeout)
     report.rerun = attempt(command, out, logs / "rerun.log", [], {}, ENV, REPO, attempt_timeout)
-    report.differences, report.compared = compare_runs(out, reference)
+    report.differences, report.compared = compare_runs(out, reference.path)
     report.seconds = time.monotonic() - began
     return report
 
@@ -245,7 +271,11 @@ def _code(outcome: Outcome | None) -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--work", default="runs/kill_harness", help="working directory (emptied first)")
+    p.add_argument(
+        "--work",
+        default="runs/kill_harness",
+        help="working directory (emptied first, unless --reuse-reference)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--uniform", type=int, default=10, help="kill times drawn over the whole run")
     p.add_argument("--kills", type=int, default=None, help="only this many of the planned kills, at random")
@@ -254,18 +284,18 @@ def main() -> int:
     p.add_argument(
         "--reuse-reference",
         action="store_true",
-        help="keep WORK/reference and WORK/reference.json from an earlier harness run instead of a new reference",
+        help="the reference run that WORK/reference.json names (an earlier harness run's) instead of a new one",
     )
     args = p.parse_args()
     load = os.getloadavg()
-    report = run_harness(
-        Path(args.work).resolve(),
-        args.seed,
-        args.uniform,
-        args.kills,
-        args.time_limit,
-        reuse_reference=args.reuse_reference,
-    )
+    work = Path(args.work).resolve()
+    began = time.monotonic()
+    if args.reuse_reference:
+        reference = Reference.load(work / REFERENCE_TIMING)
+    else:
+        reference = run_reference(work, args.time_limit)
+    planned = draw_kills(reference.spans(), reference.seconds, args.seed, args.uniform, args.kills)
+    report = run_harness(work, reference, planned, args.time_limit - (time.monotonic() - began))
     write_results(report, Path(args.results), [Path(sys.argv[0]).as_posix(), *sys.argv[1:]], load)
     summary = {
         "kills": len(report.kills),

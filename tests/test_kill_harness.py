@@ -1,10 +1,7 @@
-"""The kill harness (bench/kill_harness.py, issue 42). Its short version (`sim`): the tiny protocol's `pipeline
-run`, once uninterrupted, then SIGKILLed (the whole process group) at 3 seeded points and resumed after each, ends
-with the same stores, checkpoints, tables, success matrices and metrics as the uninterrupted run. Seed 7 draws a
-kill in the middle of the lifelong tasks' backbone encode, one right after the sequential run's lifelong process
-has exited but before `pipeline run` has recorded it done, and one during the report. The recorded run with
-N >= 30 kills is bench/results/kill_harness.md. Without the simulator: the plan covers every stage, and the
-comparison finds what a kill could leave behind.
+"""The kill harness (bench/kill_harness.py, issue 42) without the simulator: the plan covers every stage, and the
+comparison finds what a kill could leave behind. Its short version with real runs (three kills) is in
+tests/test_run_e2e.py, against that module's uninterrupted run; the recorded run with N >= 30 kills is
+bench/results/kill_harness.md.
 """
 
 from __future__ import annotations
@@ -12,32 +9,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import pytest
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 from kill_compare import compare_runs  # noqa: E402
-from kill_harness import run_harness, write_results  # noqa: E402
 from kill_plan import RUN_START, STAGE_KINDS, StageSpan, draw_kills, thinned  # noqa: E402
-
-SEED, KILLS = 7, 3
-TIME_LIMIT_S = 2400  # a hang guard; ~7 min un-niced on the 2-core VM (two tiny runs and the kills' resumes)
-
-
-@pytest.mark.sim
-def test_a_run_killed_three_times_and_resumed_ends_as_the_uninterrupted_run(tmp_path):
-    report = run_harness(tmp_path / "work", SEED, uniform=10, count=KILLS, time_limit=TIME_LIMIT_S)
-    write_results(report, tmp_path / "kill_harness.md", ["test_kill_harness"], (0.0, 0.0, 0.0))
-    assert [k.kill.kind for k in report.kills] == ["mid", "exited", "uniform"], tmp_path / "kill_harness.md"
-    assert report.differences == []
-    assert report.failed == [] and report.final.code == 0 and not report.not_run
-    assert all(k.survivors == [] for k in report.kills)  # the process group died with the run
-    assert report.rerun.code == 0 and report.rerun.started == []  # every stage was recorded done
-    exited = report.kills[1]
-    assert exited.hit == "lifelong:sequential:seed0"
-    assert (
-        report.compared["zarr"] == 3 and report.compared[".safetensors"] == 3 and report.compared[".pt"] == 1
-    )
 
 
 def test_the_plan_hits_every_stage_with_every_kind_and_is_seeded():
@@ -61,7 +36,7 @@ def test_the_plan_hits_every_stage_with_every_kind_and_is_seeded():
     assert kept == [k for k in plan if k in kept]  # in the plan's order
 
 
-def test_the_comparison_finds_changed_values_and_leftovers_not_times(tmp_path):
+def test_the_comparison_finds_changed_values_and_leftovers_not_times_nor_paths(tmp_path):
     import json
 
     import torch
@@ -71,7 +46,13 @@ def test_the_comparison_finds_changed_values_and_leftovers_not_times(tmp_path):
     for root, value, wall in ((got, 0.5, 9.1), (want, 0.25, 3.2)):
         (root / "logs").mkdir(parents=True)
         (root / "logs" / "x.log").write_text(f"took {wall} s")  # logs are left out
-        (root / "summary.json").write_text(json.dumps({"rate": 1.0, "wall_s": wall, "cells": [{"n": 1}]}))
+        summary = {
+            "rate": 1.0,
+            "wall_s": wall,
+            "cells": [{"n": 1}],
+            "out": str(root / "eval"),
+        }  # its own path
+        (root / "summary.json").write_text(json.dumps(summary))
         (root / "m.json").write_text(json.dumps({"r": [[value]], "seconds": wall}))
         save_file({"w": torch.full((2,), value)}, root / "w.safetensors")
     (got / "episodes.jsonl").write_text('{"episode": 0}\n{"episode": 0}\n')

@@ -2,41 +2,34 @@
 
 Real scenes and scripted-expert demos made by the run (task 0 as the base task, task 6 as the one lifelong
 stage, one demo each), the ``tiny`` preset, one 40-step eval episode per stage. The uninterrupted run happens
-once per module; the kill test compares its results with a run killed twice. LIBERO-GOAL's end-to-end run is
-in ``test_run_e2e_goal.py`` so that pytest-xdist can run it beside this module.
+once per module; the kill harness's short version (bench/kill_harness.py) kills a second run three times and
+compares its results with it. LIBERO-GOAL's end-to-end run is in ``test_run_e2e_goal.py`` so that pytest-xdist
+can run it beside this module.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import shutil
-import signal
 import subprocess
+import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 import torch
-from e2e_common import (
-    ALGOS,
-    ENV,
-    MAX_STEPS,
-    REPO,
-    TIMEOUT_S,
-    TINY_RUN,
-    cli_command,
-    pretrained_checkpoint,
-    run_cli,
-)
+from e2e_common import ALGOS, MAX_STEPS, REPO, TIMEOUT_S, TINY_RUN, pretrained_checkpoint, run_cli
 
 from eval.metrics import compute_metrics
 from featurestore.persist import from_dict, to_dict
 from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages
-from train.lifelong.rundir import read_stage_checkpoint
+
+sys.path.insert(0, str(REPO / "bench"))
+from kill_harness import Reference, run_harness, write_results  # noqa: E402
+from kill_plan import Kill  # noqa: E402
 
 pytestmark = pytest.mark.sim
 
@@ -46,30 +39,8 @@ STAGE_START = re.compile(r"\[\d+/\d+\] (\S+): pipeline ")
 STAGE_SKIPPED = re.compile(r"\[\d+/\d+\] (\S+): finished earlier \(\d+ s\), skipped")
 
 
-def _command(out: Path) -> list[str]:
-    return cli_command(TINY_RUN, out)
-
-
 def _run(out: Path) -> subprocess.CompletedProcess:
     return run_cli(TINY_RUN, out)
-
-
-def _kill_when(out: Path, log: Path, ready: Callable[[], bool]) -> None:
-    """Start the run, SIGKILL its process group as soon as ``ready()`` holds; fail if it never does."""
-    with log.open("w") as sink:  # a file, not a pipe: a full pipe would block the run
-        proc = subprocess.Popen(
-            _command(out), cwd=REPO, env=ENV, stdout=sink, stderr=sink, start_new_session=True
-        )
-        deadline = time.monotonic() + TIMEOUT_S
-        try:
-            while time.monotonic() < deadline and proc.poll() is None and not ready():
-                time.sleep(0.02)
-            assert proc.poll() is None, f"the run ended (exit {proc.returncode}) before the kill point"
-            assert ready(), "the kill point was not reached in time"
-        finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=60)
 
 
 def _progress(out: Path) -> dict:
@@ -87,19 +58,26 @@ def _episodes(run: Path) -> list[dict]:
     return [{k: v for k, v in json.loads(line).items() if k not in ("wall_s", "worker")} for line in lines]
 
 
-def _back_weights(run: Path) -> dict[str, torch.Tensor]:
-    return read_stage_checkpoint(run / "stages" / "stage_00.safetensors")["back"]
+class Finished(NamedTuple):
+    """The uninterrupted tiny run: its OUT, its process (stdout, stderr), when it started (``time.time()``) and
+    how long it took."""
+
+    out: Path
+    process: subprocess.CompletedProcess
+    started: float
+    seconds: float
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess.CompletedProcess]:
-    """The uninterrupted tiny run: its OUT and its process (stdout, stderr)."""
+def finished(tmp_path_factory: pytest.TempPathFactory) -> Finished:
     out = tmp_path_factory.mktemp("e2e") / "run"
-    return out, _run(out)
+    started, began = time.time(), time.monotonic()
+    process = _run(out)
+    return Finished(out, process, started, time.monotonic() - began)
 
 
 def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
-    out, first = finished
+    out, first = finished.out, finished.process
     config = from_dict(RunConfig, json.loads((out / "run_config.json").read_text()))
     assert config.demo_tasks == "0,6" and config.algos == ALGOS and config.out == str(out)
     planned = plan_stages(config)
@@ -153,44 +131,32 @@ def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
     assert _progress(out) == progress
 
 
-def test_killed_twice_then_resumed_ends_where_the_uninterrupted_run_ends(finished, tmp_path):
-    """SIGKILL mid-pretraining (after epoch 1 of 2) and mid-eval (an episode under way), then finish: same
-    checkpoints, episode records and metrics as the uninterrupted run. The demos are copied from it (saving a
-    minute of simulation); the demos stage still runs and must accept the complete files."""
-    reference, _ = finished
-    out = tmp_path / "run"
-    shutil.copytree(reference / "demos", out / "demos")
-    policy = out / "pretrain" / "policy.pt"
-
-    _kill_when(out, tmp_path / "kill1.log", policy.is_file)
-    meta = pretrained_checkpoint(out)["meta"]
-    assert meta["epoch"] == 1 and not meta["complete"], "not killed mid-pretraining"
-    assert sorted(_progress(out)) == ["demos", "demos:lifelong"]  # one at a time: planned before pretraining
-
-    sequential, mlr = _runs(out)
-    _kill_when(out, tmp_path / "kill2.log", (mlr / "eval" / "eval_config.json").is_file)
-    progress = _progress(out)
-    assert "eval:sequential_seed0" in progress and "eval:mlr_seed0" not in progress
-    assert not (mlr / "eval" / "success_matrix.json").exists(), "not killed mid-eval"
-
-    resumed = _run(out)
-    assert STAGE_START.findall(resumed.stderr) == ["eval:mlr_seed0", "report"]
-    assert "resuming from" not in resumed.stderr  # pretraining had been resumed by the second run
-    assert "resuming from" in (tmp_path / "kill2.log").read_text()
-
-    expected, got = pretrained_checkpoint(reference), pretrained_checkpoint(out)
-    assert got["meta"]["epoch_losses"] == expected["meta"]["epoch_losses"]
-    assert expected["state_dict"].keys() == got["state_dict"].keys()
-    assert all(torch.equal(v, got["state_dict"][k]) for k, v in expected["state_dict"].items())
-    for run, ref in zip(_runs(out), _runs(reference), strict=True):
-        weights, ref_weights = _back_weights(run), _back_weights(ref)
-        assert weights.keys() == ref_weights.keys()
-        assert all(torch.equal(v, weights[k]) for k, v in ref_weights.items()), run.name
-        assert _episodes(run) == _episodes(ref)
-        matrix = json.loads((run / "eval" / "success_matrix.json").read_text())
-        assert matrix == json.loads((ref / "eval" / "success_matrix.json").read_text())
-    table = json.loads((out / "report" / "report.json").read_text())["table"]
-    assert table == json.loads((reference / "report" / "report.json").read_text())["table"]
+def test_killed_three_times_and_resumed_ends_as_the_uninterrupted_run(finished, tmp_path):
+    """The kill harness's short version (bench/kill_harness.py, issue 42) against the finished run: SIGKILLed
+    (the whole process group) mid-pretraining, right after the sequential lifelong process has exited but before
+    the run has recorded it done, and once the mlr eval has logged its last line; resumed after each. Its stores,
+    checkpoints, tables, success matrices and metrics equal the uninterrupted run's, nothing outlives a kill, and
+    one more run skips every stage. Event kills, not times, so that a busy or idle machine hits the same points."""
+    reference = Reference(finished.out, finished.started, finished.seconds)
+    pretrain = next(s for s in reference.spans() if s.name == "pretrain")
+    planned = [
+        Kill("mid", "pretrain", round(0.4 * pretrain.seconds, 2)),
+        Kill("exited", "lifelong:sequential:seed0"),
+        Kill("last-line", "eval:mlr_seed0"),
+    ]
+    report = run_harness(tmp_path / "work", reference, planned, time_limit=TIMEOUT_S)
+    write_results(report, tmp_path / "kill_harness.md", ["test_run_e2e"], (0.0, 0.0, 0.0))
+    assert [k.kill for k in report.kills] == planned, tmp_path / "kill_harness.md"
+    assert [k.hit for k in report.kills] == [k.anchor for k in planned]
+    assert report.kills[1].recorded is False  # killed between the stage's exit and its done marker
+    assert report.differences == []
+    assert report.failed == [] and report.final.code == 0 and not report.not_run
+    assert all(k.survivors == [] for k in report.kills)  # the process group died with the run
+    assert "resuming from" in (tmp_path / "work" / "logs" / "attempt_002.log").read_text()  # the pretraining
+    assert report.rerun.code == 0 and report.rerun.started == []  # every stage was recorded done
+    assert (
+        report.compared["zarr"] == 3 and report.compared[".safetensors"] == 3 and report.compared[".pt"] == 1
+    )
 
 
 def test_a_front_per_seed_pretrains_two_fronts_from_one_step_store(finished, tmp_path):
@@ -198,7 +164,7 @@ def test_a_front_per_seed_pretrains_two_fronts_from_one_step_store(finished, tmp
     base tasks' backbone features are encoded once, each seed pretrains its own front from them (different
     weights), encodes its own latents, and its lifelong run trains from both; a report over the two seeds."""
     out = tmp_path / "run"
-    shutil.copytree(finished[0] / "demos", out / "demos")
+    shutil.copytree(finished.out / "demos", out / "demos")
     argv = [*TINY_RUN, "--fronts", "per-seed"]
     argv[argv.index("--seeds") + 1], argv[argv.index("--algos") + 1] = "0,1", "mlr"
     done = run_cli(argv, out)
