@@ -113,6 +113,15 @@ PRETRAIN_OPTIONS = (
         "loss weight of the steps whose fingers --gripper-hold-steps holds (default: the preset's; cpu 3)",
     ),
     Option(
+        "--start-fit-min",
+        f"{_TRAIN}.start_fit_min",
+        "set a front aside and train again from another seed when its open-loop fit of the demonstrations' first"
+        " 10 steps is below this (default: the preset's; cpu 0.95; 0: keep every front)",
+    ),
+    Option(
+        "--reseeds", f"{_TRAIN}.reseeds", "at most this many re-trainings by --start-fit-min (default: 2)"
+    ),
+    Option(
         "--state-inputs",
         "policy.state.inputs",
         "comma list of the proprio parts the state token reads: joint_states, gripper_states, ee_pos (default: "

@@ -172,6 +172,11 @@ class TrainConfig:
     # Loss weight of those held steps (1 = as any step). The demonstrations approach the grasp slowly, so open
     # labels outnumber the close labels at the grasp pose; weighting the held steps tips the balance to closing.
     gripper_hold_weight: float = 1.0
+    # The pretraining gate (train.pretrain_attempts): a front whose open-loop fit of its demonstrations' first
+    # 10 steps (the lower of translation and gripper agreement, train.start_fit) is below this is set aside and
+    # trained again from another seed, at most ``reseeds`` times; 0 = no gate. Neither changes a training run.
+    start_fit_min: float = 0.0
+    reseeds: int = 2
 
 
 @dataclass(frozen=True)
@@ -231,6 +236,11 @@ def validate(config: PolicyConfig) -> None:
             "train.gripper_hold_steps must be >= 0 (--gripper-hold-steps), got "
             f"{config.train.gripper_hold_steps}",
         ),
+        (
+            0 <= train.start_fit_min <= 1,
+            f"train.start_fit_min must be in [0, 1] (--start-fit-min), got {train.start_fit_min}",
+        ),
+        (train.reseeds >= 0, f"train.reseeds must be >= 0 (--reseeds), got {train.reseeds}"),
         (
             config.train.proprio_noise >= 0,
             f"train.proprio_noise must be >= 0 (--proprio-noise), got {train.proprio_noise}",
@@ -322,6 +332,9 @@ def _cpu() -> PolicyConfig:
             # so the close follows the arm's arrival, not the fingers' motion (docs/policy.md, the grasp decision).
             gripper_hold_steps=12,
             gripper_hold_weight=3.0,
+            # One front in six of this recipe mis-fit its episodes' starts (0.88, the others >= 0.998) and
+            # solved 0/60 base-task episodes: docs/policy.md, "The start-fit gate".
+            start_fit_min=0.95,
         ),
     )
 

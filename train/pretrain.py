@@ -185,7 +185,7 @@ def pretrain(
     state: dict = {}
     if resume and ckpt_path.exists():
         policy, saved_config, state = load_checkpoint(ckpt_path)
-        if _without_epochs(saved_config) != _without_epochs(config):
+        if _training_settings(saved_config) != _training_settings(config):
             raise InputError(f"--resume: {ckpt_path} was trained with another config; use a new --out")
         log.info("resuming from %s at epoch %d", ckpt_path, state["epoch"])
     else:
@@ -290,12 +290,14 @@ def pretrain(
     return PretrainResult(ckpt_path, epoch_losses, wall, len(step_losses))
 
 
-def _without_epochs(config: PolicyConfig) -> dict:
-    """The config as a dict minus ``train.epochs`` (a resumed run may be extended)."""
+def _training_settings(config: PolicyConfig) -> dict:
+    """The config as a dict minus ``train.epochs`` (a resumed run may be extended) and the gate's settings
+    (``train.pretrain_attempts``: they decide which run is kept, not how one trains)."""
     from featurestore.persist import to_dict
 
     d = to_dict(config)
-    d["train"].pop("epochs")
+    for key in ("epochs", "start_fit_min", "reseeds"):
+        d["train"].pop(key)
     return d
 
 

@@ -5,7 +5,10 @@ With a frozen backbone (the `cpu` preset) the demos are first encoded once into 
 (the `paper` preset) raw frames are copied into a frames store and the backbone runs in the training loop;
 with LoRA on the CLIP text tower (`paper`; `--text-lora-rank 0` turns it off) the language features are
 recomputed in every batch.
-Writes RUN/policy.pt (atomic, every epoch; config, weights, seed, optimizer/scheduler state) and RUN/loss.png.
+Writes RUN/policy.pt (atomic, every epoch; config, weights, seed, optimizer/scheduler state) and RUN/loss.png;
+with the start-fit gate (``--start-fit-min``, the cpu preset's 0.95) a front that mis-fits its demonstrations'
+first steps is set aside in RUN/rejected/ and trained again from another seed (``train.pretrain_attempts``),
+every attempt's fit in RUN/start_fit.json.
 """
 
 from __future__ import annotations
@@ -55,7 +58,8 @@ def run_pretrain(stage: PretrainStage) -> Path:
     from featurestore.store import FeatureStore
     from pipeline.config_layers import CONFIG_FILE, write_config
     from pipeline.encode import EncodeConfig, default_workers, finished_store, run_encode
-    from train.pretrain import CHECKPOINT_NAME, pretrain
+    from train.pretrain import CHECKPOINT_NAME
+    from train.pretrain_attempts import RECORD_NAME, pretrain_gated
     from train.protocols import get_protocol, task_name
 
     log = logging.getLogger(__name__)
@@ -88,7 +92,7 @@ def run_pretrain(stage: PretrainStage) -> Path:
         store = FeatureStore.open(store_path)
     task_ids = [store.task_id(name) for name in base]
     log.info("training on %d base tasks of %s from %s", len(task_ids), stage.suite, store_path)
-    result = pretrain(
+    result = pretrain_gated(
         config,
         store,
         task_ids,
@@ -98,9 +102,11 @@ def run_pretrain(stage: PretrainStage) -> Path:
         meta={"suite": stage.suite, "data": str(stage.data), "preset": stage.preset},
     )
     write_config(stage, out / CONFIG_FILE)
+    gated = f"; start fit {out / RECORD_NAME}" if config.train.start_fit_min > 0 else ""
     print(
         f"{result.checkpoint}: {len(result.epoch_losses)} epochs, final mean NLL {result.epoch_losses[-1]:.4f}, "
         f"training wall time {result.wall_s:.0f} s; loss curve {out / 'loss.png'}; settings {out / CONFIG_FILE}"
+        f"{gated}"
     )
     return result.checkpoint
 
