@@ -7,11 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from synthetic_stores import ENCODE_RECORDS
+from synthetic_stores import learnable_backbone_store
 
-from featurestore.episodes import EpisodeMeta
 from featurestore.errors import InputError
-from featurestore.schema import ArraySpec, TaskInfo
+from featurestore.schema import ArraySpec
 from featurestore.store import FeatureStore
 from featurestore.windows import valid_steps
 from train.checkpoint import load_checkpoint
@@ -21,7 +20,6 @@ from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
 from train.pretrain import StepData, pretrain, window_tokens
 
 torch.set_num_threads(1)
-FEATURE = (112, 8, 8)  # EfficientNet-Lite0 after block 10 at 128x128
 
 
 def _config(epochs: int = 2):
@@ -29,54 +27,9 @@ def _config(epochs: int = 2):
     return dataclasses.replace(config, train=dataclasses.replace(config.train, epochs=epochs, batch_size=16))
 
 
-def _backbone_store(
-    path,
-    episodes_per_task: int = 2,
-    length: int = 12,
-    proprio_width: int = PROPRIO_WIDTH,
-    grasp: bool = False,
-) -> FeatureStore:
-    """A real zarr backbone store with 3 tasks whose actions depend on the features (learnable); ``grasp``
-    makes every episode's gripper command open, close from step 3, open again from step 9."""
-    rng = np.random.default_rng(0)
-    store = FeatureStore.create(
-        path,
-        {
-            "backbone/agentview": ArraySpec(FEATURE, "float16"),
-            "backbone/eye_in_hand": ArraySpec(FEATURE, "float16"),
-            "proprio": ArraySpec((proprio_width,), "float32"),
-            "actions": ArraySpec((7,), "float32"),
-        },
-        {"kind": "backbone", **ENCODE_RECORDS},
-        fingerprint="test",
-        language_dim=384,
-    )
-    instructions = ["pick up the bowl", "open the top drawer", "turn on the stove"]
-    direction = rng.normal(size=(FEATURE[0], 7)) / np.sqrt(FEATURE[0])
-    for t, instruction in enumerate(instructions):
-        task = store.add_task(TaskInfo(f"task{t}", "libero_object", instruction, "base"), np.zeros(384))
-        for e in range(episodes_per_task):
-            av = rng.random((length, *FEATURE), dtype=np.float32)
-            actions = np.tanh(av.mean(axis=(2, 3)) @ direction * 4 + (t - 1) * 0.5).astype(np.float32)
-            if grasp:
-                actions[:, 6] = np.where((np.arange(length) >= 3) & (np.arange(length) < 9), 1.0, -1.0)
-            store.append_episode(
-                EpisodeMeta(task, length, f"task{t}.hdf5", f"demo_{e}"),
-                {
-                    "backbone/agentview": av.astype(np.float16),
-                    "backbone/eye_in_hand": rng.random((length, *FEATURE), dtype=np.float32).astype(
-                        np.float16
-                    ),
-                    "proprio": rng.normal(size=(length, proprio_width)).astype(np.float32),
-                    "actions": actions,
-                },
-            )
-    return store
-
-
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    return _backbone_store(tmp_path_factory.mktemp("stores") / "backbone.zarr")
+    return learnable_backbone_store(tmp_path_factory.mktemp("stores") / "backbone.zarr")
 
 
 def test_window_tokens_match_per_step_tokens_with_start_padding(store):
@@ -127,7 +80,7 @@ def test_last_switch_rows_stay_inside_their_episode():
 
 
 def test_gripper_hold_keeps_the_fingers_of_the_flip_for_a_prefix_of_the_steps_after_it(tmp_path):
-    store = _backbone_store(tmp_path / "grasp.zarr", grasp=True)
+    store = learnable_backbone_store(tmp_path / "grasp.zarr", grasp=True)
     data = StepData(store, [0, 1, 2], 4)
     rows = np.arange(store.n_steps)
     torch.manual_seed(0)
@@ -242,7 +195,7 @@ def test_switch_weight_reweights_only_the_flip_steps(store):
 
 
 def test_a_store_from_before_ee_pos_is_refused_before_training(tmp_path):
-    old = _backbone_store(tmp_path / "backbone.zarr", episodes_per_task=1, proprio_width=9)
+    old = learnable_backbone_store(tmp_path / "backbone.zarr", episodes_per_task=1, proprio_width=9)
     with pytest.raises(InputError, match=r"backbone.zarr: its proprio vector is 9 wide.*delete it"):
         pretrain(_config(epochs=1), old, [0], tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "policy.pt").exists()
