@@ -1,11 +1,14 @@
-"""A dask worker killed mid-job (issue 42, item 2): `pipeline encode --workers 2` on its LocalCluster, one worker
-process SIGKILLed once the first episodes are in the store: the job finishes (the nanny starts a new worker, the
-scheduler re-runs the episodes the dead one held), the store verifies and equals, array by array, one encoded
-in-process without the fault. No simulator: synthetic demo files and the untrained ``tiny`` encoder.
+"""A dask worker killed mid-job (issue 42, item 2), on a LocalCluster of two single-threaded worker processes, one
+SIGKILLed once the first results are written; the job finishes (the nanny starts a new worker, the scheduler
+re-runs what the dead one held) and equals the same job run in one process without the fault.
+`pipeline encode --workers 2`: the store verifies and equals, array by array (no simulator: synthetic demo files
+and the untrained ``tiny`` encoder). `pipeline eval --scheduler ADDR`: every planned episode is recorded exactly
+once, with the records of the fault-free run (real LIBERO episodes of the untrained ``tiny`` policy).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -19,6 +22,7 @@ from store_arrays import assert_same_arrays
 from synthetic_demos import write_demo_dir
 from test_cli_errors import BASE, LIFELONG, encode_argv
 
+from eval.records import EpisodeLog
 from featurestore.store import FeatureStore
 from featurestore.verify import verify
 from pipeline import cli
@@ -91,3 +95,73 @@ def test_a_worker_killed_mid_encode_the_job_finishes_to_the_same_store(tmp_path,
     faulted = FeatureStore.open(store)
     assert faulted.complete and verify(faulted) == []
     assert_same_arrays(store, reference)
+
+
+EVAL_TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+EVAL_EPISODES = 4  # 3 to run, one in flight on the other worker, when the first is recorded
+
+
+def eval_argv(checkpoint: Path, out: Path) -> list[str]:
+    """A tiny real evaluation: the untrained policy on 4 episodes of one task, 30 steps each (~5 s apiece)."""
+    return [
+        "eval",
+        *("--checkpoint", str(checkpoint), "--suite", "libero_object", "--only", EVAL_TASK),
+        *("--episodes", str(EVAL_EPISODES), "--max-steps", "30", "--out", str(out)),
+    ]
+
+
+def ran_on(worker: psutil.Process) -> str:
+    """An episode record's ``worker`` field for episodes run by ``worker`` (``eval.rollout``: host:pid)."""
+    return f"{os.uname().nodename}:{worker.pid}"
+
+
+def episode_lines(out: Path) -> list[dict]:
+    """Every line of the episode log as written (duplicates included, which ``EpisodeLog.read`` drops), without
+    where and how long each ran."""
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if k not in ("wall_s", "worker")} for line in lines]
+
+
+@pytest.mark.sim
+def test_a_worker_killed_mid_eval_records_every_episode_once(tmp_path, tiny_checkpoint):
+    from distributed import LocalCluster
+
+    reference = tmp_path / "reference"
+    assert cli.main(eval_argv(tiny_checkpoint, reference)) == 0  # in this process
+    out = tmp_path / "faulted"
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "pipeline.cli", *eval_argv(tiny_checkpoint, out)]
+            + ["--scheduler", cluster.scheduler_address],
+            cwd=REPO,
+            env={**os.environ, "PYTHONPATH": str(REPO)},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        try:
+            episode_log = EpisodeLog(out / "episodes.jsonl")
+            deadline = time.monotonic() + 600
+            while not episode_log.read():  # the first episode is recorded
+                assert proc.poll() is None, proc.communicate()[0]
+                assert time.monotonic() < deadline, "no episode recorded in time"
+                time.sleep(0.1)
+            workers = dask_workers(os.getpid())
+            assert len(workers) == 2, workers
+            recorded = episode_log.read()
+            # the worker that recorded nothing yet: its first episode is in flight
+            busy = [w for w in workers if all(r.worker != ran_on(w) for r in recorded)]
+            assert len(busy) == 1, recorded
+            busy[0].send_signal(signal.SIGKILL)
+            output, _ = proc.communicate(timeout=600)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 0, output
+    assert 1 <= len(recorded) < EVAL_EPISODES, recorded  # the worker died mid-job
+    assert all(r.worker != ran_on(busy[0]) for r in episode_log.read())  # its episode was re-run elsewhere
+    faulted, fault_free = episode_lines(out), episode_lines(reference)
+    # each planned episode once: none lost, none counted twice
+    assert sorted(r["episode"] for r in faulted) == list(range(EVAL_EPISODES))
+    assert sorted(faulted, key=lambda r: r["episode"]) == fault_free
