@@ -292,8 +292,10 @@ def _run_on_dask(tasks: Sequence[tuple[Any, tuple]], address: str, record: Any) 
         first = args[0][0] if isinstance(args[0], list) else args[0]
         return f"episode-{first.spec.stage}-{first.spec.task}-{first.spec.episode}-{i}"
 
+    from featurestore.dask_workers import run_on_every_worker
+
     with Client(address) as client:
-        client.run(init_worker)
+        run_on_every_worker(client, init_worker)  # a worker restarted after a crash too
         futures = [
             client.submit(fn, *args, pure=False, priority=-i, key=key(i, args))
             for i, (fn, args) in enumerate(tasks)

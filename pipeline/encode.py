@@ -871,6 +871,7 @@ def _results(
 def _client(config: EncodeConfig) -> Iterator[Any]:
     from distributed import Client, LocalCluster
 
+    from featurestore.dask_workers import run_on_every_worker
     from featurestore.processes import die_with_parent
 
     for name in ("distributed", "bokeh", "tornado"):  # cluster chatter stays out of the job's log
@@ -887,8 +888,9 @@ def _client(config: EncodeConfig) -> Iterator[Any]:
         silence_logs=logging.WARNING,
     )
     with LocalCluster(**cluster_kwargs) as cluster, Client(cluster) as client:
-        # the worker processes die with this one, even if it is SIGKILLed (featurestore.processes)
-        client.run(die_with_parent)
+        # the worker processes die with this one, even if it is SIGKILLed (featurestore.processes); a worker
+        # that the nanny restarts too
+        run_on_every_worker(client, die_with_parent)
         yield client
 
 

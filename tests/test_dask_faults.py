@@ -165,3 +165,35 @@ def test_a_worker_killed_mid_eval_records_every_episode_once(tmp_path, tiny_chec
     # each planned episode once: none lost, none counted twice
     assert sorted(r["episode"] for r in faulted) == list(range(EVAL_EPISODES))
     assert sorted(faulted, key=lambda r: r["episode"]) == fault_free
+
+
+def _mark_worker() -> None:
+    os.environ["RUN_AT_START_MARK"] = str(os.getpid())
+
+
+def _marked() -> bool:
+    return os.environ.get("RUN_AT_START_MARK") == str(os.getpid())
+
+
+def test_the_workers_set_up_reaches_a_worker_that_starts_later():
+    """``run_on_every_worker`` (how encode makes its workers die with the command, and eval sets their threads):
+    a worker that joins after the call, as one the nanny restarts after a crash does, runs it too."""
+    import cloudpickle
+    from distributed import Client, LocalCluster
+
+    from featurestore.dask_workers import run_on_every_worker
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
+    try:
+        with (
+            LocalCluster(
+                n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
+            ) as cluster,
+            Client(cluster) as client,
+        ):
+            run_on_every_worker(client, _mark_worker)
+            cluster.scale(2)
+            client.wait_for_workers(2, timeout=120)
+            assert list(client.run(_marked).values()) == [True, True]
+    finally:
+        cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
