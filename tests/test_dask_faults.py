@@ -55,6 +55,18 @@ def dask_workers(pid: int) -> list[psutil.Process]:
     return found
 
 
+def start_cli(args: list[str]) -> subprocess.Popen:
+    """``pipeline ARGS`` in a subprocess of its own, its output (stdout and stderr) in one pipe."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", *args],
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
 def committed(store: Path) -> int:
     try:
         return len(FeatureStore.open(store).episodes())
@@ -66,14 +78,7 @@ def test_a_worker_killed_mid_encode_the_job_finishes_to_the_same_store(tmp_path,
     reference = tmp_path / "reference.zarr"
     assert cli.main(argv(tiny_checkpoint, data, reference, workers=0)) == 0
     store = tmp_path / "faulted.zarr"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", *argv(tiny_checkpoint, data, store, workers=2)],
-        cwd=REPO,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    proc = start_cli(argv(tiny_checkpoint, data, store, workers=2))
     try:
         deadline = time.monotonic() + 600  # a loaded 2-core VM took over 2 min to start
         while committed(store) < 1:  # the cluster is up and encoding
@@ -130,15 +135,7 @@ def test_a_worker_killed_mid_eval_records_every_episode_once(tmp_path, tiny_chec
     assert cli.main(eval_argv(tiny_checkpoint, reference)) == 0  # in this process
     out = tmp_path / "faulted"
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "pipeline.cli", *eval_argv(tiny_checkpoint, out)]
-            + ["--scheduler", cluster.scheduler_address],
-            cwd=REPO,
-            env={**os.environ, "PYTHONPATH": str(REPO)},
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
+        proc = start_cli([*eval_argv(tiny_checkpoint, out), "--scheduler", cluster.scheduler_address])
         try:
             episode_log = EpisodeLog(out / "episodes.jsonl")
             deadline = time.monotonic() + 600
