@@ -1,6 +1,7 @@
 """Which pretrained front each evaluated lifelong run sits on (its run.json's ``pretrain_checkpoint``): one
 front under every seed, or one per seed (``pipeline run --fronts``), so that a report says whether its spread over
-seeds includes the front's."""
+seeds includes the front's; and for each front what the start-fit gate read (``train.pretrain_attempts``), with
+the seeds it set aside before it."""
 
 from __future__ import annotations
 
@@ -39,7 +40,22 @@ def fronts_markdown(fronts: dict[str, dict[int, list[str]]]) -> list[str]:
             listed = "; ".join(f"seed {s}: {', '.join(map(_name, c))}" for s, c in by_seed.items())
             how = f"fronts mixed across seeds ({listed})"
         lines.append(f"Pretrained fronts, {suite_title(suite)}: {how}.")
+        lines += [f"- {_name(c)}: {gate}." for c in every if (gate := gate_summary(Path(c)))]
     return lines
+
+
+def gate_summary(checkpoint: Path) -> str:
+    """What the start-fit gate recorded beside ``checkpoint`` (empty when it did not run there)."""
+    from train.pretrain_attempts import RECORD_NAME
+
+    record = checkpoint.parent / RECORD_NAME
+    if not record.is_file():
+        return ""
+    attempts = json.loads(record.read_text())["attempts"]
+    kept = next(a for a in attempts if a["accepted"])
+    text = f"start fit {kept['gate_value']:.3f} (seed {kept['seed']})"
+    aside = [f"seed {a['seed']} at {a['gate_value']:.3f}" for a in attempts if not a["accepted"]]
+    return text + (f"; set aside before it: {', '.join(aside)}" if aside else "")
 
 
 def _name(checkpoint: str) -> str:

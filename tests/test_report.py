@@ -282,3 +282,22 @@ def test_report_says_whether_the_seeds_share_one_front(tmp_path):
     assert "one front under every seed (`out/pretrain`)" in shared and "leaves the front's out" in shared
     assert "one front per seed (2 fronts)" in per_seed
     assert "mixed" in mixed and "seed 1: `out/pretrain_seed0`, `out/pretrain_seed1`" in mixed
+
+
+def test_report_says_what_the_start_fit_gate_read_for_each_front(tmp_path):
+    """A front's start_fit.json (train.pretrain_attempts) gives a line under the suite's: the kept seed's fit
+    and the seeds set aside before it; a front without one (no gate) gets none."""
+    from eval.fronts import fronts_markdown
+    from train.pretrain_attempts import RECORD_NAME
+
+    gated, plain = tmp_path / "pretrain_seed1", tmp_path / "pretrain_seed0"
+    gated.mkdir()
+    attempts = [
+        {"seed": 1, "gate_value": 0.877, "accepted": False},
+        {"seed": 1001, "gate_value": 1.0, "accepted": True},
+    ]
+    (gated / RECORD_NAME).write_text(json.dumps({"attempts": attempts}))
+    fronts = {"libero_object": {0: [str(plain / "policy.pt")], 1: [str(gated / "policy.pt")]}}
+    suite, gate = fronts_markdown(fronts)
+    assert "one front per seed (2 fronts)" in suite
+    assert gate == f"- `{gated}`: start fit 1.000 (seed 1001); set aside before it: seed 1 at 0.877."
