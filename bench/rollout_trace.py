@@ -4,6 +4,11 @@ signals along the task's demonstrations in the run's store. For a task that is f
 lifelong task: bench/results/task_fit.md), it shows where the episode departs from the demonstrations.
 
     python bench/rollout_trace.py runs/curve/mlr_e10 --stage 4 --episodes 2 --out docs/results/trace_e10
+
+A pretrained front on one of its base tasks instead of a lifelong stage:
+
+    python bench/rollout_trace.py --checkpoint RUN/policy.pt --store RUN/backbone.zarr --suite libero_goal \
+        --task put_the_bowl_on_the_stove --episodes 2 --max-steps 300 --out docs/results/trace_front
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from eval.rollout import FrameRecorder, PolicyRunner, roll_out  # noqa: E402
 from featurestore.store import FeatureStore  # noqa: E402
 from pipeline.commands.eval import trained_lod  # noqa: E402
 from pipeline.demos.contact_sheet import save_sheet  # noqa: E402
+from train.checkpoint import load_checkpoint  # noqa: E402
 from train.config import proprio_columns  # noqa: E402
 from train.lifelong.rundir import LifelongRunDir  # noqa: E402
 
@@ -116,9 +122,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("run", help="a frozen-front lifelong run directory")
-    parser.add_argument("--stage", type=int, required=True, help="1-based stage whose policy rolls out")
-    parser.add_argument("--task", help="task name (default: the stage's new task)")
+    parser.add_argument("run", nargs="?", help="a frozen-front lifelong run directory")
+    parser.add_argument("--stage", type=int, help="1-based stage whose policy rolls out (with RUN)")
+    parser.add_argument(
+        "--checkpoint", help="a pretrained front instead of RUN (with --store, --suite, --task)"
+    )
+    parser.add_argument("--store", help="the step store the front was pretrained on (with --checkpoint)")
+    parser.add_argument("--suite", help="the front's suite (with --checkpoint)")
+    parser.add_argument("--task", help="task name (default with RUN: the stage's new task)")
     parser.add_argument("--episodes", type=int, default=2, help="episodes from fixed init states 0..N-1")
     parser.add_argument("--max-steps", type=int, default=600)
     parser.add_argument(
@@ -128,27 +139,27 @@ def main() -> int:
     torch.set_num_threads(1)
     from sim.envs import EnvConfig, RenderConfig, make_env
 
-    run = LifelongRunDir(args.run)
-    task = args.task or run.planned_stages[args.stage - 1][0]
-    policy = run.load_policy(args.stage - 1)
-    env = make_env(
-        task_suites(run.suite)[task],
-        task,
-        EnvConfig(render=RenderConfig(lod=trained_lod(run.meta["pretrain_checkpoint"]))),
-    )
+    if args.checkpoint:
+        if not (args.store and args.suite and args.task):
+            parser.error("--checkpoint needs --store, --suite and --task")
+        task, policy, front = args.task, load_checkpoint(args.checkpoint)[0], args.checkpoint
+        suite, store_path, title = args.suite, args.store, f"{args.checkpoint}: {args.task}"
+    else:
+        if not (args.run and args.stage):
+            parser.error("give RUN and --stage, or --checkpoint")
+        run = LifelongRunDir(args.run)
+        task = args.task or run.planned_stages[args.stage - 1][0]
+        policy, front = run.load_policy(args.stage - 1), run.meta["pretrain_checkpoint"]
+        suite, store_path, title = run.suite, run.meta["store"], f"{args.run}, stage {args.stage}: {task}"
+    env = make_env(task_suites(suite)[task], task, EnvConfig(render=RenderConfig(lod=trained_lod(front))))
     traces = [episode(env, policy, k, args.max_steps) for k in range(args.episodes)]
     env.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for k, trace in enumerate(traces):
         save_sheet(sheet(trace["frames"]), f"{args.out}_ep{k}.png")
         print(f"episode {k}: {'success' if trace['success'] else 'failure'} in {trace['steps']} steps")
-    store = FeatureStore.open(run.meta["store"], mode="r")
-    plot(
-        traces,
-        demonstrations(store, task),
-        f"{args.run}, stage {args.stage}: {task}",
-        Path(f"{args.out}_trace.png"),
-    )
+    store = FeatureStore.open(store_path, mode="r")
+    plot(traces, demonstrations(store, task), title, Path(f"{args.out}_trace.png"))
     return 0
 
 
