@@ -28,7 +28,8 @@ from featurestore.verify import verify
 from pipeline import cli
 
 REPO = Path(__file__).resolve().parents[1]
-DEMOS, STEPS = 4, 6  # 8 episodes: enough in flight on both workers when one is killed
+DEMOS, STEPS = 12, 6  # 24 episodes: work left on both workers when one is killed (8 could finish
+# within the 0.2 s poll on a loaded machine, the workers gone before the kill)
 
 
 @pytest.fixture(scope="module")
