@@ -33,7 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from featurestore.persist import write_lines_atomic  # noqa: E402
 from featurestore.replay import ReplayBuffer, ReplayConfig  # noqa: E402
 from featurestore.store import FeatureStore  # noqa: E402
-from pipeline.encode import EncodeConfig, EncoderSpec, LatentEncoder, read_episode, resolve_tasks, run_encode  # noqa: E402
+from pipeline.encode import EncodeConfig, run_encode  # noqa: E402
+from pipeline.encoders import EncoderSpec, LatentEncoder, read_episode  # noqa: E402
+from pipeline.source_tasks import resolve_tasks  # noqa: E402
 from train.config import PROPRIO_PARTS  # noqa: E402
 
 

@@ -4,7 +4,8 @@ writes it."""
 from __future__ import annotations
 
 from featurestore.store import FeatureStore
-from pipeline.encode import EncodeConfig, EncoderSpec, run_encode
+from pipeline.encode import EncodeConfig, run_encode
+from pipeline.encoders import EncoderSpec
 from train.protocols import DemoCounts
 
 

@@ -24,7 +24,8 @@ from featurestore.episodes import EpisodeMeta
 from featurestore.errors import StoreError
 from featurestore.store import FeatureStore
 from pipeline import cli
-from pipeline.encode import EncodeConfig, EncoderSpec, run_encode
+from pipeline.encode import EncodeConfig, run_encode
+from pipeline.encoders import EncoderSpec
 from train.protocols import DemoCounts, get_protocol, task_name
 
 PROTOCOL = get_protocol("libero_object")

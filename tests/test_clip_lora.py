@@ -248,7 +248,7 @@ def test_text_lora_gets_gradients_through_the_pretraining_batch(clip_dir, tmp_pa
 
 
 def test_text_lora_trains_in_pretraining_is_checkpointed_and_frozen_after(clip_dir, tmp_path):
-    from pipeline.encode import EncoderSpec, make_encoder
+    from pipeline.encoders import EncoderSpec, make_encoder
     from train.pretrain import pretrain
 
     base = _config(clip_dir, lora_rank=8)

@@ -42,7 +42,8 @@ def checkpoint(tmp_path_factory) -> Path:
 
 
 def encode_config(kind, checkpoint, data, store, workers=0, **kw):
-    from pipeline.encode import EncodeConfig, EncoderSpec
+    from pipeline.encode import EncodeConfig
+    from pipeline.encoders import EncoderSpec
 
     spec = EncoderSpec(kind, str(checkpoint) if checkpoint else None, kw.pop("preset", None), batch=16)
     return EncodeConfig(spec, str(data), str(store), "libero_object", ("0",), workers=workers, **kw)
@@ -305,7 +306,8 @@ def test_latents_from_cached_backbone_features_match_the_frames_path(
 
 
 def test_bad_inputs_fail_clearly_and_write_nothing(checkpoint, short_demo_dir, tmp_path):
-    from pipeline.encode import EncoderSpec, run_encode
+    from pipeline.encode import run_encode
+    from pipeline.encoders import EncoderSpec
 
     with pytest.raises(InputError, match="--checkpoint"):
         EncoderSpec("latents")

@@ -16,7 +16,8 @@ from synthetic_demos import write_demo_file
 from featurestore.errors import InputError
 from featurestore.store import FeatureStore
 from pipeline.cli import main
-from pipeline.encode import EncodeConfig, EncoderSpec, run_encode
+from pipeline.encode import EncodeConfig, run_encode
+from pipeline.encoders import EncoderSpec
 from train.protocols import DemoCounts, get_protocol, task_name
 
 STEPS = 2

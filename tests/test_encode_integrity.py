@@ -23,7 +23,8 @@ from featurestore.store import FeatureStore
 from featurestore.verify import verify
 from pipeline.cli import main
 from pipeline.demos import DemoFormatError, open_demo_file
-from pipeline.encode import EncodeConfig, EncoderSpec, run_encode
+from pipeline.encode import EncodeConfig, run_encode
+from pipeline.encoders import EncoderSpec
 from train.protocols import DemoCounts, get_protocol, task_name
 
 STEPS = 3

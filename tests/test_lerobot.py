@@ -394,7 +394,7 @@ def _write_hdf5_task(data_dir: Path, name: str) -> Path:
 
 
 def test_a_store_records_the_parts_and_refuses_mixing_with_hdf5(datasets, tmp_path):
-    from pipeline.encode import demo_format_of, resolve_tasks
+    from pipeline.source_tasks import demo_format_of, resolve_tasks
     from train.protocols import DemoCounts
 
     store_path = str(tmp_path / "frames.zarr")
@@ -441,7 +441,7 @@ def test_an_hdf5_store_refuses_lerobot_demos(datasets, tmp_path):
 
 
 def test_latents_of_a_front_reading_joints_are_refused():
-    from pipeline.encode import refuse_missing_parts
+    from pipeline.source_tasks import refuse_missing_parts
 
     with pytest.raises(InputError, match=r"reads joint_states.*--state-inputs gripper_states,ee_pos"):
         refuse_missing_parts(("joint_states", "gripper_states"), ["gripper_states", "ee_pos"], "policy.pt")
@@ -698,7 +698,7 @@ def test_missing_metadata_and_data_files_are_named(copy):
     (v3 / "meta" / "tasks.parquet").unlink()
     with pytest.raises(InputError, match=r"meta/tasks.parquet: missing"):
         find_demo_files(v3, "libero_object")
-    from pipeline.encode import resolve_tasks
+    from pipeline.source_tasks import resolve_tasks
 
     with pytest.raises(InputError, match=r"meta/tasks.parquet: missing"):  # not "no demo files for suite(s)"
         resolve_tasks(str(v3), "libero_object", [])
@@ -756,7 +756,7 @@ def test_pipeline_run_passes_state_inputs_to_pretraining(datasets):
 
 
 def test_a_store_refuses_frames_read_under_another_orientation(tmp_path):
-    from pipeline.encode import check_demo_format
+    from pipeline.source_tasks import check_demo_format
 
     lerobot = {
         "format": "lerobot",

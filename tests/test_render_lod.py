@@ -168,7 +168,7 @@ def test_demo_files_record_render_lod_and_mixes_are_refused(tiny_demo_dir: Path,
     from featurestore.schema import TaskInfo
     from pipeline.demos.sources import find_demo_files, open_demo_file
     from pipeline.demos.writer import GENERATION_ATTR
-    from pipeline.encode import SourceTask, render_lod_of
+    from pipeline.source_tasks import SourceTask, render_lod_of
     from sim.envs import suite_tasks
 
     generated = find_demo_files(tiny_demo_dir, "libero_object")[suite_tasks("libero_object")[0].name]

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from pipeline.configs import PretrainStage
-    from pipeline.encode import EncoderSpec
+    from pipeline.encoders import EncoderSpec
     from train.config import PolicyConfig
 
 
@@ -114,7 +114,7 @@ def run_pretrain(stage: PretrainStage) -> Path:
 def step_encoder(preset: str, policy: PolicyConfig) -> EncoderSpec:
     """What pretraining's step store holds: a frozen backbone's cached features, else the frames a LoRA
     backbone reads."""
-    from pipeline.encode import EncoderSpec
+    from pipeline.encoders import EncoderSpec
 
     if policy.vision.frozen:
         return EncoderSpec("backbone", preset=preset, feature_block=policy.vision.feature_block)
