@@ -135,6 +135,8 @@ class _Trigger:
             return "the stage ended first" if timed else "the stage ended before the event was seen"
         if timed:
             return False
+        if kill.kind == "written":
+            return (self.out / kill.path).exists()
         return self._last_line_seen() if kill.kind == "last-line" else self._exited()
 
     def _last_line_seen(self) -> bool:

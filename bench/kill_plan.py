@@ -10,7 +10,9 @@ the same stage however much earlier work a resume skips. Kinds:
 - ``end``: bunched around the stage's reference end (END_WINDOW_S), its last writes and the exit;
 - ``last-line``: as soon as the stage's log shows its last line in the reference run (its results written, the
   process not yet gone);
-- ``exited``: as soon as the stage's process has exited, before the run writes its done marker (progress.json).
+- ``exited``: as soon as the stage's process has exited, before the run writes its done marker (progress.json);
+- ``written``: as soon as the stage has written a given file (``Kill.path``, relative to the run's directory),
+  e.g. its first checkpoint; never drawn, for plans written by hand (the test's).
 """
 
 from __future__ import annotations
@@ -22,12 +24,12 @@ from pathlib import Path
 
 #: The anchor of a kill timed from the run's own start (before its first stage).
 RUN_START = "(run start)"
-KINDS = ("uniform", "mid", "end", "last-line", "exited")
+KINDS = ("uniform", "mid", "end", "last-line", "exited", "written")
 #: Per-stage kinds (``uniform`` draws are counted separately).
 STAGE_KINDS = ("mid", "end", "last-line", "exited")
 #: The kinds a time-bounded harness keeps longest when the remaining kills do not fit (``thinned``): every stage
 #: keeps its ``exited`` kill, then its ``mid`` kill, as long as possible.
-KEEP_ORDER = ("exited", "mid", "last-line", "end", "uniform")
+KEEP_ORDER = ("exited", "written", "mid", "last-line", "end", "uniform")
 #: ``end`` kills fall in [end - 1.5 s, end + 0.3 s] of the stage's reference span.
 END_WINDOW_S = (-1.5, 0.3)
 
@@ -53,10 +55,13 @@ class Kill:
     kind: str
     anchor: str
     offset: float = 0.0
+    path: str = ""  # the file a ``written`` kill waits for, relative to the run's directory
 
     def describe(self) -> str:
         if self.kind in ("last-line", "exited"):
             return f"{self.kind} of {self.anchor}"
+        if self.kind == "written":
+            return f"{self.anchor} wrote {self.path}"
         return f"{self.kind}: {self.anchor} +{self.offset:.2f} s"
 
 

@@ -7,6 +7,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 import types
@@ -24,7 +25,9 @@ def atomic_path(final: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
 
     Works for a file or a directory written at the yielded path. On error the temporary is removed,
     so ``final`` is either absent, its old self, or complete. An ``OSError`` about the temporary (disk full,
-    no permission to create it, ...) is re-raised naming ``final`` (``featurestore.errors.naming``).
+    no permission to create it, ...) is re-raised naming ``final`` (``featurestore.errors.naming``). Once
+    ``final`` is in place, temporaries of earlier writes of it that a SIGKILL left behind are removed too (one
+    writer per output: ``pipeline.output_lock``).
     """
     from featurestore.errors import naming
 
@@ -41,11 +44,26 @@ def atomic_path(final: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
             if final.is_dir() and not final.is_symlink():
                 shutil.rmtree(final)
             os.replace(tmp, final)
+        _remove_stale_temporaries(final, suffix)
     finally:
         if tmp.is_dir():
             shutil.rmtree(tmp, ignore_errors=True)
         elif tmp.exists():
             tmp.unlink()
+
+
+def _remove_stale_temporaries(final: Path, suffix: str) -> None:
+    """Remove ``atomic_path``'s temporaries of ``final`` (``.NAME.<8 random characters>SUFFIX.tmp``, as
+    ``tempfile.mkstemp`` names them) that a killed write left beside it."""
+    pattern = re.compile(rf"\.{re.escape(final.name)}\.[a-z0-9_]{{8}}{re.escape(suffix)}\.tmp")
+    for entry in os.scandir(final.parent):
+        if pattern.fullmatch(entry.name):
+            stale = Path(entry.path)
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    stale.unlink()
 
 
 def _about(err: OSError, tmp: Path) -> bool:

@@ -146,7 +146,8 @@ def test_pretrain_on_a_full_disk_names_the_file_and_resumes_to_the_same_weights(
     out = disk.root / "pretrain"
     disk.fill_after(monkeypatch, train.pretrain, "save_checkpoint", calls=1)  # epoch 1 saved, then full
     policy = out / "policy.pt"
-    fails(capsys, pretrain_argv(data, out), 1, f"error: {policy}: {ENOSPC}", "free disk space")
+    weights_file = policy.with_suffix(".safetensors")  # written before the .pt (what --resume reads)
+    fails(capsys, pretrain_argv(data, out), 1, f"error: {weights_file}: {ENOSPC}", "free disk space")
     meta = load_checkpoint(policy)[2]  # the first epoch's checkpoint, whole, not taken as the end
     assert meta["epoch"] == 1 and not meta["complete"]
     assert not [p for p in out.rglob("*.tmp")]  # no temporary file left

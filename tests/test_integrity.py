@@ -222,3 +222,23 @@ def test_non_finite_values_never_enter_a_store(store_path):
     with pytest.raises(InputError, match="array 'latents' holds non-finite"):
         store.write_episode(int(ep), data)
     assert not FeatureStore.open(store_path).committed[int(ep)]
+
+
+def test_an_atomic_write_removes_the_temporaries_a_killed_write_of_it_left(tmp_path):
+    """A SIGKILL mid-write leaves ``atomic_path``'s temporary behind (its clean-up never runs); the next write of
+    the same file removes it, and leaves another file's temporaries alone."""
+    from featurestore.persist import write_json_atomic
+
+    final = tmp_path / "policy.safetensors"
+    left = tmp_path / ".policy.safetensors.k1ll3d_0.tmp"  # as tempfile.mkstemp names them
+    left.write_text("half")
+    (tmp_path / ".policy.safetensors.k1ll3d_0.tmp.d").mkdir()  # not one of them
+    others = tmp_path / ".policy.safetensors.json.abcdefgh.tmp"  # another file's (policy.safetensors.json)
+    others.write_text("half")
+    write_json_atomic(final, {"b": 2})
+    assert json.loads(final.read_text()) == {"b": 2}
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        ".policy.safetensors.json.abcdefgh.tmp",
+        ".policy.safetensors.k1ll3d_0.tmp.d",
+        "policy.safetensors",
+    ]

@@ -66,11 +66,12 @@ def save_checkpoint(
     path = Path(path)
     header = {k: v for k, v in state.items() if k != "state_dict"}
     header["meta"] = {k: v for k, v in state["meta"].items() if k not in RESUME_KEYS}
+    # The weights first, the .pt (what --resume reads) last: a kill between the two leaves the earlier .pt, whose
+    # resume re-makes these weights (resumed training is deterministic), never a .pt newer than its weights.
+    save_weights(path.with_suffix(WEIGHTS_SUFFIX), state["state_dict"], header, readable_copy=True)
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         torch.save(state, f)  # through a Python file: a full disk is an OSError naming the path, not
         # torch's RuntimeError("unexpected pos ...")
-    # after the .pt, which --resume reads: a failure here leaves a resumable checkpoint
-    save_weights(path.with_suffix(WEIGHTS_SUFFIX), state["state_dict"], header, readable_copy=True)
     log.info("saved checkpoint %s (weights also as %s)", path, path.with_suffix(WEIGHTS_SUFFIX).name)
     return path
 
