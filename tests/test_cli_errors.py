@@ -299,7 +299,7 @@ def test_disk_full_while_saving_a_policy_checkpoint_names_it(capsys, monkeypatch
     """`pipeline pretrain` saves through ``save_checkpoint`` (run here without the training around it)."""
     import torch
 
-    from train.checkpoint import save_checkpoint
+    from train.checkpoint import read_checkpoint, save_checkpoint
     from train.config import PRESETS
     from train.policy import Policy
 
@@ -315,7 +315,9 @@ def test_disk_full_while_saving_a_policy_checkpoint_names_it(capsys, monkeypatch
         == f"error: {path}: No space (writing it); free disk space or choose another location, "
         + ("then re-run the same command")
     )
-    assert list(path.parent.iterdir()) == []
+    # no .pt (what --resume trusts) and no temporary; the weights, written before it, are whole
+    assert sorted(p.name for p in path.parent.iterdir()) == ["policy.json", "policy.safetensors"]
+    assert read_checkpoint(path.with_suffix(".safetensors"))["meta"] == {}
 
 
 def test_an_os_error_naming_no_file_keeps_its_traceback():
