@@ -68,6 +68,13 @@ def start_cli(args: list[str]) -> subprocess.Popen:
     )
 
 
+def stop(proc: subprocess.Popen) -> None:
+    """Kill ``proc`` if it is still running (a failed assertion left it)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 def committed(store: Path) -> int:
     try:
         return len(FeatureStore.open(store).episodes())
@@ -92,9 +99,7 @@ def test_a_worker_killed_mid_encode_the_job_finishes_to_the_same_store(tmp_path,
         workers[0].send_signal(signal.SIGKILL)
         output, _ = proc.communicate(timeout=600)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        stop(proc)
     assert proc.returncode == 0, output
     assert 1 <= at_kill < 2 * DEMOS, at_kill  # the worker died mid-job
     assert not psutil.pid_exists(workers[0].pid) or workers[0].status() == psutil.STATUS_ZOMBIE
@@ -153,9 +158,7 @@ def test_a_worker_killed_mid_eval_records_every_episode_once(tmp_path, tiny_chec
             busy[0].send_signal(signal.SIGKILL)
             output, _ = proc.communicate(timeout=600)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            stop(proc)
     assert proc.returncode == 0, output
     assert 1 <= len(recorded) < EVAL_EPISODES, recorded  # the worker died mid-job
     assert all(r.worker != ran_on(busy[0]) for r in episode_log.read())  # its episode was re-run elsewhere
