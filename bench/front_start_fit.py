@@ -16,6 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from featurestore.store import FeatureStore  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
+from train.pretrain import StepData  # noqa: E402
 from train.start_fit import gate_value, start_fit  # noqa: E402
 
 
@@ -27,7 +28,8 @@ def main() -> None:
     torch.set_num_threads(1)
     policy, _, state = load_checkpoint(args.checkpoint)
     store = FeatureStore.open(args.store, mode="r")
-    fits = start_fit(policy, store, [int(t) for t in state["task_ids"]])
+    data = StepData(store, [int(t) for t in state["task_ids"]], policy.config.window)
+    fits = start_fit(policy, data, store)
     print(
         f"{args.checkpoint} on {args.store}\n\n| phase | steps | translation agrees | gripper sign agrees |"
     )

@@ -126,15 +126,13 @@ class _Trigger:
             return "its stage had finished earlier"
         if kill.anchor not in run.starts:
             return False
-        timed = kill.kind in ("uniform", "mid", "end")
-        if timed and now - run.starts[kill.anchor] >= kill.offset:
-            return True
-        if (
-            kill.anchor in run.finished
-        ):  # a resumed stage can be shorter: never carry a kill into the next one
-            return "the stage ended first" if timed else "the stage ended before the event was seen"
-        if timed:
-            return False
+        # a resumed stage can be shorter than the reference's: a kill is never carried into the next stage
+        if kill.kind in ("uniform", "mid", "end"):
+            if now - run.starts[kill.anchor] >= kill.offset:
+                return True
+            return "the stage ended first" if kill.anchor in run.finished else False
+        if kill.anchor in run.finished:
+            return "the stage ended before the event was seen"
         if kill.kind == "written":
             return (self.out / kill.path).exists()
         return self._last_line_seen() if kill.kind == "last-line" else self._exited()

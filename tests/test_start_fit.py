@@ -15,6 +15,7 @@ from featurestore.errors import InputError
 from train.checkpoint import load_checkpoint
 from train.config import preset
 from train.policy import Policy
+from train.pretrain import StepData
 from train.pretrain_attempts import RECORD_NAME, RESEED_STRIDE, pretrain_gated, rejected_checkpoint
 from train.start_fit import GATE_PHASE, PHASES, gate_value, phase_rows, start_fit
 
@@ -40,7 +41,7 @@ def store(tmp_path_factory):
 def test_start_fit_reads_each_phase_of_every_episode_and_leaves_the_mode(store):
     policy = Policy(_config(0.0))
     policy.train()
-    fits = start_fit(policy, store, [0, 2])
+    fits = start_fit(policy, StepData(store, [0, 2], policy.config.window), store)
     assert policy.training
     episodes = 2 * 2  # two of the store's three tasks, two episodes each
     assert [f.phase for f in fits] == [name for name, _ in PHASES]

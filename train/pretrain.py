@@ -42,6 +42,9 @@ class PretrainResult:
     epoch_losses: list[float]
     wall_s: float
     steps: int
+    data: (
+        StepData  # the steps it trained on, held in RAM: a caller that reads them again need not reload them
+    )
 
 
 class StepData:
@@ -56,6 +59,7 @@ class StepData:
                 f"store {store.url}: needs proprio, actions and {FRONT_INPUT_ARRAYS['backbone']} or {FRONT_INPUT_ARRAYS['frames']}; "
                 f"has {sorted(store.specs)}"
             )
+        self.task_ids = list(task_ids)
         self.steps = store.steps_of(task_ids=task_ids)
         if not len(self.steps):
             raise InputError(f"store {store.url}: no committed episodes for task ids {task_ids}")
@@ -174,8 +178,10 @@ def pretrain(
     resume: bool = False,
     progress: bool = True,
     meta: dict | None = None,
+    data: StepData | None = None,
 ) -> PretrainResult:
-    """Train ``config``'s policy on the store's ``task_ids``; checkpoints in ``out_dir/policy.pt`` every epoch."""
+    """Train ``config``'s policy on the store's ``task_ids``; checkpoints in ``out_dir/policy.pt`` every epoch.
+    ``data``: those steps already loaded (a ``PretrainResult``'s, for another run on the same store)."""
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
@@ -195,7 +201,8 @@ def pretrain(
     policy.train()
     check_proprio_width(store, config.state.input_dim)
     check_state_inputs(store, config.state.inputs)
-    data = StepData(store, task_ids, config.window)
+    if data is None:
+        data = StepData(store, task_ids, config.window)
     if not state:
         policy.front.state_encoder.set_normalisation(data.proprio[torch.from_numpy(data.steps)])
     language = TaskLanguage([t.instruction for t in store.tasks])
@@ -287,7 +294,7 @@ def pretrain(
             render_lod=store.record("render_lod"),
         )
         plot_losses(out_dir / "loss.png", epoch_losses, step_losses, batches_per_epoch)
-    return PretrainResult(ckpt_path, epoch_losses, wall, len(step_losses))
+    return PretrainResult(ckpt_path, epoch_losses, wall, len(step_losses), data)
 
 
 def _training_settings(config: PolicyConfig) -> dict:

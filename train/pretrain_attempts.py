@@ -22,7 +22,7 @@ from featurestore.persist import write_json_atomic
 from featurestore.store import FeatureStore
 from train.checkpoint import WEIGHTS_SUFFIX, load_checkpoint
 from train.config import PolicyConfig
-from train.pretrain import CHECKPOINT_NAME, PretrainResult, pretrain
+from train.pretrain import CHECKPOINT_NAME, PretrainResult, StepData, pretrain
 from train.start_fit import GATE_PHASE, PhaseFit, gate_value, start_fit
 
 log = logging.getLogger(__name__)
@@ -59,23 +59,36 @@ def pretrain_gated(
     if gate <= 0:
         return pretrain(config, store, task_ids, out, resume=resume, progress=progress, meta=meta)
 
+    data: StepData | None = None  # the store's steps, loaded once for every attempt and its fit
+
     def train(k: int) -> tuple[PretrainResult, list[PhaseFit]]:
+        nonlocal data
         seeded = dataclasses.replace(
             config, train=dataclasses.replace(config.train, seed=attempt_seed(config, k))
         )
         attempt_meta = {**meta, "attempt": k, "requested_seed": config.train.seed}
         # a later attempt starts where the earlier one's checkpoint was moved away, or resumes its own
         result = pretrain(
-            seeded, store, task_ids, out, resume=resume or k > 0, progress=progress, meta=attempt_meta
+            seeded,
+            store,
+            task_ids,
+            out,
+            resume=resume or k > 0,
+            progress=progress,
+            meta=attempt_meta,
+            data=data,
         )
-        return result, start_fit(load_checkpoint(result.checkpoint)[0], store, task_ids)
+        data = result.data
+        return result, start_fit(load_checkpoint(result.checkpoint)[0], data, store)
 
     attempts: list[dict[str, Any]] = []
     for k in range(config.train.reseeds):
         seed = attempt_seed(config, k)
         rejected = rejected_checkpoint(out, seed)
         if rejected.exists():  # set aside by an earlier start of this command
-            fits = start_fit(load_checkpoint(rejected)[0], store, task_ids)
+            if data is None:
+                data = StepData(store, task_ids, config.window)
+            fits = start_fit(load_checkpoint(rejected)[0], data, store)
             attempts.append(_record(seed, fits, accepted=False, checkpoint=rejected, out=out))
             continue
         result, fits = train(k)

@@ -55,16 +55,15 @@ def phase_rows(store: FeatureStore, task_ids: list[int], offsets: range) -> np.n
     )
 
 
-def start_fit(policy: Policy, store: FeatureStore, task_ids: list[int]) -> list[PhaseFit]:
-    """The policy's fit of ``task_ids``' demonstrations in ``store`` (the step store it was trained on), per
+def start_fit(policy: Policy, data: StepData, store: FeatureStore) -> list[PhaseFit]:
+    """The policy's fit of the demonstrations ``data`` holds of ``store`` (the step store it was trained on), per
     phase of PHASES; the policy is evaluated in eval mode and left in the mode it was in."""
-    data = StepData(store, task_ids, policy.config.window)
     language = TaskLanguage([t.instruction for t in store.tasks])
     training = policy.training
     policy.eval()
     try:
         return [
-            _phase_fit(policy, data, store, name, phase_rows(store, task_ids, o), language)
+            _phase_fit(policy, data, store, name, phase_rows(store, data.task_ids, o), language)
             for name, o in PHASES
         ]
     finally:
