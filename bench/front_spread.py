@@ -2,9 +2,10 @@
 
 Reads the ``summary.json`` that ``pipeline eval --checkpoint FRONT/policy.pt`` wrote for each front, labelled
 ``LABEL=EVAL_DIR`` where the label names the factors as ``demos<D>_seed<S>`` (any other label is shown as is
-and left out of the by-factor rows).
+and left out of the by-factor rows). ``--within N`` counts, from the episode records, only the successes within
+N steps: an evaluation made at LIBERO's 600 steps then also gives its success at a shorter horizon.
 
-    python bench/front_spread.py demos0_seed0=runs/i38/front_d0_s0/eval_base ... [--out FILE]
+    python bench/front_spread.py demos0_seed0=runs/i38/front_d0_s0/eval_base ... [--within 300] [--out FILE]
 """
 
 from __future__ import annotations
@@ -13,16 +14,32 @@ import argparse
 import json
 import re
 import statistics
+import sys
 from collections import defaultdict
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eval.records import EpisodeLog  # noqa: E402
 
 FACTORS = re.compile(r"demos(?P<demos>\w+?)_seed(?P<seed>\w+)$")
 
 
-def base_successes(eval_dir: Path) -> dict[str, tuple[int, int]]:
-    """task -> (successes, episodes) of one checkpoint evaluation."""
+def base_successes(eval_dir: Path, within: int | None = None) -> dict[str, tuple[int, int]]:
+    """task -> (successes, episodes) of one checkpoint evaluation; with ``within``, only the successes within
+    that many steps (read from the episode records; refused when the evaluation stopped episodes earlier)."""
     summary = json.loads((eval_dir / "summary.json").read_text())
-    return {c["task"]: (c["successes"], c["episodes"]) for c in summary["cells"]}
+    if within is None:
+        return {c["task"]: (c["successes"], c["episodes"]) for c in summary["cells"]}
+    records = EpisodeLog(eval_dir / "episodes.jsonl").read()
+    longest = max(r.steps for r in records)
+    if longest < within and any(not r.success for r in records):
+        raise SystemExit(f"{eval_dir}: its episodes stopped at {longest} steps, before --within {within}")
+    cells: dict[str, tuple[int, int]] = {}
+    for r in records:
+        s, n = cells.get(r.task, (0, 0))
+        cells[r.task] = (s + (r.success and r.steps <= within), n + 1)
+    return cells
 
 
 def short(task: str) -> str:
@@ -63,12 +80,13 @@ def table(fronts: dict[str, dict[str, tuple[int, int]]]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("fronts", nargs="+", help="LABEL=EVAL_DIR (an eval --out directory)")
+    parser.add_argument("--within", type=int, help="count only the successes within this many steps")
     parser.add_argument("--out", help="also write the table to this file")
     args = parser.parse_args()
     fronts = {}
     for item in args.fronts:
         label, _, path = item.partition("=")
-        fronts[label] = base_successes(Path(path))
+        fronts[label] = base_successes(Path(path), args.within)
     text = table(fronts)
     print(text)
     if args.out:
