@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from featurestore.errors import InputError
+from sim.osc_step import OscStepper, supported
 from sim.render_lod import lod_level, robosuite_lod
 from sim.runtime import prepare_simulator
 from train.config import ACTION_DIM
@@ -211,6 +212,8 @@ class TaskEnv:
 
     ``raw_obs`` is the last robosuite observation (object poses ``<obj>_pos`` for experts), ``sim`` the MuJoCo
     sim, ``robosuite_env`` the LIBERO problem env (``parsed_problem``, ``object_states_dict``...).
+    ``fast_step``: step with ``sim.osc_step.OscStepper`` (robosuite's states, cheaper) where it supports the
+    env's controller; False steps through robosuite's own ``env.step``.
     """
 
     def __init__(self, spec: TaskSpec, config: EnvConfig) -> None:
@@ -240,6 +243,9 @@ class TaskEnv:
         self._model_xml = self.sim.model.get_xml()
         self.raw_obs: dict[str, Any] = {}
         self.steps = 0
+        self.fast_step = True
+        self._stepper: OscStepper | None = None
+        self._stepper_sim: Any = None
 
     # -- properties -------------------------------------------------------------------------------------
     @property
@@ -322,8 +328,19 @@ class TaskEnv:
 
     def _step_raw(self, action: np.ndarray) -> bool:
         self._make_gl_current()
-        self.raw_obs, _reward, done, _info = self._env.step(action)
-        return bool(done)
+        stepper = self._osc_stepper() if self.fast_step else None
+        if stepper is None:
+            self.raw_obs, _reward, done, _info = self._env.step(action)
+            return bool(done)
+        self.raw_obs, _reward, _done, _info = stepper.step(action)
+        return bool(self.robosuite_env._check_success())  # LIBERO's step: done is the task's success
+
+    def _osc_stepper(self) -> OscStepper | None:
+        """The stepper of the current sim (a hard reset builds a new one), None where it is unsupported."""
+        if self._stepper_sim is not self.sim:
+            self._stepper_sim = self.sim
+            self._stepper = OscStepper(self.robosuite_env) if supported(self.robosuite_env) is None else None
+        return self._stepper
 
     def _make_gl_current(self) -> None:
         """Robosuite 1.4 never makes an env's GL context current before rendering: with several envs in one
