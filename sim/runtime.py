@@ -9,8 +9,11 @@ import sys
 
 log = logging.getLogger(__name__)
 
-#: Headless rendering: MuJoCo through EGL, and PyOpenGL on the same platform. An explicit environment wins.
-HEADLESS_GL = {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+#: Headless rendering: MuJoCo through EGL, and PyOpenGL on the same platform; llvmpipe (Mesa's CPU rasteriser,
+#: what EGL gives without a GPU) rasterising in the calling thread, since its worker threads cost more than they
+#: save with one env process per core (same frames; bench/results/eval.md); a GPU's driver ignores it. An
+#: explicit environment wins.
+HEADLESS_GL = {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "LP_NUM_THREADS": "0"}
 
 
 @functools.cache
