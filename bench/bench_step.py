@@ -5,9 +5,9 @@ the step paths of issue 41, side by side in one run.
 
 Settings: ``robosuite step`` (``TaskEnv.fast_step = False``) with llvmpipe's default rasteriser threads (one per
 core): the path before issue 41; ``osc step`` (``sim.osc_step``) with those threads; ``osc step`` with
-``LP_NUM_THREADS=0`` (rasterising in the calling thread, what ``sim.runtime.prepare_simulator`` now sets). Each setting runs in its own child
-process, since llvmpipe reads ``LP_NUM_THREADS`` once, when it loads; the settings alternate round by round, and
-each part is the median over the rounds. A child steps ``--batch`` LIBERO-OBJECT task 0 envs (fast LOD, init
+``LP_NUM_THREADS=0`` (rasterising in the calling thread, what ``sim.runtime.prepare_simulator`` now sets).
+Each setting runs in its own child process, since llvmpipe reads ``LP_NUM_THREADS`` once, when it loads; the
+settings alternate round by round, and each part is the median over the rounds. A child steps ``--batch`` LIBERO-OBJECT task 0 envs (fast LOD, init
 states 0..B-1) in lockstep under the `cpu` policy (untrained weights: its cost does not depend on them), one
 batched policy call per step as ``eval.rollout.run_lockstep`` makes it, one torch thread. Parts are exclusive
 wall times per env step: policy (``act_batch``), controller (robosuite's ``robot.control`` and the OSC

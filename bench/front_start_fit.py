@@ -29,7 +29,7 @@ def main() -> None:
     policy, _, state = load_checkpoint(args.checkpoint)
     store = FeatureStore.open(args.store, mode="r")
     data = StepData(store, [int(t) for t in state["task_ids"]], policy.config.window)
-    fits = start_fit(policy, data, store)
+    fits = start_fit(policy, data)
     print(
         f"{args.checkpoint} on {args.store}\n\n| phase | steps | translation agrees | gripper sign agrees |"
     )

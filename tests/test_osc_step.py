@@ -55,7 +55,6 @@ def test_torques_equal_robosuites_controller_on_reached_states(env):
     env.fast_step = True
     env.reset(7, seed=3)
     stepper = env._osc_stepper()
-    controller = env.robosuite_env.robots[0].controller
     for action in _actions(30, seed=1):
         env.step(action)
         controller = env.robosuite_env.robots[0].controller

@@ -133,10 +133,11 @@ def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
 
 def test_killed_three_times_and_resumed_ends_as_the_uninterrupted_run(finished, tmp_path):
     """The kill harness's short version (bench/kill_harness.py, issue 42) against the finished run: SIGKILLed
-    (the whole process group) mid-pretraining (as its first epoch's checkpoint appears), right after the sequential lifelong process has exited but before
-    the run has recorded it done, and once the mlr eval has logged its last line; resumed after each. Its stores,
-    checkpoints, tables, success matrices and metrics equal the uninterrupted run's, nothing outlives a kill, and
-    one more run skips every stage. Event kills, not times, so that a busy or idle machine hits the same points."""
+    (the whole process group) mid-pretraining (as its first epoch's checkpoint appears), right after the
+    sequential lifelong process has exited but before the run has recorded it done, and once the mlr eval has
+    logged its last line; resumed after each. Its stores, checkpoints, tables, success matrices and metrics equal
+    the uninterrupted run's, nothing outlives a kill, and one more run skips every stage. Event kills, not times,
+    so that a busy or idle machine hits the same points."""
     reference = Reference(finished.out, finished.started, finished.seconds)
     planned = [
         Kill("written", "pretrain", path="pretrain/policy.pt"),  # its first epoch's checkpoint

@@ -41,7 +41,7 @@ def store(tmp_path_factory):
 def test_start_fit_reads_each_phase_of_every_episode_and_leaves_the_mode(store):
     policy = Policy(_config(0.0))
     policy.train()
-    fits = start_fit(policy, StepData(store, [0, 2], policy.config.window), store)
+    fits = start_fit(policy, StepData(store, [0, 2], policy.config.window))
     assert policy.training
     episodes = 2 * 2  # two of the store's three tasks, two episodes each
     assert [f.phase for f in fits] == [name for name, _ in PHASES]

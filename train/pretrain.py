@@ -42,9 +42,8 @@ class PretrainResult:
     epoch_losses: list[float]
     wall_s: float
     steps: int
-    data: (
-        StepData  # the steps it trained on, held in RAM: a caller that reads them again need not reload them
-    )
+    # the steps it trained on, held in RAM: a caller that reads them again need not reload them
+    data: StepData
 
 
 class StepData:
@@ -59,6 +58,7 @@ class StepData:
                 f"store {store.url}: needs proprio, actions and {FRONT_INPUT_ARRAYS['backbone']} or {FRONT_INPUT_ARRAYS['frames']}; "
                 f"has {sorted(store.specs)}"
             )
+        self.store = store
         self.task_ids = list(task_ids)
         self.steps = store.steps_of(task_ids=task_ids)
         if not len(self.steps):

@@ -79,7 +79,7 @@ def pretrain_gated(
             data=data,
         )
         data = result.data
-        return result, start_fit(load_checkpoint(result.checkpoint)[0], data, store)
+        return result, start_fit(load_checkpoint(result.checkpoint)[0], data)
 
     attempts: list[dict[str, Any]] = []
     for k in range(config.train.reseeds):
@@ -88,7 +88,7 @@ def pretrain_gated(
         if rejected.exists():  # set aside by an earlier start of this command
             if data is None:
                 data = StepData(store, task_ids, config.window)
-            fits = start_fit(load_checkpoint(rejected)[0], data, store)
+            fits = start_fit(load_checkpoint(rejected)[0], data)
             attempts.append(_record(seed, fits, accepted=False, checkpoint=rejected, out=out))
             continue
         result, fits = train(k)

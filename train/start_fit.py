@@ -55,9 +55,10 @@ def phase_rows(store: FeatureStore, task_ids: list[int], offsets: range) -> np.n
     )
 
 
-def start_fit(policy: Policy, data: StepData, store: FeatureStore) -> list[PhaseFit]:
-    """The policy's fit of the demonstrations ``data`` holds of ``store`` (the step store it was trained on), per
-    phase of PHASES; the policy is evaluated in eval mode and left in the mode it was in."""
+def start_fit(policy: Policy, data: StepData) -> list[PhaseFit]:
+    """The policy's fit of the demonstrations ``data`` holds (of the step store it was trained on), per phase of
+    PHASES; the policy is evaluated in eval mode and left in the mode it was in."""
+    store = data.store
     language = TaskLanguage([t.instruction for t in store.tasks])
     training = policy.training
     policy.eval()
