@@ -63,9 +63,11 @@ class EvalConfig:
     seed: int = 0
     mode: str = "mean"  # how the GMM gives the action: train.config.ACT_MODES
     tasks: str = "lifelong"
-    workers: int = 1
+    workers: int | None = None  # worker processes; None: chosen from the machine (eval.parallelism)
     env_cache: int = 4
-    batch: int = 1  # envs per worker in lockstep (how episodes run, not what they record: not a setting)
+    # envs per worker in lockstep; None: chosen from the machine (how episodes run, not what they record: neither
+    # this nor `workers` is a setting)
+    batch: int | None = None
     cells: str = "all"  # which cells of a run (not a setting either: a cell's records do not depend on it)
 
     def __post_init__(self) -> None:
@@ -75,9 +77,9 @@ class EvalConfig:
         require(self.seed >= 0, "--seed", ">= 0", self.seed)
         require(self.tasks in TASK_CHOICES, "--tasks", f"one of {TASK_CHOICES}", self.tasks)
         require(self.mode in ACT_MODES, "--mode", f"one of {ACT_MODES}", self.mode)
-        require(self.workers >= 1, "--workers", ">= 1", self.workers)
+        require(self.workers is None or self.workers >= 1, "--workers", ">= 1", self.workers)
         require(self.env_cache >= 1, "--env-cache", ">= 1", self.env_cache)
-        require(self.batch >= 1, "--batch", ">= 1", self.batch)
+        require(self.batch is None or self.batch >= 1, "--batch", ">= 1", self.batch)
         require(self.cells in CELL_CHOICES, "--cells", f"one of {CELL_CHOICES}", self.cells)
 
     def steps_for(self, suite: str) -> int:

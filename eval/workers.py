@@ -80,10 +80,10 @@ def init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _env_for(job: EpisodeJob, slot: int = 0, slots: int = 1) -> Any:
-    """The cached env of the job's task for ``slot``. Lockstep batches give each slot its own envs; a worker
-    keeps at most ``max(env_cache, slots)`` of them, and a slot only ever evicts its own (another slot's env
-    may be mid-episode)."""
+def _env_for(job: EpisodeJob, slot: int = 0) -> Any:
+    """The cached env of the job's task for ``slot``. Lockstep batches give each slot its own envs, up to
+    ``env_cache`` of them (so a slot keeps its tasks' envs across stages, as one env at a time does), and a
+    slot only ever evicts its own (another slot's env may be mid-episode)."""
     from sim.envs import make_env
 
     def build() -> Any:
@@ -91,8 +91,7 @@ def _env_for(job: EpisodeJob, slot: int = 0, slots: int = 1) -> Any:
         return make_env(job.spec.suite, job.spec.task, job.env_config)
 
     key = (slot, job.spec.suite, job.spec.task, repr(job.env_config))
-    per_slot = max(1, job.env_cache // slots)
-    return _ENVS.get(key, build, within=lambda k: k[0] == slot, capacity=per_slot)
+    return _ENVS.get(key, build, within=lambda k: k[0] == slot, capacity=job.env_cache)
 
 
 def _policy_for(source: ActorSource, stage: int) -> tuple[Any, int]:
@@ -162,9 +161,7 @@ def iter_job_batch(jobs: Sequence[EpisodeJob], slots: int) -> Iterator[EpisodeRe
     else:
         actor = SlotActors(lambda spec: _actor_for(by_key[spec.key]), slots)
     episodes = [(j.spec, j.max_steps) for j in jobs]
-    yield from run_lockstep(
-        episodes, lambda slot, spec: _env_for(by_key[spec.key], slot, slots), actor, slots
-    )
+    yield from run_lockstep(episodes, lambda slot, spec: _env_for(by_key[spec.key], slot), actor, slots)
 
 
 def run_job_batch(jobs: Sequence[EpisodeJob], slots: int) -> list[EpisodeRecord]:

@@ -407,11 +407,17 @@ def _eval_options() -> tuple[Option, ...]:
             " so a later --cells all evaluates only what is missing",
         ),
         Option("--episodes", "eval.episodes", "episodes per task and stage (default: 20)"),
-        Option("--workers", "eval.workers", "parallel worker processes (default: 1)"),
+        Option(
+            "--workers",
+            "eval.workers",
+            "parallel worker processes (default: one per usable core, at most one per episode, fewer where memory"
+            " is short)",
+        ),
         Option(
             "--batch",
             "eval.batch",
-            "envs each worker steps in lockstep, with one batched policy forward per step (default: 1)",
+            "envs each worker steps in lockstep, with one batched policy forward per step (default: 4 where each"
+            " worker has at least 8 episodes and the memory for them, else 1)",
         ),
         Option("--scheduler", "scheduler", "dask scheduler address: run the episodes on that cluster"),
         Option(
@@ -427,7 +433,11 @@ def _eval_options() -> tuple[Option, ...]:
             " a mode drawn by the mixture weights (mode_sample, robomimic's low-noise evaluation), or the most"
             " likely mode's mean on the gripper side (open/close) whose modes weigh more in total (gripper_vote)",
         ),
-        Option("--env-cache", "eval.env_cache", "envs kept per worker (one per task; default 4)"),
+        Option(
+            "--env-cache",
+            "eval.env_cache",
+            "envs kept per lockstep slot, one per task (default 4: a worker at --batch N keeps up to 4N)",
+        ),
         Option(
             "--render-lod",
             "lod",

@@ -516,8 +516,8 @@ def test_lockstep_eval_gives_the_same_records_as_one_env_at_a_time(tmp_path):
 
 
 def test_env_cache_slots_only_evict_their_own(monkeypatch):
-    """With 2 slots and --env-cache 2 a worker holds one env per slot: a slot changing task closes its own
-    env, never the other slot's (which may be mid-episode)."""
+    """With --env-cache 1 each of 2 slots holds one env: a slot changing task closes its own env, never the
+    other slot's (which may be mid-episode); with --env-cache 2 a slot keeps both of its tasks' envs."""
     import eval.workers as workers
     import sim.envs
 
@@ -531,14 +531,17 @@ def test_env_cache_slots_only_evict_their_own(monkeypatch):
     monkeypatch.setattr(sim.envs, "make_env", FakeEnv)
     monkeypatch.setattr(workers, "_ENVS", LRUCache(1, on_evict=lambda env: env.close()))
 
-    def job(task: str) -> workers.EpisodeJob:
+    def job(task: str, env_cache: int = 1) -> workers.EpisodeJob:
         return workers.EpisodeJob(
-            EpisodeSpec(0, "libero_object", task, "base", 0, 0, 0), ActorSource("zero"), None, 5, 2
+            EpisodeSpec(0, "libero_object", task, "base", 0, 0, 0), ActorSource("zero"), None, 5, env_cache
         )
 
-    a0 = workers._env_for(job("a"), slot=0, slots=2)
-    a1 = workers._env_for(job("a"), slot=1, slots=2)
-    assert workers._env_for(job("a"), slot=0, slots=2) is a0  # cached
-    b0 = workers._env_for(job("b"), slot=0, slots=2)
+    a0 = workers._env_for(job("a"), slot=0)
+    a1 = workers._env_for(job("a"), slot=1)
+    assert workers._env_for(job("a"), slot=0) is a0  # cached
+    b0 = workers._env_for(job("b"), slot=0)
     assert a0.closed and not a1.closed and not b0.closed
     assert len(workers._ENVS) == 2
+    c1 = workers._env_for(job("c", env_cache=2), slot=1)
+    assert workers._env_for(job("a", env_cache=2), slot=1) is a1 and not c1.closed and not b0.closed
+    assert len(workers._ENVS) == 3

@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from eval.parallelism import Parallelism
+    from eval.plan import EvalConfig
     from pipeline.configs import EvalStage
 
 log = logging.getLogger(__name__)
@@ -46,7 +48,7 @@ def run_eval(stage: EvalStage) -> Path:
     their directory; the resolved config is written to OUT/config.yaml (the eval's own settings also to
     eval_config.json)."""
     from eval.plan import check_settings, checkpoint_plan, run_plan
-    from eval.workers import run_episodes
+    from eval.workers import pending, run_episodes
     from featurestore.errors import InputError
     from pipeline.config_layers import CONFIG_FILE, write_config
     from sim.envs import EnvConfig, RenderConfig
@@ -68,9 +70,10 @@ def run_eval(stage: EvalStage) -> Path:
         plan = plan.restricted(list(stage.only))
     check_settings(plan)
     log.info("%d episodes planned (%s), writing %s", len(plan.jobs), config.tasks, plan.out)
+    spread = _parallelism(config, len(pending(plan.jobs, plan.episode_log)), env_config.render.lod)
     try:
         run_episodes(
-            plan.jobs, plan.episode_log, workers=config.workers, scheduler=stage.scheduler, batch=config.batch
+            plan.jobs, plan.episode_log, workers=spread.workers, scheduler=stage.scheduler, batch=spread.batch
         )
     finally:
         plan.write_episodes_table()
@@ -79,6 +82,23 @@ def run_eval(stage: EvalStage) -> Path:
     write_config(stage, Path(plan.out) / CONFIG_FILE)
     _print(summary)
     return Path(plan.out)
+
+
+def _parallelism(config: EvalConfig, episodes: int, lod: str) -> Parallelism:
+    """``--workers`` and ``--batch``, each chosen from the machine where not given (``eval.parallelism``)."""
+    from eval.parallelism import available_gib, choose, usable_cores
+
+    spread = choose(episodes, config.env_cache, lod, config.workers, config.batch)
+    if spread.chosen:
+        log.info(
+            "%d worker(s) x %d env(s) in lockstep, chosen from the machine (%d usable cores, %.1f GiB available;"
+            " --workers / --batch to set them)",
+            spread.workers,
+            spread.batch,
+            usable_cores(),
+            available_gib(),
+        )
+    return spread
 
 
 def _render_lod(stage: EvalStage) -> str:
