@@ -1,6 +1,7 @@
 """How an evaluation spreads its episodes when not told: worker processes and lockstep envs from the machine.
 
-One single-threaded worker per usable core, never more workers than episodes; each worker steps ``LOCKSTEP``
+One single-threaded worker per idle core (usable cores less those other work keeps busy, sampled for half a
+second, at least one), never more workers than episodes; each worker steps ``LOCKSTEP``
 envs together unless its share of the episodes is too small to keep them busy; where the memory available
 would not hold every worker's envs (each slot keeps up to ``env_cache``), fewer slots, then fewer workers. Neither changes what an episode records (docs/eval.md).
 """
@@ -11,6 +12,8 @@ import dataclasses
 import logging
 import math
 import os
+
+import psutil
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +40,14 @@ def usable_cores() -> int:
     return max(1, len(os.sched_getaffinity(0)))
 
 
+def idle_cores(sample_s: float = 0.5) -> int:
+    """Usable cores that other work is not keeping busy over ``sample_s`` seconds (this process sleeps through
+    them), at least one: a second worker on a core another job holds made an eval slower, not faster
+    (docs/eval.md). The load average would still count a command that ended a minute ago."""
+    busy = psutil.cpu_percent(interval=sample_s) / 100 * (psutil.cpu_count() or 1)
+    return max(1, min(usable_cores(), round(usable_cores() - busy)))
+
+
 def available_gib() -> float:
     """Memory the kernel could hand out now without swapping (``MemAvailable``), in GiB."""
     with open("/proc/meminfo") as f:
@@ -57,8 +68,8 @@ def choose(
 ) -> Parallelism:
     """The workers and lockstep batch for ``episodes`` pending episodes rendered at ``lod``; a given
     ``workers`` or ``batch`` is kept as given (a warning where the memory looks short), the other chosen around
-    it. ``cores`` and ``memory_gib`` default to this machine's."""
-    cores = usable_cores() if cores is None else cores
+    it. ``cores`` (the idle ones) and ``memory_gib`` default to this machine's."""
+    cores = idle_cores() if cores is None else cores
     memory_gib = available_gib() if memory_gib is None else memory_gib
 
     def needs(w: int, b: int) -> float:

@@ -410,7 +410,7 @@ def _eval_options() -> tuple[Option, ...]:
         Option(
             "--workers",
             "eval.workers",
-            "parallel worker processes (default: one per usable core, at most one per episode, fewer where memory"
+            "parallel worker processes (default: one per idle core, at most one per episode, fewer where memory"
             " is short)",
         ),
         Option(

@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import pytest
 
-from eval.parallelism import ENV_GIB, LOCKSTEP, WORKER_GIB, Parallelism, available_gib, choose, usable_cores
+from eval.parallelism import (
+    ENV_GIB,
+    LOCKSTEP,
+    WORKER_GIB,
+    Parallelism,
+    available_gib,
+    choose,
+    idle_cores,
+    usable_cores,
+)
 
 
 def test_one_worker_per_core_and_lockstep_where_each_has_the_episodes():
@@ -48,9 +57,13 @@ def test_given_values_beyond_the_memory_are_kept_with_a_warning(caplog):
     assert (spread.workers, spread.batch) == (2, 4) and "--batch 4" in caplog.text
 
 
-def test_the_machine_is_read():
-    assert usable_cores() >= 1
-    assert available_gib() > 0
+def test_the_machine_is_read(monkeypatch):
+    assert usable_cores() >= 1 and available_gib() > 0
+    monkeypatch.setattr("eval.parallelism.usable_cores", lambda: 2)
+    monkeypatch.setattr("psutil.cpu_count", lambda: 2)
+    for busy_percent, idle in ((55.0, 1), (100.0, 1), (5.0, 2)):  # another job holds a core; both; none
+        monkeypatch.setattr("psutil.cpu_percent", lambda interval, p=busy_percent: p)
+        assert idle_cores() == idle
 
 
 @pytest.mark.parametrize("option", ["--workers", "--batch"])

@@ -86,15 +86,16 @@ def run_eval(stage: EvalStage) -> Path:
 
 def _parallelism(config: EvalConfig, episodes: int, lod: str) -> Parallelism:
     """``--workers`` and ``--batch``, each chosen from the machine where not given (``eval.parallelism``)."""
-    from eval.parallelism import available_gib, choose, usable_cores
+    from eval.parallelism import available_gib, choose, idle_cores, usable_cores
 
     spread = choose(episodes, config.env_cache, lod, config.workers, config.batch)
     if spread.chosen:
         log.info(
-            "%d worker(s) x %d env(s) in lockstep, chosen from the machine (%d usable cores, %.1f GiB available;"
-            " --workers / --batch to set them)",
+            "%d worker(s) x %d env(s) in lockstep, chosen from the machine (%d of %d usable cores idle, %.1f GiB"
+            " available; --workers / --batch to set them)",
             spread.workers,
             spread.batch,
+            idle_cores(),
             usable_cores(),
             available_gib(),
         )
