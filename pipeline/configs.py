@@ -436,7 +436,7 @@ def _eval_options() -> tuple[Option, ...]:
         Option(
             "--env-cache",
             "eval.env_cache",
-            "envs kept per lockstep slot, one per task (default 4: a worker at --batch N keeps up to 4N)",
+            "envs kept per lockstep slot, one per task (default: 4; a worker at --batch N keeps up to 4N)",
         ),
         Option(
             "--render-lod",

@@ -204,11 +204,16 @@ def fake_run_job(job):
 
 
 def eval_argv(checkpoint: Path, out: Path) -> list[str]:
+    """One env in this process: the fake episodes are patched in here, not in worker processes or batches."""
     return ["eval", "--checkpoint", str(checkpoint), "--suite", "libero_object", "--tasks", "base"] + [
         "--episodes",
         "40",
         "--max-steps",
         "5",
+        "--workers",
+        "1",
+        "--batch",
+        "1",
         "--out",
         str(out),
     ]
