@@ -111,7 +111,7 @@ def test_every_libero_50_goal_plans_each_open_predicate_to_a_step(ref):
     assert set(task.goal) == achieved | set(p.holds_at_init)
     for s in p.steps:
         assert s.obj in set(task.fixtures) | set(task.objects)
-        assert (s.joint is not None) == (s.skill in ARTICULATED)
+        assert (s.joint is not None) == (s.skill in ARTICULATED or s.skill == Skill.PLACE_IN_DRAWER)
     assert p.covered == all(s.expert is not None for s in p.steps)
 
 

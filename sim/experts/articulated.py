@@ -1,8 +1,10 @@
-"""Experts for articulated fixtures, from privileged joint state: pull a drawer open, turn a stove knob.
+"""Experts for articulated fixtures, from privileged joint state: pull a drawer open or push it shut, turn a
+stove knob on or off.
 
-Both read the fixture's joint (``qpos``, world axis, anchor) and the collision geoms of the moving part, and
-close the loop on the joint: a drawer is pulled by its handle until its slide joint is past LIBERO's "open"
-threshold, a knob is gripped by its fin and twisted until its hinge is past the "turned on" threshold. A grasp
+They read the fixture's joint (``qpos``, world axis, anchor) and the collision geoms of the moving part, and
+close the loop on the joint: a drawer is held by its handle and pulled until its slide joint is past LIBERO's
+"open" threshold (or pushed until past "closed"), a knob is gripped by its fin and twisted until its hinge is
+past the "turned on" (or "turned off") threshold. A grasp
 that slips (the hand no longer where the grasped part is) is retried from the approach a bounded number of
 times; then the expert gives up (``failed``).
 """
@@ -173,6 +175,8 @@ class DrawerOpenExpert(GraspThenMove):
     is grasped again (``max_retries``).
     """
 
+    push_sign = 1.0  # +1 pulls the handle along the opening direction, -1 pushes it back
+
     def __init__(
         self,
         fixture: str,
@@ -204,6 +208,10 @@ class DrawerOpenExpert(GraspThenMove):
 
     def is_open(self, env: Any) -> bool:
         return self.sign * (joint_state(env, self.joint).qpos - self.target_q) >= 0
+
+    def _arrived(self, env: Any) -> bool:
+        """Whether the drawer is where this expert takes it."""
+        return self.is_open(env)
 
     # -- geometry -----------------------------------------------------------------------------------------
     def pull_dir(self, env: Any) -> np.ndarray:
@@ -253,7 +261,7 @@ class DrawerOpenExpert(GraspThenMove):
         self.offset = eef_pose(env)[0] - self._handle(env).center  # hand relative to the handle at grasp
 
     def _motion_action(self, env: Any) -> np.ndarray:
-        if self.is_open(env):  # LIBERO's predicate normally ended the episode before: hold
+        if self._arrived(env):  # LIBERO's predicate normally ended the episode before: hold
             pos, quat = eef_pose(env)
             return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
         self.pull_steps += 1
@@ -266,8 +274,35 @@ class DrawerOpenExpert(GraspThenMove):
             if self.failed:
                 return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
             return self.follower.step(env)
-        target = held_at + u * self.p.pull_lead
+        target = held_at + self.push_sign * u * self.p.pull_lead
         return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
+
+
+class DrawerCloseExpert(DrawerOpenExpert):
+    """Grasp a drawer's handle as ``DrawerOpenExpert`` does and push it along its slide joint until
+    ``close_margin`` past LIBERO's "closed" threshold (``default_close_ranges``: a cabinet's drawer counts as
+    closed only past ``qpos`` 0, its fully shut end, within the joint's 1 cm of play beyond it)."""
+
+    push_sign = -1.0
+
+    def __init__(
+        self, fixture: str, joint: str, seed: int, close_margin: float = 0.003, max_retries: int = 2
+    ):
+        super().__init__(fixture, joint, seed, max_retries=max_retries)
+        self.close_margin = close_margin
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {**super().params, "expert": "drawer_close"}
+
+    def reset(self, env: Any) -> None:
+        super().reset(env)
+        closed = articulation_ranges(env, self.fixture)["default_close_ranges"]
+        threshold = max(closed) if self.sign > 0 else min(closed)
+        self.closed_q = threshold - self.sign * self.close_margin
+
+    def _arrived(self, env: Any) -> bool:
+        return self.sign * (joint_state(env, self.joint).qpos - self.closed_q) <= 0
 
 
 # -- knob ----------------------------------------------------------------------------------------------------
@@ -296,31 +331,39 @@ class KnobParams:
 
 class KnobTurnExpert(GraspThenMove):
     """Grip a stove knob's fin from above (fingers closing across the fin, at the hinge axis) and twist the
-    wrist about the hinge until the joint is ``twist_margin`` past LIBERO's "turned on" threshold.
+    wrist about the hinge until the joint is ``twist_margin`` past LIBERO's "turned on" threshold (``turn_off``:
+    back into its "turned off" range, ``default_turnoff_ranges``).
 
     The fin is the knob's tallest collision box; the wrist leads the knob's measured angle by ``twist_lead``,
     so the twist follows the knob. A grip that slips (wrist and knob angles drift apart) is retried.
     """
 
-    def __init__(self, fixture: str, joint: str, seed: int, max_retries: int = 2) -> None:
+    def __init__(
+        self, fixture: str, joint: str, seed: int, max_retries: int = 2, turn_off: bool = False
+    ) -> None:
         super().__init__(seed)
         self.fixture = fixture
         self.joint = joint
         self.max_retries = max_retries
+        self.turn_off = turn_off
         self.p = KnobParams.sample(self.rng)
 
     @property
     def params(self) -> dict[str, Any]:
-        return {"expert": "knob_turn", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+        kind = "knob_turn_off" if self.turn_off else "knob_turn"
+        return {"expert": kind, "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
 
     def reset(self, env: Any) -> None:
         self.failed = False
         self.retries = 0
         ranges = articulation_ranges(env, self.fixture)
         on, off = ranges["default_turnon_ranges"], ranges["default_turnoff_ranges"]
-        self.sign = 1.0 if np.mean(on) > np.mean(off) else -1.0
-        threshold = min(on) if self.sign > 0 else max(on)
-        self.target_q = threshold + self.sign * self.p.twist_margin
+        goal, other = (off, on) if self.turn_off else (on, off)
+        self.sign = 1.0 if np.mean(goal) > np.mean(other) else -1.0  # qpos direction towards the goal range
+        threshold = min(goal) if self.sign > 0 else max(goal)
+        # the off range is the hinge's last 5 mrad before its stop: aim inside it rather than past the stop
+        margin = min(self.p.twist_margin, 0.5 * (max(goal) - min(goal)))
+        self.target_q = threshold + self.sign * margin
         self._plan_grasp(env)
 
     def _fin(self, env: Any) -> Box:

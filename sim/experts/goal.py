@@ -364,7 +364,7 @@ PUSHED_CATEGORIES = frozenset({"plate"})
 class Step:
     """One skill: ``obj`` is the object moved or the fixture worked, ``target`` where the object goes or the
     drawer region / fixture an articulation predicate names, ``joint`` the MuJoCo joint an articulated skill
-    drives, ``goal`` the goal predicate the step achieves or (an opening before a placement) enables."""
+    drives (for a placement into a drawer, the drawer's slide), ``goal`` the goal predicate the step achieves or (an opening before a placement) enables."""
 
     skill: Skill
     obj: str
@@ -507,7 +507,7 @@ def _placement_step(p: Placement, box: _Container | None, scene: Scene) -> Step:
         skill = Skill.PUSH
     else:
         skill = Skill.PICK_PLACE
-    return Step(skill, p.obj, p.target, p)
+    return Step(skill, p.obj, p.target, p, box.joint if box is not None and box.drawer else None)
 
 
 def _container_step(box: _Container, goal: Predicate, opening: bool) -> Step:

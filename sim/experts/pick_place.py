@@ -17,6 +17,7 @@ from sim.experts.scene import (
     object_footprint,
     scene_objects,
     site_box,
+    support_top,
 )
 
 FINGER_REACH = 0.055  # half distance between the open fingers' outer faces, metres
@@ -32,8 +33,9 @@ class PlaceTarget:
     """Where the held object goes: a MuJoCo site (``site``) or the top of an object/fixture (``object``).
 
     ``top_object`` names the object whose highest point the held object must clear on the way down
-    (e.g. the basket for ``basket_1_contain_region``); ``release_gap`` is how far above that top the
-    object's bottom is when the gripper opens; ``xy_offset`` shifts the drop point in world xy.
+    (e.g. the basket for ``basket_1_contain_region``); ``support`` names the fixture a site belongs to, whose
+    geoms under the site give the top (``scene.support_top``: a stove's burner); ``release_gap`` is how far
+    above that top the object's bottom is when the gripper opens; ``xy_offset`` shifts the drop point in xy.
     """
 
     kind: str
@@ -42,6 +44,7 @@ class PlaceTarget:
     release_gap: float = 0.02
     xy_offset: tuple[float, float] = (0.0, 0.0)
     top_z: float | None = None
+    support: str | None = None
 
 
 @dataclass(frozen=True)
@@ -189,6 +192,9 @@ class PickPlaceExpert(Expert):
             xy, top = fp.center, fp.z_max
         if t.top_object is not None:
             top = object_footprint(env, t.top_object).z_max
+        if t.support is not None:
+            surface = support_top(env, t.support, t.name)
+            top = top if surface is None else surface
         if t.top_z is not None:
             top = t.top_z
         return xy + np.asarray(t.xy_offset) + np.asarray(self.p.place_offset), float(top)

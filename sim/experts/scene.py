@@ -99,6 +99,21 @@ def site_box(env: Any, site: str) -> tuple[np.ndarray, np.ndarray]:
     return data.site_xpos[sid].copy(), model.site_size[sid].copy()
 
 
+def support_top(env: Any, name: str, site: str) -> float | None:
+    """Height of the highest collision geom of object/fixture ``name`` whose world box overlaps ``site``'s in
+    xy: the surface an object placed in the site's region rests on (a stove's burner, a cabinet's top); None
+    where no geom of it lies under the site."""
+    model, _ = _model_data(env)
+    centre, half = site_box(env, site)
+    lo, hi = centre[:2] - half[:2], centre[:2] + half[:2]
+    tops = []
+    for g in _subtree_collision_geoms(model, body_id(env, name)):
+        pts = geom_corners(env, [g])
+        if np.all(pts[:, :2].min(axis=0) < hi) and np.all(pts[:, :2].max(axis=0) > lo):
+            tops.append(float(pts[:, 2].max()))
+    return max(tops, default=None)
+
+
 def body_pos(env: Any, name: str) -> np.ndarray:
     _, data = _model_data(env)
     return data.xpos[body_id(env, name)].copy()
