@@ -136,7 +136,7 @@ def test_in_an_open_drawer_then_close_places_before_closing_whatever_the_goal_or
         ("place_in_drawer", "akita_black_bowl_1", "white_cabinet_1_bottom_region"),
         ("close_drawer", "white_cabinet_1", "white_cabinet_1_bottom_region"),
     ]
-    assert p.unsupported == (Skill.CLOSE_DRAWER,)
+    assert [s.expert for s in p.steps] == ["DrawerPlaceExpert", "DrawerCloseExpert"] and p.covered
 
 
 def test_two_on_keep_goal_order_and_a_goal_true_at_init_gets_no_step():

@@ -20,7 +20,7 @@ from enum import StrEnum
 from pathlib import Path
 
 from featurestore.errors import InputError
-from sim.experts.articulated import DrawerOpenExpert, KnobTurnExpert
+from sim.experts.articulated import DrawerCloseExpert, DrawerOpenExpert, KnobTurnExpert
 from sim.experts.base import Expert
 from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.pick_place import PickPlaceExpert
@@ -339,21 +339,21 @@ class Skill(StrEnum):
     TURN_OFF = "turn_off"
 
 
-# The scripted expert that performs each skill, None where there is none yet. ``DrawerPlaceExpert`` opens the
-# drawer part way and then places (an open_drawer + place_in_drawer pair); by its code, a drawer already open
-# past its depth sends it straight to placing (not tried). None of these experts has been run in a
-# LIBERO-90/LIBERO-10 scene.
+# The scripted expert that performs each skill, None where there is none yet (``sim.experts.composite.BUILDERS``
+# builds them from a step). ``DrawerPlaceExpert`` opens the drawer part way and then places (an open_drawer +
+# place_in_drawer pair); a drawer already open past its depth sends it straight to placing. Measured rates in
+# LIBERO-90/LIBERO-10 scenes: docs/demos.md.
 SKILL_EXPERTS: dict[Skill, type[Expert] | None] = {
     Skill.PICK_PLACE: PickPlaceExpert,
     Skill.PUSH: PlatePushExpert,
     Skill.PLACE_IN_DRAWER: DrawerPlaceExpert,
     Skill.PLACE_FROM_SIDE: None,
     Skill.OPEN_DRAWER: DrawerOpenExpert,
-    Skill.CLOSE_DRAWER: None,
+    Skill.CLOSE_DRAWER: DrawerCloseExpert,
     Skill.OPEN_DOOR: None,
     Skill.CLOSE_DOOR: None,
     Skill.TURN_ON: KnobTurnExpert,
-    Skill.TURN_OFF: None,
+    Skill.TURN_OFF: KnobTurnExpert,  # turn_off=True
 }
 
 # Objects the existing experts push rather than grasp (``PlatePushExpert``: the plate's rim cannot be pinched).
