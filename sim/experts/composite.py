@@ -79,11 +79,12 @@ def stages(p: Plan) -> tuple[Stage, ...]:
 
 def _place_target(step: Step, task: BddlTask) -> PlaceTarget:
     """A region goes by its site (the support under it: its fixture's geoms, if the fixture is in the scene);
-    an object target by its top."""
+    an object target by its top. The held object's origin goes over the target: LIBERO's ``On`` and ``In``
+    test origins."""
     region = task.regions.get(step.target)
     if region is None:
-        return PlaceTarget("object", step.target, release_gap=0.015)
-    return PlaceTarget("site", step.target, release_gap=0.015, support=region.target)
+        return PlaceTarget("object", step.target, release_gap=0.015, origin=True)
+    return PlaceTarget("site", step.target, release_gap=0.015, support=region.target, origin=True)
 
 
 def _joint(step: Step) -> str:

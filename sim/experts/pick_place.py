@@ -14,7 +14,9 @@ from sim.experts.scene import (
     Footprint,
     body_pos,
     eef_pose,
+    footprint_of_points,
     object_footprint,
+    part_boxes,
     scene_objects,
     site_box,
     support_top,
@@ -26,6 +28,10 @@ EITHER_SIDE_WIDTH = 0.06  # a footprint no longer than this fits the open grippe
 FINGER_TIP_DEPTH = 0.03  # how far below the grip site the finger tips reach, with a margin
 RIM_INSET = 0.012  # rim grasps: how far inside the outer edge the fingers close, metres
 RIM_DEPTH = 0.02  # rim grasps: how far below the rim top
+TOP_PART = 0.015  # a wide object's parts reaching this close to its top may be a handle or a knob to grasp
+HANDLE_INSET = 0.015  # a long handle is grasped this far from its end nearest the object's origin, metres
+PART_WIDTH_PLAY = 0.005  # a geom under a handle no wider than it by this much is the handle's own root
+FINGER_BELOW = 0.012  # the open fingers' tips below the grip site, with a margin, metres
 
 
 @dataclass(frozen=True)
@@ -45,6 +51,7 @@ class PlaceTarget:
     xy_offset: tuple[float, float] = (0.0, 0.0)
     top_z: float | None = None
     support: str | None = None
+    origin: bool = False  # put the held object's body origin (what LIBERO's On and In test) over the target
 
 
 @dataclass(frozen=True)
@@ -148,7 +155,15 @@ class PickPlaceExpert(Expert):
     def _grasp_plan(self, env: Any) -> list[Waypoint]:
         fp = object_footprint(env, self.obj)
         others = self._others(env)
-        if 2 * fp.half_extents[1] > MAX_GRASP_WIDTH:
+        handle = top_handle(env, self.obj, fp) if 2 * fp.half_extents[1] > MAX_GRASP_WIDTH else None
+        if handle is not None:
+            # Too wide to straddle, with a narrow top part (a moka pot's knob, a pan's handle): grasp that.
+            xy, yaw, floor = handle
+            xy = xy + np.asarray(self.p.grasp_offset)
+            yaw += 0.3 * self.p.yaw_jitter
+            z = max(fp.z_max - self.p.grasp_depth, floor + FINGER_BELOW)
+            out = None
+        elif 2 * fp.half_extents[1] > MAX_GRASP_WIDTH:
             # Too wide to straddle (a bowl): pinch the rim on the side facing the robot, fingers radial.
             direction = rim_direction(env, fp)
             xy = fp.center + direction * (fp.half_extents[1] - RIM_INSET) + np.asarray(self.p.grasp_offset)
@@ -204,7 +219,9 @@ class PickPlaceExpert(Expert):
         held = object_footprint(env, self.obj)
         below = pos[2] - held.z_min  # eef height above the held object's bottom
         xy, top = self._target_xy_top(env)
-        xy = xy - (held.center - pos[:2])  # put the held object's centre, not the gripper, over the target
+        # put the held object's centre (or origin), not the gripper, over the target
+        centre = body_pos(env, self.obj)[:2] if self.target.origin else held.center
+        xy = xy - (centre - pos[:2])
         path = [f.z_max for f in self._others(env) if _near_segment(f, pos[:2], xy)]
         obstacle_top = max([top, *path])
         carry_z = max(obstacle_top + self.p.carry_margin + below, pos[2])
@@ -247,6 +264,32 @@ class PickPlaceExpert(Expert):
             return
         self.stage = "grasp"
         self.follower = WaypointFollower(self._grasp_plan(env))
+
+
+def top_handle(env: Any, obj: str, fp: Footprint) -> tuple[np.ndarray, float, float] | None:
+    """Where to grasp a wide object by a narrow part at its top: the geoms reaching within ``TOP_PART`` of its
+    top, if their footprint fits the open gripper across (a moka pot's lid knob, a frying pan's handle; a
+    bowl's top is its whole rim, so None). Returns the grasp's xy (a long part: ``HANDLE_INSET`` from its end
+    nearest the object's origin, where the load hangs least off the grasp), the yaw closing the fingers across
+    the part, and the top of the object's wider geoms under the grasp, which the finger tips must stay above."""
+    boxes = part_boxes(env, obj)
+    top = [b for b in boxes if b[:, 2].max() > fp.z_max - TOP_PART]
+    part = footprint_of_points(np.concatenate(top))
+    if 2 * part.half_extents[1] > MAX_GRASP_WIDTH - 0.02:
+        return None
+    origin = body_pos(env, obj)[:2]
+    along = float((origin - part.center) @ part.axes[0])
+    reach = max(part.half_extents[0] - HANDLE_INSET, 0.0)
+    xy = part.center + part.axes[0] * float(np.clip(along, -reach, reach))
+    width = 2 * part.half_extents[1] + PART_WIDTH_PLAY
+    floor = -np.inf
+    for b in boxes:
+        rel = (b[:, :2] - xy) @ part.axes.T  # along, across the part
+        lo, hi = rel.min(axis=0), rel.max(axis=0)
+        under = lo[0] < 0.01 and hi[0] > -0.01 and lo[1] < FINGER_REACH and hi[1] > -FINGER_REACH
+        if under and hi[1] - lo[1] > width and b[:, 2].max() < fp.z_max - TOP_PART:
+            floor = max(floor, float(b[:, 2].max()))
+    return xy, motion.yaw_for_axis(part.axes[1]), floor
 
 
 def rim_direction(env: Any, fp: Footprint) -> np.ndarray:

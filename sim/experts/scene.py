@@ -88,6 +88,12 @@ def object_footprint(env: Any, name: str) -> Footprint:
     return footprint_of_points(geom_corners(env, geoms))
 
 
+def part_boxes(env: Any, name: str) -> list[np.ndarray]:
+    """World corners [8, 3] of each collision geom of object/fixture ``name`` (its parts: a handle, a knob)."""
+    model, _ = _model_data(env)
+    return [geom_corners(env, [g]) for g in _subtree_collision_geoms(model, body_id(env, name))]
+
+
 def site_box(env: Any, site: str) -> tuple[np.ndarray, np.ndarray]:
     """World position and half sizes of a MuJoCo site (a LIBERO region)."""
     import mujoco
@@ -102,7 +108,9 @@ def site_box(env: Any, site: str) -> tuple[np.ndarray, np.ndarray]:
 def support_top(env: Any, name: str, site: str) -> float | None:
     """Height of the highest collision geom of object/fixture ``name`` whose world box overlaps ``site``'s in
     xy: the surface an object placed in the site's region rests on (a stove's burner, a cabinet's top); None
-    where no geom of it lies under the site."""
+    where no geom of it lies under the site, or where it is no body of the scene (LIBERO's table)."""
+    if name not in env.robosuite_env.obj_body_id:
+        return None
     model, _ = _model_data(env)
     centre, half = site_box(env, site)
     lo, hi = centre[:2] - half[:2], centre[:2] + half[:2]
