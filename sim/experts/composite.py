@@ -12,7 +12,7 @@ is reset from the scene as it then is.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +45,12 @@ _PREDICATE_NAMES = {cls: name for name, cls in PREDICATES.items()}
 
 @dataclass(frozen=True)
 class Stage:
-    """One expert's turn: the step it performs, and the goal predicates whose holding ends it."""
+    """One expert's turn: the step it performs, the goal predicates whose holding ends it, and for a placement
+    into a region several placements share, which of them it is (k of n: ``pick_place.slot_offset``)."""
 
     step: Step
     until: tuple[Predicate, ...]
+    slot: tuple[int, int] = (0, 1)
 
 
 def stages(p: Plan) -> tuple[Stage, ...]:
@@ -74,17 +76,30 @@ def stages(p: Plan) -> tuple[Stage, ...]:
             continue
         out.append(Stage(s, (s.goal,)))
         i += 1
+    return _with_slots(out)
+
+
+def _with_slots(stage_list: list[Stage]) -> tuple[Stage, ...]:
+    """Number the pick-and-place stages that go to one target (k of n)."""
+    targets = [st.step.target if st.step.skill == Skill.PICK_PLACE else None for st in stage_list]
+    out = []
+    for i, (st, target) in enumerate(zip(stage_list, targets, strict=True)):
+        n = targets.count(target)
+        out.append(replace(st, slot=(targets[:i].count(target), n)) if target is not None and n > 1 else st)
     return tuple(out)
 
 
-def _place_target(step: Step, task: BddlTask) -> PlaceTarget:
+def _place_target(stage: Stage, task: BddlTask) -> PlaceTarget:
     """A region goes by its site (the support under it: its fixture's geoms, if the fixture is in the scene);
     an object target by its top. The held object's origin goes over the target: LIBERO's ``On`` and ``In``
-    test origins."""
-    region = task.regions.get(step.target)
+    test origins. In a region, it goes where it clears what already stands there (``free_spot``)."""
+    target = stage.step.target
+    region = task.regions.get(target)
     if region is None:
-        return PlaceTarget("object", step.target, release_gap=0.015, origin=True)
-    return PlaceTarget("site", step.target, release_gap=0.015, support=region.target, origin=True)
+        return PlaceTarget("object", target, release_gap=0.015, origin=True)
+    return PlaceTarget(
+        "site", target, release_gap=0.015, support=region.target, origin=True, spread=True, slot=stage.slot
+    )
 
 
 def _joint(step: Step) -> str:
@@ -93,19 +108,20 @@ def _joint(step: Step) -> str:
     return step.joint
 
 
-def _drawer_place(step: Step, task: BddlTask, seed: int) -> Expert:
+def _drawer_place(stage: Stage, task: BddlTask, seed: int) -> Expert:
+    step = stage.step
     fixture = task.regions[step.target].target
     return DrawerPlaceExpert(fixture, _joint(step), step.obj, step.target, seed)
 
 
-#: The expert for each skill, from the step, the task file and a seed; a skill not here has no expert yet.
-BUILDERS: dict[Skill, Callable[[Step, BddlTask, int], Expert]] = {
-    Skill.PICK_PLACE: lambda s, t, seed: PickPlaceExpert(s.obj, _place_target(s, t), seed),
+#: The expert for each skill, from the stage, the task file and a seed; a skill not here has no expert yet.
+BUILDERS: dict[Skill, Callable[[Stage, BddlTask, int], Expert]] = {
+    Skill.PICK_PLACE: lambda st, t, seed: PickPlaceExpert(st.step.obj, _place_target(st, t), seed),
     Skill.PLACE_IN_DRAWER: _drawer_place,
-    Skill.OPEN_DRAWER: lambda s, t, seed: DrawerOpenExpert(s.obj, _joint(s), seed),
-    Skill.CLOSE_DRAWER: lambda s, t, seed: DrawerCloseExpert(s.obj, _joint(s), seed),
-    Skill.TURN_ON: lambda s, t, seed: KnobTurnExpert(s.obj, _joint(s), seed),
-    Skill.TURN_OFF: lambda s, t, seed: KnobTurnExpert(s.obj, _joint(s), seed, turn_off=True),
+    Skill.OPEN_DRAWER: lambda st, t, seed: DrawerOpenExpert(st.step.obj, _joint(st.step), seed),
+    Skill.CLOSE_DRAWER: lambda st, t, seed: DrawerCloseExpert(st.step.obj, _joint(st.step), seed),
+    Skill.TURN_ON: lambda st, t, seed: KnobTurnExpert(st.step.obj, _joint(st.step), seed),
+    Skill.TURN_OFF: lambda st, t, seed: KnobTurnExpert(st.step.obj, _joint(st.step), seed, turn_off=True),
 }
 
 
@@ -153,7 +169,7 @@ class GoalExpert(Expert):
         self.stages = stage_list
         seeds = [int(v) for v in self.rng.integers(2**31, size=len(stage_list))]
         self.experts = [
-            BUILDERS[st.step.skill](st.step, task, sd) for st, sd in zip(stage_list, seeds, strict=True)
+            BUILDERS[st.step.skill](st, task, sd) for st, sd in zip(stage_list, seeds, strict=True)
         ]
 
     @classmethod

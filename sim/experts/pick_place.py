@@ -31,6 +31,7 @@ RIM_DEPTH = 0.02  # rim grasps: how far below the rim top
 TOP_PART = 0.015  # a wide object's parts reaching this close to its top may be a handle or a knob to grasp
 HANDLE_INSET = 0.015  # a long handle is grasped this far from its end nearest the object's origin, metres
 PART_WIDTH_PLAY = 0.005  # a geom under a handle no wider than it by this much is the handle's own root
+SPREAD_GAP = 0.01  # a spread drop clears the objects already in the region by this much, metres
 FINGER_BELOW = 0.012  # the open fingers' tips below the grip site, with a margin, metres
 
 
@@ -52,6 +53,8 @@ class PlaceTarget:
     top_z: float | None = None
     support: str | None = None
     origin: bool = False  # put the held object's body origin (what LIBERO's On and In test) over the target
+    spread: bool = False  # a site target: drop where the held object clears the objects already in the region
+    slot: tuple[int, int] = (0, 1)  # a site target: this is object k of n going into it (``slot_offset``)
 
 
 @dataclass(frozen=True)
@@ -200,7 +203,7 @@ class PickPlaceExpert(Expert):
         t = self.target
         if t.kind == "site":
             centre, half = site_box(env, t.name)
-            xy = centre[:2]
+            xy = centre[:2] + slot_offset(half, *t.slot)
             top = centre[2] + half[2]
         else:
             fp = object_footprint(env, t.name)
@@ -221,6 +224,9 @@ class PickPlaceExpert(Expert):
         xy, top = self._target_xy_top(env)
         # put the held object's centre (or origin), not the gripper, over the target
         centre = body_pos(env, self.obj)[:2] if self.target.origin else held.center
+        if self.target.spread and self.target.kind == "site":
+            others = [object_footprint(env, n) for n in env.robosuite_env.objects_dict if n != self.obj]
+            xy = free_spot(*site_box(env, self.target.name), held, held.center - centre, others, xy)
         xy = xy - (centre - pos[:2])
         path = [f.z_max for f in self._others(env) if _near_segment(f, pos[:2], xy)]
         obstacle_top = max([top, *path])
@@ -290,6 +296,54 @@ def top_handle(env: Any, obj: str, fp: Footprint) -> tuple[np.ndarray, float, fl
         if under and hi[1] - lo[1] > width and b[:, 2].max() < fp.z_max - TOP_PART:
             floor = max(floor, float(b[:, 2].max()))
     return xy, motion.yaw_for_axis(part.axes[1]), floor
+
+
+def slot_offset(site_half: np.ndarray, k: int, n: int) -> np.ndarray:
+    """Where object k of n put in one region aims, from the region's centre: spread along the box's longer
+    horizontal side over 60% of its half length each way (two moka pots on one burner: the first goes to one
+    side, leaving the other side free for the second)."""
+    if n < 2:
+        return np.zeros(2)
+    axis = 0 if site_half[0] >= site_half[1] else 1
+    offset = np.zeros(2)
+    offset[axis] = (2 * k / (n - 1) - 1) * 0.6 * site_half[axis]
+    return offset
+
+
+def footprint_gap(a: Footprint, b: Footprint) -> float:
+    """Separation of two footprints' rectangles along the best of their four edge normals (negative: they
+    overlap)."""
+    d = b.center - a.center
+    gaps = []
+    for n in (*a.axes, *b.axes):
+        reach = sum(float(np.abs(f.axes @ n) @ f.half_extents) for f in (a, b))
+        gaps.append(abs(float(d @ n)) - reach)
+    return max(gaps)
+
+
+def free_spot(
+    site_centre: np.ndarray,
+    site_half: np.ndarray,
+    held: Footprint,
+    centre_offset: np.ndarray,
+    others: list[Footprint],
+    wanted: np.ndarray,
+) -> np.ndarray:
+    """The drop point in the site's xy box nearest ``wanted`` where the held object (its footprint's centre
+    ``centre_offset`` from the point dropped) clears every one of ``others`` by ``SPREAD_GAP``; ``wanted`` if
+    none does (a second moka pot beside the first on a stove's burner, not on top of it)."""
+    lo, hi = site_centre[:2] - site_half[:2], site_centre[:2] + site_half[:2]
+    xs, ys = (np.arange(lo[k] + 0.005, hi[k] - 0.004, 0.01) for k in (0, 1))
+    best, best_d = wanted, np.inf
+    for x in xs:
+        for y in ys:
+            p = np.array([x, y])
+            moved = Footprint(p + centre_offset, held.axes, held.half_extents, held.z_min, held.z_max)
+            if all(footprint_gap(moved, o) >= SPREAD_GAP for o in others):
+                d = float(np.linalg.norm(p - wanted))
+                if d < best_d:
+                    best, best_d = p, d
+    return best
 
 
 def rim_direction(env: Any, fp: Footprint) -> np.ndarray:
