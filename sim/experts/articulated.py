@@ -175,8 +175,6 @@ class DrawerOpenExpert(GraspThenMove):
     is grasped again (``max_retries``).
     """
 
-    push_sign = 1.0  # +1 pulls the handle along the opening direction, -1 pushes it back
-
     def __init__(
         self,
         fixture: str,
@@ -208,10 +206,6 @@ class DrawerOpenExpert(GraspThenMove):
 
     def is_open(self, env: Any) -> bool:
         return self.sign * (joint_state(env, self.joint).qpos - self.target_q) >= 0
-
-    def _arrived(self, env: Any) -> bool:
-        """Whether the drawer is where this expert takes it."""
-        return self.is_open(env)
 
     # -- geometry -----------------------------------------------------------------------------------------
     def pull_dir(self, env: Any) -> np.ndarray:
@@ -261,7 +255,7 @@ class DrawerOpenExpert(GraspThenMove):
         self.offset = eef_pose(env)[0] - self._handle(env).center  # hand relative to the handle at grasp
 
     def _motion_action(self, env: Any) -> np.ndarray:
-        if self._arrived(env):  # LIBERO's predicate normally ended the episode before: hold
+        if self.is_open(env):  # LIBERO's predicate normally ended the episode before: hold
             pos, quat = eef_pose(env)
             return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
         self.pull_steps += 1
@@ -274,35 +268,133 @@ class DrawerOpenExpert(GraspThenMove):
             if self.failed:
                 return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
             return self.follower.step(env)
-        target = held_at + self.push_sign * u * self.p.pull_lead
+        target = held_at + u * self.p.pull_lead
         return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
 
 
-class DrawerCloseExpert(DrawerOpenExpert):
-    """Grasp a drawer's handle as ``DrawerOpenExpert`` does and push it along its slide joint until
-    ``close_margin`` past LIBERO's "closed" threshold (``default_close_ranges``: a cabinet's drawer counts as
-    closed only past ``qpos`` 0, its fully shut end, within the joint's 1 cm of play beyond it)."""
+@dataclass(frozen=True)
+class DrawerPushParams:
+    speed: float
+    hover: float  # above the handle while coming down in front of it, metres
+    standoff: float  # in front of the handle's face while coming down, metres
+    shift: float  # along the handle bar, metres
+    lead: float  # how far past the hand the push servo aims, metres
 
-    push_sign = -1.0
+    @staticmethod
+    def sample(rng: np.random.Generator) -> DrawerPushParams:
+        return DrawerPushParams(
+            speed=float(rng.uniform(0.6, 0.9)),
+            hover=float(rng.uniform(0.05, 0.08)),
+            standoff=float(rng.uniform(0.025, 0.04)),
+            shift=float(rng.uniform(-0.015, 0.015)),
+            lead=float(rng.uniform(0.025, 0.035)),
+        )
+
+
+CLOSED_TIP = 0.009  # the closed finger tips ahead of the grip site along the way the hand points, metres
+FINGER_HALF = 0.012  # the closed fingers' half thickness along the push, with a margin, metres
+TILT = 0.5  # the pushing hand leans this far (rad) from pointing down towards the push: the forearm stays high
+
+
+class DrawerCloseExpert(GraspThenMove):
+    """Push a drawer shut: the closed gripper, pointing down, comes down in front of the handle (the drawer
+    body's box standing out furthest along the opening direction) with the finger tips at the handle's height,
+    and pushes it along the slide joint until ``close_margin`` past LIBERO's "closed" threshold
+    (``default_close_ranges``: a cabinet's drawer counts as closed only past ``qpos`` 0, its shut end, within the
+    joint's 1 cm of play beyond it). Pointing down, the hand stays above a low bottom drawer's handle, which a
+    horizontal hand cannot reach down to; and it ends as the next pick from above starts. A hand that lost the
+    handle (above it, or the drawer not moving) goes back and comes down again (``max_retries``)."""
 
     def __init__(
         self, fixture: str, joint: str, seed: int, close_margin: float = 0.003, max_retries: int = 2
-    ):
-        super().__init__(fixture, joint, seed, max_retries=max_retries)
+    ) -> None:
+        super().__init__(seed)
+        self.fixture = fixture
+        self.joint = joint
         self.close_margin = close_margin
+        self.max_retries = max_retries
+        self.p = DrawerPushParams.sample(self.rng)
+        self.geometry = DrawerOpenExpert(fixture, joint, seed)  # the handle and the opening direction
 
     @property
     def params(self) -> dict[str, Any]:
-        return {**super().params, "expert": "drawer_close"}
+        return {"expert": "drawer_close", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
 
     def reset(self, env: Any) -> None:
-        super().reset(env)
-        closed = articulation_ranges(env, self.fixture)["default_close_ranges"]
-        threshold = max(closed) if self.sign > 0 else min(closed)
-        self.closed_q = threshold - self.sign * self.close_margin
+        self.failed = False
+        self.retries = 0
+        ranges = articulation_ranges(env, self.fixture)
+        self.geometry.reset(env)
+        sign = self.geometry.sign  # qpos direction that opens
+        closed = ranges["default_close_ranges"]
+        threshold = max(closed) if sign > 0 else min(closed)
+        self.closed_q = threshold - sign * self.close_margin
+        self._plan_grasp(env)
 
-    def _arrived(self, env: Any) -> bool:
-        return self.sign * (joint_state(env, self.joint).qpos - self.closed_q) <= 0
+    def is_closed(self, env: Any) -> bool:
+        return self.geometry.sign * (joint_state(env, self.joint).qpos - self.closed_q) <= 0
+
+    def _pointing(self, push: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hand orientation and the unit direction it points in: down, tilted ``TILT`` towards the push, the
+        fingers closing along the bar."""
+        axis = np.cross(push, [0.0, 0.0, 1.0])
+        axis /= np.linalg.norm(axis)
+        tilt = np.array([*(axis * math.sin(TILT / 2)), math.cos(TILT / 2)])
+        quat = motion.quat_mul(tilt, motion.down_quat(motion.yaw_for_axis(axis[:2])))
+        return quat, np.array([*(push[:2] * math.sin(TILT)), -math.cos(TILT)])
+
+    def _contact(self, env: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Grip-site point with the closed finger tips on the handle's front face at the bar's height, and the
+        unit push direction."""
+        u = self.geometry.pull_dir(env)
+        h = self.geometry._handle(env)
+        along = np.array([-u[1], u[0], 0.0])
+        face = h.center + u * (float(np.abs(u) @ h.world_half) + FINGER_HALF) + along * self.p.shift
+        _, pointing = self._pointing(-u)
+        return face - pointing * CLOSED_TIP, -u
+
+    def _plan_grasp(self, env: Any) -> None:
+        self.stage = "grasp"
+        contact, push = self._contact(env)
+        quat, _ = self._pointing(push)
+        front = contact - push * self.p.standoff
+        above = front + np.array([0.0, 0.0, self.p.hover])
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        grip = motion.GRIP_CLOSE
+        plan = []
+        if pos[2] < above[2] - 0.02:
+            plan.append(Waypoint("rise", np.array([*pos[:2], above[2]]), quat, grip, s, tol=0.03, timeout=40))
+        plan += [
+            Waypoint("above", above, quat, grip, s, tol=0.015, rot_tol=0.1, timeout=100),
+            Waypoint("down", front, quat, grip, 0.5 * s, tol=0.008, rot_tol=0.1, timeout=50),
+        ]
+        self.quat = quat
+        self.follower = WaypointFollower(plan)
+
+    def _start_motion(self, env: Any) -> None:
+        self.stage = "push"
+        self.push_steps = 0
+        self.best_q = joint_state(env, self.joint).qpos
+        self.still = 0
+
+    def _motion_action(self, env: Any) -> np.ndarray:
+        pos, quat = eef_pose(env)
+        if self.is_closed(env):  # LIBERO's predicate normally ended the episode before: hold
+            return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
+        contact, push = self._contact(env)
+        q = joint_state(env, self.joint).qpos
+        moved = self.geometry.sign * (self.best_q - q) > 0.002
+        self.best_q = q if moved else self.best_q
+        self.still = 0 if moved else self.still + 1
+        self.push_steps += 1
+        if self.still > 25 or self.push_steps > 150 or pos[2] > contact[2] + 0.03:
+            self._retry(env)
+            if self.failed:
+                return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
+            return self.follower.step(env)
+        target = np.array([*(pos[:2] + push[:2] * self.p.lead), contact[2]])
+        return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
 
 
 # -- knob ----------------------------------------------------------------------------------------------------
