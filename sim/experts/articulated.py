@@ -329,6 +329,7 @@ class DrawerCloseExpert(GraspThenMove):
         closed = ranges["default_close_ranges"]
         threshold = max(closed) if sign > 0 else min(closed)
         self.closed_q = threshold - sign * self.close_margin
+        self.wrist_yaw = _yaw_of(eef_pose(env)[1])
         self._plan_grasp(env)
 
     def is_closed(self, env: Any) -> bool:
@@ -336,11 +337,14 @@ class DrawerCloseExpert(GraspThenMove):
 
     def _pointing(self, push: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hand orientation and the unit direction it points in: down, tilted ``TILT`` towards the push, the
-        fingers closing along the bar."""
+        fingers closing along the bar, the wrist turned the short way from ``wrist_yaw`` (the gripper is
+        symmetric: after another skill the wrist may sit half a turn from LIBERO's reset, near its limit)."""
         axis = np.cross(push, [0.0, 0.0, 1.0])
         axis /= np.linalg.norm(axis)
         tilt = np.array([*(axis * math.sin(TILT / 2)), math.cos(TILT / 2)])
-        quat = motion.quat_mul(tilt, motion.down_quat(motion.yaw_for_axis(axis[:2])))
+        yaw = motion.yaw_for_axis(axis[:2])
+        yaw = min((yaw, yaw + math.pi, yaw - math.pi), key=lambda y: abs(_wrap(y - self.wrist_yaw)))
+        quat = motion.quat_mul(tilt, motion.down_quat(yaw))
         return quat, np.array([*(push[:2] * math.sin(TILT)), -math.cos(TILT)])
 
     def _contact(self, env: Any) -> tuple[np.ndarray, np.ndarray]:
