@@ -109,6 +109,7 @@ class DrawerPlaceExpert(Expert):
     def reset(self, env: Any) -> None:
         self.failed = False
         self.stage = "drawer"
+        self.pulled = False  # whether the drawer expert has acted (holds the handle)
         self.drawer.reset(env)
         self.place.pull = self.drawer.pull_dir(env)
 
@@ -146,11 +147,14 @@ class DrawerPlaceExpert(Expert):
     def act(self, env: Any) -> np.ndarray:
         if self.stage == "drawer" and self._opened(env):
             self.stage = "let_go"
-            self.follower = WaypointFollower(self._let_go_plan(env))
+            # a drawer open before this expert came (LIBERO-90's drawer tasks start so): no handle to let go
+            plan = self._let_go_plan(env) if self.pulled else []
+            self.follower = WaypointFollower(plan)
         if self.stage == "let_go" and self.follower.done:
             self.stage = "place"
             self.place.reset(env)
         if self.stage == "drawer":
+            self.pulled = True
             action = self.drawer.act(env)
             self.failed = self.drawer.failed
         elif self.stage == "let_go":
