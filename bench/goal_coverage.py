@@ -98,12 +98,10 @@ def render() -> list[str]:
         + ", ".join(f"`{s}` ({n})" for s, n in missing.most_common())
         + ".",
         "",
-        '"Covered" is by skill: the expert class exists and does that kind of step in LIBERO-OBJECT / LIBERO-GOAL. '
-        "None of them has been run in these kitchen scenes, on their objects (moka pots, frying pan, mugs, ketchup) "
-        "or fixtures (white cabinet, two-layer shelf); `place_in_drawer` is `DrawerPlaceExpert`, which opens the "
-        'drawer part way itself (about 11 cm, short of LIBERO\'s 14 cm "open") and then places, and has not been tried '
-        "with a drawer already open at init; where the goal also asks `Open` of that drawer (libero_90 8), the "
-        "drawer must end past LIBERO's threshold, which `DrawerOpenExpert` reaches and `DrawerPlaceExpert` does not.",
+        '"Covered" is by skill: an expert class exists for every step. Whether it succeeds in these kitchen '
+        "scenes is measured, not implied: `sim.experts.composite.GoalExpert` runs the plan (an opening that only "
+        "lets a placement into a drawer is done by `DrawerPlaceExpert` with it; a goal's own `Open` of that drawer "
+        "comes after the placement), and its per-task success rates are in [demos.md](demos.md).",
         "",
         "Skills and their experts: "
         + ", ".join(f"`{s.value}` {cls.__name__ if cls else '(none)'}" for s, cls in SKILL_EXPERTS.items())

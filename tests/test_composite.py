@@ -258,3 +258,63 @@ def test_goal_predicate_types_map_to_libero_names():
     from sim.experts.composite import _PREDICATE_NAMES
 
     assert _PREDICATE_NAMES[On] == "on" and _PREDICATE_NAMES[TurnOff] == "turnoff"
+
+
+# -- where placements into a shared region go ---------------------------------------------------------------
+
+
+def test_placements_into_one_region_are_numbered():
+    _, st = _stages_of("libero_10", "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove")
+    assert [s.slot for s in st] == [(0, 2), (1, 2)]
+    _, single = _stages_of("libero_10", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it")
+    assert [s.slot for s in single] == [(0, 1), (0, 1)]
+
+
+def test_slots_spread_along_the_regions_longer_side():
+    from sim.experts.pick_place import slot_offset
+
+    half = np.array([0.075, 0.05, 0.002])
+    assert np.allclose(slot_offset(half, 0, 1), 0)
+    assert np.allclose(slot_offset(half, 0, 2), [-0.045, 0]) and np.allclose(
+        slot_offset(half, 1, 2), [0.045, 0]
+    )
+    assert np.allclose(slot_offset(np.array([0.02, 0.1, 0.0]), 1, 2), [0, 0.06])
+
+
+def _box(center, half, yaw=0.0):
+    from sim.experts.scene import Footprint
+
+    c, s = np.cos(yaw), np.sin(yaw)
+    return Footprint(
+        np.asarray(center, float), np.array([[c, s], [-s, c]]), np.asarray(half, float), 0.0, 0.1
+    )
+
+
+def test_footprint_gap_is_the_separation_of_the_rectangles():
+    from sim.experts.pick_place import footprint_gap
+
+    a = _box([0, 0], [0.05, 0.03])
+    assert footprint_gap(a, _box([0.15, 0], [0.05, 0.03])) == pytest.approx(0.05)
+    assert footprint_gap(a, _box([0, 0.1], [0.05, 0.03])) == pytest.approx(0.04)
+    assert footprint_gap(a, _box([0.06, 0.0], [0.05, 0.03])) < 0  # overlapping
+    # a rectangle turned 45 degrees: its corner reaches 0.05 * sqrt(2) along x
+    assert footprint_gap(a, _box([0.2, 0], [0.05, 0.05], np.pi / 4)) == pytest.approx(
+        0.15 - 0.05 * np.sqrt(2)
+    )
+
+
+def test_free_spot_keeps_the_wanted_point_when_clear_and_moves_beside_what_is_there():
+    from sim.experts.pick_place import SPREAD_GAP, footprint_gap, free_spot
+
+    held = _box([0, 0], [0.04, 0.03])
+    centre, half = np.array([0.0, 0.0, 0.9]), np.array([0.075, 0.075, 0.002])
+    wanted = np.array([0.01, 0.0])
+    spot = free_spot(centre, half, held, np.zeros(2), [], wanted)
+    assert np.allclose(spot, wanted)
+    first = _box([-0.045, 0.0], [0.04, 0.03])
+    spot = free_spot(centre, half, held, np.zeros(2), [first], wanted)
+    moved = _box(spot, [0.04, 0.03])
+    assert footprint_gap(moved, first) >= SPREAD_GAP and np.all(np.abs(spot - centre[:2]) <= half[:2])
+    # nothing fits: the wanted point
+    crowded = [_box([0, 0], [0.2, 0.2])]
+    assert np.allclose(free_spot(centre, half, held, np.zeros(2), crowded, wanted), wanted)

@@ -1,7 +1,8 @@
 """Scripted experts for LIBERO tasks, driven by privileged simulator state.
 
 ``make_expert(task, seed)`` returns an :class:`Expert` for a supported task (``supported_tasks(suite)``)
-and raises :class:`UnsupportedTaskError` for the others. Usage::
+and raises :class:`UnsupportedTaskError` for the others: LIBERO-OBJECT and LIBERO-GOAL by per-task tables,
+LIBERO-50's kitchen tasks planned from their BDDL goals (``composite.GoalExpert``). Usage::
 
     env = sim.envs.make_env(suite, task)
     expert = make_expert(env.task, seed)
@@ -16,6 +17,7 @@ from typing import Any
 
 from sim.experts.articulated import DrawerOpenExpert, KnobTurnExpert
 from sim.experts.base import Expert, UnsupportedTaskError
+from sim.experts.composite import GoalExpert
 from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.pick_place import PickPlaceExpert, PlaceTarget
 from sim.experts.push import PlatePushExpert
@@ -96,8 +98,14 @@ _REGISTRY: dict[tuple[str, str], Callable[[int], Expert]] = {
 }
 
 
+# LIBERO-50's kitchen tasks (LIBERO-90 and LIBERO-10 files): each expert is planned from the task's own BDDL goal
+# (``composite.GoalExpert``). Listed are those whose expert succeeded in >= 80% of 20 attempts (docs/demos.md).
+_PLANNED: frozenset[tuple[str, str]] = frozenset()
+
+
 def is_supported(task: Any) -> bool:
-    return (task.problem_folder, task.name) in _REGISTRY
+    key = (task.problem_folder, task.name)
+    return key in _REGISTRY or key in _PLANNED
 
 
 def supported_tasks(suite: str) -> list[int]:
@@ -109,7 +117,10 @@ def supported_tasks(suite: str) -> list[int]:
 
 def make_expert(task: Any, seed: int) -> Expert:
     """The scripted expert of ``task`` (an ``sim.envs.TaskSpec``), its perturbations drawn from ``seed``."""
-    factory = _REGISTRY.get((task.problem_folder, task.name))
+    key = (task.problem_folder, task.name)
+    if key in _PLANNED:
+        return GoalExpert.from_bddl(task.bddl_file, seed)
+    factory = _REGISTRY.get(key)
     if factory is None:
         raise UnsupportedTaskError(
             f"no reliable scripted expert for {task.problem_folder} task {task.name!r}; "

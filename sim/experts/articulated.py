@@ -293,7 +293,7 @@ class DrawerPushParams:
 
 CLOSED_TIP = 0.009  # the closed finger tips ahead of the grip site along the way the hand points, metres
 FINGER_HALF = 0.012  # the closed fingers' half thickness along the push, with a margin, metres
-TILT = 0.5  # the pushing hand leans this far (rad) from pointing down towards the push: the forearm stays high
+TILT = 0.5  # rad the pushing hand leans from pointing down towards the push: the forearm stays high
 
 
 class DrawerCloseExpert(GraspThenMove):
