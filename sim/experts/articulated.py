@@ -22,6 +22,7 @@ from sim.experts import motion
 from sim.experts.base import Expert, Waypoint, WaypointFollower
 from sim.experts.scene import eef_pose
 
+WRIST_REACH = 2.5  # rad of gripper yaw either way from LIBERO's reset the wrist turns to, with a margin
 PAD_BACK = 0.004  # finger pads' centres behind the grip site, towards the hand, metres
 
 # -- privileged joint / geometry queries ---------------------------------------------------------------------
@@ -401,6 +402,116 @@ class DrawerCloseExpert(GraspThenMove):
         return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
 
 
+# -- door ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DoorPushParams:
+    speed: float
+    hover: float  # above the door's top while coming down beside it, metres
+    radius: float  # where along the door (fraction of its width from the hinge) the fingers push
+    depth: float  # the finger tips below the door's top edge, metres
+    lead: float  # radians the push servo aims ahead of the door's angle
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> DoorPushParams:
+        return DoorPushParams(
+            speed=float(rng.uniform(0.6, 0.9)),
+            hover=float(rng.uniform(0.04, 0.07)),
+            radius=float(rng.uniform(0.6, 0.72)),
+            depth=float(rng.uniform(0.02, 0.03)),
+            lead=float(rng.uniform(0.12, 0.18)),
+        )
+
+
+class DoorCloseExpert(GraspThenMove):
+    """Push a hinged door shut (the microwave's): the closed gripper, pointing down, comes down beside the door's
+    outer face near its top edge, ``radius`` of the way from the hinge to the free edge (short of the handle,
+    which stands out from the outer face there), and pushes it round the hinge, aiming ``lead`` ahead of the
+    door's measured angle, until ``close_margin`` past LIBERO's "closed" threshold (``default_close_ranges``).
+    The door is its hinge body's largest collision box; the outer face is the one the closing motion pushes
+    on. A hand that loses the door (off the pushed point by 4 cm) comes down again (``max_retries``)."""
+
+    def __init__(
+        self, fixture: str, joint: str, seed: int, close_margin: float = 0.0025, max_retries: int = 2
+    ) -> None:
+        super().__init__(seed)
+        self.fixture = fixture
+        self.joint = joint
+        self.close_margin = close_margin
+        self.max_retries = max_retries
+        self.p = DoorPushParams.sample(self.rng)
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {"expert": "door_close", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+
+    def reset(self, env: Any) -> None:
+        self.failed = False
+        self.retries = 0
+        closed = articulation_ranges(env, self.fixture)["default_close_ranges"]
+        q = joint_state(env, self.joint).qpos
+        self.sign = 1.0 if np.mean(closed) > q else -1.0  # qpos direction that closes
+        threshold = min(closed) if self.sign > 0 else max(closed)
+        self.closed_q = threshold + self.sign * self.close_margin
+        self._plan_grasp(env)
+
+    def is_closed(self, env: Any) -> bool:
+        return self.sign * (joint_state(env, self.joint).qpos - self.closed_q) >= 0
+
+    def _door(self, env: Any, lead: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """The grip-site point pushing the door (turned ``lead`` rad further shut) and the unit push direction."""
+        js = joint_state(env, self.joint)
+        panel = max(body_boxes(env, js.body), key=lambda b: float(np.prod(b.half)))
+        radial = panel.center[:2] - js.anchor[:2]
+        width = 2 * float(np.linalg.norm(radial))
+        spin = self.sign * (1.0 if js.axis[2] >= 0 else -1.0)  # world yaw of a closing turn
+        c, s = math.cos(spin * lead), math.sin(spin * lead)
+        radial = np.array([c * radial[0] - s * radial[1], s * radial[0] + c * radial[1]])
+        a = radial / (np.linalg.norm(radial) + 1e-12)
+        t = spin * np.array([-a[1], a[0]])  # where the door's points move as it closes
+        thick = float(np.abs(panel.rot.T @ np.array([*t, 0.0])) @ panel.half)  # half, along the push
+        xy = js.anchor[:2] + a * width * self.p.radius - t * (thick + FINGER_HALF)
+        top = float(panel.center[2] + panel.world_half[2])
+        return np.array([*xy, top - self.p.depth + CLOSED_TIP]), np.array([*t, 0.0])
+
+    def _plan_grasp(self, env: Any) -> None:
+        self.stage = "grasp"
+        contact, push = self._door(env)
+        quat = motion.down_quat(motion.yaw_for_axis(push[:2]))  # kept while the door turns
+        above = contact + np.array([0.0, 0.0, self.p.depth + self.p.hover])
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        grip = motion.GRIP_CLOSE
+        plan = []
+        if pos[2] < above[2] - 0.02:
+            plan.append(Waypoint("rise", np.array([*pos[:2], above[2]]), quat, grip, s, tol=0.03, timeout=40))
+        plan += [
+            Waypoint("above", above, quat, grip, s, tol=0.015, timeout=100),
+            Waypoint("down", contact, quat, grip, 0.5 * s, tol=0.01, timeout=50),
+        ]
+        self.quat = quat
+        self.follower = WaypointFollower(plan)
+
+    def _start_motion(self, env: Any) -> None:
+        self.stage = "push"
+        self.push_steps = 0
+
+    def _motion_action(self, env: Any) -> np.ndarray:
+        pos, quat = eef_pose(env)
+        if self.is_closed(env):  # LIBERO's predicate normally ended the episode before: hold
+            return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
+        self.push_steps += 1
+        contact, _ = self._door(env)
+        if np.linalg.norm(pos[:2] - contact[:2]) > 0.04 or self.push_steps > 200:
+            self._retry(env)
+            if self.failed:
+                return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
+            return self.follower.step(env)
+        target, _ = self._door(env, self.p.lead)
+        return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
+
+
 # -- knob ----------------------------------------------------------------------------------------------------
 
 
@@ -476,6 +587,11 @@ class KnobTurnExpert(GraspThenMove):
         xy = fin.center[:2] + axis * (float(rel @ axis) + self.p.grasp_shift)
         top = float(fin.center[2] + fin.world_half[2])
         yaw = motion.yaw_for_axis(np.array([-axis[1], axis[0]]))  # fingers close across the fin
+        # the gripper is symmetric: a long twist (a stove turned off from 1.9 rad) starts half a turn round
+        # where it would otherwise end past the wrist's range
+        turn = (1.0 if js.axis[2] >= 0 else -1.0) * (self.target_q - js.qpos)
+        if abs(yaw + turn) > WRIST_REACH:
+            yaw = min((yaw, yaw + math.pi, yaw - math.pi), key=lambda y: max(abs(y), abs(y + turn)))
         quat = motion.down_quat(yaw)
         grasp = np.array([*xy, top - self.p.grasp_depth])
         hover = np.array([*xy, top + self.p.hover])
@@ -496,6 +612,8 @@ class KnobTurnExpert(GraspThenMove):
         self.stage = "twist"
         self.twist_steps = 0
         js = joint_state(env, self.joint)
+        # steps before a twist counts as stuck: 100, and 50 more per radian still to turn
+        self.twist_limit = 100 + 50 * abs(self.target_q - js.qpos)
         self.q0 = js.qpos
         self.spin = 1.0 if js.axis[2] >= 0 else -1.0  # world yaw per unit of qpos
         self.grip_rel = eef_pose(env)[0] - js.anchor  # hand relative to the hinge at grasp
@@ -507,7 +625,7 @@ class KnobTurnExpert(GraspThenMove):
         wrist = _yaw_of(quat) - self.yaw0
         self.twist_steps += 1
         lost = abs(_wrap(wrist - turned)) > 0.45 or not _gripper_closed_on_something(env)
-        if (lost or self.twist_steps > 100) and self.sign * (js.qpos - self.target_q) < 0:
+        if (lost or self.twist_steps > self.twist_limit) and self.sign * (js.qpos - self.target_q) < 0:
             self._retry(env)
             if self.failed:
                 return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
