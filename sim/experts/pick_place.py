@@ -41,7 +41,7 @@ class PlaceTarget:
 
     ``top_object`` names the object whose highest point the held object must clear on the way down
     (e.g. the basket for ``basket_1_contain_region``); ``support`` names the fixture a site belongs to, whose
-    geoms under the site give the top (``scene.support_top``: a stove's burner); ``release_gap`` is how far
+    surface under the drop point gives the top (``scene.support_top``: a stove's burner); ``release_gap`` is how far
     above that top the object's bottom is when the gripper opens; ``xy_offset`` shifts the drop point in xy.
     """
 
@@ -211,11 +211,14 @@ class PickPlaceExpert(Expert):
         if t.top_object is not None:
             top = object_footprint(env, t.top_object).z_max
         if t.support is not None:
-            surface = support_top(env, t.support, t.name)
+            surface = support_top(env, t.support, xy)
             top = top if surface is None else surface
         if t.top_z is not None:
             top = t.top_z
-        return xy + np.asarray(t.xy_offset) + np.asarray(self.p.place_offset), float(top)
+        jitter = np.asarray(self.p.place_offset)
+        if t.kind == "site" and t.origin:  # the origin must land in the region: a wine rack's slot is 2.4 cm
+            jitter = np.clip(jitter, -0.4 * half[:2], 0.4 * half[:2])
+        return xy + np.asarray(t.xy_offset) + jitter, float(top)
 
     def _place_plan(self, env: Any) -> list[Waypoint]:
         pos, quat = eef_pose(env)

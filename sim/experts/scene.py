@@ -105,21 +105,30 @@ def site_box(env: Any, site: str) -> tuple[np.ndarray, np.ndarray]:
     return data.site_xpos[sid].copy(), model.site_size[sid].copy()
 
 
-def support_top(env: Any, name: str, site: str) -> float | None:
-    """Height of the highest collision geom of object/fixture ``name`` whose world box overlaps ``site``'s in
-    xy: the surface an object placed in the site's region rests on (a stove's burner, a cabinet's top); None
-    where no geom of it lies under the site, or where it is no body of the scene (LIBERO's table)."""
+def support_top(env: Any, name: str, xy: np.ndarray) -> float | None:
+    """Height of object/fixture ``name``'s collision surface straight under the point ``xy``: what an object
+    dropped there lands on (a stove's burner, a cabinet's top, the bar of a wine rack's slot, not its taller
+    sloped back). A downward ray, past geoms of other bodies; None where it meets none of ``name``'s, or where
+    ``name`` is no body of the scene (LIBERO's table)."""
+    import mujoco
+
     if name not in env.robosuite_env.obj_body_id:
         return None
-    model, _ = _model_data(env)
-    centre, half = site_box(env, site)
-    lo, hi = centre[:2] - half[:2], centre[:2] + half[:2]
-    tops = []
-    for g in _subtree_collision_geoms(model, body_id(env, name)):
-        pts = geom_corners(env, [g])
-        if np.all(pts[:, :2].min(axis=0) < hi) and np.all(pts[:, :2].max(axis=0) > lo):
-            tops.append(float(pts[:, 2].max()))
-    return max(tops, default=None)
+    model, data = _model_data(env)
+    own = set(_subtree_collision_geoms(model, body_id(env, name)))
+    start = np.array([xy[0], xy[1], object_footprint(env, name).z_max + 0.05])
+    down = np.array([0.0, 0.0, -1.0])
+    geom = np.zeros(1, dtype=np.int32)
+    collision_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # LIBERO's collision geoms: group 0
+    for _ in range(8):  # each pass skips one geom of another body
+        dist = mujoco.mj_ray(model, data, start, down, collision_group, 1, -1, geom)
+        if dist < 0:
+            return None
+        hit = start + dist * down
+        if int(geom[0]) in own:
+            return float(hit[2])
+        start = hit + 1e-4 * down
+    return None
 
 
 def body_pos(env: Any, name: str) -> np.ndarray:
