@@ -13,7 +13,13 @@ import pytest
 from libero.libero import get_libero_path
 
 from sim.experts import motion
-from sim.experts.articulated import DrawerCloseExpert, DrawerOpenExpert, KnobTurnExpert, _horizontal_quat
+from sim.experts.articulated import (
+    DoorCloseExpert,
+    DrawerCloseExpert,
+    DrawerOpenExpert,
+    KnobTurnExpert,
+    _horizontal_quat,
+)
 from sim.experts.base import Expert, UnsupportedTaskError
 from sim.experts.composite import (
     WITHDRAW,
@@ -82,7 +88,7 @@ def test_every_libero_50_task_builds_or_names_its_missing_skills(ref):
     if missing:
         with pytest.raises(UnsupportedTaskError, match=missing[0].value):
             GoalExpert.from_bddl(path, seed=0)
-        assert set(missing) <= {Skill.PLACE_FROM_SIDE, Skill.OPEN_DOOR, Skill.CLOSE_DOOR}
+        assert set(missing) <= {Skill.PLACE_FROM_SIDE, Skill.OPEN_DOOR}
         return
     expert = GoalExpert.from_bddl(path, seed=0)
     kinds = {
@@ -90,6 +96,7 @@ def test_every_libero_50_task_builds_or_names_its_missing_skills(ref):
         Skill.PLACE_IN_DRAWER: DrawerPlaceExpert,
         Skill.OPEN_DRAWER: DrawerOpenExpert,
         Skill.CLOSE_DRAWER: DrawerCloseExpert,
+        Skill.CLOSE_DOOR: DoorCloseExpert,
         Skill.TURN_ON: KnobTurnExpert,
         Skill.TURN_OFF: KnobTurnExpert,
     }
@@ -111,6 +118,7 @@ def test_every_libero_50_task_builds_or_names_its_missing_skills(ref):
                 == {
                     Skill.OPEN_DRAWER: "drawer_open",
                     Skill.CLOSE_DRAWER: "drawer_close",
+                    Skill.CLOSE_DOOR: "door_close",
                     Skill.TURN_ON: "knob_turn",
                     Skill.TURN_OFF: "knob_turn_off",
                 }[stage.step.skill]

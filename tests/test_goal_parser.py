@@ -186,7 +186,7 @@ def test_microwave_and_shelf_regions_are_reached_from_the_side_and_reported_unsu
         ("close_door", "microwave_1", "microwave_1"),
     ]
     assert p.steps[1].joint == "microwave_1_microjoint"
-    assert p.unsupported == (Skill.PLACE_FROM_SIDE, Skill.CLOSE_DOOR) and not p.covered
+    assert p.unsupported == (Skill.PLACE_FROM_SIDE,) and not p.covered
     _, shelf = _plan_of(_libero_90("KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf"))
     assert [s.skill for s in shelf.steps] == [Skill.PLACE_FROM_SIDE]
 
