@@ -32,6 +32,7 @@ TOP_PART = 0.015  # a wide object's parts reaching this close to its top may be 
 HANDLE_INSET = 0.015  # a long handle is grasped this far from its end nearest the object's origin, metres
 PART_WIDTH_PLAY = 0.005  # a geom under a handle no wider than it by this much is the handle's own root
 SPREAD_GAP = 0.01  # a spread drop clears the objects already in the region by this much, metres
+HANG = 0.5  # an object held by a handle off its origin sags: carried this much higher per metre of offset
 FINGER_BELOW = 0.012  # the open fingers' tips below the grip site, with a margin, metres
 
 
@@ -159,9 +160,11 @@ class PickPlaceExpert(Expert):
         fp = object_footprint(env, self.obj)
         others = self._others(env)
         handle = top_handle(env, self.obj, fp) if 2 * fp.half_extents[1] > MAX_GRASP_WIDTH else None
+        self._hang = 0.0
         if handle is not None:
             # Too wide to straddle, with a narrow top part (a moka pot's knob, a pan's handle): grasp that.
             xy, yaw, floor = handle
+            self._hang = HANG * float(np.linalg.norm(xy - body_pos(env, self.obj)[:2]))
             xy = xy + np.asarray(self.p.grasp_offset)
             yaw += 0.3 * self.p.yaw_jitter
             z = max(fp.z_max - self.p.grasp_depth, floor + FINGER_BELOW)
@@ -233,7 +236,7 @@ class PickPlaceExpert(Expert):
         xy = xy - (centre - pos[:2])
         path = [f.z_max for f in self._others(env) if _near_segment(f, pos[:2], xy)]
         obstacle_top = max([top, *path])
-        carry_z = max(obstacle_top + self.p.carry_margin + below, pos[2])
+        carry_z = max(obstacle_top + self.p.carry_margin + below + self._hang, pos[2])
         release_z = top + self.target.release_gap + below
         quat_carry = motion.down_quat(_yaw_of(quat))
         s = self.p.speed
