@@ -15,6 +15,7 @@ from libero.libero import get_libero_path
 from sim.experts import motion
 from sim.experts.articulated import (
     DoorCloseExpert,
+    DoorOpenExpert,
     DrawerCloseExpert,
     DrawerOpenExpert,
     KnobTurnExpert,
@@ -88,7 +89,7 @@ def test_every_libero_50_task_builds_or_names_its_missing_skills(ref):
     if missing:
         with pytest.raises(UnsupportedTaskError, match=missing[0].value):
             GoalExpert.from_bddl(path, seed=0)
-        assert set(missing) <= {Skill.PLACE_FROM_SIDE, Skill.OPEN_DOOR}
+        assert set(missing) == {Skill.PLACE_FROM_SIDE}
         return
     expert = GoalExpert.from_bddl(path, seed=0)
     kinds = {
@@ -97,6 +98,7 @@ def test_every_libero_50_task_builds_or_names_its_missing_skills(ref):
         Skill.OPEN_DRAWER: DrawerOpenExpert,
         Skill.CLOSE_DRAWER: DrawerCloseExpert,
         Skill.CLOSE_DOOR: DoorCloseExpert,
+        Skill.OPEN_DOOR: DoorOpenExpert,
         Skill.TURN_ON: KnobTurnExpert,
         Skill.TURN_OFF: KnobTurnExpert,
     }
@@ -119,6 +121,7 @@ def test_every_libero_50_task_builds_or_names_its_missing_skills(ref):
                     Skill.OPEN_DRAWER: "drawer_open",
                     Skill.CLOSE_DRAWER: "drawer_close",
                     Skill.CLOSE_DOOR: "door_close",
+                    Skill.OPEN_DOOR: "door_open",
                     Skill.TURN_ON: "knob_turn",
                     Skill.TURN_OFF: "knob_turn_off",
                 }[stage.step.skill]

@@ -512,6 +512,132 @@ class DoorCloseExpert(GraspThenMove):
         return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
 
 
+@dataclass(frozen=True)
+class DoorOpenParams:
+    speed: float
+    hover: float  # above the handle's top while coming down onto it, metres
+    depth: float  # the grasp below the handle's top, metres
+    lead: float  # radians the pull leads the door's measured angle by
+    margin: float  # radians past LIBERO's "open" threshold
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> DoorOpenParams:
+        return DoorOpenParams(
+            speed=float(rng.uniform(0.6, 0.9)),
+            hover=float(rng.uniform(0.05, 0.08)),
+            depth=float(rng.uniform(0.02, 0.03)),
+            lead=float(rng.uniform(0.12, 0.18)),
+            margin=float(rng.uniform(0.08, 0.15)),
+        )
+
+
+class DoorOpenExpert(GraspThenMove):
+    """Pull a hinged door open by its handle (the microwave's): the gripper, pointing down, closes round the top
+    of the handle's vertical bar (fingers closing along the door, either side of the bar and of the bar's top
+    arm to the door) and swings the hand round the hinge, leading the door's measured angle by ``lead`` and
+    turning the wrist with the door, until ``margin`` past LIBERO's "open" threshold (``default_open_ranges``).
+    The handle is the door body's vertical capsule; a grip that slips (the hand 3 cm off the handle's arc, or
+    an empty gripper) grasps again (``max_retries``)."""
+
+    def __init__(self, fixture: str, joint: str, seed: int, max_retries: int = 2) -> None:
+        super().__init__(seed)
+        self.fixture = fixture
+        self.joint = joint
+        self.max_retries = max_retries
+        self.p = DoorOpenParams.sample(self.rng)
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {"expert": "door_open", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+
+    def reset(self, env: Any) -> None:
+        self.failed = False
+        self.retries = 0
+        opened = articulation_ranges(env, self.fixture)["default_open_ranges"]
+        q = joint_state(env, self.joint).qpos
+        self.sign = 1.0 if np.mean(opened) > q else -1.0  # qpos direction that opens
+        threshold = min(opened) if self.sign > 0 else max(opened)
+        self.target_q = threshold + self.sign * self.p.margin
+        self._plan_grasp(env)
+
+    def is_open(self, env: Any) -> bool:
+        return self.sign * (joint_state(env, self.joint).qpos - self.target_q) >= 0
+
+    def _handle(self, env: Any) -> tuple[np.ndarray, float]:
+        """Centre of the handle's vertical bar and the height of its top."""
+        import mujoco
+
+        model, data = _model_data(env)
+        body = joint_state(env, self.joint).body
+        bars = [
+            g
+            for g in range(model.ngeom)
+            if int(model.geom_bodyid[g]) == body
+            and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE
+            and (model.geom_contype[g] or model.geom_conaffinity[g])
+            and abs(data.geom_xmat[g].reshape(3, 3)[2, 2]) > 0.9
+        ]
+        if not bars:
+            raise KeyError(f"{self.fixture}: no vertical handle bar on the door")
+        g = bars[0]
+        centre = data.geom_xpos[g].copy()
+        return centre, float(centre[2] + model.geom_size[g][1] + model.geom_size[g][0])
+
+    def _plan_grasp(self, env: Any) -> None:
+        self.stage = "grasp"
+        js = joint_state(env, self.joint)
+        centre, top = self._handle(env)
+        radial = centre[:2] - js.anchor[:2]
+        self.spin = self.sign * (1.0 if js.axis[2] >= 0 else -1.0)  # world yaw of an opening turn
+        turn = self.spin * abs(self.target_q - js.qpos)
+        yaw = motion.yaw_for_axis(radial)  # fingers either side of the bar along the door
+        yaw = min((yaw, yaw + math.pi, yaw - math.pi), key=lambda y: max(abs(y), abs(y + turn)))
+        quat = motion.down_quat(yaw)
+        grasp = np.array([*centre[:2], top - self.p.depth])
+        above = grasp + np.array([0.0, 0.0, self.p.depth + self.p.hover])
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        plan = []
+        if pos[2] < above[2] - 0.02:
+            plan.append(Waypoint("rise", np.array([*pos[:2], above[2]]), quat, motion.GRIP_OPEN, s, tol=0.03))
+        plan += [
+            Waypoint("above", above, quat, motion.GRIP_OPEN, s, tol=0.01, timeout=100),
+            Waypoint("descend", grasp, quat, motion.GRIP_OPEN, 0.5 * s, tol=0.006, timeout=60),
+            Waypoint("close", grasp, quat, motion.GRIP_CLOSE, 0.5, tol=0.02, hold=10, timeout=15),
+        ]
+        self.yaw0 = yaw
+        self.follower = WaypointFollower(plan)
+
+    def _start_motion(self, env: Any) -> None:
+        self.stage = "swing"
+        self.swing_steps = 0
+        js = joint_state(env, self.joint)
+        self.q0 = js.qpos
+        self.grip_rel = eef_pose(env)[0] - js.anchor
+
+    def _motion_action(self, env: Any) -> np.ndarray:
+        js = joint_state(env, self.joint)
+        pos, quat = eef_pose(env)
+        if self.is_open(env):  # LIBERO's predicate normally ended the episode before: hold
+            return motion.servo_action(pos, quat, pos, quat, motion.GRIP_CLOSE)
+        self.swing_steps += 1
+        turned = (1.0 if js.axis[2] >= 0 else -1.0) * (js.qpos - self.q0)  # world yaw since the grasp
+        rel = self.grip_rel
+        c, s = math.cos(turned), math.sin(turned)
+        on_arc = js.anchor + np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1], rel[2]])
+        lost = np.linalg.norm(pos - on_arc) > 0.03 or not _gripper_closed_on_something(env)
+        if lost or self.swing_steps > 200:
+            self._retry(env)
+            if self.failed:
+                return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
+            return self.follower.step(env)
+        angle = turned + self.spin * self.p.lead
+        c, s = math.cos(angle), math.sin(angle)
+        target = js.anchor + np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1], rel[2]])
+        target_quat = motion.down_quat(self.yaw0 + angle)
+        return motion.servo_action(pos, quat, target, target_quat, motion.GRIP_CLOSE, self.p.speed)
+
+
 # -- knob ----------------------------------------------------------------------------------------------------
 
 

@@ -19,7 +19,13 @@ from typing import Any
 import numpy as np
 
 from sim.experts import motion
-from sim.experts.articulated import DoorCloseExpert, DrawerCloseExpert, DrawerOpenExpert, KnobTurnExpert
+from sim.experts.articulated import (
+    DoorCloseExpert,
+    DoorOpenExpert,
+    DrawerCloseExpert,
+    DrawerOpenExpert,
+    KnobTurnExpert,
+)
 from sim.experts.base import Expert, UnsupportedTaskError, Waypoint, WaypointFollower
 from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.goal import (
@@ -120,6 +126,7 @@ BUILDERS: dict[Skill, Callable[[Stage, BddlTask, int], Expert]] = {
     Skill.PLACE_IN_DRAWER: _drawer_place,
     Skill.OPEN_DRAWER: lambda st, t, seed: DrawerOpenExpert(st.step.obj, _joint(st.step), seed),
     Skill.CLOSE_DRAWER: lambda st, t, seed: DrawerCloseExpert(st.step.obj, _joint(st.step), seed),
+    Skill.OPEN_DOOR: lambda st, t, seed: DoorOpenExpert(st.step.obj, _joint(st.step), seed),
     Skill.CLOSE_DOOR: lambda st, t, seed: DoorCloseExpert(st.step.obj, _joint(st.step), seed),
     Skill.TURN_ON: lambda st, t, seed: KnobTurnExpert(st.step.obj, _joint(st.step), seed),
     Skill.TURN_OFF: lambda st, t, seed: KnobTurnExpert(st.step.obj, _joint(st.step), seed, turn_off=True),

@@ -20,7 +20,13 @@ from enum import StrEnum
 from pathlib import Path
 
 from featurestore.errors import InputError
-from sim.experts.articulated import DoorCloseExpert, DrawerCloseExpert, DrawerOpenExpert, KnobTurnExpert
+from sim.experts.articulated import (
+    DoorCloseExpert,
+    DoorOpenExpert,
+    DrawerCloseExpert,
+    DrawerOpenExpert,
+    KnobTurnExpert,
+)
 from sim.experts.base import Expert
 from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.pick_place import PickPlaceExpert
@@ -350,7 +356,7 @@ SKILL_EXPERTS: dict[Skill, type[Expert] | None] = {
     Skill.PLACE_FROM_SIDE: None,
     Skill.OPEN_DRAWER: DrawerOpenExpert,
     Skill.CLOSE_DRAWER: DrawerCloseExpert,
-    Skill.OPEN_DOOR: None,
+    Skill.OPEN_DOOR: DoorOpenExpert,
     Skill.CLOSE_DOOR: DoorCloseExpert,
     Skill.TURN_ON: KnobTurnExpert,
     Skill.TURN_OFF: KnobTurnExpert,  # turn_off=True
