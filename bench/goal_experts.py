@@ -5,7 +5,8 @@ appended to ``--out`` (JSON lines: task, attempt, success, steps, the stage it e
 
     .venv/bin/python bench/goal_experts.py --tasks libero_90:19,libero_90:20 --attempts 20 --out rates.jsonl
 
-``--tasks`` takes ``suite:index`` pairs or ``all`` (LIBERO-50's tasks in protocol order).
+``--tasks`` takes ``suite:index`` pairs or ``all`` (LIBERO-50's tasks in protocol order). ``--summary`` prints
+the markdown table of docs/demos.md from ``--out`` instead of running anything.
 """
 
 from __future__ import annotations
@@ -64,6 +65,34 @@ def run_task(suite: str, index: int, attempts: int, init_offset: int, seed: int)
     return records
 
 
+def summary(records: list[dict]) -> str:
+    """Markdown rows, LIBERO-50 order: task, its stages' skills, successes / attempts, mean steps of the
+    successes (min-max)."""
+    from sim.experts.composite import stages
+    from sim.experts.goal import parse_bddl, plan, scene_info, task_bddl_path
+
+    by_task: dict[tuple[str, int], list[dict]] = {}
+    for r in records:
+        by_task.setdefault((r["suite"], r["index"]), []).append(r)
+    p = PROTOCOLS["libero_50"]
+    split = {(t.suite, t.index): "base" for t in p.base}
+    split |= {(t.suite, t.index): f"stage {k}" for k, st in enumerate(p.stages, 1) for t in st}
+    lines = ["| # | task | split | stages | success | mean steps (min-max) |", "|---|---|---|---|---|---|"]
+    for i, ref in enumerate(libero_50_refs(), 1):
+        recs = by_task.get(ref, [])
+        task = parse_bddl(task_bddl_path(*ref))
+        skills = " + ".join(st.step.skill.value for st in stages(plan(task.goal, scene_info(task))))
+        name = f"{ref[0]} {ref[1]} `{task.path.stem}`"
+        if not recs or "unsupported" in recs[0]:
+            state = "no expert" if recs else "not measured"
+            lines.append(f"| {i} | {name} | {split[ref]} | {skills} | {state} | |")
+            continue
+        ok = [r["steps"] for r in recs if r["success"]]
+        steps = f"{sum(ok) / len(ok):.1f} ({min(ok)}-{max(ok)})" if ok else ""
+        lines.append(f"| {i} | {name} | {split[ref]} | {skills} | {len(ok)}/{len(recs)} | {steps} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", default="all", help="suite:index,... or all (LIBERO-50)")
@@ -71,7 +100,11 @@ def main() -> None:
     ap.add_argument("--init-offset", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, required=True, help="JSON lines, appended")
+    ap.add_argument("--summary", action="store_true", help="print the table of --out's records and exit")
     args = ap.parse_args()
+    if args.summary:
+        print(summary([json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]))
+        return
     refs = (
         libero_50_refs()
         if args.tasks == "all"

@@ -85,3 +85,13 @@ def test_turn_the_stove_off():
 
 def test_turn_the_stove_on_then_put_the_moka_pot_on_it():
     assert _run_planned("libero_10", 2) == ["turn_on", "pick_place"]
+
+
+def test_close_the_microwave_door():
+    """libero_90 33: push the open door round its hinge until LIBERO's Close holds."""
+    assert _run_planned("libero_90", 33) == ["close_door"]
+
+
+def test_open_the_microwave_door():
+    """libero_90 35: grip the handle's bar and swing the door open past LIBERO's threshold."""
+    assert _run_planned("libero_90", 35) == ["open_door"]

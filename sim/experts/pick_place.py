@@ -32,6 +32,7 @@ TOP_PART = 0.015  # a wide object's parts reaching this close to its top may be 
 HANDLE_INSET = 0.015  # a long handle is grasped this far from its end nearest the object's origin, metres
 PART_WIDTH_PLAY = 0.005  # a geom under a handle no wider than it by this much is the handle's own root
 SPREAD_GAP = 0.01  # a spread drop clears the objects already in the region by this much, metres
+WRIST_REACH = 2.5  # rad of gripper yaw either way from LIBERO's reset the wrist turns to, with a margin
 HANG = 0.5  # an object held by a handle off its origin sags: carried this much higher per metre of offset
 FINGER_BELOW = 0.012  # the open fingers' tips below the grip site, with a margin, metres
 
@@ -233,12 +234,19 @@ class PickPlaceExpert(Expert):
         if self.target.spread and self.target.kind == "site":
             others = [object_footprint(env, n) for n in env.robosuite_env.objects_dict if n != self.obj]
             xy = free_spot(*site_box(env, self.target.name), held, held.center - centre, others, xy)
-        xy = xy - (centre - pos[:2])
+        yaw = _yaw_of(quat)
+        offset = centre - pos[:2]  # from the hand to the held object's centre (or origin)
+        if self._hang > 0:
+            turn = _far_side_turn(env, offset, xy, yaw)
+            c, s = math.cos(turn), math.sin(turn)
+            offset = np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])
+            yaw += turn
+        xy = xy - offset
         path = [f.z_max for f in self._others(env) if _near_segment(f, pos[:2], xy)]
         obstacle_top = max([top, *path])
         carry_z = max(obstacle_top + self.p.carry_margin + below + self._hang, pos[2])
         release_z = top + self.target.release_gap + below
-        quat_carry = motion.down_quat(_yaw_of(quat))
+        quat_carry = motion.down_quat(yaw)
         s = self.p.speed
         return [
             Waypoint("lift", np.array([*pos[:2], carry_z]), quat_carry, motion.GRIP_CLOSE, s, tol=0.02),
@@ -350,6 +358,18 @@ def free_spot(
                 if d < best_d:
                     best, best_d = p, d
     return best
+
+
+def _far_side_turn(env: Any, offset: np.ndarray, target: np.ndarray, yaw: float) -> float:
+    """The wrist turn (rad) that swings an object held by a handle (``offset`` from the hand to its origin) to
+    the far side of the hand from the robot as it goes to ``target``: the hand then stops short of the target
+    rather than a handle's length beyond it (a frying pan's handle pointing away from the robot put the hand
+    at the arm's reach). Kept within ``WRIST_REACH`` of LIBERO's reset yaw."""
+    base = np.asarray(env.robosuite_env.robots[0].base_pos)[:2]
+    away = target - base
+    turn = math.atan2(away[1], away[0]) - math.atan2(offset[1], offset[0])
+    turn = (turn + math.pi) % (2 * math.pi) - math.pi
+    return float(np.clip(yaw + turn, -WRIST_REACH, WRIST_REACH) - yaw)
 
 
 def rim_direction(env: Any, fp: Footprint) -> np.ndarray:
