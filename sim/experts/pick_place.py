@@ -33,6 +33,7 @@ HANDLE_INSET = 0.015  # a long handle is grasped this far from its end nearest t
 PART_WIDTH_PLAY = 0.005  # a geom under a handle no wider than it by this much is the handle's own root
 SPREAD_GAP = 0.01  # a spread drop clears the objects already in the region by this much, metres
 WRIST_REACH = 2.5  # rad of gripper yaw either way from LIBERO's reset the wrist turns to, with a margin
+OFF_ORIGIN = 0.03  # a handle grasped further than this from the object's origin: the object hangs off it, m
 HANG = 0.5  # an object held by a handle off its origin sags: carried this much higher per metre of offset
 FINGER_BELOW = 0.012  # the open fingers' tips below the grip site, with a margin, metres
 
@@ -165,7 +166,8 @@ class PickPlaceExpert(Expert):
         if handle is not None:
             # Too wide to straddle, with a narrow top part (a moka pot's knob, a pan's handle): grasp that.
             xy, yaw, floor = handle
-            self._hang = HANG * float(np.linalg.norm(xy - body_pos(env, self.obj)[:2]))
+            off = float(np.linalg.norm(xy - body_pos(env, self.obj)[:2]))
+            self._hang = HANG * off if off > OFF_ORIGIN else 0.0
             xy = xy + np.asarray(self.p.grasp_offset)
             yaw += 0.3 * self.p.yaw_jitter
             z = max(fp.z_max - self.p.grasp_depth, floor + FINGER_BELOW)
