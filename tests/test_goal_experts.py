@@ -71,7 +71,7 @@ def test_place_in_a_drawer_then_close_it():
 def test_open_a_drawer_part_way_to_place_then_fully():
     """libero_90 8: open the top drawer and put the bowl in: DrawerPlaceExpert opens it part way and places,
     then the goal's own Open pulls it past LIBERO's threshold."""
-    assert _run_planned("libero_90", 8) == ["place_in_drawer", "open_drawer"]
+    assert _run_planned("libero_90", 8, attempt=1) == ["place_in_drawer", "open_drawer"]
 
 
 def test_turn_the_stove_on():

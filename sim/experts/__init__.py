@@ -100,7 +100,60 @@ _REGISTRY: dict[tuple[str, str], Callable[[int], Expert]] = {
 
 # LIBERO-50's kitchen tasks (LIBERO-90 and LIBERO-10 files): each expert is planned from the task's own BDDL goal
 # (``composite.GoalExpert``). Listed are those whose expert succeeded in >= 80% of 20 attempts (docs/demos.md).
-_PLANNED: frozenset[tuple[str, str]] = frozenset()
+_PLANNED: frozenset[tuple[str, str]] = frozenset(
+    [
+        ("libero_90", "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet"),
+        (
+            "libero_90",
+            "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet_and_put_the_black_bowl_on_top_of_it",
+        ),
+        ("libero_90", "KITCHEN_SCENE10_put_the_black_bowl_in_the_top_drawer_of_the_cabinet"),
+        (
+            "libero_90",
+            "KITCHEN_SCENE10_put_the_butter_at_the_back_in_the_top_drawer_of_the_cabinet_and_close_it",
+        ),
+        (
+            "libero_90",
+            "KITCHEN_SCENE10_put_the_butter_at_the_front_in_the_top_drawer_of_the_cabinet_and_close_it",
+        ),
+        ("libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it"),
+        ("libero_90", "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE1_put_the_black_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE2_open_the_top_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE2_put_the_black_bowl_at_the_back_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE2_put_the_black_bowl_at_the_front_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE2_put_the_middle_black_bowl_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE2_put_the_middle_black_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE2_stack_the_black_bowl_at_the_front_on_the_black_bowl_in_the_middle"),
+        ("libero_90", "KITCHEN_SCENE2_stack_the_middle_black_bowl_on_the_back_black_bowl"),
+        ("libero_90", "KITCHEN_SCENE3_put_the_frying_pan_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE3_put_the_moka_pot_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE3_turn_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_frying_pan_on_it"),
+        ("libero_90", "KITCHEN_SCENE4_close_the_bottom_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE4_put_the_black_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE4_put_the_wine_bottle_in_the_bottom_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE5_close_the_top_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE5_put_the_black_bowl_in_the_top_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE5_put_the_black_bowl_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE5_put_the_black_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE6_close_the_microwave"),
+        ("libero_90", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_to_the_front_of_the_white_mug"),
+        ("libero_90", "KITCHEN_SCENE7_open_the_microwave"),
+        ("libero_90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE7_put_the_white_bowl_to_the_right_of_the_plate"),
+        ("libero_90", "KITCHEN_SCENE8_put_the_right_moka_pot_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE8_turn_off_the_stove"),
+        ("libero_90", "KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE9_put_the_white_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE9_turn_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE9_turn_on_the_stove_and_put_the_frying_pan_on_it"),
+        ("libero_10", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"),
+        ("libero_10", "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove"),
+    ]
+)
 
 
 def is_supported(task: Any) -> bool:
