@@ -111,7 +111,7 @@ def test_every_libero_50_goal_plans_each_open_predicate_to_a_step(ref):
     assert set(task.goal) == achieved | set(p.holds_at_init)
     for s in p.steps:
         assert s.obj in set(task.fixtures) | set(task.objects)
-        assert (s.joint is not None) == (s.skill in ARTICULATED)
+        assert (s.joint is not None) == (s.skill in ARTICULATED or s.skill == Skill.PLACE_IN_DRAWER)
     assert p.covered == all(s.expert is not None for s in p.steps)
 
 
@@ -136,7 +136,7 @@ def test_in_an_open_drawer_then_close_places_before_closing_whatever_the_goal_or
         ("place_in_drawer", "akita_black_bowl_1", "white_cabinet_1_bottom_region"),
         ("close_drawer", "white_cabinet_1", "white_cabinet_1_bottom_region"),
     ]
-    assert p.unsupported == (Skill.CLOSE_DRAWER,)
+    assert [s.expert for s in p.steps] == ["DrawerPlaceExpert", "DrawerCloseExpert"] and p.covered
 
 
 def test_two_on_keep_goal_order_and_a_goal_true_at_init_gets_no_step():
@@ -186,7 +186,7 @@ def test_microwave_and_shelf_regions_are_reached_from_the_side_and_reported_unsu
         ("close_door", "microwave_1", "microwave_1"),
     ]
     assert p.steps[1].joint == "microwave_1_microjoint"
-    assert p.unsupported == (Skill.PLACE_FROM_SIDE, Skill.CLOSE_DOOR) and not p.covered
+    assert p.unsupported == (Skill.PLACE_FROM_SIDE,) and not p.covered
     _, shelf = _plan_of(_libero_90("KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf"))
     assert [s.skill for s in shelf.steps] == [Skill.PLACE_FROM_SIDE]
 

@@ -1,7 +1,8 @@
 """Scripted experts for LIBERO tasks, driven by privileged simulator state.
 
 ``make_expert(task, seed)`` returns an :class:`Expert` for a supported task (``supported_tasks(suite)``)
-and raises :class:`UnsupportedTaskError` for the others. Usage::
+and raises :class:`UnsupportedTaskError` for the others: LIBERO-OBJECT and LIBERO-GOAL by per-task tables,
+LIBERO-50's kitchen tasks planned from their BDDL goals (``composite.GoalExpert``). Usage::
 
     env = sim.envs.make_env(suite, task)
     expert = make_expert(env.task, seed)
@@ -16,6 +17,7 @@ from typing import Any
 
 from sim.experts.articulated import DrawerOpenExpert, KnobTurnExpert
 from sim.experts.base import Expert, UnsupportedTaskError
+from sim.experts.composite import GoalExpert
 from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.pick_place import PickPlaceExpert, PlaceTarget
 from sim.experts.push import PlatePushExpert
@@ -96,8 +98,67 @@ _REGISTRY: dict[tuple[str, str], Callable[[int], Expert]] = {
 }
 
 
+# LIBERO-50's kitchen tasks (LIBERO-90 and LIBERO-10 files): each expert is planned from the task's own BDDL goal
+# (``composite.GoalExpert``). Listed are those whose expert succeeded in >= 80% of 20 attempts (docs/demos.md).
+_PLANNED: frozenset[tuple[str, str]] = frozenset(
+    [
+        ("libero_90", "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet"),
+        (
+            "libero_90",
+            "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet_and_put_the_black_bowl_on_top_of_it",
+        ),
+        ("libero_90", "KITCHEN_SCENE10_put_the_black_bowl_in_the_top_drawer_of_the_cabinet"),
+        (
+            "libero_90",
+            "KITCHEN_SCENE10_put_the_butter_at_the_back_in_the_top_drawer_of_the_cabinet_and_close_it",
+        ),
+        (
+            "libero_90",
+            "KITCHEN_SCENE10_put_the_butter_at_the_front_in_the_top_drawer_of_the_cabinet_and_close_it",
+        ),
+        ("libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it"),
+        ("libero_90", "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE1_put_the_black_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE2_open_the_top_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE2_put_the_black_bowl_at_the_back_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE2_put_the_black_bowl_at_the_front_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE2_put_the_middle_black_bowl_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE2_put_the_middle_black_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE2_stack_the_black_bowl_at_the_front_on_the_black_bowl_in_the_middle"),
+        ("libero_90", "KITCHEN_SCENE2_stack_the_middle_black_bowl_on_the_back_black_bowl"),
+        ("libero_90", "KITCHEN_SCENE3_put_the_frying_pan_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE3_put_the_moka_pot_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE3_turn_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_frying_pan_on_it"),
+        ("libero_90", "KITCHEN_SCENE4_close_the_bottom_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE4_put_the_black_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE4_put_the_wine_bottle_in_the_bottom_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE5_close_the_top_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE5_put_the_black_bowl_in_the_top_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE5_put_the_black_bowl_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE5_put_the_black_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE6_close_the_microwave"),
+        ("libero_90", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_to_the_front_of_the_white_mug"),
+        ("libero_90", "KITCHEN_SCENE7_open_the_microwave"),
+        ("libero_90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate"),
+        ("libero_90", "KITCHEN_SCENE7_put_the_white_bowl_to_the_right_of_the_plate"),
+        ("libero_90", "KITCHEN_SCENE8_put_the_right_moka_pot_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE8_turn_off_the_stove"),
+        ("libero_90", "KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE9_put_the_white_bowl_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE9_turn_on_the_stove"),
+        ("libero_90", "KITCHEN_SCENE9_turn_on_the_stove_and_put_the_frying_pan_on_it"),
+        ("libero_10", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"),
+        ("libero_10", "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove"),
+    ]
+)
+
+
 def is_supported(task: Any) -> bool:
-    return (task.problem_folder, task.name) in _REGISTRY
+    key = (task.problem_folder, task.name)
+    return key in _REGISTRY or key in _PLANNED
 
 
 def supported_tasks(suite: str) -> list[int]:
@@ -109,7 +170,10 @@ def supported_tasks(suite: str) -> list[int]:
 
 def make_expert(task: Any, seed: int) -> Expert:
     """The scripted expert of ``task`` (an ``sim.envs.TaskSpec``), its perturbations drawn from ``seed``."""
-    factory = _REGISTRY.get((task.problem_folder, task.name))
+    key = (task.problem_folder, task.name)
+    if key in _PLANNED:
+        return GoalExpert.from_bddl(task.bddl_file, seed)
+    factory = _REGISTRY.get(key)
     if factory is None:
         raise UnsupportedTaskError(
             f"no reliable scripted expert for {task.problem_folder} task {task.name!r}; "

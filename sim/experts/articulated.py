@@ -1,8 +1,10 @@
-"""Experts for articulated fixtures, from privileged joint state: pull a drawer open, turn a stove knob.
+"""Experts for articulated fixtures, from privileged joint state: pull a drawer open or push it shut, turn a
+stove knob on or off.
 
-Both read the fixture's joint (``qpos``, world axis, anchor) and the collision geoms of the moving part, and
-close the loop on the joint: a drawer is pulled by its handle until its slide joint is past LIBERO's "open"
-threshold, a knob is gripped by its fin and twisted until its hinge is past the "turned on" threshold. A grasp
+They read the fixture's joint (``qpos``, world axis, anchor) and the collision geoms of the moving part, and
+close the loop on the joint: a drawer is held by its handle and pulled until its slide joint is past LIBERO's
+"open" threshold (or pushed until past "closed"), a knob is gripped by its fin and twisted until its hinge is
+past the "turned on" (or "turned off") threshold. A grasp
 that slips (the hand no longer where the grasped part is) is retried from the approach a bounded number of
 times; then the expert gives up (``failed``).
 """
@@ -20,6 +22,7 @@ from sim.experts import motion
 from sim.experts.base import Expert, Waypoint, WaypointFollower
 from sim.experts.scene import eef_pose
 
+WRIST_REACH = 2.5  # rad of gripper yaw either way from LIBERO's reset the wrist turns to, with a margin
 PAD_BACK = 0.004  # finger pads' centres behind the grip site, towards the hand, metres
 
 # -- privileged joint / geometry queries ---------------------------------------------------------------------
@@ -270,6 +273,371 @@ class DrawerOpenExpert(GraspThenMove):
         return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
 
 
+@dataclass(frozen=True)
+class DrawerPushParams:
+    speed: float
+    hover: float  # above the handle while coming down in front of it, metres
+    standoff: float  # in front of the handle's face while coming down, metres
+    shift: float  # along the handle bar, metres
+    lead: float  # how far past the hand the push servo aims, metres
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> DrawerPushParams:
+        return DrawerPushParams(
+            speed=float(rng.uniform(0.6, 0.9)),
+            hover=float(rng.uniform(0.05, 0.08)),
+            standoff=float(rng.uniform(0.025, 0.04)),
+            shift=float(rng.uniform(-0.015, 0.015)),
+            lead=float(rng.uniform(0.025, 0.035)),
+        )
+
+
+CLOSED_TIP = 0.009  # the closed finger tips ahead of the grip site along the way the hand points, metres
+FINGER_HALF = 0.012  # the closed fingers' half thickness along the push, with a margin, metres
+TILT = 0.5  # rad the pushing hand leans from pointing down towards the push: the forearm stays high
+
+
+class DrawerCloseExpert(GraspThenMove):
+    """Push a drawer shut: the closed gripper, pointing down, comes down in front of the handle (the drawer
+    body's box standing out furthest along the opening direction) with the finger tips at the handle's height,
+    and pushes it along the slide joint until ``close_margin`` past LIBERO's "closed" threshold
+    (``default_close_ranges``: a cabinet's drawer counts as closed only past ``qpos`` 0, its shut end, within the
+    joint's 1 cm of play beyond it). Pointing down, the hand stays above a low bottom drawer's handle, which a
+    horizontal hand cannot reach down to; and it ends as the next pick from above starts. A hand that lost the
+    handle (above it, or the drawer not moving) goes back and comes down again (``max_retries``)."""
+
+    def __init__(
+        self, fixture: str, joint: str, seed: int, close_margin: float = 0.003, max_retries: int = 2
+    ) -> None:
+        super().__init__(seed)
+        self.fixture = fixture
+        self.joint = joint
+        self.close_margin = close_margin
+        self.max_retries = max_retries
+        self.p = DrawerPushParams.sample(self.rng)
+        self.geometry = DrawerOpenExpert(fixture, joint, seed)  # the handle and the opening direction
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {"expert": "drawer_close", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+
+    def reset(self, env: Any) -> None:
+        self.failed = False
+        self.retries = 0
+        ranges = articulation_ranges(env, self.fixture)
+        self.geometry.reset(env)
+        sign = self.geometry.sign  # qpos direction that opens
+        closed = ranges["default_close_ranges"]
+        threshold = max(closed) if sign > 0 else min(closed)
+        self.closed_q = threshold - sign * self.close_margin
+        self.wrist_yaw = _yaw_of(eef_pose(env)[1])
+        self._plan_grasp(env)
+
+    def is_closed(self, env: Any) -> bool:
+        return self.geometry.sign * (joint_state(env, self.joint).qpos - self.closed_q) <= 0
+
+    def _pointing(self, push: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hand orientation and the unit direction it points in: down, tilted ``TILT`` towards the push, the
+        fingers closing along the bar, the wrist turned the short way from ``wrist_yaw`` (the gripper is
+        symmetric: after another skill the wrist may sit half a turn from LIBERO's reset, near its limit)."""
+        axis = np.cross(push, [0.0, 0.0, 1.0])
+        axis /= np.linalg.norm(axis)
+        tilt = np.array([*(axis * math.sin(TILT / 2)), math.cos(TILT / 2)])
+        yaw = motion.yaw_for_axis(axis[:2])
+        yaw = min((yaw, yaw + math.pi, yaw - math.pi), key=lambda y: abs(_wrap(y - self.wrist_yaw)))
+        quat = motion.quat_mul(tilt, motion.down_quat(yaw))
+        return quat, np.array([*(push[:2] * math.sin(TILT)), -math.cos(TILT)])
+
+    def _contact(self, env: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Grip-site point with the closed finger tips on the handle's front face at the bar's height, and the
+        unit push direction."""
+        u = self.geometry.pull_dir(env)
+        h = self.geometry._handle(env)
+        along = np.array([-u[1], u[0], 0.0])
+        face = h.center + u * (float(np.abs(u) @ h.world_half) + FINGER_HALF) + along * self.p.shift
+        _, pointing = self._pointing(-u)
+        return face - pointing * CLOSED_TIP, -u
+
+    def _plan_grasp(self, env: Any) -> None:
+        self.stage = "grasp"
+        contact, push = self._contact(env)
+        quat, _ = self._pointing(push)
+        front = contact - push * self.p.standoff
+        above = front + np.array([0.0, 0.0, self.p.hover])
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        grip = motion.GRIP_CLOSE
+        plan = []
+        if pos[2] < above[2] - 0.02:
+            plan.append(Waypoint("rise", np.array([*pos[:2], above[2]]), quat, grip, s, tol=0.03, timeout=40))
+        plan += [
+            Waypoint("above", above, quat, grip, s, tol=0.015, rot_tol=0.1, timeout=100),
+            Waypoint("down", front, quat, grip, 0.5 * s, tol=0.008, rot_tol=0.1, timeout=50),
+        ]
+        self.quat = quat
+        self.follower = WaypointFollower(plan)
+
+    def _start_motion(self, env: Any) -> None:
+        self.stage = "push"
+        self.push_steps = 0
+        self.best_q = joint_state(env, self.joint).qpos
+        self.still = 0
+
+    def _motion_action(self, env: Any) -> np.ndarray:
+        pos, quat = eef_pose(env)
+        if self.is_closed(env):  # LIBERO's predicate normally ended the episode before: hold
+            return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
+        contact, push = self._contact(env)
+        q = joint_state(env, self.joint).qpos
+        moved = self.geometry.sign * (self.best_q - q) > 0.002
+        self.best_q = q if moved else self.best_q
+        self.still = 0 if moved else self.still + 1
+        self.push_steps += 1
+        if self.still > 25 or self.push_steps > 150 or pos[2] > contact[2] + 0.03:
+            self._retry(env)
+            if self.failed:
+                return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
+            return self.follower.step(env)
+        target = np.array([*(pos[:2] + push[:2] * self.p.lead), contact[2]])
+        return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
+
+
+# -- door ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DoorPushParams:
+    speed: float
+    hover: float  # above the door's top while coming down beside it, metres
+    radius: float  # where along the door (fraction of its width from the hinge) the fingers push
+    depth: float  # the finger tips below the door's top edge, metres
+    lead: float  # radians the push servo aims ahead of the door's angle
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> DoorPushParams:
+        return DoorPushParams(
+            speed=float(rng.uniform(0.6, 0.9)),
+            hover=float(rng.uniform(0.04, 0.07)),
+            radius=float(rng.uniform(0.6, 0.72)),
+            depth=float(rng.uniform(0.02, 0.03)),
+            lead=float(rng.uniform(0.12, 0.18)),
+        )
+
+
+class DoorCloseExpert(GraspThenMove):
+    """Push a hinged door shut (the microwave's): the closed gripper, pointing down, comes down beside the door's
+    outer face near its top edge, ``radius`` of the way from the hinge to the free edge (short of the handle,
+    which stands out from the outer face there), and pushes it round the hinge, aiming ``lead`` ahead of the
+    door's measured angle, until ``close_margin`` past LIBERO's "closed" threshold (``default_close_ranges``).
+    The door is its hinge body's largest collision box; the outer face is the one the closing motion pushes
+    on. A hand that loses the door (off the pushed point by 4 cm) comes down again (``max_retries``)."""
+
+    def __init__(
+        self, fixture: str, joint: str, seed: int, close_margin: float = 0.0025, max_retries: int = 2
+    ) -> None:
+        super().__init__(seed)
+        self.fixture = fixture
+        self.joint = joint
+        self.close_margin = close_margin
+        self.max_retries = max_retries
+        self.p = DoorPushParams.sample(self.rng)
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {"expert": "door_close", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+
+    def reset(self, env: Any) -> None:
+        self.failed = False
+        self.retries = 0
+        closed = articulation_ranges(env, self.fixture)["default_close_ranges"]
+        q = joint_state(env, self.joint).qpos
+        self.sign = 1.0 if np.mean(closed) > q else -1.0  # qpos direction that closes
+        threshold = min(closed) if self.sign > 0 else max(closed)
+        self.closed_q = threshold + self.sign * self.close_margin
+        self._plan_grasp(env)
+
+    def is_closed(self, env: Any) -> bool:
+        return self.sign * (joint_state(env, self.joint).qpos - self.closed_q) >= 0
+
+    def _door(self, env: Any, lead: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """The grip-site point pushing the door (turned ``lead`` rad further shut) and the unit push direction."""
+        js = joint_state(env, self.joint)
+        panel = max(body_boxes(env, js.body), key=lambda b: float(np.prod(b.half)))
+        radial = panel.center[:2] - js.anchor[:2]
+        width = 2 * float(np.linalg.norm(radial))
+        spin = self.sign * (1.0 if js.axis[2] >= 0 else -1.0)  # world yaw of a closing turn
+        c, s = math.cos(spin * lead), math.sin(spin * lead)
+        radial = np.array([c * radial[0] - s * radial[1], s * radial[0] + c * radial[1]])
+        a = radial / (np.linalg.norm(radial) + 1e-12)
+        t = spin * np.array([-a[1], a[0]])  # where the door's points move as it closes
+        thick = float(np.abs(panel.rot.T @ np.array([*t, 0.0])) @ panel.half)  # half, along the push
+        xy = js.anchor[:2] + a * width * self.p.radius - t * (thick + FINGER_HALF)
+        top = float(panel.center[2] + panel.world_half[2])
+        return np.array([*xy, top - self.p.depth + CLOSED_TIP]), np.array([*t, 0.0])
+
+    def _plan_grasp(self, env: Any) -> None:
+        self.stage = "grasp"
+        contact, push = self._door(env)
+        quat = motion.down_quat(motion.yaw_for_axis(push[:2]))  # kept while the door turns
+        above = contact + np.array([0.0, 0.0, self.p.depth + self.p.hover])
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        grip = motion.GRIP_CLOSE
+        plan = []
+        if pos[2] < above[2] - 0.02:
+            plan.append(Waypoint("rise", np.array([*pos[:2], above[2]]), quat, grip, s, tol=0.03, timeout=40))
+        plan += [
+            Waypoint("above", above, quat, grip, s, tol=0.015, timeout=100),
+            Waypoint("down", contact, quat, grip, 0.5 * s, tol=0.01, timeout=50),
+        ]
+        self.quat = quat
+        self.follower = WaypointFollower(plan)
+
+    def _start_motion(self, env: Any) -> None:
+        self.stage = "push"
+        self.push_steps = 0
+
+    def _motion_action(self, env: Any) -> np.ndarray:
+        pos, quat = eef_pose(env)
+        if self.is_closed(env):  # LIBERO's predicate normally ended the episode before: hold
+            return motion.servo_action(pos, quat, pos, self.quat, motion.GRIP_CLOSE)
+        self.push_steps += 1
+        contact, _ = self._door(env)
+        if np.linalg.norm(pos[:2] - contact[:2]) > 0.04 or self.push_steps > 200:
+            self._retry(env)
+            if self.failed:
+                return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
+            return self.follower.step(env)
+        target, _ = self._door(env, self.p.lead)
+        return motion.servo_action(pos, quat, target, self.quat, motion.GRIP_CLOSE, self.p.speed)
+
+
+@dataclass(frozen=True)
+class DoorOpenParams:
+    speed: float
+    hover: float  # above the handle's top while coming down onto it, metres
+    depth: float  # the grasp below the handle's top, metres
+    lead: float  # radians the pull leads the door's measured angle by
+    margin: float  # radians past LIBERO's "open" threshold
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> DoorOpenParams:
+        return DoorOpenParams(
+            speed=float(rng.uniform(0.6, 0.9)),
+            hover=float(rng.uniform(0.05, 0.08)),
+            depth=float(rng.uniform(0.02, 0.03)),
+            lead=float(rng.uniform(0.12, 0.18)),
+            margin=float(rng.uniform(0.08, 0.15)),
+        )
+
+
+class DoorOpenExpert(GraspThenMove):
+    """Pull a hinged door open by its handle (the microwave's): the gripper, pointing down, closes round the top
+    of the handle's vertical bar (fingers closing along the door, either side of the bar and of the bar's top
+    arm to the door) and swings the hand round the hinge, leading the door's measured angle by ``lead`` and
+    turning the wrist with the door, until ``margin`` past LIBERO's "open" threshold (``default_open_ranges``).
+    The handle is the door body's vertical capsule; a grip that slips (the hand 3 cm off the handle's arc, or
+    an empty gripper) grasps again (``max_retries``)."""
+
+    def __init__(self, fixture: str, joint: str, seed: int, max_retries: int = 2) -> None:
+        super().__init__(seed)
+        self.fixture = fixture
+        self.joint = joint
+        self.max_retries = max_retries
+        self.p = DoorOpenParams.sample(self.rng)
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {"expert": "door_open", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+
+    def reset(self, env: Any) -> None:
+        self.failed = False
+        self.retries = 0
+        opened = articulation_ranges(env, self.fixture)["default_open_ranges"]
+        q = joint_state(env, self.joint).qpos
+        self.sign = 1.0 if np.mean(opened) > q else -1.0  # qpos direction that opens
+        threshold = min(opened) if self.sign > 0 else max(opened)
+        self.target_q = threshold + self.sign * self.p.margin
+        self._plan_grasp(env)
+
+    def is_open(self, env: Any) -> bool:
+        return self.sign * (joint_state(env, self.joint).qpos - self.target_q) >= 0
+
+    def _handle(self, env: Any) -> tuple[np.ndarray, float]:
+        """Centre of the handle's vertical bar and the height of its top."""
+        import mujoco
+
+        model, data = _model_data(env)
+        body = joint_state(env, self.joint).body
+        bars = [
+            g
+            for g in range(model.ngeom)
+            if int(model.geom_bodyid[g]) == body
+            and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE
+            and (model.geom_contype[g] or model.geom_conaffinity[g])
+            and abs(data.geom_xmat[g].reshape(3, 3)[2, 2]) > 0.9
+        ]
+        if not bars:
+            raise KeyError(f"{self.fixture}: no vertical handle bar on the door")
+        g = bars[0]
+        centre = data.geom_xpos[g].copy()
+        return centre, float(centre[2] + model.geom_size[g][1] + model.geom_size[g][0])
+
+    def _plan_grasp(self, env: Any) -> None:
+        self.stage = "grasp"
+        js = joint_state(env, self.joint)
+        centre, top = self._handle(env)
+        radial = centre[:2] - js.anchor[:2]
+        self.spin = self.sign * (1.0 if js.axis[2] >= 0 else -1.0)  # world yaw of an opening turn
+        turn = self.spin * abs(self.target_q - js.qpos)
+        yaw = motion.yaw_for_axis(radial)  # fingers either side of the bar along the door
+        yaw = min((yaw, yaw + math.pi, yaw - math.pi), key=lambda y: max(abs(y), abs(y + turn)))
+        quat = motion.down_quat(yaw)
+        grasp = np.array([*centre[:2], top - self.p.depth])
+        above = grasp + np.array([0.0, 0.0, self.p.depth + self.p.hover])
+        pos, _ = eef_pose(env)
+        s = self.p.speed
+        plan = []
+        if pos[2] < above[2] - 0.02:
+            plan.append(Waypoint("rise", np.array([*pos[:2], above[2]]), quat, motion.GRIP_OPEN, s, tol=0.03))
+        plan += [
+            Waypoint("above", above, quat, motion.GRIP_OPEN, s, tol=0.01, timeout=100),
+            Waypoint("descend", grasp, quat, motion.GRIP_OPEN, 0.5 * s, tol=0.006, timeout=60),
+            Waypoint("close", grasp, quat, motion.GRIP_CLOSE, 0.5, tol=0.02, hold=10, timeout=15),
+        ]
+        self.yaw0 = yaw
+        self.follower = WaypointFollower(plan)
+
+    def _start_motion(self, env: Any) -> None:
+        self.stage = "swing"
+        self.swing_steps = 0
+        js = joint_state(env, self.joint)
+        self.q0 = js.qpos
+        self.grip_rel = eef_pose(env)[0] - js.anchor
+
+    def _motion_action(self, env: Any) -> np.ndarray:
+        js = joint_state(env, self.joint)
+        pos, quat = eef_pose(env)
+        if self.is_open(env):  # LIBERO's predicate normally ended the episode before: hold
+            return motion.servo_action(pos, quat, pos, quat, motion.GRIP_CLOSE)
+        self.swing_steps += 1
+        turned = (1.0 if js.axis[2] >= 0 else -1.0) * (js.qpos - self.q0)  # world yaw since the grasp
+        rel = self.grip_rel
+        c, s = math.cos(turned), math.sin(turned)
+        on_arc = js.anchor + np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1], rel[2]])
+        lost = np.linalg.norm(pos - on_arc) > 0.03 or not _gripper_closed_on_something(env)
+        if lost or self.swing_steps > 200:
+            self._retry(env)
+            if self.failed:
+                return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
+            return self.follower.step(env)
+        angle = turned + self.spin * self.p.lead
+        c, s = math.cos(angle), math.sin(angle)
+        target = js.anchor + np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1], rel[2]])
+        target_quat = motion.down_quat(self.yaw0 + angle)
+        return motion.servo_action(pos, quat, target, target_quat, motion.GRIP_CLOSE, self.p.speed)
+
+
 # -- knob ----------------------------------------------------------------------------------------------------
 
 
@@ -296,31 +664,39 @@ class KnobParams:
 
 class KnobTurnExpert(GraspThenMove):
     """Grip a stove knob's fin from above (fingers closing across the fin, at the hinge axis) and twist the
-    wrist about the hinge until the joint is ``twist_margin`` past LIBERO's "turned on" threshold.
+    wrist about the hinge until the joint is ``twist_margin`` past LIBERO's "turned on" threshold (``turn_off``:
+    back into its "turned off" range, ``default_turnoff_ranges``).
 
     The fin is the knob's tallest collision box; the wrist leads the knob's measured angle by ``twist_lead``,
     so the twist follows the knob. A grip that slips (wrist and knob angles drift apart) is retried.
     """
 
-    def __init__(self, fixture: str, joint: str, seed: int, max_retries: int = 2) -> None:
+    def __init__(
+        self, fixture: str, joint: str, seed: int, max_retries: int = 2, turn_off: bool = False
+    ) -> None:
         super().__init__(seed)
         self.fixture = fixture
         self.joint = joint
         self.max_retries = max_retries
+        self.turn_off = turn_off
         self.p = KnobParams.sample(self.rng)
 
     @property
     def params(self) -> dict[str, Any]:
-        return {"expert": "knob_turn", "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
+        kind = "knob_turn_off" if self.turn_off else "knob_turn"
+        return {"expert": kind, "fixture": self.fixture, "joint": self.joint, **asdict(self.p)}
 
     def reset(self, env: Any) -> None:
         self.failed = False
         self.retries = 0
         ranges = articulation_ranges(env, self.fixture)
         on, off = ranges["default_turnon_ranges"], ranges["default_turnoff_ranges"]
-        self.sign = 1.0 if np.mean(on) > np.mean(off) else -1.0
-        threshold = min(on) if self.sign > 0 else max(on)
-        self.target_q = threshold + self.sign * self.p.twist_margin
+        goal, other = (off, on) if self.turn_off else (on, off)
+        self.sign = 1.0 if np.mean(goal) > np.mean(other) else -1.0  # qpos direction towards the goal range
+        threshold = min(goal) if self.sign > 0 else max(goal)
+        # the off range is the hinge's last 5 mrad before its stop: aim inside it rather than past the stop
+        margin = min(self.p.twist_margin, 0.5 * (max(goal) - min(goal)))
+        self.target_q = threshold + self.sign * margin
         self._plan_grasp(env)
 
     def _fin(self, env: Any) -> Box:
@@ -337,6 +713,11 @@ class KnobTurnExpert(GraspThenMove):
         xy = fin.center[:2] + axis * (float(rel @ axis) + self.p.grasp_shift)
         top = float(fin.center[2] + fin.world_half[2])
         yaw = motion.yaw_for_axis(np.array([-axis[1], axis[0]]))  # fingers close across the fin
+        # the gripper is symmetric: a long twist (a stove turned off from 1.9 rad) starts half a turn round
+        # where it would otherwise end past the wrist's range
+        turn = (1.0 if js.axis[2] >= 0 else -1.0) * (self.target_q - js.qpos)
+        if abs(yaw + turn) > WRIST_REACH:
+            yaw = min((yaw, yaw + math.pi, yaw - math.pi), key=lambda y: max(abs(y), abs(y + turn)))
         quat = motion.down_quat(yaw)
         grasp = np.array([*xy, top - self.p.grasp_depth])
         hover = np.array([*xy, top + self.p.hover])
@@ -357,6 +738,8 @@ class KnobTurnExpert(GraspThenMove):
         self.stage = "twist"
         self.twist_steps = 0
         js = joint_state(env, self.joint)
+        # steps before a twist counts as stuck: 100, and 50 more per radian still to turn
+        self.twist_limit = 100 + 50 * abs(self.target_q - js.qpos)
         self.q0 = js.qpos
         self.spin = 1.0 if js.axis[2] >= 0 else -1.0  # world yaw per unit of qpos
         self.grip_rel = eef_pose(env)[0] - js.anchor  # hand relative to the hinge at grasp
@@ -368,7 +751,7 @@ class KnobTurnExpert(GraspThenMove):
         wrist = _yaw_of(quat) - self.yaw0
         self.twist_steps += 1
         lost = abs(_wrap(wrist - turned)) > 0.45 or not _gripper_closed_on_something(env)
-        if (lost or self.twist_steps > 100) and self.sign * (js.qpos - self.target_q) < 0:
+        if (lost or self.twist_steps > self.twist_limit) and self.sign * (js.qpos - self.target_q) < 0:
             self._retry(env)
             if self.failed:
                 return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)

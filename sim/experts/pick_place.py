@@ -14,9 +14,12 @@ from sim.experts.scene import (
     Footprint,
     body_pos,
     eef_pose,
+    footprint_of_points,
     object_footprint,
+    part_boxes,
     scene_objects,
     site_box,
+    support_top,
 )
 
 FINGER_REACH = 0.055  # half distance between the open fingers' outer faces, metres
@@ -25,6 +28,14 @@ EITHER_SIDE_WIDTH = 0.06  # a footprint no longer than this fits the open grippe
 FINGER_TIP_DEPTH = 0.03  # how far below the grip site the finger tips reach, with a margin
 RIM_INSET = 0.012  # rim grasps: how far inside the outer edge the fingers close, metres
 RIM_DEPTH = 0.02  # rim grasps: how far below the rim top
+TOP_PART = 0.01  # a wide object's parts reaching this close to its top may be a handle or a knob to grasp
+HANDLE_INSET = 0.015  # a long handle is grasped this far from its end nearest the object's origin, metres
+PART_WIDTH_PLAY = 0.005  # a geom under a handle no wider than it by this much is the handle's own root
+SPREAD_GAP = 0.01  # a spread drop clears the objects already in the region by this much, metres
+WRIST_REACH = 2.5  # rad of gripper yaw either way from LIBERO's reset the wrist turns to, with a margin
+OFF_ORIGIN = 0.03  # a handle grasped further than this from the object's origin: the object hangs off it, m
+HANG = 0.5  # an object held by a handle off its origin sags: carried this much higher per metre of offset
+FINGER_BELOW = 0.012  # the open fingers' tips below the grip site, with a margin, metres
 
 
 @dataclass(frozen=True)
@@ -32,8 +43,9 @@ class PlaceTarget:
     """Where the held object goes: a MuJoCo site (``site``) or the top of an object/fixture (``object``).
 
     ``top_object`` names the object whose highest point the held object must clear on the way down
-    (e.g. the basket for ``basket_1_contain_region``); ``release_gap`` is how far above that top the
-    object's bottom is when the gripper opens; ``xy_offset`` shifts the drop point in world xy.
+    (e.g. the basket for ``basket_1_contain_region``); ``support`` names the fixture a site belongs to, whose
+    surface under the drop point gives the top (``scene.support_top``: a stove's burner); ``release_gap`` is how far
+    above that top the object's bottom is when the gripper opens; ``xy_offset`` shifts the drop point in xy.
     """
 
     kind: str
@@ -42,6 +54,10 @@ class PlaceTarget:
     release_gap: float = 0.02
     xy_offset: tuple[float, float] = (0.0, 0.0)
     top_z: float | None = None
+    support: str | None = None
+    origin: bool = False  # put the held object's body origin (what LIBERO's On and In test) over the target
+    spread: bool = False  # a site target: drop where the held object clears the objects already in the region
+    slot: tuple[int, int] = (0, 1)  # a site target: this is object k of n going into it (``slot_offset``)
 
 
 @dataclass(frozen=True)
@@ -145,7 +161,18 @@ class PickPlaceExpert(Expert):
     def _grasp_plan(self, env: Any) -> list[Waypoint]:
         fp = object_footprint(env, self.obj)
         others = self._others(env)
-        if 2 * fp.half_extents[1] > MAX_GRASP_WIDTH:
+        handle = top_handle(env, self.obj, fp) if 2 * fp.half_extents[1] > MAX_GRASP_WIDTH else None
+        self._hang = 0.0
+        if handle is not None:
+            # Too wide to straddle, with a narrow top part (a moka pot's knob, a pan's handle): grasp that.
+            xy, yaw, floor = handle
+            off = float(np.linalg.norm(xy - body_pos(env, self.obj)[:2]))
+            self._hang = HANG * off if off > OFF_ORIGIN else 0.0
+            xy = xy + np.asarray(self.p.grasp_offset)
+            yaw += 0.3 * self.p.yaw_jitter
+            z = max(fp.z_max - self.p.grasp_depth, floor + FINGER_BELOW)
+            out = None
+        elif 2 * fp.half_extents[1] > MAX_GRASP_WIDTH:
             # Too wide to straddle (a bowl): pinch the rim on the side facing the robot, fingers radial.
             direction = rim_direction(env, fp)
             xy = fp.center + direction * (fp.half_extents[1] - RIM_INSET) + np.asarray(self.p.grasp_offset)
@@ -182,28 +209,46 @@ class PickPlaceExpert(Expert):
         t = self.target
         if t.kind == "site":
             centre, half = site_box(env, t.name)
-            xy = centre[:2]
+            xy = centre[:2] + slot_offset(half, *t.slot)
             top = centre[2] + half[2]
         else:
             fp = object_footprint(env, t.name)
             xy, top = fp.center, fp.z_max
         if t.top_object is not None:
             top = object_footprint(env, t.top_object).z_max
+        if t.support is not None:
+            surface = support_top(env, t.support, xy)
+            top = top if surface is None else surface
         if t.top_z is not None:
             top = t.top_z
-        return xy + np.asarray(t.xy_offset) + np.asarray(self.p.place_offset), float(top)
+        jitter = np.asarray(self.p.place_offset)
+        if t.kind == "site" and t.origin:  # the origin must land in the region: a wine rack's slot is 2.4 cm
+            jitter = np.clip(jitter, -0.4 * half[:2], 0.4 * half[:2])
+        return xy + np.asarray(t.xy_offset) + jitter, float(top)
 
     def _place_plan(self, env: Any) -> list[Waypoint]:
         pos, quat = eef_pose(env)
         held = object_footprint(env, self.obj)
         below = pos[2] - held.z_min  # eef height above the held object's bottom
         xy, top = self._target_xy_top(env)
-        xy = xy - (held.center - pos[:2])  # put the held object's centre, not the gripper, over the target
+        # put the held object's centre (or origin), not the gripper, over the target
+        centre = body_pos(env, self.obj)[:2] if self.target.origin else held.center
+        if self.target.spread and self.target.kind == "site":
+            others = [object_footprint(env, n) for n in env.robosuite_env.objects_dict if n != self.obj]
+            xy = free_spot(*site_box(env, self.target.name), held, held.center - centre, others, xy)
+        yaw = _yaw_of(quat)
+        offset = centre - pos[:2]  # from the hand to the held object's centre (or origin)
+        if self._hang > 0:
+            turn = _far_side_turn(env, offset, xy, yaw)
+            c, s = math.cos(turn), math.sin(turn)
+            offset = np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])
+            yaw += turn
+        xy = xy - offset
         path = [f.z_max for f in self._others(env) if _near_segment(f, pos[:2], xy)]
         obstacle_top = max([top, *path])
-        carry_z = max(obstacle_top + self.p.carry_margin + below, pos[2])
+        carry_z = max(obstacle_top + self.p.carry_margin + below + self._hang, pos[2])
         release_z = top + self.target.release_gap + below
-        quat_carry = motion.down_quat(_yaw_of(quat))
+        quat_carry = motion.down_quat(yaw)
         s = self.p.speed
         return [
             Waypoint("lift", np.array([*pos[:2], carry_z]), quat_carry, motion.GRIP_CLOSE, s, tol=0.02),
@@ -241,6 +286,92 @@ class PickPlaceExpert(Expert):
             return
         self.stage = "grasp"
         self.follower = WaypointFollower(self._grasp_plan(env))
+
+
+def top_handle(env: Any, obj: str, fp: Footprint) -> tuple[np.ndarray, float, float] | None:
+    """Where to grasp a wide object by a narrow part at its top: the geoms reaching within ``TOP_PART`` of its
+    top, if their footprint fits the open gripper across (a moka pot's lid knob, a frying pan's handle; a
+    bowl's top is its whole rim, so None). Returns the grasp's xy (a long part: ``HANDLE_INSET`` from its end
+    nearest the object's origin, where the load hangs least off the grasp), the yaw closing the fingers across
+    the part, and the top of the object's wider geoms under the grasp, which the finger tips must stay above."""
+    boxes = part_boxes(env, obj)
+    top = [b for b in boxes if b[:, 2].max() > fp.z_max - TOP_PART]
+    part = footprint_of_points(np.concatenate(top))
+    if 2 * part.half_extents[1] > MAX_GRASP_WIDTH - 0.02:
+        return None
+    origin = body_pos(env, obj)[:2]
+    along = float((origin - part.center) @ part.axes[0])
+    reach = max(part.half_extents[0] - HANDLE_INSET, 0.0)
+    xy = part.center + part.axes[0] * float(np.clip(along, -reach, reach))
+    width = 2 * part.half_extents[1] + PART_WIDTH_PLAY
+    floor = -np.inf
+    for b in boxes:
+        rel = (b[:, :2] - xy) @ part.axes.T  # along, across the part
+        lo, hi = rel.min(axis=0), rel.max(axis=0)
+        under = lo[0] < 0.01 and hi[0] > -0.01 and lo[1] < FINGER_REACH and hi[1] > -FINGER_REACH
+        if under and hi[1] - lo[1] > width and b[:, 2].max() < fp.z_max - TOP_PART:
+            floor = max(floor, float(b[:, 2].max()))
+    return xy, motion.yaw_for_axis(part.axes[1]), floor
+
+
+def slot_offset(site_half: np.ndarray, k: int, n: int) -> np.ndarray:
+    """Where object k of n put in one region aims, from the region's centre: spread along the box's longer
+    horizontal side over 60% of its half length each way (two moka pots on one burner: the first goes to one
+    side, leaving the other side free for the second)."""
+    if n < 2:
+        return np.zeros(2)
+    axis = 0 if site_half[0] >= site_half[1] else 1
+    offset = np.zeros(2)
+    offset[axis] = (2 * k / (n - 1) - 1) * 0.6 * site_half[axis]
+    return offset
+
+
+def footprint_gap(a: Footprint, b: Footprint) -> float:
+    """Separation of two footprints' rectangles along the best of their four edge normals (negative: they
+    overlap)."""
+    d = b.center - a.center
+    gaps = []
+    for n in (*a.axes, *b.axes):
+        reach = sum(float(np.abs(f.axes @ n) @ f.half_extents) for f in (a, b))
+        gaps.append(abs(float(d @ n)) - reach)
+    return max(gaps)
+
+
+def free_spot(
+    site_centre: np.ndarray,
+    site_half: np.ndarray,
+    held: Footprint,
+    centre_offset: np.ndarray,
+    others: list[Footprint],
+    wanted: np.ndarray,
+) -> np.ndarray:
+    """The drop point in the site's xy box nearest ``wanted`` where the held object (its footprint's centre
+    ``centre_offset`` from the point dropped) clears every one of ``others`` by ``SPREAD_GAP``; ``wanted`` if
+    none does (a second moka pot beside the first on a stove's burner, not on top of it)."""
+    lo, hi = site_centre[:2] - site_half[:2], site_centre[:2] + site_half[:2]
+    xs, ys = (np.arange(lo[k] + 0.005, hi[k] - 0.004, 0.01) for k in (0, 1))
+    best, best_d = wanted, np.inf
+    for x in xs:
+        for y in ys:
+            p = np.array([x, y])
+            moved = Footprint(p + centre_offset, held.axes, held.half_extents, held.z_min, held.z_max)
+            if all(footprint_gap(moved, o) >= SPREAD_GAP for o in others):
+                d = float(np.linalg.norm(p - wanted))
+                if d < best_d:
+                    best, best_d = p, d
+    return best
+
+
+def _far_side_turn(env: Any, offset: np.ndarray, target: np.ndarray, yaw: float) -> float:
+    """The wrist turn (rad) that swings an object held by a handle (``offset`` from the hand to its origin) to
+    the far side of the hand from the robot as it goes to ``target``: the hand then stops short of the target
+    rather than a handle's length beyond it (a frying pan's handle pointing away from the robot put the hand
+    at the arm's reach). Kept within ``WRIST_REACH`` of LIBERO's reset yaw."""
+    base = np.asarray(env.robosuite_env.robots[0].base_pos)[:2]
+    away = target - base
+    turn = math.atan2(away[1], away[0]) - math.atan2(offset[1], offset[0])
+    turn = (turn + math.pi) % (2 * math.pi) - math.pi
+    return float(np.clip(yaw + turn, -WRIST_REACH, WRIST_REACH) - yaw)
 
 
 def rim_direction(env: Any, fp: Footprint) -> np.ndarray:

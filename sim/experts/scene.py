@@ -88,6 +88,12 @@ def object_footprint(env: Any, name: str) -> Footprint:
     return footprint_of_points(geom_corners(env, geoms))
 
 
+def part_boxes(env: Any, name: str) -> list[np.ndarray]:
+    """World corners [8, 3] of each collision geom of object/fixture ``name`` (its parts: a handle, a knob)."""
+    model, _ = _model_data(env)
+    return [geom_corners(env, [g]) for g in _subtree_collision_geoms(model, body_id(env, name))]
+
+
 def site_box(env: Any, site: str) -> tuple[np.ndarray, np.ndarray]:
     """World position and half sizes of a MuJoCo site (a LIBERO region)."""
     import mujoco
@@ -97,6 +103,32 @@ def site_box(env: Any, site: str) -> tuple[np.ndarray, np.ndarray]:
     if sid < 0:
         raise KeyError(f"no site {site!r} in the scene")
     return data.site_xpos[sid].copy(), model.site_size[sid].copy()
+
+
+def support_top(env: Any, name: str, xy: np.ndarray) -> float | None:
+    """Height of object/fixture ``name``'s collision surface straight under the point ``xy``: what an object
+    dropped there lands on (a stove's burner, a cabinet's top, the bar of a wine rack's slot, not its taller
+    sloped back). A downward ray, past geoms of other bodies; None where it meets none of ``name``'s, or where
+    ``name`` is no body of the scene (LIBERO's table)."""
+    import mujoco
+
+    if name not in env.robosuite_env.obj_body_id:
+        return None
+    model, data = _model_data(env)
+    own = set(_subtree_collision_geoms(model, body_id(env, name)))
+    start = np.array([xy[0], xy[1], object_footprint(env, name).z_max + 0.05])
+    down = np.array([0.0, 0.0, -1.0])
+    geom = np.zeros(1, dtype=np.int32)
+    collision_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # LIBERO's collision geoms: group 0
+    for _ in range(8):  # each pass skips one geom of another body
+        dist = mujoco.mj_ray(model, data, start, down, collision_group, 1, -1, geom)
+        if dist < 0:
+            return None
+        hit = start + dist * down
+        if int(geom[0]) in own:
+            return float(hit[2])
+        start = hit + 1e-4 * down
+    return None
 
 
 def body_pos(env: Any, name: str) -> np.ndarray:
