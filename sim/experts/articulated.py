@@ -103,6 +103,15 @@ def articulation_ranges(env: Any, fixture: str) -> dict[str, list[float]]:
     return dict(env.robosuite_env.get_object(fixture).object_properties["articulation"])
 
 
+def joint_target(env: Any, fixture: str, joint: str, ranges: str, margin: float) -> tuple[float, float]:
+    """The qpos direction (+1 or -1) from the joint's position now to LIBERO's ``ranges`` threshold of
+    ``fixture`` (``default_open_ranges``, ``default_close_ranges``), and the position ``margin`` past it."""
+    bounds = articulation_ranges(env, fixture)[ranges]
+    sign = 1.0 if np.mean(bounds) > joint_state(env, joint).qpos else -1.0
+    threshold = min(bounds) if sign > 0 else max(bounds)
+    return sign, threshold + sign * margin
+
+
 def _horizontal_quat(pull_xy: np.ndarray) -> np.ndarray:
     """Gripper pointing horizontally against ``pull_xy`` (into the fixture), fingers closing along world z."""
     pointing_neg_y = np.array([math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4)])  # 90 deg about x
@@ -449,11 +458,9 @@ class DoorCloseExpert(GraspThenMove):
     def reset(self, env: Any) -> None:
         self.failed = False
         self.retries = 0
-        closed = articulation_ranges(env, self.fixture)["default_close_ranges"]
-        q = joint_state(env, self.joint).qpos
-        self.sign = 1.0 if np.mean(closed) > q else -1.0  # qpos direction that closes
-        threshold = min(closed) if self.sign > 0 else max(closed)
-        self.closed_q = threshold + self.sign * self.close_margin
+        self.sign, self.closed_q = joint_target(
+            env, self.fixture, self.joint, "default_close_ranges", self.close_margin
+        )
         self._plan_grasp(env)
 
     def is_closed(self, env: Any) -> bool:
@@ -553,11 +560,9 @@ class DoorOpenExpert(GraspThenMove):
     def reset(self, env: Any) -> None:
         self.failed = False
         self.retries = 0
-        opened = articulation_ranges(env, self.fixture)["default_open_ranges"]
-        q = joint_state(env, self.joint).qpos
-        self.sign = 1.0 if np.mean(opened) > q else -1.0  # qpos direction that opens
-        threshold = min(opened) if self.sign > 0 else max(opened)
-        self.target_q = threshold + self.sign * self.p.margin
+        self.sign, self.target_q = joint_target(
+            env, self.fixture, self.joint, "default_open_ranges", self.p.margin
+        )
         self._plan_grasp(env)
 
     def is_open(self, env: Any) -> bool:
