@@ -1,9 +1,10 @@
 """How an evaluation spreads its episodes when not told: worker processes and lockstep envs from the machine.
 
 One single-threaded worker per idle core (usable cores less those other work keeps busy, sampled for half a
-second, at least one), never more workers than episodes; each worker steps ``LOCKSTEP``
-envs together unless its share of the episodes is too small to keep them busy; where the memory available
-would not hold every worker's envs (each slot keeps up to ``env_cache``), fewer slots, then fewer workers. Neither changes what an episode records (docs/eval.md).
+second, at least one), never more workers than episodes; each worker steps ``LOCKSTEP`` envs together unless
+its share of the episodes is too small to keep them busy; where the memory available would not hold every
+worker's envs (each slot keeps up to ``env_cache``), fewer slots, then fewer workers. Neither changes what an
+episode records (docs/eval.md).
 """
 
 from __future__ import annotations
@@ -28,11 +29,13 @@ ENV_GIB = {"fast": 0.3, "full": 0.8}
 
 @dataclasses.dataclass(frozen=True)
 class Parallelism:
-    """Worker processes, and envs each steps in lockstep."""
+    """Worker processes, and envs each steps in lockstep, with what they were chosen from."""
 
     workers: int
     batch: int
     chosen: bool  # True where either was chosen here rather than given
+    idle_cores: int | None = None  # the idle cores counted; None where the workers were given
+    memory_gib: float | None = None  # the memory available then
 
 
 def usable_cores() -> int:
@@ -68,8 +71,8 @@ def choose(
 ) -> Parallelism:
     """The workers and lockstep batch for ``episodes`` pending episodes rendered at ``lod``; a given
     ``workers`` or ``batch`` is kept as given (a warning where the memory looks short), the other chosen around
-    it. ``cores`` (the idle ones) and ``memory_gib`` default to this machine's."""
-    cores = idle_cores() if cores is None else cores
+    it. ``cores`` (the idle ones, counted only where ``workers`` is to be chosen) and ``memory_gib`` default to
+    this machine's."""
     memory_gib = available_gib() if memory_gib is None else memory_gib
 
     def needs(w: int, b: int) -> float:
@@ -81,7 +84,9 @@ def choose(
                 "--workers %d --batch %d --env-cache %d may need %.1f GiB, %.1f GiB available",
                 workers, batch, env_cache, needs(workers, batch), memory_gib,
             )  # fmt: skip
-        return Parallelism(workers, batch, chosen=False)
+        return Parallelism(workers, batch, chosen=False, memory_gib=memory_gib)
+    if workers is None and cores is None:
+        cores = idle_cores()
     chosen_workers = workers if workers is not None else max(1, min(cores, episodes))
     per_worker = math.ceil(episodes / chosen_workers)
     chosen_batch = batch if batch is not None else (LOCKSTEP if per_worker >= 2 * LOCKSTEP else 1)
@@ -90,4 +95,4 @@ def choose(
         chosen_batch //= 2
     while workers is None and chosen_workers > 1 and needs(chosen_workers, chosen_batch) > memory_gib:
         chosen_workers -= 1
-    return Parallelism(chosen_workers, chosen_batch, chosen=True)
+    return Parallelism(chosen_workers, chosen_batch, chosen=True, idle_cores=cores, memory_gib=memory_gib)

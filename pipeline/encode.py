@@ -27,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
-import os
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -362,4 +361,6 @@ def _take(it: Iterator[EncodeJob], n: int) -> list[EncodeJob]:
 
 def default_workers() -> int:
     """One single-threaded worker process per core."""
-    return max(1, len(os.sched_getaffinity(0)))
+    from eval.parallelism import usable_cores
+
+    return usable_cores()

@@ -27,7 +27,9 @@ def test_one_worker_per_core_and_lockstep_where_each_has_the_episodes():
 
 def test_given_values_are_kept_and_the_other_is_chosen_around_them():
     given = choose(lod="fast", episodes=40, env_cache=4, workers=3, batch=2, cores=2, memory_gib=1.0)
-    assert given == Parallelism(3, 2, chosen=False)  # as told, even beyond the cores and memory
+    assert given == Parallelism(
+        3, 2, chosen=False, memory_gib=1.0
+    )  # as told, even beyond the cores and memory
     spread = choose(lod="fast", episodes=40, env_cache=4, workers=1, cores=2, memory_gib=20.0)
     assert (spread.workers, spread.batch) == (1, LOCKSTEP)
     spread = choose(lod="fast", episodes=40, env_cache=4, batch=1, cores=2, memory_gib=20.0)
@@ -73,3 +75,12 @@ def test_zero_is_refused_naming_the_option(option):
 
     with pytest.raises(InputError, match=option):
         EvalConfig(**{option.strip("-"): 0})
+
+
+def test_given_workers_leave_the_cores_uncounted(monkeypatch):
+    def no_sample(*args, **kwargs):
+        raise AssertionError("idle cores sampled although --workers was given")
+
+    monkeypatch.setattr("eval.parallelism.idle_cores", no_sample)
+    spread = choose(lod="fast", episodes=40, env_cache=4, workers=1, memory_gib=20.0)
+    assert (spread.workers, spread.batch, spread.idle_cores, spread.memory_gib) == (1, LOCKSTEP, None, 20.0)

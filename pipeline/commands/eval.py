@@ -86,18 +86,22 @@ def run_eval(stage: EvalStage) -> Path:
 
 def _parallelism(config: EvalConfig, episodes: int, lod: str) -> Parallelism:
     """``--workers`` and ``--batch``, each chosen from the machine where not given (``eval.parallelism``)."""
-    from eval.parallelism import available_gib, choose, idle_cores, usable_cores
+    from eval.parallelism import choose, usable_cores
 
     spread = choose(episodes, config.env_cache, lod, config.workers, config.batch)
     if spread.chosen:
+        idle = (
+            ""
+            if spread.idle_cores is None
+            else f"{spread.idle_cores} of {usable_cores()} usable cores idle, "
+        )
         log.info(
-            "%d worker(s) x %d env(s) in lockstep, chosen from the machine (%d of %d usable cores idle, %.1f GiB"
-            " available; --workers / --batch to set them)",
+            "%d worker(s) x %d env(s) in lockstep, chosen from the machine (%s%.1f GiB available;"
+            " --workers / --batch to set them)",
             spread.workers,
             spread.batch,
-            idle_cores(),
-            usable_cores(),
-            available_gib(),
+            idle,
+            spread.memory_gib,
         )
     return spread
 
