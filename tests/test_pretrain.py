@@ -15,6 +15,7 @@ from featurestore.store import FeatureStore
 from featurestore.windows import valid_steps
 from train.checkpoint import load_checkpoint
 from train.config import PROPRIO_WIDTH, preset, proprio_columns
+from train.feature_shift import translate
 from train.gripper_hold import gripper_switches, last_switch_rows
 from train.policy import NUM_TOKENS, TOKEN_LAYOUT, Policy
 from train.pretrain import StepData, pretrain, window_tokens
@@ -71,6 +72,38 @@ def test_proprio_noise_perturbs_only_the_state_token(store):
     with pytest.raises(InputError, match="train.proprio_noise"):
         dataclasses.replace(
             preset("tiny"), train=dataclasses.replace(preset("tiny").train, proprio_noise=-1.0)
+        )
+
+
+def test_image_shift_translates_each_map_by_at_most_the_shift_and_only_the_vision_tokens(store):
+    torch.manual_seed(0)
+    # a ramp along x (in cells of an 8x8 map of a 128 px frame: 16 px a cell): a translation by dx cells adds
+    # the same dx to every interior cell of one sample, as the shifted image's map would
+    ramp = torch.arange(8.0).view(1, 1, 1, 8).expand(64, 3, 8, 8).contiguous()
+    moved = translate(ramp, max_shift_px=8.0, image_size=128)
+    inner = (moved - ramp)[:, :, 2:6, 2:6]
+    per_sample = inner.flatten(1)
+    assert torch.allclose(per_sample, per_sample[:, :1].expand_as(per_sample), atol=1e-5)
+    assert per_sample.abs().max() <= 0.5 + 1e-5  # 8 px is half a cell
+    assert per_sample[:, 0].std() > 0.1  # each sample its own shift
+    assert torch.equal(translate(ramp, 0.0, 128), ramp)
+    pooled = torch.randn(4, 16)
+    assert torch.equal(translate(pooled, 8.0, 128), pooled)
+
+    policy = Policy(preset("tiny")).eval()
+    data = StepData(store, [0, 1], policy.config.window)
+    language = policy.front.language_features([t.instruction for t in store.tasks])
+    windows = data.windows[:4]
+    with torch.no_grad():
+        clean = window_tokens(policy, data, windows, language)
+        shifted = window_tokens(policy, data, windows, language, image_shift_px=8.0)
+    vision = [TOKEN_LAYOUT.index("agentview"), TOKEN_LAYOUT.index("eye_in_hand")]
+    others = [i for i in range(NUM_TOKENS) if i not in vision]
+    assert torch.equal(shifted[:, :, others], clean[:, :, others])
+    assert not torch.allclose(shifted[:, :, vision], clean[:, :, vision])
+    with pytest.raises(InputError, match="train.image_shift_px"):
+        dataclasses.replace(
+            preset("tiny"), train=dataclasses.replace(preset("tiny").train, image_shift_px=-1.0)
         )
 
 

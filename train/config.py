@@ -160,6 +160,10 @@ class TrainConfig:
     # Std of Gaussian noise added to each standardised proprio input while pretraining (0 = none): a policy
     # that can read the step of a trajectory off the arm's joints need not look; noise makes it look.
     proprio_noise: float = 0.0
+    # Largest random translation, in pixels of the frame, of each step's agent-view and eye-in-hand backbone
+    # map while pretraining (train.feature_shift; 0 = none). LIBERO shifts its images by up to 4 px so that a
+    # policy must read where things are relative to each other rather than replay one trajectory.
+    image_shift_px: float = 0.0
     # Loss weight of the steps where the demonstrated gripper command flips (each close and open; 1 = plain
     # mean). The fingers' motion shows the previous command, so a policy can copy it everywhere else and
     # learn the flips from nothing; weighting them makes it find what in the scene calls for the grasp.
@@ -241,6 +245,10 @@ def validate(config: PolicyConfig) -> None:
             f"train.start_fit_min must be in [0, 1] (--start-fit-min), got {train.start_fit_min}",
         ),
         (train.reseeds >= 0, f"train.reseeds must be >= 0 (--reseeds), got {train.reseeds}"),
+        (
+            train.image_shift_px >= 0,
+            f"train.image_shift_px must be >= 0, got {train.image_shift_px}",
+        ),
         (
             config.train.proprio_noise >= 0,
             f"train.proprio_noise must be >= 0 (--proprio-noise), got {train.proprio_noise}",

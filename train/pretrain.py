@@ -27,6 +27,7 @@ from featurestore.store import FeatureStore
 from featurestore.windows import target_steps
 from train.checkpoint import load_checkpoint, save_checkpoint
 from train.config import FRONT_INPUT_ARRAYS, PROPRIO_PARTS, PROPRIO_WIDTH, PolicyConfig, TrainConfig
+from train.feature_shift import translate
 from train.gripper_hold import GripperHold
 from train.policy import NUM_TOKENS, Policy
 from train.schedules import warmup_schedule
@@ -88,14 +89,19 @@ def window_tokens(
     language: torch.Tensor,
     proprio_noise: float = 0.0,
     held: np.ndarray | None = None,
+    image_shift_px: float = 0.0,
 ) -> torch.Tensor:
     """Tokens of [B, L] windows of global rows -> H [B, L, M, E], the front run once per distinct step.
 
     Training augmentations of the proprio input, the same for a step wherever it occurs in the batch: the
     fingers of the ``held`` rows are held at the last gripper flip (``GripperHold.held_rows``); ``proprio_noise``
-    > 0 adds Gaussian noise of that many standard deviations (per dimension, the state encoder's)."""
+    > 0 adds Gaussian noise of that many standard deviations (per dimension, the state encoder's). Of the
+    vision input: ``image_shift_px`` > 0 translates each step's two spatial maps (``train.feature_shift``)."""
     rows, inverse = np.unique(windows.reshape(-1), return_inverse=True)
     av, eih = data.front_inputs(policy, rows)
+    if image_shift_px > 0:
+        size = policy.config.vision.image_size
+        av, eih = translate(av, image_shift_px, size), translate(eih, image_shift_px, size)
     proprio = data.proprio[rows]
     if held is not None and len(held):
         proprio = data.hold.hold_fingers(rows, proprio, held)
@@ -246,7 +252,8 @@ def pretrain(
                 if tc.gripper_hold_steps
                 else None
             )
-            H = window_tokens(policy, data, windows, language(policy, data, windows), tc.proprio_noise, held)
+            language_rows = language(policy, data, windows)
+            H = window_tokens(policy, data, windows, language_rows, tc.proprio_noise, held, tc.image_shift_px)
             rows, valid = target_steps(windows, tc.loss_steps)
             weights = data.hold.loss_weights(rows, tc.gripper_switch_weight, held, tc.gripper_hold_weight)
             loss = policy.back.nll(H, data.actions[rows], valid, weights)
