@@ -56,19 +56,30 @@ CELL_CHOICES = ("all", "own", "last")
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """Eval settings. ``max_steps`` None = LIBERO's horizon (above)."""
+    """Eval settings. ``max_steps`` None = LIBERO's horizon (above). ``workers``, ``batch`` and ``cells`` say how
+    episodes run and which, not what they record: none of them is a setting of an episode's record."""
 
-    episodes: int = 20
-    max_steps: int | None = None
-    seed: int = 0
-    mode: str = "mean"  # how the GMM gives the action: train.config.ACT_MODES
+    episodes: int = 20  # episodes per task and stage (default: 20)
+    max_steps: int | None = None  # max env steps per episode (default: LIBERO's 600 in every suite)
+    seed: int = 0  # eval seed (per-episode seeds derive from it; default: 0)
+    #: GMM action, of train.config.ACT_MODES: the most likely mode's mean (mean, the default), a sample, the
+    #: mean of a mode drawn by the mixture weights (mode_sample, robomimic's low-noise evaluation), or the most
+    #: likely mode's mean on the gripper side (open/close) whose modes weigh more in total (gripper_vote)
+    mode: str = "mean"
+    #: which tasks, of base, lifelong, all (default: lifelong for --run, base for --checkpoint)
     tasks: str = "lifelong"
-    workers: int | None = None  # worker processes; None: chosen from the machine (eval.parallelism)
+    #: parallel worker processes (default: one per idle core, at most one per episode, fewer where memory is
+    #: short; eval.parallelism)
+    workers: int | None = None
+    #: envs kept per lockstep slot, one per task (default: 4; a worker at --batch N keeps up to 4N)
     env_cache: int = 4
-    # envs per worker in lockstep; None: chosen from the machine (how episodes run, not what they record: neither
-    # this nor `workers` is a setting)
+    #: envs each worker steps in lockstep, with one batched policy forward per step (default: 4 where each
+    #: worker has at least 8 episodes and the memory for them, else 1)
     batch: int | None = None
-    cells: str = "all"  # which cells of a run (not a setting either: a cell's records do not depend on it)
+    #: for --run, of all, own, last: every (stage, task) cell (default), each task at the stage that learned it
+    #: only (own: the cells FWT reads), or the last stage only (last); records are shared, so a later --cells
+    #: all evaluates only what is missing
+    cells: str = "all"
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline eval` option that sets each field."""

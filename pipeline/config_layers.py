@@ -7,7 +7,8 @@ resolved in layers, each over the last:
    the file or of ``--set``, else the schema's default), the suite's demo counts;
 2. ``--config FILE``: YAML or JSON, any part of the tree (the ``config.yaml`` written beside an artefact is all
    of it, so passing it back reproduces the artefact);
-3. the named options: each is a shorthand for one key (``--lr 3e-4`` is ``--set lifelong.lr=3e-4``);
+3. the flags: one per leaf of the tree, named by its dotted key (``--lifelong.lr 3e-4`` is ``--set
+   lifelong.lr=3e-4``; ``pipeline.schema_flags``), some with a short alias (``--lr``);
 4. ``--set KEY=VALUE``, dotted keys, repeatable, in order.
 
 OmegaConf's structured configs merge the layers and check each value against the dataclass field's type
@@ -19,15 +20,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import types
-import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 
 from featurestore.errors import InputError
 from featurestore.persist import atomic_path
+from pipeline.schema_flags import add_flags, given, leaves
 
 T = TypeVar("T")
 
@@ -36,54 +36,63 @@ CONFIG_FILE = "config.yaml"
 
 
 @dataclass(frozen=True)
-class Option:
-    """A named command-line option: ``flag VALUE`` sets ``key`` (dotted, in the command's schema)."""
+class ConfigCommand:
+    """A command's config tree: its schema, the short names of some of its keys, and its bottom layer.
 
-    flag: str
-    key: str
-    help: str
-    # argparse ``type`` (a tuple field takes a comma list); None: from the field's type
-    parse: Callable[[str], Any] | None = None
-    # a tuple field whose flag is given once per element (``--backbone-store A --backbone-store B``)
-    repeat: bool = False
+    ``aliases``: flag -> dotted key, names the command had before its flags were generated (``--lr`` for
+    ``lifelong.lr``), each an alias of the key's flag (``pipeline.schema_flags``); one without dashes is a
+    positional argument. ``parsers``: key -> argparse type where the field's is not enough. ``defaults``: the
+    bottom layer, from what the other layers say (module docstring)."""
 
-    @property
-    def dest(self) -> str:
-        return self.flag.lstrip("-").replace("-", "_")
+    schema: type
+    aliases: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    defaults: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+    parsers: Mapping[str, Callable[[str], Any]] = dataclasses.field(default_factory=dict)
 
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        """``--config``, ``--set`` and a flag for every leaf of the tree, with the aliases."""
+        parser.add_argument(
+            "--config",
+            metavar="FILE",
+            help=f"YAML or JSON settings, any part of the config tree (an artefact's {CONFIG_FILE} reproduces "
+            "it); the flags and --set override it",
+        )
+        parser.add_argument(
+            "--set",
+            dest="overrides",
+            metavar="KEY=VALUE",
+            action="append",
+            default=[],
+            help="set a dotted key of the config tree (e.g. lifelong.lr=3e-4), over everything else; repeatable",
+        )
+        filled = _dotted_keys(self.defaults({})) if self.defaults is not None else set()
+        add_flags(parser, self.schema, self.aliases, self.parsers, filled)
 
-def comma_list(text: str) -> tuple[str, ...]:
-    """``a, b,c`` -> ``("a", "b", "c")``."""
-    return tuple(part.strip() for part in text.split(",") if part.strip())
+    def from_args(self, args: argparse.Namespace) -> Any:
+        """The schema instance the parsed command line describes: ``--config``, the flags and ``--set`` over
+        the defaults (module docstring)."""
+        from omegaconf import OmegaConf
 
+        layers: list[tuple[str, Any]] = []
+        if args.config:
+            layers.append((f"--config {args.config}", _read_config_file(args.config)))
+        for flag, key, value in given(args, self.schema, self.aliases):
+            layers.append((flag, OmegaConf.create(_nested(key, value))))
+        for override in args.overrides:
+            key, sep, _ = override.partition("=")
+            if not sep or not key.strip():
+                raise InputError(f"--set {override}: expected KEY=VALUE, a dotted key of the config tree")
+            layers.append((f"--set {override}", OmegaConf.from_dotlist([override])))
+        return build(self.schema, layers, self.defaults, self.flag_names())
 
-def comma_ints(text: str) -> tuple[int, ...]:
-    """``0, 1,2`` -> ``(0, 1, 2)``; argparse names the option for anything else."""
-    try:
-        return tuple(int(part) for part in comma_list(text))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a comma list of integers, got {text!r}") from None
+    def build(self, values: dict[str, Any], source: str = "pipeline run") -> Any:
+        """The schema instance of ``values`` (a nested dict of keys of the tree) over the defaults."""
+        return build(self.schema, [(source, values)], self.defaults, self.flag_names())
 
-
-def field_type(schema: type, key: str) -> Any:
-    """The type hint of the dotted ``key`` in dataclass ``schema``, ``None`` unwrapped from an optional."""
-    hint: Any = schema
-    for name in key.split("."):
-        if not dataclasses.is_dataclass(hint):
-            raise KeyError(key)
-        hints = typing.get_type_hints(hint)
-        if name not in hints:
-            raise KeyError(key)
-        hint = _without_none(hints[name])
-    return hint
-
-
-def _without_none(hint: Any) -> Any:
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
-        if len(args) == 1:
-            return args[0]
-    return hint
+    def flag_names(self) -> dict[str, str]:
+        """key -> the flag a user knows it by: its alias, else its dotted flag."""
+        names = {key: flag for flag, key in reversed(list(self.aliases.items()))}
+        return {leaf.key: names.get(leaf.key, leaf.flag) for leaf in leaves(self.schema)}
 
 
 def _dotted_keys(layer: dict[str, Any], prefix: str = "") -> set[str]:
@@ -93,96 +102,6 @@ def _dotted_keys(layer: dict[str, Any], prefix: str = "") -> set[str]:
         if isinstance(value, dict):
             keys |= _dotted_keys(value, f"{prefix}{key}.")
     return keys
-
-
-def _required(schema: type, key: str) -> bool:
-    """Whether the dotted ``key`` is a field without a default (in a dataclass that has one itself)."""
-    *parents, leaf = key.split(".")
-    owner = field_type(schema, ".".join(parents)) if parents else schema
-    found = {f.name: f for f in dataclasses.fields(owner)}[leaf]
-    return found.default is dataclasses.MISSING and found.default_factory is dataclasses.MISSING
-
-
-def add_config_arguments(
-    parser: argparse.ArgumentParser,
-    schema: type,
-    options: Sequence[Option],
-    base: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
-) -> None:
-    """``--config``, ``--set`` and the named ``options`` of ``schema``, each typed from its field. A named
-    option defaults to None (not given: the layers below it decide); one whose key has no default, in the
-    schema or in ``base`` (the bottom layer, ``resolve``), says it is required."""
-    filled = _dotted_keys(base({})) if base is not None else set()
-    parser.add_argument(
-        "--config",
-        metavar="FILE",
-        help=f"YAML or JSON settings, any part of the config tree (an artefact's {CONFIG_FILE} reproduces it); "
-        "the named options and --set override it",
-    )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        metavar="KEY=VALUE",
-        action="append",
-        default=[],
-        help="set a dotted key of the config tree (e.g. lifelong.lr=3e-4), over everything else; repeatable",
-    )
-    for option in options:
-        hint = field_type(schema, option.key)
-        text = option.help + (
-            " (required: here, in --config or with --set)"
-            if option.key not in filled and _required(schema, option.key)
-            else ""
-        )
-        if hint is bool:
-            parser.add_argument(option.flag, action="store_true", default=None, help=text)
-            continue
-        kwargs: dict[str, Any] = {"default": None, "help": text}
-        if not option.flag.startswith("-"):  # positional: none given leaves it to the file or --set
-            kwargs["nargs"] = "*"
-            kwargs["metavar"] = option.flag.rstrip("s").upper()
-        elif option.repeat:
-            kwargs["action"] = "append"
-        elif typing.get_origin(hint) is Literal:
-            kwargs["choices"] = typing.get_args(hint)
-        elif option.parse is not None:
-            kwargs["type"] = option.parse
-        elif typing.get_origin(hint) is tuple:
-            kwargs["type"] = comma_list
-        elif hint in (int, float):
-            kwargs["type"] = hint
-        parser.add_argument(option.flag, **kwargs)
-
-
-#: A named option's parsed value that sets its key to None (``--demos-lifelong all``: every demo), where a
-#: value of None means the option was not given.
-SET_NONE = object()
-
-
-def resolve(
-    schema: type[T],
-    args: argparse.Namespace,
-    options: Sequence[Option],
-    base: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
-) -> T:
-    """The ``schema`` instance the command line describes: ``--config``, the named ``options`` and ``--set``
-    over ``base`` (module docstring)."""
-    from omegaconf import OmegaConf
-
-    layers: list[tuple[str, Any]] = []
-    if args.config:
-        layers.append((f"--config {args.config}", _read_config_file(args.config)))
-    for option in options:
-        value = getattr(args, option.dest)
-        if value is not None and (option.flag.startswith("-") or value):  # argparse gives [] for none
-            value = None if value is SET_NONE else list(value) if isinstance(value, tuple) else value
-            layers.append((option.flag, OmegaConf.create(_nested(option.key, value))))
-    for override in args.overrides:
-        key, sep, _ = override.partition("=")
-        if not sep or not key.strip():
-            raise InputError(f"--set {override}: expected KEY=VALUE, a dotted key of the config tree")
-        layers.append((f"--set {override}", OmegaConf.from_dotlist([override])))
-    return build(schema, layers, base, flags={o.key: o.flag for o in options})
 
 
 def build(

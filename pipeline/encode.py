@@ -60,16 +60,17 @@ class EncodeConfig:
     """The whole job, recorded in the store's ``encode`` attribute."""
 
     encoder: EncoderSpec
-    data: str
-    store: str
-    suite: str
-    tasks: tuple[str, ...] = ()
-    workers: int = 1
-    scheduler: str | None = None
-    # Demonstrations per base / lifelong task, the first N of each file (recorded in the store's ``demos``).
+    data: str  # demo directory (DIR/<suite>/<task>_demo.hdf5) or a LeRobot LIBERO dataset
+    store: str  # output store path or URL
+    suite: str  # protocol: libero_object, libero_goal, libero_50
+    tasks: tuple[str, ...] = ()  # task names or protocol positions (default: all)
+    workers: int = 1  # worker processes (default: cores; 0 or 1: in this process)
+    scheduler: str | None = None  # dask scheduler address (default: a LocalCluster)
+    #: Demonstrations per base / lifelong task, the first N of each file (recorded in the store's ``demos``).
     demos: DemoCounts = DemoCounts()
-    # Latents only: backbone stores of the same frozen backbone whose features replace running it on the frames
-    # of the demos they hold (``pipeline.cached_backbone``).
+    #: --kind latents: backbone stores of the same frozen backbone (e.g. pretraining's RUN/backbone.zarr) whose
+    #: cached features are used for the demos they hold, instead of running the backbone on their frames
+    #: (``pipeline.cached_backbone``)
     backbone_stores: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -234,7 +235,7 @@ def run_encode(config: EncodeConfig, tasks: Sequence[SourceTask] | None = None) 
     selected = select_demos(tasks, config.demos)  # refuses NaN/inf inputs before anything is written
     driver_encoder = make_encoder(config.encoder)
     _WORKER_ENCODERS[config.encoder] = driver_encoder
-    # checked before the store is created: a refused --backbone-store leaves nothing behind
+    #: checked before the store is created: a refused --backbone-store leaves nothing behind
     backbone_stores: list[FeatureStore] = []
     if config.backbone_stores:  # latents only (EncodeConfig)
         assert isinstance(driver_encoder, LatentEncoder)

@@ -34,12 +34,12 @@ IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
 class EncoderSpec:
     """Everything a worker needs to rebuild the encoder (picklable, hashable: the worker-side cache key)."""
 
-    kind: str
-    checkpoint: str | None = None
-    preset: str | None = None
-    batch: int = 32
-    torch_threads: int = 1
-    # With ``preset``: the EfficientNet block whose map is kept (None: the preset's ``vision.feature_block``).
+    kind: str  # latents (default), backbone or frames
+    checkpoint: str | None = None  # pretrained policy checkpoint (required for --kind latents)
+    preset: str | None = None  # policy preset for --kind backbone without a checkpoint (e.g. cpu)
+    batch: int = 32  # frames per encoder call (default: 32)
+    torch_threads: int = 1  # torch threads per worker (default: 1)
+    #: With ``preset``: the EfficientNet block whose map is kept (None: the preset's ``vision.feature_block``).
     feature_block: int | None = None
 
     def __post_init__(self) -> None:

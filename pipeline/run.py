@@ -23,7 +23,8 @@ from typing import Any
 
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
-from pipeline.config_layers import comma_list, write_config
+from pipeline.config_layers import write_config
+from pipeline.schema_flags import comma_list
 from pipeline.stage_runner import Launcher, Stage, launch_subprocess, log_name, run_stages
 from train.lifelong.algorithms import ALGORITHMS, get_algorithm
 from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
@@ -46,14 +47,14 @@ class RunScale:
     pretrain_epochs: int | None  # None: the preset's
     lifelong_epochs: int | None  # epochs per lifelong stage; None: the preset's
     episodes: int  # eval episodes per (stage, task)
-    # True: episodes stop at the shorter limits of later LIBERO work (sim.envs.DEFAULT_MAX_STEPS) instead of
-    # LIBERO's 600 steps (eval.plan.LIBERO_MAX_STEPS)
+    #: True: episodes stop at the shorter limits of later LIBERO work (sim.envs.DEFAULT_MAX_STEPS) instead of
+    #: LIBERO's 600 steps (eval.plan.LIBERO_MAX_STEPS)
     short_horizon: bool = False
-    # lifelong --batch-mix of the `cpu` preset's runs; None: the preset's (pooled)
+    #: lifelong --batch-mix of the `cpu` preset's runs; None: the preset's (pooled)
     batch_mix: str | None = None
-    # lifelong --replay-share of a fixed mix; None: the lifelong config's (0.5)
+    #: lifelong --replay-share of a fixed mix; None: the lifelong config's (0.5)
     replay_share: float | None = None
-    # --fronts: one front pretrained with seed 0 for every seed, or one per seed (FRONTS)
+    #: --fronts: one front pretrained with seed 0 for every seed, or one per seed (FRONTS)
     fronts: str = "shared"
 
 
@@ -90,43 +91,58 @@ RUN_SCALES = {
 class RunConfig:
     """Everything `pipeline run` needs; saved to OUT/run_config.json."""
 
-    suite: str = "libero_object"
-    preset: str = "cpu"
-    # er is opt-in (it and sequential train the front: docs/lifelong.md); er_frozen re-encodes every replayed
-    # frame (36x slower per step than latents, bench/results/lifelong.md).
+    suite: str = "libero_object"  # protocol: libero_object, libero_goal, libero_50
+    preset: str = "cpu"  # cpu (default, this machine) or paper (GPU, official data)
+    #: lifelong algorithms, of train.lifelong.algorithms (default: sequential,mlr,mlr_ifa); er is opt-in (it and
+    #: sequential train the front: docs/lifelong.md); er_frozen re-encodes every replayed frame (36x slower per
+    #: step than latents, bench/results/lifelong.md)
     algos: tuple[str, ...] = ("sequential", "mlr", "mlr_ifa")
-    seeds: tuple[int, ...] = (0,)
-    out: str = "runs/libero_object"
-    data: str | None = None  # official or pre-generated demos; None: generate into OUT/demos
-    # The named size (RUN_SCALES) that every sizing option below left at None takes its value from.
+    seeds: tuple[int, ...] = (0,)  # seeds (default: 0)
+    out: str = "runs/libero_object"  # output directory (default: runs/<suite>)
+    #: use these demos (e.g. official LIBERO files) instead of generating them into OUT/demos
+    data: str | None = None
+    #: named size of the run (RUN_SCALES), where every sizing option below is left unset: hour (default, about an
+    #: hour on 2 cores) or comparison (README "Main job: sizes and times")
     scale: str = "hour"
-    # Generated demos per base task; pretraining and the store use every demo of a base task (the protocol's).
+    #: generated demos per base task (default: the scale's); pretraining and the store use every demo of a base
+    #: task (the protocol's)
     demos_per_base_task: int | None = None
-    # Demos per lifelong task: generated, and the first N of each file encoded for the lifelong stages.
-    # None: the scale's when generating, the protocol's (the paper's 10) with --data.
+    #: demos per lifelong task: generated, and the first N of each file trained on (default: the scale's; with
+    #: --data the protocol's, the paper's 10)
     demos_per_lifelong_task: int | None = None
+    #: tasks to generate demos for: comma-separated indices or names, or 'all' (default); pretraining uses the
+    #: base tasks among them
     demo_tasks: str = "all"
-    workers: int = 2
-    episodes: int | None = None  # eval episodes per (stage, task); None: the scale's (paper preset: 20)
-    clip: str | None = None  # CLIP checkpoint (local directory or cached hub id) for the paper preset
+    workers: int = 2  # stages run side by side, and the cores they share (default: 2)
+    #: eval episodes per task and stage (default: the scale's; 20 for --preset paper)
+    episodes: int | None = None
+    #: CLIP model (local directory or cached hub id) for --preset paper; never downloads
+    clip: str | None = None
+    #: eval (and --keep best validation) episode step limit (default: the scale's: hour the shorter limits of
+    #: later LIBERO work, 280 OBJECT / 300 GOAL; comparison LIBERO's 600)
     max_steps: int | None = None
-    pretrain_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
-    # Pretraining's --state-inputs (None: the preset's); LeRobot LIBERO data has no joint angles (docs/lerobot.md).
+    #: pretraining epochs (default: the scale's for --preset cpu, else the preset's)
+    pretrain_epochs: int | None = None
+    #: pretraining's --state-inputs (default: the preset's; LeRobot LIBERO data has no joint angles:
+    #: gripper_states,ee_pos, docs/lerobot.md)
     state_inputs: str | None = None
-    lifelong_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
-    # lifelong --keep: which epoch of each stage is kept (train.lifelong.config.SelectionConfig); None: the last
-    # (a run_config.json written before the option reads back the same)
+    #: epochs per lifelong stage (default: the scale's for --preset cpu, else the preset's)
+    lifelong_epochs: int | None = None
+    #: which epoch of each lifelong stage is kept: last (default), or best by closed-loop validation on sampled
+    #: placements (pipeline lifelong --keep; train.lifelong.config.SelectionConfig)
     keep: str | None = None
-    # lifelong --batch-mix (train.lifelong.config.LifelongConfig); None: the scale's for the cpu preset, else the
-    # preset's
+    #: how lifelong batches mix new and replayed windows, pooled or fixed (pipeline lifelong --batch-mix;
+    #: default: the scale's for --preset cpu: hour pooled, comparison fixed; else the preset's)
     batch_mix: str | None = None
-    # lifelong --replay-share of a fixed batch mix; None: the scale's for the cpu preset, else the lifelong
-    # config's
+    #: replayed fraction of every lifelong batch with --batch-mix fixed (pipeline lifelong --replay-share;
+    #: default: the scale's for --preset cpu: comparison 0.33, else 0.5)
     replay_share: float | None = None
-    # one pretrained front for every seed, or one per seed (FRONTS); None: the scale's
+    #: shared: one front (pretraining seed 0) under every seed's lifelong runs; per-seed: one front pretrained
+    #: per seed, so the seeds' spread includes the front's (default: the scale's: hour shared, comparison
+    #: per-seed; FRONTS)
     fronts: str | None = None
-    stages: int | None = None
-    eval_base: bool = False
+    stages: int | None = None  # only the first N lifelong stages
+    eval_base: bool = False  # also evaluate the base tasks
 
     def __post_init__(self) -> None:
         """Every option checked, naming it, before anything is written (a stage would refuse it later)."""

@@ -71,10 +71,11 @@ class RenderConfig:
     See bench/results/sim.md for what each costs.
     """
 
-    multisamples: int = 0
-    shadows: bool = False
-    reflections: bool = False
-    skybox: bool = False
+    multisamples: int = 0  # render multisampling (default: 0)
+    shadows: bool = False  # render shadows
+    reflections: bool = False  # render reflections
+    skybox: bool = False  # render the skybox
+    #: visual mesh/texture level of detail, fast (default) or full (as shipped); recorded in the files
     lod: str = "fast"
 
     def __post_init__(self) -> None:
@@ -92,11 +93,11 @@ class RenderConfig:
 class EnvConfig:
     """How a task environment is built and reset."""
 
-    camera_size: int = 128
-    cameras: bool = True
-    settle_steps: int = 5
-    max_steps: int | None = None
-    control_freq: int = 20
+    camera_size: int = 128  # side of the square camera images, pixels (default: 128)
+    cameras: bool = True  # render the cameras (False: proprio observations only)
+    settle_steps: int = 5  # zero-action steps after a reset, before the first observation (default: 5)
+    max_steps: int | None = None  # episode step limit (default: the suite's, sim.envs.DEFAULT_MAX_STEPS)
+    control_freq: int = 20  # control steps per simulated second (default: 20, LIBERO's)
     render: RenderConfig = field(default_factory=RenderConfig)
 
     def max_steps_for(self, suite: str) -> int:

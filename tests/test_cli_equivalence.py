@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import pytest
-
 from resolved_trees import COMMAND_LINES, fixed_machine, resolved
 
 BEFORE = json.loads((Path(__file__).parent / "data" / "resolved_trees_before.json").read_text())

@@ -1,5 +1,5 @@
-"""Stage configs from a preset, --config, the named options and --set: order, round trip, refusals, and the
-named options' consistency across commands."""
+"""Stage configs from a preset, --config, the flags and --set: order, round trip, refusals, and the aliases'
+consistency across commands."""
 
 import argparse
 import dataclasses
@@ -8,16 +8,13 @@ import re
 import pytest
 
 from featurestore.errors import InputError
-from pipeline.commands.run import RUN_OPTIONS
-from pipeline.config_layers import add_config_arguments, field_type, resolve, write_config
+from pipeline.commands.run import COMMAND as RUN_COMMAND
+from pipeline.config_layers import write_config
 from pipeline.configs import STAGE_COMMANDS
-from pipeline.run import RunConfig
+from pipeline.schema_flags import leaves
 from train.lifelong.config import LIFELONG_PRESETS
 
-COMMANDS = {
-    name: (command.schema, command.options, command.defaults) for name, command in STAGE_COMMANDS.items()
-}
-COMMANDS["run"] = (RunConfig, RUN_OPTIONS, None)
+COMMANDS = {**STAGE_COMMANDS, "run": RUN_COMMAND}
 REQUIRED = {
     "lifelong": ["--store", "s.zarr", "--checkpoint", "p.pt", "--out", "run"],
     "pretrain": ["--data", "demos", "--out", "run"],
@@ -29,17 +26,14 @@ REQUIRED = {
 }
 
 
+def _parser(command: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=f"pipeline {command}")
+    COMMANDS[command].add_arguments(parser)
+    return parser
+
+
 def _resolve(command: str, argv: list[str]):
-    schema, options, defaults = COMMANDS[command]
-    parser = argparse.ArgumentParser()
-    add_config_arguments(parser, schema, options)
-    return resolve(schema, parser.parse_args(argv), options, defaults or _run_defaults(command))
-
-
-def _run_defaults(command: str):
-    from pipeline.commands.run import _defaults
-
-    return _defaults if command == "run" else None
+    return COMMANDS[command].from_args(_parser(command).parse_args(argv))
 
 
 def test_layers_apply_preset_then_file_then_options_then_set(tmp_path) -> None:
@@ -146,18 +140,80 @@ def test_clip_on_a_backbone_without_clip_is_refused() -> None:
         _resolve("pretrain", [*REQUIRED["pretrain"], "--clip", "some/dir"])
 
 
-def test_named_options_are_keys_of_their_tree_and_one_name_each_across_commands() -> None:
+def test_aliases_are_keys_of_their_tree_and_one_name_each_across_commands() -> None:
     flag_of_leaf: dict[str, str] = {}
     leaf_of_flag: dict[str, str] = {}
-    for command, (schema, options, _) in COMMANDS.items():
-        assert len({o.flag for o in options}) == len(options), command
-        for option in options:
-            field_type(schema, option.key)  # KeyError for a key that is not in the tree
-            assert option.help.strip(), f"{command} {option.flag} has no help"
-            # one style for a stated default: "(default: X)", or "X (default)" in a list of choices
-            assert not re.search(r"\(default [^(]", option.help), f"{command} {option.flag}: say (default: X)"
+    for command, config in COMMANDS.items():
+        keys = {leaf.key for leaf in leaves(config.schema)}
+        for flag, key in config.aliases.items():
+            assert key in keys, f"{command} {flag}: {key} is not a key of {config.schema.__name__}"
             if command == "run":  # its keys size several stages at once (demos_per_base_task, ...)
                 continue
-            leaf = option.key.rsplit(".", 1)[-1]
-            assert flag_of_leaf.setdefault(leaf, option.flag) == option.flag, f"{leaf}: two flags"
-            assert leaf_of_flag.setdefault(option.flag, leaf) == leaf, f"{option.flag}: two settings"
+            leaf = key.rsplit(".", 1)[-1]
+            assert flag_of_leaf.setdefault(leaf, flag) == flag, f"{leaf}: two flags"
+            assert leaf_of_flag.setdefault(flag, leaf) == leaf, f"{flag}: two settings"
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_leaf_has_its_own_help_from_its_field(command) -> None:
+    """The help a flag shows is its field's documentation: every leaf has one, and no two fields of a dataclass
+    share it (a comment block above several fields documents them all)."""
+    seen: dict[tuple[str, str], str] = {}
+    for leaf in leaves(COMMANDS[command].schema):
+        assert leaf.help.strip(), f"{command} {leaf.flag}: no documentation on the field"
+        # one style for a stated default: "(default: X)", or "X (default)" in a list of choices
+        assert not re.search(r"\(default [^(]", leaf.help), f"{command} {leaf.flag}: say (default: X)"
+        other = seen.setdefault((leaf.group, leaf.help), leaf.key)
+        assert other == leaf.key, f"{command}: {other} and {leaf.key} share their help"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--lifelong.lr", "3e-4"],
+        ["--lr", "3e-4"],
+        ["--set", "lifelong.lr=3e-4"],
+    ],
+)
+def test_a_dotted_flag_its_alias_set_and_a_file_are_one_setting(tmp_path, argv) -> None:
+    config = tmp_path / "c.yaml"
+    config.write_text("lifelong: {lr: 3.0e-4}\n")
+    from_file = _resolve("lifelong", [*REQUIRED["lifelong"], "--config", str(config)])
+    assert _resolve("lifelong", [*REQUIRED["lifelong"], *argv]) == from_file
+    assert from_file.lifelong.lr == 3e-4
+
+
+def test_every_leaf_is_a_flag_typed_from_its_field(tmp_path) -> None:
+    required = REQUIRED["lifelong"]
+    stage = _resolve(
+        "lifelong",
+        [*required, "--lifelong.selection.rule", "best", "--lifelong.ifa.modalities", "agentview, language"],
+    )
+    assert stage.lifelong.selection.rule == "best" and stage.lifelong.ifa.modalities == (
+        "agentview",
+        "language",
+    )
+    with pytest.raises(SystemExit):  # a Literal's choices
+        _parser("lifelong").parse_args([*required, "--lifelong.batch_mix", "mixed"])
+    with pytest.raises(SystemExit):  # an int field
+        _parser("lifelong").parse_args([*required, "--lifelong.warmup_steps", "many"])
+    # a tuple: a comma list, the flag repeated adds to it (an alias too)
+    encode = _resolve("encode", [*REQUIRED["encode"], "--backbone_stores", "a,b", "--backbone-store", "c"])
+    assert encode.backbone_stores == ("a", "b", "c")
+    assert _resolve("run", ["--seeds", "0, 2"]).seeds == (0, 2)
+    # an Optional takes null; a bool is --KEY / --no-KEY
+    assert _resolve("lifelong", [*required, "--lifelong.ifa.alpha", "0.5"]).lifelong.ifa.alpha == 0.5
+    config = tmp_path / "c.yaml"
+    config.write_text("lifelong: {ifa: {alpha: 0.5}}\n")
+    unset = _resolve("lifelong", [*required, "--config", str(config), "--lifelong.ifa.alpha", "null"])
+    assert unset.lifelong.ifa.alpha is None
+    assert _resolve("demos", [*REQUIRED["demos"], "--no-env.cameras"]).env.cameras is False
+    assert _resolve("demos", [*REQUIRED["demos"], "--env.render.shadows"]).env.render.shadows is True
+    assert _resolve("report", [*REQUIRED["report"], "--no-umap"]).no_umap is True
+
+
+def test_help_shows_each_subtree_under_its_key_with_the_fields_documentation() -> None:
+    text = _parser("lifelong").format_help()
+    assert re.search(r"^lifelong\.selection:$", text, re.MULTILINE)
+    assert re.search(r"--lifelong\.lr LR, --lr LR\s+peak learning rate", text)
+    assert "(required: here, in --config or with --set)" in " ".join(text.split())  # --store has no default

@@ -28,22 +28,23 @@ LOSS_STEPS: tuple[str, ...] = get_args(LossSteps)
 class VisionConfig:
     """Image backbone (frozen, cacheable) and the trainable pooling head of the front."""
 
-    backbone: str = "efficientnet_lite0"
-    # CLIP only: local directory or hub id (resolved offline) holding a CLIPModel/CLIPVisionModel.
+    backbone: str = "efficientnet_lite0"  # image backbone: efficientnet_lite0 or clip (BACKBONES)
+    #: CLIP only: local directory or hub id (resolved offline) holding a CLIPModel/CLIPVisionModel.
     clip_model: str | None = None
-    # EfficientNet only: square input side the 128x128 frames are resized to.
+    #: EfficientNet only: square input side the 128x128 frames are resized to.
     image_size: int = 128
-    # How a stored frame is turned upright before the backbone (LIBERO files store frames upside down).
+    #: How a stored frame is turned upright before the backbone (LIBERO files store frames upside down).
     orientation: str = "flip_vertical"
-    # EfficientNet only: index of the last MBConv block kept (0..15); 16 keeps the 1280-channel conv head.
+    #: EfficientNet only: index of the last MBConv block kept, whose spatial map the front pools (0..15; 16 keeps
+    #: the 1280-channel conv head; cpu preset: 10, 8x8 at 128 px; 4 gives 16x16).
     feature_block: int = 10
-    # Spatial-softmax keypoints learned over the backbone feature map (EfficientNet path).
+    #: Spatial-softmax keypoints learned over the backbone feature map (EfficientNet path).
     keypoints: int = 32
-    # CLIP only: LoRA on the vision tower (rank 0 = none, tower frozen).
+    #: CLIP only: LoRA on the vision tower (rank 0 = none, tower frozen).
     lora_rank: int = 8
-    lora_alpha: int = 16
-    lora_dropout: float = 0.0
-    lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
+    lora_alpha: int = 16  # CLIP only: the vision LoRA's scale numerator (its updates scale by alpha / rank)
+    lora_dropout: float = 0.0  # CLIP only: dropout on the vision LoRA's input
+    lora_targets: tuple[str, ...] = ("q_proj", "v_proj")  # CLIP only: the vision tower's modules given LoRA
 
     @property
     def frozen(self) -> bool:
@@ -55,17 +56,18 @@ class VisionConfig:
 class LanguageConfig:
     """Sentence encoder (frozen, or CLIP text with LoRA); its output is projected to E by the front head."""
 
-    encoder: str = "minilm"
-    # Local directory of the model; None = the packaged all-MiniLM-L6-v2 (minilm) / ``clip_model`` (clip).
+    encoder: str = "minilm"  # sentence encoder: minilm or clip (LANGUAGE_ENCODERS)
+    #: Local directory of the model; None = the packaged all-MiniLM-L6-v2 (minilm) / ``clip_model`` (clip).
     model_path: str | None = None
-    max_length: int = 77
-    # A tokenizer with fewer entries is refused (offline hub loads can silently give a 2-token vocab).
+    max_length: int = 77  # tokens per instruction at most
+    #: A tokenizer with fewer entries is refused (offline hub loads can silently give a 2-token vocab).
     min_vocab_size: int = 1000
-    # CLIP only: LoRA on the text tower, trained in pretraining and frozen after (rank 0 = none, tower frozen).
+    #: CLIP only: LoRA rank on the text tower, trained in pretraining and frozen after (paper preset: 8; 0 =
+    #: none, the tower frozen: the ablation).
     lora_rank: int = 0
-    lora_alpha: int = 16
-    lora_dropout: float = 0.0
-    lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
+    lora_alpha: int = 16  # CLIP only: the text LoRA's scale numerator (its updates scale by alpha / rank)
+    lora_dropout: float = 0.0  # CLIP only: dropout on the text LoRA's input
+    lora_targets: tuple[str, ...] = ("q_proj", "v_proj")  # CLIP only: the text tower's modules given LoRA
 
 
 #: How a policy turns its action mixture into an action (``Back.act``, ``pipeline eval --mode``).
@@ -101,10 +103,10 @@ class StateConfig:
     """2-layer MLP over the ``inputs`` parts of the proprio vector (``PROPRIO_PARTS``)."""
 
     input_dim: int = PROPRIO_WIDTH  # width of the proprio vector trained on (9 in stores without ee_pos)
-    hidden: int = 128
-    # Which parts feed the state token. ("gripper_states",) leaves the arm's joint angles out, which say where
-    # along a scripted trajectory the arm is, so that the policy has to find the object in its frames; ee_pos
-    # gives the gripper's height directly (the joints encode it only through the arm's kinematics).
+    hidden: int = 128  # width of the state MLP's hidden layer
+    #: Which parts feed the state token, of joint_states, gripper_states, ee_pos. ("gripper_states",) leaves the arm's joint angles out, which say where
+    #: along a scripted trajectory the arm is, so that the policy has to find the object in its frames; ee_pos
+    #: gives the gripper's height directly (the joints encode it only through the arm's kinematics).
     inputs: tuple[str, ...] = JOINTS_AND_GRIPPER
 
     def dims(self) -> list[int]:
@@ -116,17 +118,17 @@ class StateConfig:
 class FilmConfig:
     """FiLM (1 + gamma) * x + beta; gamma and beta from 2-layer GELU MLPs of the language feature."""
 
-    hidden: int = 128
+    hidden: int = 128  # width of the gamma and beta MLPs' hidden layer
 
 
 @dataclass(frozen=True)
 class DecoderConfig:
     """GPT-2 temporal decoder over the L*M flattened tokens."""
 
-    layers: int = 4
-    heads: int = 4
-    dropout: float = 0.15
-    # Width of each block's MLP as a multiple of E (GPT-2 uses 4).
+    layers: int = 4  # transformer blocks
+    heads: int = 4  # attention heads per block
+    dropout: float = 0.15  # dropout in the blocks
+    #: Width of each block's MLP as a multiple of E (GPT-2 uses 4).
     mlp_ratio: int = 4
 
 
@@ -134,58 +136,61 @@ class DecoderConfig:
 class HeadConfig:
     """Gaussian-mixture action head read from the global latent g."""
 
-    modes: int = 5
-    hidden: tuple[int, ...] = (1024, 1024)
-    min_std: float = 1e-4
-    action_dim: int = ACTION_DIM
+    modes: int = 5  # Gaussian components of the mixture
+    hidden: tuple[int, ...] = (1024, 1024)  # widths of the head MLP's hidden layers
+    min_std: float = 1e-4  # floor of each component's standard deviation
+    action_dim: int = ACTION_DIM  # action width (LIBERO's 7: OSC_POSE delta and gripper)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings of multi-task pretraining."""
 
-    batch_size: int = 64
-    epochs: int = 30
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    warmup_steps: int = 200
-    schedule: Schedule = "cosine"
-    grad_clip: float = 100.0
-    seed: int = 0
-    # At most this many windows per epoch (0 = every window once).
+    batch_size: int = 64  # batch size (default: the preset's)
+    epochs: int = 30  # epochs (default: the preset's)
+    lr: float = 1e-4  # peak learning rate (default: the preset's)
+    weight_decay: float = 1e-4  # AdamW weight decay (default: the preset's)
+    warmup_steps: int = 200  # learning-rate warm-up steps (default: the preset's)
+    schedule: Schedule = "cosine"  # learning-rate schedule after the warm-up (default: the preset's)
+    grad_clip: float = 100.0  # gradient norm clip (default: the preset's)
+    seed: int = 0  # seed of the initialisation and the batches (default: 0)
+    #: At most this many windows per epoch (0 = every window once).
     max_windows_per_epoch: int = 0
-    # Which steps of a window the BC loss covers: the last (the acting position) or every step, each from its
-    # causal prefix (LIBERO's BC-Transformer loss; L targets per window at the same decoder cost).
+    #: Which steps of a window the BC loss covers: the last (the acting position) or every step, each from its
+    #: causal prefix (LIBERO's BC-Transformer loss; L targets per window at the same decoder cost).
     loss_steps: LossSteps = "all"
-    # Std of Gaussian noise added to each standardised proprio input while pretraining (0 = none): a policy
-    # that can read the step of a trajectory off the arm's joints need not look; noise makes it look.
+    #: Std of Gaussian noise added to each standardised proprio input while pretraining (0 = none): a policy
+    #: that can read the step of a trajectory off the arm's joints need not look; noise makes it look.
     proprio_noise: float = 0.0
-    # Loss weight of the steps where the demonstrated gripper command flips (each close and open; 1 = plain
-    # mean). The fingers' motion shows the previous command, so a policy can copy it everywhere else and
-    # learn the flips from nothing; weighting them makes it find what in the scene calls for the grasp.
+    #: Loss weight of the steps where the demonstrated gripper command flips (each close and open; 1 = plain
+    #: mean). The fingers' motion shows the previous command, so a policy can copy it everywhere else and
+    #: learn the flips from nothing; weighting them makes it find what in the scene calls for the grasp.
     gripper_switch_weight: float = 1.0
-    # Up to this many steps after each flip of the demonstrated gripper command, the fingers' proprio is held
-    # at its value at the flip (a fresh length 0..N per flip and batch; 0 = off). A rollout that has not yet
-    # closed shows open fingers where the demonstration's already move, so the copy of the fingers' motion
-    # stops being an answer and the close has to come from the scene and the arm's pose.
+    #: Up to this many steps after each flip of the demonstrated gripper command, the fingers' proprio is held
+    #: at its value at the flip (a fresh length 0..N per flip and batch; 0 = off). A rollout that has not yet
+    #: closed shows open fingers where the demonstration's already move, so the copy of the fingers' motion
+    #: stops being an answer and the close has to come from the scene and the arm's pose. Default: the preset's
+    #: (cpu 12).
     gripper_hold_steps: int = 0
-    # Loss weight of those held steps (1 = as any step). The demonstrations approach the grasp slowly, so open
-    # labels outnumber the close labels at the grasp pose; weighting the held steps tips the balance to closing.
+    #: Loss weight of those held steps (1 = as any step). The demonstrations approach the grasp slowly, so open
+    #: labels outnumber the close labels at the grasp pose; weighting the held steps tips the balance to closing.
+    #: Default: the preset's (cpu 3).
     gripper_hold_weight: float = 1.0
-    # The pretraining gate (train.pretrain_attempts): a front whose open-loop fit of its demonstrations' first
-    # 10 steps (the lower of translation and gripper agreement, train.start_fit) is below this is set aside and
-    # trained again from another seed, at most ``reseeds`` times; 0 = no gate. Neither changes a training run.
+    #: The pretraining gate (train.pretrain_attempts): a front whose open-loop fit of its demonstrations' first
+    #: 10 steps (the lower of translation and gripper agreement, train.start_fit) is below this is set aside and
+    #: trained again from another seed, at most ``reseeds`` times; 0 = no gate. Neither changes a training run.
+    #: Default: the preset's (cpu 0.95).
     start_fit_min: float = 0.0
-    reseeds: int = 2
+    reseeds: int = 2  # at most this many re-trainings by --start-fit-min (default: 2)
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
     """The whole policy: front (backbone, language, state, FiLM) and back (decoder, head)."""
 
-    name: str = "cpu"
-    embed_dim: int = 128
-    window: int = 8
+    name: str = "cpu"  # the preset it was made from (recorded with the checkpoint)
+    embed_dim: int = 128  # E, the width of every token
+    window: int = 8  # L, the steps of history each action is predicted from
     vision: VisionConfig = field(default_factory=VisionConfig)
     language: LanguageConfig = field(default_factory=LanguageConfig)
     state: StateConfig = field(default_factory=StateConfig)

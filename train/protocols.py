@@ -36,8 +36,8 @@ class DemoCounts:
     The selection is a prefix so that it is deterministic and recorded by the demo keys the store holds.
     """
 
-    base: int | None = None
-    lifelong: int | None = 10
+    base: int | None = None  # demos per base task, the first N of each file, or 'all' (default: all)
+    lifelong: int | None = 10  # demos per lifelong task, the first N of each file, or 'all' (default: 10)
 
     def __post_init__(self) -> None:
         for split in ("base", "lifelong"):

@@ -30,14 +30,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def stage_config(args: argparse.Namespace) -> PretrainStage:
-    """The run's ``PretrainStage``: the policy preset, ``--config``, the named options, ``--set``; the values'
+    """The run's ``PretrainStage``: the policy preset, ``--config``, the flags, ``--set``; the values'
     checks are ``PretrainStage``'s and ``PolicyConfig``'s (``train.config.validate``), before anything is
     written."""
     from featurestore.errors import InputError
     from pipeline.configs import STAGE_COMMANDS
 
     stage = STAGE_COMMANDS["pretrain"].from_args(args)
-    if args.feature_block is not None and stage.policy.vision.backbone != "efficientnet_lite0":
+    if (
+        getattr(args, "policy.vision.feature_block") is not None
+        and stage.policy.vision.backbone != "efficientnet_lite0"
+    ):
         raise InputError(f"--feature-block: preset {stage.preset!r} has no EfficientNet backbone")
     return stage
 

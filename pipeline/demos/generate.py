@@ -40,16 +40,19 @@ class DemoGenConfig:
     """What ``pipeline demos`` generates. ``per_task_lifelong`` (the protocols' lifelong tasks,
     ``train.protocols.lifelong_indices``) defaults to ``per_task``."""
 
-    suite: str
-    tasks: tuple[int | str, ...]  # task indices or names of the suite, or "all": every one with an expert
-    out: str  # data directory: OUT/<suite>/<task>_demo.hdf5
-    per_task: int = 20
+    suite: str  # LIBERO suite: libero_object, libero_goal, ...
+    #: comma-separated task indices or names of the suite, or 'all' (default: every one with a scripted expert)
+    tasks: tuple[int | str, ...]
+    out: str  # output data directory: OUT/<suite>/<task>_demo.hdf5
+    per_task: int = 20  # demos per task (default: 20)
+    #: demos per lifelong task (a protocol's lifelong tasks: 6-9 of LIBERO-OBJECT and LIBERO-GOAL); default
+    #: --per-task
     per_task_lifelong: int | None = None
-    workers: int = 1
-    seed: int = 0
-    init_offset: int = 20
-    max_steps: int | None = None
-    max_attempt_factor: float = 2.0
+    workers: int = 1  # parallel worker processes (default: 1)
+    seed: int = 0  # base seed of the experts' perturbations (default: 0)
+    init_offset: int = 20  # first fixed init state used (default: 20: states 0-19 stay unseen for evaluation)
+    max_steps: int | None = None  # episode step limit (default: the suite's)
+    max_attempt_factor: float = 2.0  # attempts per task: this many times its demos, plus 5 (default: 2)
     env: EnvConfig = field(default_factory=EnvConfig)
     push: PushConfig = field(default_factory=PushConfig)
 

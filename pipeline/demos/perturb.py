@@ -25,13 +25,14 @@ PUSH_STREAM = 0x5055_5348
 class PushConfig:
     """When and how hard executed actions are pushed (``rate = 0`` records clean demonstrations)."""
 
-    # Probability per step of starting a push while the expert holds the gripper open (approach, descend,
-    # retreat): pushing a closing or loaded gripper mostly knocks objects over instead of teaching recovery.
+    #: per-step probability of starting an execution push while the gripper is open (approach, descend,
+    #: retreat; pushing a closing or loaded gripper mostly knocks objects over instead of teaching recovery):
+    #: the expert's action is recorded, a pushed one executed (DART; default 0 = clean demonstrations)
     rate: float = 0.0
-    min_steps: int = 4
-    max_steps: int = 10
-    # Push speed in action units (1.0 = 0.05 m per step): against the expert's proportional servo a push of
-    # m holds the gripper about m * 0.05 m off its target.
+    min_steps: int = 4  # shortest push, steps (default: 4)
+    max_steps: int = 10  # longest push, steps (default: 10)
+    #: push speed in action units, 1.0 = 0.05 m per step (default: 0.5); against the expert's proportional
+    #: servo a push of m holds the gripper about m * 0.05 m off its target
     magnitude: float = 0.5
 
     def __post_init__(self) -> None:

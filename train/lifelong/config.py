@@ -23,12 +23,12 @@ DEFAULT_ALPHA = {"libero_object": 0.3, "libero_goal": 0.7, "libero_50": 0.1}
 class IFAConfig:
     """Incremental Feature Adjustment settings (paper defaults)."""
 
-    alpha: float | None = None  # None: the suite's default from DEFAULT_ALPHA
-    lam: float = 0.1
-    distance: Literal["angle", "cosine"] = "angle"
-    reference: Literal["language", "mean-global"] = "language"
-    pair_proportion: float = 0.5
-    modalities: tuple[str, ...] = ("agentview", "language")
+    alpha: float | None = None  # IFA margin scale (default: per suite, DEFAULT_ALPHA: 0.3 / 0.7 / 0.1)
+    lam: float = 0.1  # IFA loss weight (default: 0.1)
+    distance: Literal["angle", "cosine"] = "angle"  # IFA distance between features
+    reference: Literal["language", "mean-global"] = "language"  # IFA reference feature
+    pair_proportion: float = 0.5  # top proportion of pairs in every modality (default: 0.5)
+    modalities: tuple[str, ...] = ("agentview", "language")  # similarity modalities (agentview,language)
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline lifelong` option that sets each field."""
@@ -59,8 +59,8 @@ class EWCConfig:
     ``strength * sum(F * (theta - theta*)^2)``, with F LIBERO's normalisation (the squared gradient of a batch's
     mean BC loss, averaged over the stage's batches) and the Fisher of earlier stages decayed by ``gamma``."""
 
-    strength: float = 5e4
-    gamma: float = 0.9
+    strength: float = 5e4  # --algo ewc: penalty strength (LIBERO's 5e4)
+    gamma: float = 0.9  # --algo ewc: decay of earlier stages' Fisher (LIBERO's 0.9)
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline lifelong` option that sets each field."""
@@ -73,9 +73,9 @@ class M2DistillConfig:
     """M2Distill's distillation on the replayed windows (``train.lifelong.algorithms.m2distill``): the weights of
     the latent L2 and of the Monte Carlo KL of the GMM policies, and the draws per window. Untuned defaults."""
 
-    latent_weight: float = 1.0
-    policy_weight: float = 1.0
-    samples: int = 8
+    latent_weight: float = 1.0  # --algo m2distill: weight of the latent L2 to the previous stage's (default: 1)
+    policy_weight: float = 1.0  # --algo m2distill: weight of the KL to the previous stage's GMM (default: 1)
+    samples: int = 8  # --algo m2distill: Monte Carlo draws per window of that KL (default: 8)
 
     def __post_init__(self) -> None:
         """The range checks, naming the key that sets each field."""
@@ -92,12 +92,17 @@ class SelectionConfig:
     LIBERO's samplers draw under validation seeds (never a fixed init state, which the final evaluation uses, nor a demonstration's
     placement), and the epoch with the highest success is kept (the earliest of ties)."""
 
+    #: which epoch of each stage is kept: last, or best (LIBERO's rule: the stage's new tasks rolled out on
+    #: validation placements every --validate-every epochs from --validate-from of the stage on, the best kept)
     rule: CheckpointRule = "last"
-    validate_every: int = 5
+    validate_every: int = 5  # --keep best: epochs between validations (default: 5)
+    #: --keep best: first validated epoch as a fraction of the stage's epochs (default: 0.7; the last is always
+    #: one)
     validate_from: float = 0.7
-    validate_episodes: int = 5
-    validate_max_steps: int | None = None  # an episode's horizon; None: the suite's evaluation horizon
-    seed: int = 0
+    validate_episodes: int = 5  # --keep best: validation episodes per new task (default: 5)
+    #: --keep best: steps per validation episode (default: the suite's evaluation horizon)
+    validate_max_steps: int | None = None
+    seed: int = 0  # --keep best: seed of the validation placements (default: 0)
 
     def __post_init__(self) -> None:
         """The range checks, naming the `pipeline lifelong` option that sets each field."""
@@ -126,31 +131,31 @@ class LifelongConfig:
     """Optimisation and replay settings of the lifelong stages (what trains is the algorithm's: the decoder and
     head, or for sequential and er everything pretraining trains)."""
 
-    suite: str = "libero_object"
-    algo: str = "mlr_ifa"
-    seed: int = 0
-    epochs: int = 20
-    batch_size: int = 32
-    lr: float = 1e-4
-    weight_decay: float = 0.1
-    warmup_steps: int = 50
-    grad_clip: float = 100.0
-    replay_probability: float = 0.5
-    # How a stage's batches mix its current-task and replayed windows (``train.lifelong.batches``): ``pooled``
-    # draws them from the union (an epoch is a pass over both); ``fixed`` gives every batch ``replay_share``
-    # replayed windows and makes an epoch a pass over the current ones (0.5: LIBERO's ER, a replay batch as large
-    # as the new-task batch).
+    suite: str = "libero_object"  # protocol: libero_object, libero_goal, libero_50
+    algo: str = "mlr_ifa"  # lifelong algorithm, of train.lifelong.algorithms (docs/lifelong.md)
+    seed: int = 0  # seed of the run (default: 0)
+    epochs: int = 20  # epochs per stage (default: the preset's)
+    batch_size: int = 32  # batch size (default: the preset's)
+    lr: float = 1e-4  # peak learning rate (default: the preset's)
+    weight_decay: float = 0.1  # AdamW weight decay (default: the preset's)
+    warmup_steps: int = 50  # linear warm-up steps of each stage's learning rate (default: the preset's)
+    grad_clip: float = 100.0  # gradient norm clip (default: the preset's)
+    replay_probability: float = 0.5  # probability a finished task's step is kept in the buffer (default: 0.5)
+    #: How a stage's batches mix its current-task and replayed windows (``train.lifelong.batches``): ``pooled``
+    #: draws them from the union (an epoch is a pass over both); ``fixed`` gives every batch ``replay_share``
+    #: replayed windows and makes an epoch a pass over the current ones (0.5: LIBERO's ER, a replay batch as large
+    #: as the new-task batch).
     batch_mix: BatchMix = "pooled"
-    replay_share: float = 0.5
-    # BC targets of a current-task window: its last step, or every step from its causal prefix (as in
-    # pretraining). A replayed window is always supervised at its stored (last) step only: the buffer holds one
-    # action per stored step.
+    replay_share: float = 0.5  # --batch-mix fixed: replayed fraction of every batch (default: 0.5)
+    #: BC targets of a current-task window: its last step, or every step from its causal prefix (as in
+    #: pretraining). A replayed window is always supervised at its stored (last) step only: the buffer holds one
+    #: action per stored step.
     loss_steps: LossSteps = "all"
-    # Pretraining's grasp-decision augmentation (``train.gripper_hold``) on the current tasks' windows: for
-    # 0..N steps after each gripper flip the state token sees the fingers held at the flip, and those steps
-    # weigh ``gripper_hold_weight``. 0 = plain BC (the paper's loss). Replayed windows stay as stored.
+    #: Pretraining's grasp-decision augmentation (``train.gripper_hold``) on the current tasks' windows: for
+    #: 0..N steps after each gripper flip the state token sees the fingers held at the flip, and those steps
+    #: weigh ``gripper_hold_weight``. 0 = plain BC (the paper's loss). Replayed windows stay as stored.
     gripper_hold_steps: int = 0
-    gripper_hold_weight: float = 1.0
+    gripper_hold_weight: float = 1.0  # loss weight of the held steps (default: the preset's; cpu 3)
     ifa: IFAConfig = field(default_factory=IFAConfig)
     # each recorded in its algorithm's runs only (``featurestore.persist.RECORDED_IF``): the others' stay as they were
     ewc: EWCConfig = field(default_factory=EWCConfig, metadata={RECORDED_IF: lambda c: c.algo == "ewc"})
