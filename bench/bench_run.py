@@ -24,7 +24,8 @@ from featurestore.persist import from_dict, write_lines_atomic  # noqa: E402
 from pipeline.cli import build_parser  # noqa: E402
 from pipeline.cli import main as cli_main  # noqa: E402
 from pipeline.commands.run import run_config  # noqa: E402
-from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages  # noqa: E402
+from pipeline.run import RunConfig, plan_stages  # noqa: E402
+from pipeline.run_progress import read_progress  # noqa: E402
 
 
 def parse() -> tuple[argparse.Namespace, list[str]]:
@@ -46,7 +47,7 @@ def table(out_dir: Path) -> list[str]:
     """Markdown rows of the run's recorded stages, in the order the run plans them: when each started and
     ended (minutes from the first start; stages overlap where the run ran them side by side) and its wall
     time. The total is the span from the first start to the last end."""
-    progress = json.loads((out_dir / PROGRESS_FILE).read_text())
+    progress = read_progress(out_dir)
     config = from_dict(RunConfig, json.loads((out_dir / "run_config.json").read_text()))
     order = [s.name for s in plan_stages(config) if s.name in progress]
     timed = all("started" in progress[name] for name in order)

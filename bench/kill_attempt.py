@@ -10,7 +10,6 @@ into a later stage, and the next one is tried in the same attempt.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import signal
@@ -22,7 +21,7 @@ from pathlib import Path
 import psutil
 from kill_plan import RUN_START, Kill
 
-from pipeline.run import PROGRESS_FILE
+from pipeline.run_progress import read_progress
 from pipeline.stage_runner import log_name
 
 STARTED = re.compile(r"\[\d+/\d+\] (\S+): pipeline ")
@@ -218,8 +217,7 @@ def attempt(
         run.read(tail.lines(), killed)  # what the run had logged before it died
         outcome.at = killed - run.began
         outcome.hit, outcome.into = run.where(killed)
-        progress = out / PROGRESS_FILE
-        recorded = json.loads(progress.read_text()) if progress.is_file() else {}
+        recorded = read_progress(out)
         outcome.recorded = outcome.hit in recorded
         outcome.survivors = _reap(proc.pid, out)
     else:

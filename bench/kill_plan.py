@@ -17,7 +17,6 @@ the same stage however much earlier work a resume skips. Kinds:
 
 from __future__ import annotations
 
-import json
 import random
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,7 +67,9 @@ class Kill:
 def timeline(out: Path, run_started: float) -> list[StageSpan]:
     """The stages of a finished run in the order they started, from its ``progress.json`` (``time.time()``
     stamps) and the wall-clock time its command was started."""
-    progress = json.loads((out / "progress.json").read_text())
+    from pipeline.run_progress import read_progress
+
+    progress = read_progress(out)
     spans = [StageSpan(n, p["started"] - run_started, p["ended"] - run_started) for n, p in progress.items()]
     return sorted(spans, key=lambda s: s.start)
 

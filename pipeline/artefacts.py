@@ -1,11 +1,13 @@
 """The versioned artefacts at or below a path, found by what they hold, and their upgrade (`pipeline migrate`).
 
-Three kinds carry a schema version, each with its own upgrade: a lifelong run directory (it holds ``run.json``;
+Four kinds carry a schema version, each with its own upgrade: a lifelong run directory (it holds ``run.json``;
 ``train.lifelong.migrate``), a feature store (a zarr group whose root attributes have a ``schema_version``;
-``pipeline.store_migrate``) and a policy checkpoint (``X.pt`` / ``X.safetensors`` in the ``mlr-ifa-policy``
-format, its two forms one artefact; ``train.checkpoint_migrate``). Below a directory, every one of them is found
-without walking into a run directory or a store (a run's stage checkpoints are its own); run directories come
-last, since upgrading one can read its pretrained checkpoint.
+``pipeline.store_migrate``), a policy checkpoint (``X.pt`` / ``X.safetensors`` in the ``mlr-ifa-policy``
+format, its two forms one artefact; ``train.checkpoint_migrate``) and a `pipeline run` output (it holds
+``progress.json``; ``pipeline.run_progress``). Below a directory, every one of them is found without walking
+into a run directory or a store (a run's stage checkpoints are its own), and walking on into a `pipeline run`
+output (its stages' artefacts are below it); run directories come last, since upgrading one can read its
+pretrained checkpoint.
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from featurestore.errors import InputError
+from pipeline.run_progress import PROGRESS_FILE
 
 RUN_DIR, STORE, CHECKPOINT = "lifelong run directory", "feature store", "policy checkpoint"
+RUN_OUTPUT = "`pipeline run` output"
 #: File suffixes of a policy checkpoint's two forms.
 CHECKPOINT_SUFFIXES = (".pt", ".safetensors")
 
@@ -42,6 +46,10 @@ class Artefact:
 
             upgrade = migrate_encoded_store(self.path)
             return f"upgraded ({upgrade.describe()})" if upgrade else "already current"
+        if self.kind == RUN_OUTPUT:
+            from pipeline.run_progress import PROGRESS_FILE, migrate_progress
+
+            return f"upgraded ({PROGRESS_FILE})" if migrate_progress(self.path) else "already current"
         from train.checkpoint_migrate import migrate_checkpoint
 
         written = migrate_checkpoint(self.path)
@@ -53,6 +61,8 @@ def artefact_at(path: Path) -> Artefact | None:
     if path.is_dir():
         if (path / "run.json").is_file():
             return Artefact(RUN_DIR, path)
+        if (path / PROGRESS_FILE).is_file():
+            return Artefact(RUN_OUTPUT, path)
         return Artefact(STORE, path) if _is_store(path) else None
     if path.suffix in CHECKPOINT_SUFFIXES and path.is_file() and _is_checkpoint(path):
         return Artefact(CHECKPOINT, path)
@@ -60,17 +70,20 @@ def artefact_at(path: Path) -> Artefact | None:
 
 
 def artefacts_below(root: str | os.PathLike) -> list[Artefact]:
-    """``root`` when it is an artefact, else every artefact below it, in sorted order, run directories last;
-    ``InputError`` when there is none."""
+    """``root`` when it is an artefact (and a `pipeline run` output's artefacts with it), else every artefact
+    below it, in sorted order, run directories last; ``InputError`` when there is none."""
     root = Path(root)
     if not root.exists():
         raise InputError(f"{root}: no such file or directory")
-    found = [own] if (own := artefact_at(root)) is not None else list(_walk(root)) if root.is_dir() else []
+    own = artefact_at(root)
+    found = [] if own is None else [own]
+    if root.is_dir() and (own is None or own.kind == RUN_OUTPUT):
+        found += _walk(root)
     found.sort(key=lambda artefact: artefact.kind == RUN_DIR)
     if not found:
         raise InputError(
-            f"{root}: no {RUN_DIR} (run.json), {STORE} (zarr) or {CHECKPOINT} (.pt / .safetensors) in it or "
-            "below it"
+            f"{root}: no {RUN_DIR} (run.json), {STORE} (zarr), {CHECKPOINT} (.pt / .safetensors) or "
+            f"{RUN_OUTPUT} ({PROGRESS_FILE}) in it or below it"
         )
     return found
 
@@ -81,10 +94,10 @@ def _walk(root: Path) -> Iterator[Artefact]:
         kept = []
         for name in dirs:
             artefact = artefact_at(Path(parent) / name)
-            if artefact is None:
-                kept.append(name)
-            else:
+            if artefact is not None:
                 yield artefact
+            if artefact is None or artefact.kind == RUN_OUTPUT:
+                kept.append(name)
         dirs[:] = [d for d in kept if not (Path(parent) / d / "zarr.json").is_file()]  # another zarr group
         stems = sorted({Path(f).stem for f in files if Path(f).suffix in CHECKPOINT_SUFFIXES})
         for stem in stems:

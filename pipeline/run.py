@@ -4,16 +4,13 @@ Each stage is the corresponding `pipeline` subcommand, run as a subprocess (``pi
 config tree (``pipeline.configs``), composed from one ``RunConfig`` and written to ``OUT/configs/<stage>.yaml``
 (``pipeline <command> --config FILE`` runs it alone); stages that do not depend on each other run side by side,
 up to ``--workers`` at once. Each stage resumes on its own when interrupted. ``OUT/progress.json`` records
-finished stages with their config tree and wall time, so a re-run skips them (a stage recorded by its argv,
-before the config tree, is compared by the tree that argv resolves to). An OUT made with other settings is
-refused, except for other algorithms or seeds, which only add runs.
+finished stages with their config tree and wall time (``pipeline.run_progress``), so a re-run skips them. An
+OUT made with other settings is refused, except for other algorithms or seeds, which only add runs.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
-import functools
 import json
 import logging
 from collections.abc import Callable
@@ -24,14 +21,13 @@ from typing import Any
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
 from pipeline.config_layers import write_config
+from pipeline.run_progress import read_progress, write_progress
 from pipeline.schema_flags import comma_list
 from pipeline.stage_runner import Launcher, Stage, launch_subprocess, log_name, run_stages
 from train.lifelong.algorithms import ALGORITHMS, get_algorithm
 from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
 
 log = logging.getLogger(__name__)
-
-PROGRESS_FILE = "progress.json"
 
 #: ``--fronts``: ``shared``, one pretrained front (pretraining seed 0) under every seed's lifelong runs;
 #: ``per-seed``, one front pretrained per seed, so the seeds' spread includes the front's.
@@ -538,30 +534,6 @@ def _work(config: dict[str, Any]) -> dict[str, Any]:
     return kept
 
 
-def _recorded_work(done: dict[str, Any], stage: PlannedStage) -> dict[str, Any] | None:
-    """What a finished stage of ``progress.json`` ran: its config tree, or for a stage recorded before the
-    config tree, the tree its argv resolves to (None where it no longer resolves: run it again)."""
-    if "config" in done:
-        return _work(done["config"])
-    from pipeline.configs import STAGE_COMMANDS
-
-    argv = done.get("argv") or []
-    if not argv or argv[0] != stage.command:
-        return None
-    try:
-        return _work(to_dict(STAGE_COMMANDS[stage.command].from_args(_cli_parser().parse_args(argv))))
-    except (InputError, SystemExit):
-        return None
-
-
-@functools.cache
-def _cli_parser() -> argparse.ArgumentParser:
-    """`pipeline`'s parser, built once for every legacy stage a run compares (~40 ms each build)."""
-    from pipeline.cli import build_parser
-
-    return build_parser()
-
-
 def _names(refs: tuple[TaskRef, ...]) -> list[str]:
     return [task_name(ref) for ref in refs]
 
@@ -626,10 +598,11 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
     saved = out / "run_config.json"
     if saved.is_file():
         _check_same_settings(saved, json.loads(saved.read_text()), to_dict(config))
+    progress = read_progress(
+        out
+    )  # before the first write: an older record is refused, naming `pipeline migrate`
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(saved, to_dict(config))
-    progress_file = out / PROGRESS_FILE
-    progress: dict[str, Any] = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
     if covered != protocol:
         left_out = [
             task_name(t)
@@ -651,7 +624,7 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
     todo = []
     for stage in stages:
         done = progress.get(stage.name)
-        if done and _recorded_work(done, stage) == stage.work():
+        if done and _work(done["config"]) == stage.work():
             log.info(
                 "[%d/%d] %s: finished earlier (%.0f s), skipped",
                 number[stage.name],
@@ -677,7 +650,7 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
             "started": began,
             "ended": ended,
         }
-        write_json_atomic(progress_file, progress)
+        write_progress(out, progress)
         log.info("[%d/%d] %s: finished (%.0f s)", number[stage.name], len(stages), stage.name, seconds)
 
     run_stages(

@@ -26,6 +26,7 @@ from featurestore.schema import ArraySpec, TaskInfo
 from featurestore.store import FeatureStore
 from featurestore.verify import verify
 from pipeline.cli import main
+from pipeline.run_progress import PROGRESS_FILE, read_progress
 from train.checkpoint import load_checkpoint, read_checkpoint, trained_render_lod
 
 SPECS = {"latents": ArraySpec((4, 8), "float16"), "actions": ArraySpec((7,), "float32")}
@@ -225,8 +226,8 @@ def test_a_newer_checkpoint_is_refused_and_left_as_it_is(tmp_path, tiny_checkpoi
 
 
 def test_migrate_upgrades_every_artefact_below_a_directory(tmp_path, tiny_checkpoint, capsys):
-    """A `pipeline run` output: its checkpoint and stores are found and upgraded by one command; a directory
-    without any artefact is refused by name."""
+    """A `pipeline run` output: its record of finished stages, checkpoint and stores are found and upgraded by
+    one command; a directory without any artefact is refused by name."""
     source = tiny_checkpoint
     out = tmp_path / "out"
     (out / "pretrain").mkdir(parents=True)
@@ -238,9 +239,13 @@ def test_migrate_upgrades_every_artefact_below_a_directory(tmp_path, tiny_checkp
     for name in ("latents.zarr", "pretrain/backbone.zarr"):
         store_as_v1(Path(make_store(out / name).url))
     (out / "notes.txt").write_text("not an artefact")
+    finished = {"command": "report", "config": {"runs": ["r"], "out": "report"}, "seconds": 1.0}
+    (out / PROGRESS_FILE).write_text(json.dumps({"report": finished}))  # version 1: the stages themselves
     assert main(["migrate", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
+    assert read_progress(out) == {"report": finished}
     assert [line.split(": ")[0] for line in lines] == [
+        str(out),
         str(out / "latents.zarr"),
         str(out / "pretrain" / "backbone.zarr"),
         str(out / "pretrain" / "policy.safetensors"),
@@ -249,10 +254,10 @@ def test_migrate_upgrades_every_artefact_below_a_directory(tmp_path, tiny_checkp
     load_checkpoint(out / "pretrain" / "policy.pt")
     FeatureStore.open(out / "pretrain" / "backbone.zarr")
     assert main(["migrate", str(out)]) == 0
-    assert capsys.readouterr().out.count("already current") == 3
+    assert capsys.readouterr().out.count("already current") == 4
     (tmp_path / "empty").mkdir()
     assert main(["migrate", str(tmp_path / "empty")]) == 2
     assert (
-        "no lifelong run directory (run.json), feature store (zarr) or policy checkpoint"
-        in capsys.readouterr().err
+        "no lifelong run directory (run.json), feature store (zarr), policy checkpoint (.pt / .safetensors) or "
+        "`pipeline run` output (progress.json)" in capsys.readouterr().err
     )

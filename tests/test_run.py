@@ -1,5 +1,6 @@
 """`pipeline run`: every planned stage is a subcommand's config tree, written where the subcommand reads it
-back; finished stages are skipped, including those recorded by argv before the config tree."""
+back; finished stages are skipped, including those recorded by argv before the config tree once `pipeline
+migrate` has upgraded their record, which a run refuses before."""
 
 import json
 from pathlib import Path
@@ -12,7 +13,8 @@ from featurestore.errors import InputError
 from featurestore.persist import from_dict, to_dict
 from pipeline import cli
 from pipeline.configs import STAGE_COMMANDS
-from pipeline.run import RunConfig, _recorded_work, plan_stages, run_pipeline
+from pipeline.run import RunConfig, _work, plan_stages, run_pipeline
+from pipeline.run_progress import PROGRESS_FILE, PROGRESS_VERSION, read_progress
 from pipeline.stage_runner import StageFailed
 from train.protocols import get_protocol, task_name
 
@@ -44,9 +46,10 @@ def test_every_planned_stage_reads_back_from_its_config_file(tmp_path):
     assert "demos" not in [s.name for s in plan_stages(RunConfig(data="official/"))]
 
 
-def test_stages_recorded_by_argv_before_the_config_tree_are_the_same_stages():
-    """Plans made before the config tree (their argv, tests/data) resolve to the config trees planned now, so a
-    run directory of that time resumes with its finished stages skipped; except what has changed since: an
+def test_stages_recorded_by_argv_before_the_config_tree_are_migrated_to_the_same_stages(tmp_path):
+    """Plans made before the config tree (their argv, tests/data), recorded as finished in a version-1
+    progress.json, are upgraded by `pipeline migrate` to the config trees planned now, so a run directory of
+    that time resumes with its finished stages skipped; except what has changed since: an
     evaluation's default horizon was then 280 steps for LIBERO-OBJECT (LIBERO's 600 now, the hour scale states
     its 280), the comparison scale's lifelong stages trained the preset's 10 epochs (40 now) from pooled
     batches (a third replayed now), and it pretrained one front for every seed (one per seed now, so those plans
@@ -55,21 +58,44 @@ def test_stages_recorded_by_argv_before_the_config_tree_are_the_same_stages():
         "eval": ("eval", ("max_steps",)),
         "lifelong": ("lifelong", ("epochs", "batch_mix", "replay_share")),
     }
-    for case in json.loads(LEGACY_PLANS.read_text()):
+    for n, case in enumerate(json.loads(LEGACY_PLANS.read_text())):
         made = {**case["run_config"], "fronts": "shared"}  # the one front of every plan of that time
         planned = {s.name: s for s in plan_stages(from_dict(RunConfig, made))}
         assert list(planned) == [s["name"] for s in case["stages"]]
+        out = tmp_path / f"plan{n}"
+        out.mkdir()
+        # each stage finished twice over: as planned, and with one setting changed since (another stage now)
+        recorded = {old["name"]: {"argv": old["argv"], "seconds": 1.0} for old in case["stages"]}
+        for old in case["stages"]:
+            other = [*old["argv"], "--set" if old["argv"][0] != "report" else "--out", "x=1"]
+            recorded[f"{old['name']}:other"] = {"argv": other, "seconds": 1.0}
+        (out / PROGRESS_FILE).write_text(json.dumps(recorded))
+        with pytest.raises(InputError, match=rf"older `pipeline run`.*`pipeline migrate {out}`"):
+            read_progress(out)
+        assert cli.main(["migrate", str(out)]) == 0
+        assert json.loads((out / PROGRESS_FILE).read_text())["schema_version"] == PROGRESS_VERSION
+        migrated = read_progress(out)
         for old in case["stages"]:
             stage = planned[old["name"]]
             assert stage.after == tuple(old["after"])
-            recorded, now = _recorded_work({"argv": old["argv"]}, stage), stage.work()
+            was, now = _work(migrated[old["name"]]["config"]), stage.work()
             if stage.command in changed_since:  # compared without the setting whose default moved
                 part, keys = changed_since[stage.command]
                 for key in keys:
-                    recorded[part].pop(key, None), now[part].pop(key, None)
-            assert recorded == now, old["name"]
-            other = [*old["argv"], "--set" if old["argv"][0] != "report" else "--out", "x=1"]
-            assert _recorded_work({"argv": other}, stage) != stage.work()
+                    was[part].pop(key, None), now[part].pop(key, None)
+            assert was == now, old["name"]
+            assert migrated[old["name"]]["command"] == stage.command
+            other = migrated.get(f"{old['name']}:other")  # left out where the changed argv does not resolve
+            assert other is None or _work(other["config"]) != stage.work()
+        assert cli.main(["migrate", str(out)]) == 0  # already current: unchanged
+        assert read_progress(out) == migrated
+
+
+def test_a_run_refuses_an_older_progress_record_before_writing_anything(tmp_path):
+    (tmp_path / PROGRESS_FILE).write_text(json.dumps({"demos": {"argv": ["demos"], "seconds": 1.0}}))
+    with pytest.raises(InputError, match=rf"upgrade it with `pipeline migrate {tmp_path}`"):
+        run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)), launch=recording_launcher([]))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [PROGRESS_FILE]
 
 
 def test_rerun_skips_finished_stages_and_refuses_other_settings(tmp_path):
@@ -97,7 +123,7 @@ def test_rerun_with_more_algorithms_and_seeds_runs_only_the_new_ones(tmp_path):
     assert [kind for kind, _ in ran].count("eval") == 3 and ran[-1][0] == "report"
     assert "demos" not in [kind for kind, _ in ran]
     assert len(_written(calls[-1])["runs"]) == 4
-    progress = json.loads((tmp_path / "progress.json").read_text())
+    progress = read_progress(tmp_path)
     assert progress["report"]["config"] == _written(calls[-1]) and progress["report"]["command"] == "report"
 
 
@@ -135,7 +161,7 @@ def test_failed_stage_stops_the_run_and_is_not_recorded(tmp_path):
         run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)), launch=launch)
     assert "lifelong" not in [argv[0] for argv in calls]
     assert failed.value.code == 1
-    assert '"encode"' not in (tmp_path / "progress.json").read_text()
+    assert "encode" not in read_progress(tmp_path)
 
 
 def test_paper_preset_takes_clip_and_twenty_episodes_cpu_five():

@@ -25,7 +25,8 @@ from e2e_common import ALGOS, MAX_STEPS, REPO, TIMEOUT_S, TINY_RUN, pretrained_c
 
 from eval.metrics import compute_metrics
 from featurestore.persist import from_dict, to_dict
-from pipeline.run import PROGRESS_FILE, RunConfig, plan_stages
+from pipeline.run import RunConfig, plan_stages
+from pipeline.run_progress import read_progress
 
 sys.path.insert(0, str(REPO / "bench"))
 from kill_harness import Reference, run_harness, write_results  # noqa: E402
@@ -41,11 +42,6 @@ STAGE_SKIPPED = re.compile(r"\[\d+/\d+\] (\S+): finished earlier \(\d+ s\), skip
 
 def _run(out: Path) -> subprocess.CompletedProcess:
     return run_cli(TINY_RUN, out)
-
-
-def _progress(out: Path) -> dict:
-    path = out / PROGRESS_FILE
-    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def _runs(out: Path) -> list[Path]:
@@ -83,7 +79,7 @@ def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
     planned = plan_stages(config)
     names = [s.name for s in planned]
     assert STAGE_START.findall(first.stderr) == names  # every stage ran, in order
-    progress = _progress(out)
+    progress = read_progress(out)
     assert sorted(progress) == sorted(names)
     assert all(progress[s.name]["config"] == to_dict(s.config) for s in planned)
     assert sorted(p.stem for p in (out / "configs").glob("*.yaml")) == sorted(
@@ -128,7 +124,7 @@ def test_tiny_run_completes_and_a_rerun_skips_every_stage(finished):
     assert STAGE_SKIPPED.findall(again.stderr) == names
     assert again.stdout.strip() == f"report: {report}"
     assert {p: p.stat().st_mtime_ns for p in outputs} == before
-    assert _progress(out) == progress
+    assert read_progress(out) == progress
 
 
 def test_killed_three_times_and_resumed_ends_as_the_uninterrupted_run(finished, tmp_path):

@@ -1,12 +1,14 @@
-"""Upgrade lifelong run directories, feature stores and policy checkpoints in place to the formats this code reads.
+"""Upgrade lifelong run directories, feature stores, policy checkpoints and `pipeline run` outputs in place to
+the formats this code reads.
 
 PATH is one of them (a run directory holding run.json, a store, either file of a checkpoint, X.pt or
-X.safetensors) or a directory holding them, such as a `pipeline run` output, whose every one is upgraded
-(pipeline.artefacts). A run directory gets its named loss terms and the record of what trains
-(train.lifelong.migrate); a store the checksums of the episodes it committed without them, a digest of every
-attribute, and the records `pipeline encode` keeps that it lacks, with the values its code assumed
-(pipeline.store_migrate); a checkpoint its render LOD in the header and its whole config
-(train.checkpoint_migrate). Each is upgraded atomically (its version written last, or each file whole with its
+X.safetensors, a `pipeline run` output holding progress.json) or a directory holding them, whose every one is
+upgraded (pipeline.artefacts; a `pipeline run` output with every artefact below it). A run directory gets its
+named loss terms and the record of what trains (train.lifelong.migrate); a store the checksums of the episodes
+it committed without them, a digest of every attribute, and the records `pipeline encode` keeps that it lacks,
+with the values its code assumed (pipeline.store_migrate); a checkpoint its render LOD in the header and its
+whole config (train.checkpoint_migrate); a `pipeline run` output's progress.json its format version and, for a
+stage recorded by its argv before the config tree, the tree that argv resolves to (pipeline.run_progress). Each is upgraded atomically (its version written last, or each file whole with its
 own), an artefact already current is left as it is, so running the command twice changes nothing; one in a
 version this code does not know, or one that cannot be upgraded, is refused with its path
 (docs/reliability.md).
@@ -21,8 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "dir",
         metavar="PATH",
-        help="a lifelong run directory, a feature store, a policy checkpoint, or a directory of them (a "
-        "`pipeline run` --out)",
+        help="a lifelong run directory, a feature store, a policy checkpoint, a `pipeline run` --out, or a "
+        "directory of them",
     )
 
 
