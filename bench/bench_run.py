@@ -25,6 +25,7 @@ from pipeline.cli import build_parser  # noqa: E402
 from pipeline.cli import main as cli_main  # noqa: E402
 from pipeline.commands.run import run_config  # noqa: E402
 from pipeline.run import RunConfig, plan_stages  # noqa: E402
+from pipeline.run_layout import RunLayout  # noqa: E402
 from pipeline.run_progress import read_progress  # noqa: E402
 
 
@@ -48,7 +49,7 @@ def table(out_dir: Path) -> list[str]:
     ended (minutes from the first start; stages overlap where the run ran them side by side) and its wall
     time. The total is the span from the first start to the last end."""
     progress = read_progress(out_dir)
-    config = from_dict(RunConfig, json.loads((out_dir / "run_config.json").read_text()))
+    config = from_dict(RunConfig, json.loads(RunLayout(out_dir).settings.read_text()))
     order = [s.name for s in plan_stages(config) if s.name in progress]
     timed = all("started" in progress[name] for name in order)
     t0 = min(progress[name]["started"] for name in order) if timed else 0.0

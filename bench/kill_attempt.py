@@ -21,8 +21,8 @@ from pathlib import Path
 import psutil
 from kill_plan import RUN_START, Kill
 
+from pipeline.run_layout import RunLayout
 from pipeline.run_progress import read_progress
-from pipeline.stage_runner import log_name
 
 STARTED = re.compile(r"\[\d+/\d+\] (\S+): pipeline ")
 FINISHED = re.compile(r"\[\d+/\d+\] (\S+): finished \(")
@@ -138,12 +138,12 @@ class _Trigger:
 
     def _last_line_seen(self) -> bool:
         if self.tail is None:  # made when the stage starts: the log holds only earlier attempts' lines
-            self.tail = _LogTail(self.out / "logs" / log_name(self.kill.anchor))
+            self.tail = _LogTail(RunLayout(self.out).log(self.kill.anchor))
         return any(last_line_key(line, self.out) == self.target for line in self.tail.lines() if line.strip())
 
     def _exited(self) -> bool:
         if self.stage_proc is None:
-            config = f"{log_name(self.kill.anchor)[: -len('.log')]}.yaml"
+            config = RunLayout(self.out).stage_config(self.kill.anchor).name
             try:
                 children = psutil.Process(self.run_pid).children()
             except psutil.NoSuchProcess:

@@ -43,7 +43,7 @@ from kill_compare import compare_runs  # noqa: E402
 from kill_plan import Kill, StageSpan, draw_kills, thinned, timeline  # noqa: E402
 
 from featurestore.persist import write_lines_atomic  # noqa: E402
-from pipeline.stage_runner import log_name  # noqa: E402
+from pipeline.run_layout import RunLayout  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
@@ -101,7 +101,8 @@ class Reference:
 
     def last_lines(self) -> dict[str, str]:
         """Each stage's last log line (its key), which the ``last-line`` kills wait for."""
-        return {s.name: last_line(self.path / "logs" / log_name(s.name), self.path) for s in self.spans()}
+        layout = RunLayout(self.path)
+        return {s.name: last_line(layout.log(s.name), self.path) for s in self.spans()}
 
     def save(self, path: Path) -> None:
         path.write_text(

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from featurestore.errors import InputError
-from pipeline.run_progress import PROGRESS_FILE
+from pipeline.run_layout import PROGRESS_FILE, RunLayout
 
 RUN_DIR, STORE, CHECKPOINT = "lifelong run directory", "feature store", "policy checkpoint"
 RUN_OUTPUT = "`pipeline run` output"
@@ -47,7 +47,7 @@ class Artefact:
             upgrade = migrate_encoded_store(self.path)
             return f"upgraded ({upgrade.describe()})" if upgrade else "already current"
         if self.kind == RUN_OUTPUT:
-            from pipeline.run_progress import PROGRESS_FILE, migrate_progress
+            from pipeline.run_progress import migrate_progress
 
             return f"upgraded ({PROGRESS_FILE})" if migrate_progress(self.path) else "already current"
         from train.checkpoint_migrate import migrate_checkpoint
@@ -61,7 +61,7 @@ def artefact_at(path: Path) -> Artefact | None:
     if path.is_dir():
         if (path / "run.json").is_file():
             return Artefact(RUN_DIR, path)
-        if (path / PROGRESS_FILE).is_file():
+        if RunLayout(path).progress.is_file():
             return Artefact(RUN_OUTPUT, path)
         return Artefact(STORE, path) if _is_store(path) else None
     if path.suffix in CHECKPOINT_SUFFIXES and path.is_file() and _is_checkpoint(path):

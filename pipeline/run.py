@@ -21,9 +21,10 @@ from typing import Any
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
 from pipeline.config_layers import write_config
+from pipeline.run_layout import RunLayout
 from pipeline.run_progress import read_progress, write_progress
 from pipeline.schema_flags import comma_list
-from pipeline.stage_runner import Launcher, Stage, launch_subprocess, log_name, run_stages
+from pipeline.stage_runner import Launcher, Stage, launch_subprocess, run_stages
 from train.lifelong.algorithms import ALGORITHMS, get_algorithm
 from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
 
@@ -198,6 +199,11 @@ class RunConfig:
             )
 
     @property
+    def layout(self) -> RunLayout:
+        """Where the run keeps everything below ``out``."""
+        return RunLayout(Path(self.out))
+
+    @property
     def sizes(self) -> RunScale:
         return RUN_SCALES[self.scale]
 
@@ -287,8 +293,8 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
         return PlannedStage(name, command, STAGE_COMMANDS[command].build(values, f"stage {name}"), after)
 
     protocol, covered = covered_protocol(config)
-    out = Path(config.out)
-    data = config.data or str(out / "demos")
+    layout = config.layout
+    data = config.data or str(layout.demos)
     lifelong_demos = config.lifelong_demos()
     side_workers = max(1, config.workers - 1)  # beside pretraining's one training core
     # one core per run while several runs share the machine, all of them for a single run
@@ -330,7 +336,7 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
     # evaluated.
     for seed in config.seeds:
         for algo in config.algos:
-            run = str(out / "lifelong" / f"{algo}_seed{seed}")
+            run = str(layout.lifelong_run(algo, seed))
             front = fronts.of_seed(seed)
             lifelong: dict[str, Any] = {
                 "store": front.store,
@@ -368,8 +374,8 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
                 stage(f"eval:{Path(run).name}", "eval", {"run": run, "eval": evaluate}, after=(trained,))
             )
     evals = tuple(s.name for s in stages if s.name.startswith("eval:"))
-    runs = [str(out / "lifelong" / f"{algo}_seed{seed}") for algo in config.algos for seed in config.seeds]
-    stages.append(stage("report", "report", {"runs": runs, "out": str(out / "report")}, after=evals))
+    runs = [str(layout.lifelong_run(algo, seed)) for algo in config.algos for seed in config.seeds]
+    stages.append(stage("report", "report", {"runs": runs, "out": str(layout.report)}, after=evals))
     return stages
 
 
@@ -410,7 +416,7 @@ def _front_stages(
     from pipeline.commands.pretrain import default_step_store, step_encoder
     from train.config import preset
 
-    out = Path(config.out)
+    layout = config.layout
     policy: dict[str, Any] = {}
     if (epochs := config.pretraining_epochs()) is not None:
         policy["train"] = {"epochs": epochs}
@@ -433,7 +439,7 @@ def _front_stages(
     step_store: str | None = None
     if per_seed:
         spec = step_encoder(config.preset, preset(config.preset))
-        step_store = str(out / f"base_{spec.kind}.zarr")
+        step_store = str(layout.base_step_store(spec.kind))
         base = {
             "encoder": to_dict(spec),
             "data": data,
@@ -448,21 +454,21 @@ def _front_stages(
     encodes: list[PlannedStage] = []
     fronts: dict[int | None, Front] = {}
     for seed in config.seeds if per_seed else (None,):
-        suffix, name = ("", "") if seed is None else (f"_seed{seed}", f":seed{seed}")
-        pretrain_dir = out / f"pretrain{suffix}"
+        name = "" if seed is None else f":seed{seed}"
+        pretrain_dir = layout.pretrain(seed)
         values, after = {**pretrain, "out": str(pretrain_dir), "policy": policy}, ("demos",)
         if seed is not None:
             values["policy"] = {**policy, "train": {**policy.get("train", {}), "seed": seed}}
             values["store"], after = step_store, ("encode:base",)
         trained = stage(f"pretrain{name}", "pretrain", values, after=after)
         pretrains.append(trained)
-        checkpoint = str(pretrain_dir / "policy.pt")
+        checkpoint = str(layout.checkpoint(seed))
         frozen = trained.config.policy.vision.frozen
         cache = step_store or str(default_step_store(pretrain_dir, frozen))
         encode = {
             "encoder": {"kind": "latents", "checkpoint": checkpoint},
             "data": data,
-            "store": str(out / f"latents{suffix}.zarr"),
+            "store": str(layout.latents(seed)),
             "suite": config.suite,
             "workers": config.workers,
             "demos": demos,
@@ -495,7 +501,7 @@ def _input_store_stage(
     values = {
         "encoder": {"kind": kind, "preset": config.preset},
         "data": data,
-        "store": str(Path(config.out) / f"lifelong_{kind}.zarr"),
+        "store": str(config.layout.lifelong_inputs(kind)),
         "suite": config.suite,
         "workers": workers,
         "tasks": _names(covered.lifelong),
@@ -586,7 +592,7 @@ def _check_same_settings(path: Path, saved: dict[str, Any], wanted: dict[str, An
 def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
     """Run every unfinished stage, up to ``--workers`` at once (``plan_stages``); returns the report's
     markdown path. Stage output is also kept in ``OUT/logs``."""
-    out = Path(config.out)
+    layout = config.layout
     # The whole plan is checked before the first write: a refused command leaves OUT as it was (no
     # run_config.json with settings that were never run, which would refuse the corrected command).
     if config.data is not None and not Path(config.data).is_dir():
@@ -595,13 +601,11 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
     protocol, covered = covered_protocol(config)
     if config.stages is not None and config.stages > len(covered.stages):
         raise InputError(f"--stages must be in 1..{len(covered.stages)}, got {config.stages}")
-    saved = out / "run_config.json"
+    saved = layout.settings
     if saved.is_file():
         _check_same_settings(saved, json.loads(saved.read_text()), to_dict(config))
-    progress = read_progress(
-        out
-    )  # before the first write: an older record is refused, naming `pipeline migrate`
-    out.mkdir(parents=True, exist_ok=True)
+    progress = read_progress(layout.out)  # before the first write: an older one is refused (pipeline migrate)
+    layout.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(saved, to_dict(config))
     if covered != protocol:
         left_out = [
@@ -634,7 +638,7 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
             )
         else:
             # the stage's command reads its whole tree from OUT/configs (written now: the plan is accepted)
-            path = (out / "configs" / log_name(stage.name)).with_suffix(".yaml")
+            path = layout.stage_config(stage.name)
             write_config(stage.config, path)
             todo.append(Stage(stage.name, [stage.command, "--config", str(path)], stage.after))
 
@@ -650,18 +654,18 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
             "started": began,
             "ended": ended,
         }
-        write_progress(out, progress)
+        write_progress(layout.out, progress)
         log.info("[%d/%d] %s: finished (%.0f s)", number[stage.name], len(stages), stage.name, seconds)
 
     run_stages(
         todo,
         parallel=config.workers,
-        log_dir=out / "logs",
+        log_dir=layout.logs,
         on_start=started,
         on_done=finished,
         launch=launch or launch_subprocess,  # looked up here, so a test can stand in for it
     )
-    report = out / "report" / "report.md"
+    report = layout.report_markdown
     times = ", ".join(f"{k} {v['seconds']:.0f}s" for k, v in progress.items())
     log.info("stage wall times: %s", times)
     return report

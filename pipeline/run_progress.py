@@ -17,15 +17,15 @@ from typing import Any
 
 from featurestore.errors import InputError
 from featurestore.persist import to_dict, write_json_atomic
+from pipeline.run_layout import RunLayout
 
-PROGRESS_FILE = "progress.json"
 PROGRESS_VERSION = 2
 
 
 def read_progress(out: str | os.PathLike) -> dict[str, dict[str, Any]]:
     """The finished stages ``OUT/progress.json`` records, by name (none without the file); a file of another
     version is refused, an older one naming ``pipeline migrate OUT``."""
-    path = Path(out) / PROGRESS_FILE
+    path = RunLayout(Path(out)).progress
     if not path.is_file():
         return {}
     record = json.loads(path.read_text())
@@ -45,12 +45,12 @@ def read_progress(out: str | os.PathLike) -> dict[str, dict[str, Any]]:
 
 def write_progress(out: str | os.PathLike, stages: dict[str, dict[str, Any]]) -> None:
     """Record ``stages`` (name -> record) as ``OUT/progress.json``, atomically, in the current version."""
-    write_json_atomic(Path(out) / PROGRESS_FILE, {"schema_version": PROGRESS_VERSION, "stages": stages})
+    write_json_atomic(RunLayout(Path(out)).progress, {"schema_version": PROGRESS_VERSION, "stages": stages})
 
 
 def migrate_progress(out: str | os.PathLike) -> bool:
     """Upgrade ``OUT/progress.json`` in place to ``PROGRESS_VERSION``; False where it is current already."""
-    path = Path(out) / PROGRESS_FILE
+    path = RunLayout(Path(out)).progress
     record = json.loads(path.read_text())
     version = _version(record)
     if version == PROGRESS_VERSION:

@@ -26,7 +26,8 @@ from featurestore.schema import ArraySpec, TaskInfo
 from featurestore.store import FeatureStore
 from featurestore.verify import verify
 from pipeline.cli import main
-from pipeline.run_progress import PROGRESS_FILE, read_progress
+from pipeline.run_layout import PROGRESS_FILE
+from pipeline.run_progress import read_progress
 from train.checkpoint import load_checkpoint, read_checkpoint, trained_render_lod
 
 SPECS = {"latents": ArraySpec((4, 8), "float16"), "actions": ArraySpec((7,), "float32")}

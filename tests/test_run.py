@@ -14,7 +14,8 @@ from featurestore.persist import from_dict, to_dict
 from pipeline import cli
 from pipeline.configs import STAGE_COMMANDS
 from pipeline.run import RunConfig, _work, plan_stages, run_pipeline
-from pipeline.run_progress import PROGRESS_FILE, PROGRESS_VERSION, read_progress
+from pipeline.run_layout import PROGRESS_FILE
+from pipeline.run_progress import PROGRESS_VERSION, read_progress
 from pipeline.stage_runner import StageFailed
 from train.protocols import get_protocol, task_name
 
@@ -367,3 +368,19 @@ def test_replay_share_sets_the_fixed_mix_and_is_refused_without_one():
             RunConfig(**bad)  # 0 and 1 out of range; 0.3 with the hour scale's pooled batches
     with pytest.raises(InputError, match="--replay-share"):
         RunConfig(scale="comparison", batch_mix="pooled", replay_share=0.3)
+
+
+def test_the_layout_names_every_path_the_run_writes_and_plans(tmp_path):
+    config = RunConfig(out=str(tmp_path), algos=("mlr",), seeds=(0, 1), fronts="per-seed", workers=1)
+    calls = []
+    run_pipeline(config, launch=recording_launcher(calls))
+    layout = config.layout
+    assert layout.settings.is_file() and layout.progress.is_file()
+    planned = plan_stages(config)
+    assert [Path(argv[2]) for argv in calls] == [layout.stage_config(s.name) for s in planned]
+    trees = {s.name: s.config for s in planned}
+    assert trees["pretrain:seed1"].out == str(layout.pretrain(1))
+    assert trees["encode:seed1"].store == str(layout.latents(1))
+    assert trees["lifelong:mlr:seed1"].checkpoint == str(layout.checkpoint(1))
+    assert trees["lifelong:mlr:seed1"].out == str(layout.lifelong_run("mlr", 1))
+    assert trees["report"].out == str(layout.report)
