@@ -56,8 +56,9 @@ CELL_CHOICES = ("all", "own", "last")
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """Eval settings. ``max_steps`` None = LIBERO's horizon (above). ``workers``, ``batch`` and ``cells`` say how
-    episodes run and which, not what they record: none of them is a setting of an episode's record."""
+    """Eval settings (``max_steps`` None: LIBERO's horizon, ``LIBERO_MAX_STEPS``). ``workers``, ``batch`` and
+    ``cells`` say how episodes run and which, not what they record: none of them is a setting of an episode's
+    record."""
 
     episodes: int = 20  # episodes per task and stage (default: 20)
     max_steps: int | None = None  # max env steps per episode (default: LIBERO's 600 in every suite)

@@ -178,7 +178,7 @@ def _argument(leaf: Leaf, parse: Callable[[str], Any] | None) -> dict[str, Any]:
             "metavar": f"{metavar}[,...]",
         }
     base = parse or (hint if hint in (int, float) else str)
-    return {"type": _or_null(base) if leaf.optional and parse is None else base, "metavar": metavar}
+    return {"type": _or_null(base) if leaf.optional else base, "metavar": metavar}
 
 
 def _metavar(positional: str) -> str:

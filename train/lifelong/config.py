@@ -73,7 +73,7 @@ class M2DistillConfig:
     """M2Distill's distillation on the replayed windows (``train.lifelong.algorithms.m2distill``): the weights of
     the latent L2 and of the Monte Carlo KL of the GMM policies, and the draws per window. Untuned defaults."""
 
-    latent_weight: float = 1.0  # --algo m2distill: weight of the latent L2 to the previous stage's (default: 1)
+    latent_weight: float = 1.0  # --algo m2distill: weight of the latent L2 to the last stage's (default: 1)
     policy_weight: float = 1.0  # --algo m2distill: weight of the KL to the previous stage's GMM (default: 1)
     samples: int = 8  # --algo m2distill: Monte Carlo draws per window of that KL (default: 8)
 
