@@ -4,16 +4,13 @@ Each stage is the corresponding `pipeline` subcommand, run as a subprocess (``pi
 config tree (``pipeline.configs``), composed from one ``RunConfig`` and written to ``OUT/configs/<stage>.yaml``
 (``pipeline <command> --config FILE`` runs it alone); stages that do not depend on each other run side by side,
 up to ``--workers`` at once. Each stage resumes on its own when interrupted. ``OUT/progress.json`` records
-finished stages with their config tree and wall time, so a re-run skips them (a stage recorded by its argv,
-before the config tree, is compared by the tree that argv resolves to). An OUT made with other settings is
-refused, except for other algorithms or seeds, which only add runs.
+finished stages with their config tree and wall time (``pipeline.run_progress``), so a re-run skips them. An
+OUT made with other settings is refused, except for other algorithms or seeds, which only add runs.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
-import functools
 import json
 import logging
 from collections.abc import Callable
@@ -23,14 +20,15 @@ from typing import Any
 
 from featurestore.errors import InputError, require
 from featurestore.persist import to_dict, write_json_atomic
-from pipeline.config_layers import comma_list, write_config
-from pipeline.stage_runner import Launcher, Stage, launch_subprocess, log_name, run_stages
+from pipeline.config_layers import write_config
+from pipeline.run_layout import RunLayout
+from pipeline.run_progress import read_progress, write_progress
+from pipeline.schema_flags import comma_list
+from pipeline.stage_runner import Launcher, Stage, launch_subprocess, run_stages
 from train.lifelong.algorithms import ALGORITHMS, get_algorithm
 from train.protocols import DemoCounts, Protocol, TaskRef, get_protocol, task_name
 
 log = logging.getLogger(__name__)
-
-PROGRESS_FILE = "progress.json"
 
 #: ``--fronts``: ``shared``, one pretrained front (pretraining seed 0) under every seed's lifelong runs;
 #: ``per-seed``, one front pretrained per seed, so the seeds' spread includes the front's.
@@ -46,14 +44,14 @@ class RunScale:
     pretrain_epochs: int | None  # None: the preset's
     lifelong_epochs: int | None  # epochs per lifelong stage; None: the preset's
     episodes: int  # eval episodes per (stage, task)
-    # True: episodes stop at the shorter limits of later LIBERO work (sim.envs.DEFAULT_MAX_STEPS) instead of
-    # LIBERO's 600 steps (eval.plan.LIBERO_MAX_STEPS)
+    #: True: episodes stop at the shorter limits of later LIBERO work (sim.envs.DEFAULT_MAX_STEPS) instead of
+    #: LIBERO's 600 steps (eval.plan.LIBERO_MAX_STEPS)
     short_horizon: bool = False
-    # lifelong --batch-mix of the `cpu` preset's runs; None: the preset's (pooled)
+    #: lifelong --batch-mix of the `cpu` preset's runs; None: the preset's (pooled)
     batch_mix: str | None = None
-    # lifelong --replay-share of a fixed mix; None: the lifelong config's (0.5)
+    #: lifelong --replay-share of a fixed mix; None: the lifelong config's (0.5)
     replay_share: float | None = None
-    # --fronts: one front pretrained with seed 0 for every seed, or one per seed (FRONTS)
+    #: --fronts: one front pretrained with seed 0 for every seed, or one per seed (FRONTS)
     fronts: str = "shared"
 
 
@@ -90,43 +88,58 @@ RUN_SCALES = {
 class RunConfig:
     """Everything `pipeline run` needs; saved to OUT/run_config.json."""
 
-    suite: str = "libero_object"
-    preset: str = "cpu"
-    # er is opt-in (it and sequential train the front: docs/lifelong.md); er_frozen re-encodes every replayed
-    # frame (36x slower per step than latents, bench/results/lifelong.md).
+    suite: str = "libero_object"  # protocol: libero_object, libero_goal, libero_50
+    preset: str = "cpu"  # cpu (default, this machine) or paper (GPU, official data)
+    #: lifelong algorithms, of train.lifelong.algorithms (default: sequential,mlr,mlr_ifa); er is opt-in (it and
+    #: sequential train the front: docs/lifelong.md); er_frozen re-encodes every replayed frame (36x slower per
+    #: step than latents, bench/results/lifelong.md)
     algos: tuple[str, ...] = ("sequential", "mlr", "mlr_ifa")
-    seeds: tuple[int, ...] = (0,)
-    out: str = "runs/libero_object"
-    data: str | None = None  # official or pre-generated demos; None: generate into OUT/demos
-    # The named size (RUN_SCALES) that every sizing option below left at None takes its value from.
+    seeds: tuple[int, ...] = (0,)  # seeds (default: 0)
+    out: str = "runs/libero_object"  # output directory (default: runs/<suite>)
+    #: use these demos (e.g. official LIBERO files) instead of generating them into OUT/demos
+    data: str | None = None
+    #: named size of the run (RUN_SCALES), where every sizing option below is left unset: hour (default, about an
+    #: hour on 2 cores) or comparison (README "Main job: sizes and times")
     scale: str = "hour"
-    # Generated demos per base task; pretraining and the store use every demo of a base task (the protocol's).
+    #: generated demos per base task (default: the scale's); pretraining and the store use every demo of a base
+    #: task (the protocol's)
     demos_per_base_task: int | None = None
-    # Demos per lifelong task: generated, and the first N of each file encoded for the lifelong stages.
-    # None: the scale's when generating, the protocol's (the paper's 10) with --data.
+    #: demos per lifelong task: generated, and the first N of each file trained on (default: the scale's; with
+    #: --data the protocol's, the paper's 10)
     demos_per_lifelong_task: int | None = None
+    #: tasks to generate demos for: comma-separated indices or names, or 'all' (default); pretraining uses the
+    #: base tasks among them
     demo_tasks: str = "all"
-    workers: int = 2
-    episodes: int | None = None  # eval episodes per (stage, task); None: the scale's (paper preset: 20)
-    clip: str | None = None  # CLIP checkpoint (local directory or cached hub id) for the paper preset
+    workers: int = 2  # stages run side by side, and the cores they share (default: 2)
+    #: eval episodes per task and stage (default: the scale's; 20 for --preset paper)
+    episodes: int | None = None
+    #: CLIP model (local directory or cached hub id) for --preset paper; never downloads
+    clip: str | None = None
+    #: eval (and --keep best validation) episode step limit (default: the scale's: hour the shorter limits of
+    #: later LIBERO work, 280 OBJECT / 300 GOAL; comparison LIBERO's 600)
     max_steps: int | None = None
-    pretrain_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
-    # Pretraining's --state-inputs (None: the preset's); LeRobot LIBERO data has no joint angles (docs/lerobot.md).
+    #: pretraining epochs (default: the scale's for --preset cpu, else the preset's)
+    pretrain_epochs: int | None = None
+    #: pretraining's --state-inputs (default: the preset's; LeRobot LIBERO data has no joint angles:
+    #: gripper_states,ee_pos, docs/lerobot.md)
     state_inputs: str | None = None
-    lifelong_epochs: int | None = None  # None: the scale's for the cpu preset, else the preset's
-    # lifelong --keep: which epoch of each stage is kept (train.lifelong.config.SelectionConfig); None: the last
-    # (a run_config.json written before the option reads back the same)
+    #: epochs per lifelong stage (default: the scale's for --preset cpu, else the preset's)
+    lifelong_epochs: int | None = None
+    #: which epoch of each lifelong stage is kept: last (default), or best by closed-loop validation on sampled
+    #: placements (pipeline lifelong --keep; train.lifelong.config.SelectionConfig)
     keep: str | None = None
-    # lifelong --batch-mix (train.lifelong.config.LifelongConfig); None: the scale's for the cpu preset, else the
-    # preset's
+    #: how lifelong batches mix new and replayed windows, pooled or fixed (pipeline lifelong --batch-mix;
+    #: default: the scale's for --preset cpu: hour pooled, comparison fixed; else the preset's)
     batch_mix: str | None = None
-    # lifelong --replay-share of a fixed batch mix; None: the scale's for the cpu preset, else the lifelong
-    # config's
+    #: replayed fraction of every lifelong batch with --batch-mix fixed (pipeline lifelong --replay-share;
+    #: default: the scale's for --preset cpu: comparison 0.33, else 0.5)
     replay_share: float | None = None
-    # one pretrained front for every seed, or one per seed (FRONTS); None: the scale's
+    #: shared: one front (pretraining seed 0) under every seed's lifelong runs; per-seed: one front pretrained
+    #: per seed, so the seeds' spread includes the front's (default: the scale's: hour shared, comparison
+    #: per-seed; FRONTS)
     fronts: str | None = None
-    stages: int | None = None
-    eval_base: bool = False
+    stages: int | None = None  # only the first N lifelong stages
+    eval_base: bool = False  # also evaluate the base tasks
 
     def __post_init__(self) -> None:
         """Every option checked, naming it, before anything is written (a stage would refuse it later)."""
@@ -184,6 +197,11 @@ class RunConfig:
                 f"a comma list of {', '.join(PROPRIO_PARTS)}",
                 self.state_inputs,
             )
+
+    @property
+    def layout(self) -> RunLayout:
+        """Where the run keeps everything below ``out``."""
+        return RunLayout(Path(self.out))
 
     @property
     def sizes(self) -> RunScale:
@@ -275,8 +293,8 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
         return PlannedStage(name, command, STAGE_COMMANDS[command].build(values, f"stage {name}"), after)
 
     protocol, covered = covered_protocol(config)
-    out = Path(config.out)
-    data = config.data or str(out / "demos")
+    layout = config.layout
+    data = config.data or str(layout.demos)
     lifelong_demos = config.lifelong_demos()
     side_workers = max(1, config.workers - 1)  # beside pretraining's one training core
     # one core per run while several runs share the machine, all of them for a single run
@@ -318,7 +336,7 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
     # evaluated.
     for seed in config.seeds:
         for algo in config.algos:
-            run = str(out / "lifelong" / f"{algo}_seed{seed}")
+            run = str(layout.lifelong_run(algo, seed))
             front = fronts.of_seed(seed)
             lifelong: dict[str, Any] = {
                 "store": front.store,
@@ -356,8 +374,8 @@ def plan_stages(config: RunConfig) -> list[PlannedStage]:
                 stage(f"eval:{Path(run).name}", "eval", {"run": run, "eval": evaluate}, after=(trained,))
             )
     evals = tuple(s.name for s in stages if s.name.startswith("eval:"))
-    runs = [str(out / "lifelong" / f"{algo}_seed{seed}") for algo in config.algos for seed in config.seeds]
-    stages.append(stage("report", "report", {"runs": runs, "out": str(out / "report")}, after=evals))
+    runs = [str(layout.lifelong_run(algo, seed)) for algo in config.algos for seed in config.seeds]
+    stages.append(stage("report", "report", {"runs": runs, "out": str(layout.report)}, after=evals))
     return stages
 
 
@@ -398,7 +416,7 @@ def _front_stages(
     from pipeline.commands.pretrain import default_step_store, step_encoder
     from train.config import preset
 
-    out = Path(config.out)
+    layout = config.layout
     policy: dict[str, Any] = {}
     if (epochs := config.pretraining_epochs()) is not None:
         policy["train"] = {"epochs": epochs}
@@ -421,7 +439,7 @@ def _front_stages(
     step_store: str | None = None
     if per_seed:
         spec = step_encoder(config.preset, preset(config.preset))
-        step_store = str(out / f"base_{spec.kind}.zarr")
+        step_store = str(layout.base_step_store(spec.kind))
         base = {
             "encoder": to_dict(spec),
             "data": data,
@@ -436,21 +454,21 @@ def _front_stages(
     encodes: list[PlannedStage] = []
     fronts: dict[int | None, Front] = {}
     for seed in config.seeds if per_seed else (None,):
-        suffix, name = ("", "") if seed is None else (f"_seed{seed}", f":seed{seed}")
-        pretrain_dir = out / f"pretrain{suffix}"
+        name = "" if seed is None else f":seed{seed}"
+        pretrain_dir = layout.pretrain(seed)
         values, after = {**pretrain, "out": str(pretrain_dir), "policy": policy}, ("demos",)
         if seed is not None:
             values["policy"] = {**policy, "train": {**policy.get("train", {}), "seed": seed}}
             values["store"], after = step_store, ("encode:base",)
         trained = stage(f"pretrain{name}", "pretrain", values, after=after)
         pretrains.append(trained)
-        checkpoint = str(pretrain_dir / "policy.pt")
+        checkpoint = str(layout.checkpoint(seed))
         frozen = trained.config.policy.vision.frozen
         cache = step_store or str(default_step_store(pretrain_dir, frozen))
         encode = {
             "encoder": {"kind": "latents", "checkpoint": checkpoint},
             "data": data,
-            "store": str(out / f"latents{suffix}.zarr"),
+            "store": str(layout.latents(seed)),
             "suite": config.suite,
             "workers": config.workers,
             "demos": demos,
@@ -483,7 +501,7 @@ def _input_store_stage(
     values = {
         "encoder": {"kind": kind, "preset": config.preset},
         "data": data,
-        "store": str(Path(config.out) / f"lifelong_{kind}.zarr"),
+        "store": str(config.layout.lifelong_inputs(kind)),
         "suite": config.suite,
         "workers": workers,
         "tasks": _names(covered.lifelong),
@@ -520,30 +538,6 @@ def _work(config: dict[str, Any]) -> dict[str, Any]:
             node = node.get(parent, {})
         node.pop(leaf, None)
     return kept
-
-
-def _recorded_work(done: dict[str, Any], stage: PlannedStage) -> dict[str, Any] | None:
-    """What a finished stage of ``progress.json`` ran: its config tree, or for a stage recorded before the
-    config tree, the tree its argv resolves to (None where it no longer resolves: run it again)."""
-    if "config" in done:
-        return _work(done["config"])
-    from pipeline.configs import STAGE_COMMANDS
-
-    argv = done.get("argv") or []
-    if not argv or argv[0] != stage.command:
-        return None
-    try:
-        return _work(to_dict(STAGE_COMMANDS[stage.command].from_args(_cli_parser().parse_args(argv))))
-    except (InputError, SystemExit):
-        return None
-
-
-@functools.cache
-def _cli_parser() -> argparse.ArgumentParser:
-    """`pipeline`'s parser, built once for every legacy stage a run compares (~40 ms each build)."""
-    from pipeline.cli import build_parser
-
-    return build_parser()
 
 
 def _names(refs: tuple[TaskRef, ...]) -> list[str]:
@@ -598,7 +592,7 @@ def _check_same_settings(path: Path, saved: dict[str, Any], wanted: dict[str, An
 def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
     """Run every unfinished stage, up to ``--workers`` at once (``plan_stages``); returns the report's
     markdown path. Stage output is also kept in ``OUT/logs``."""
-    out = Path(config.out)
+    layout = config.layout
     # The whole plan is checked before the first write: a refused command leaves OUT as it was (no
     # run_config.json with settings that were never run, which would refuse the corrected command).
     if config.data is not None and not Path(config.data).is_dir():
@@ -607,13 +601,12 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
     protocol, covered = covered_protocol(config)
     if config.stages is not None and config.stages > len(covered.stages):
         raise InputError(f"--stages must be in 1..{len(covered.stages)}, got {config.stages}")
-    saved = out / "run_config.json"
+    saved = layout.settings
     if saved.is_file():
         _check_same_settings(saved, json.loads(saved.read_text()), to_dict(config))
-    out.mkdir(parents=True, exist_ok=True)
+    progress = read_progress(layout.out)  # before the first write: an older one is refused (pipeline migrate)
+    layout.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(saved, to_dict(config))
-    progress_file = out / PROGRESS_FILE
-    progress: dict[str, Any] = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
     if covered != protocol:
         left_out = [
             task_name(t)
@@ -635,7 +628,7 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
     todo = []
     for stage in stages:
         done = progress.get(stage.name)
-        if done and _recorded_work(done, stage) == stage.work():
+        if done and _work(done["config"]) == stage.work():
             log.info(
                 "[%d/%d] %s: finished earlier (%.0f s), skipped",
                 number[stage.name],
@@ -645,7 +638,7 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
             )
         else:
             # the stage's command reads its whole tree from OUT/configs (written now: the plan is accepted)
-            path = (out / "configs" / log_name(stage.name)).with_suffix(".yaml")
+            path = layout.stage_config(stage.name)
             write_config(stage.config, path)
             todo.append(Stage(stage.name, [stage.command, "--config", str(path)], stage.after))
 
@@ -661,18 +654,18 @@ def run_pipeline(config: RunConfig, launch: Launcher | None = None) -> Path:
             "started": began,
             "ended": ended,
         }
-        write_json_atomic(progress_file, progress)
+        write_progress(layout.out, progress)
         log.info("[%d/%d] %s: finished (%.0f s)", number[stage.name], len(stages), stage.name, seconds)
 
     run_stages(
         todo,
         parallel=config.workers,
-        log_dir=out / "logs",
+        log_dir=layout.logs,
         on_start=started,
         on_done=finished,
         launch=launch or launch_subprocess,  # looked up here, so a test can stand in for it
     )
-    report = out / "report" / "report.md"
+    report = layout.report_markdown
     times = ", ".join(f"{k} {v['seconds']:.0f}s" for k, v in progress.items())
     log.info("stage wall times: %s", times)
     return report
