@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from featurestore.errors import InputError
+from featurestore.errors import InputError, version_refusal
 from featurestore.persist import to_dict, write_json_atomic
 from pipeline.run_layout import RunLayout
 
@@ -29,17 +29,8 @@ def read_progress(out: str | os.PathLike) -> dict[str, dict[str, Any]]:
     if not path.is_file():
         return {}
     record = json.loads(path.read_text())
-    version = _version(record)
-    if version < PROGRESS_VERSION:
-        raise InputError(
-            f"{path}: recorded by an older `pipeline run` (format version {version}, this code reads "
-            f"{PROGRESS_VERSION}); upgrade it with `pipeline migrate {out}`"
-        )
-    if version > PROGRESS_VERSION:
-        raise InputError(
-            f"{path}: format version {version} is newer than this code reads ({PROGRESS_VERSION}); use a newer "
-            "version of this code"
-        )
+    if why := version_refusal(str(path), out, "format version", _version(record), PROGRESS_VERSION):
+        raise InputError(why)
     return record["stages"]
 
 
@@ -55,16 +46,15 @@ def migrate_progress(out: str | os.PathLike) -> bool:
     version = _version(record)
     if version == PROGRESS_VERSION:
         return False
-    if version > PROGRESS_VERSION:
-        raise InputError(
-            f"{path}: format version {version} is newer than this code knows ({PROGRESS_VERSION})"
-        )
+    if not isinstance(version, int) or version > PROGRESS_VERSION:
+        raise InputError(version_refusal(str(path), out, "format version", version, PROGRESS_VERSION))
     write_progress(out, _stages_v1_to_v2(record))
     return True
 
 
-def _version(record: dict[str, Any]) -> int:
-    return int(record.get("schema_version", 1))
+def _version(record: dict[str, Any]) -> Any:
+    """The record's format version as written (version 1 wrote none)."""
+    return record.get("schema_version", 1)
 
 
 def _stages_v1_to_v2(stages: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:

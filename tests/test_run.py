@@ -71,7 +71,10 @@ def test_stages_recorded_by_argv_before_the_config_tree_are_migrated_to_the_same
             other = [*old["argv"], "--set" if old["argv"][0] != "report" else "--out", "x=1"]
             recorded[f"{old['name']}:other"] = {"argv": other, "seconds": 1.0}
         (out / PROGRESS_FILE).write_text(json.dumps(recorded))
-        with pytest.raises(InputError, match=rf"older `pipeline run`.*`pipeline migrate {out}`"):
+        with pytest.raises(
+            InputError,
+            match=rf"{out / PROGRESS_FILE}: format version 1, this code reads version 2.*`pipeline migrate {out}`",
+        ):
             read_progress(out)
         assert cli.main(["migrate", str(out)]) == 0
         assert json.loads((out / PROGRESS_FILE).read_text())["schema_version"] == PROGRESS_VERSION
@@ -94,7 +97,7 @@ def test_stages_recorded_by_argv_before_the_config_tree_are_migrated_to_the_same
 
 def test_a_run_refuses_an_older_progress_record_before_writing_anything(tmp_path):
     (tmp_path / PROGRESS_FILE).write_text(json.dumps({"demos": {"argv": ["demos"], "seconds": 1.0}}))
-    with pytest.raises(InputError, match=rf"upgrade it with `pipeline migrate {tmp_path}`"):
+    with pytest.raises(InputError, match=rf"upgrade it in place with `pipeline migrate {tmp_path}`"):
         run_pipeline(RunConfig(out=str(tmp_path), algos=("mlr",)), launch=recording_launcher([]))
     assert sorted(p.name for p in tmp_path.iterdir()) == [PROGRESS_FILE]
 
