@@ -17,8 +17,7 @@ def translate(features: torch.Tensor, max_shift_px: float, image_size: int) -> t
     n = features.shape[0]
     # affine_grid's coordinates span [-1, 1] over the map, which covers the frame: a pixel is 2 / image_size
     shift = (torch.rand(n, 2) * 2 - 1) * (2 * max_shift_px / image_size)
-    theta = torch.zeros(n, 2, 3)
-    theta[:, 0, 0] = theta[:, 1, 1] = 1.0
+    theta = torch.eye(2, 3).repeat(n, 1, 1)  # the identity, then each sample's translation
     theta[:, :, 2] = shift
     grid = F.affine_grid(theta, list(features.shape), align_corners=False)
     return F.grid_sample(features.float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
