@@ -8,10 +8,10 @@ named loss terms and the record of what trains (train.lifelong.migrate); a store
 it committed without them, a digest of every attribute, and the records `pipeline encode` keeps that it lacks,
 with the values its code assumed (pipeline.store_migrate); a checkpoint its render LOD in the header and its
 whole config (train.checkpoint_migrate); a `pipeline run` output's progress.json its format version and, for a
-stage recorded by its argv before the config tree, the tree that argv resolves to (pipeline.run_progress). Each is upgraded atomically (its version written last, or each file whole with its
-own), an artefact already current is left as it is, so running the command twice changes nothing; one in a
-version this code does not know, or one that cannot be upgraded, is refused with its path
-(docs/reliability.md).
+stage recorded by its argv before the config tree, the tree that argv resolves to (pipeline.run_progress).
+Each is upgraded atomically (its version written last, or each file whole with its own), an artefact already
+current is left as it is, so running the command twice changes nothing; one in a version this code does not
+know, or one that cannot be upgraded, is refused with its path (docs/reliability.md).
 """
 
 from __future__ import annotations
