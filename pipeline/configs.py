@@ -22,6 +22,7 @@ from pipeline.demos.generate import DemoGenConfig
 from pipeline.encode import EncodeConfig
 from pipeline.schema_flags import SET_NONE
 from train.config import PolicyConfig
+from train.lifelong.algorithms import config_subtrees
 from train.lifelong.config import LIFELONG_PRESETS, LifelongConfig
 
 
@@ -126,7 +127,7 @@ def lifelong_preset(given: dict[str, Any]) -> dict[str, Any]:
     return {"lifelong": to_dict(copy.deepcopy(LIFELONG_PRESETS[name]))}
 
 
-_SELECTION, _IFA = "lifelong.selection", "lifelong.ifa"
+_SELECTION = "lifelong.selection"
 LIFELONG_ALIASES = {
     "--algo": "lifelong.algo",
     "--suite": "lifelong.suite",
@@ -146,14 +147,12 @@ LIFELONG_ALIASES = {
     "--validate-from": f"{_SELECTION}.validate_from",
     "--validate-episodes": f"{_SELECTION}.validate_episodes",
     "--validate-max-steps": f"{_SELECTION}.validate_max_steps",
-    "--alpha": f"{_IFA}.alpha",
-    "--lam": f"{_IFA}.lam",
-    "--distance": f"{_IFA}.distance",
-    "--reference": f"{_IFA}.reference",
-    "--pair-proportion": f"{_IFA}.pair_proportion",
-    "--modalities": f"{_IFA}.modalities",
-    "--ewc-lambda": "lifelong.ewc.strength",
-    "--ewc-gamma": "lifelong.ewc.gamma",
+    # each algorithm's own (``config_aliases``: IFA's --alpha, EWC's --ewc-lambda, ...)
+    **{
+        flag: f"lifelong.{subtree.key}.{key}"
+        for subtree in config_subtrees()
+        for flag, key in subtree.aliases.items()
+    },
 }
 
 

@@ -126,7 +126,7 @@ class RunConfig:
     #: epochs per lifelong stage (default: the scale's for --preset cpu, else the preset's)
     lifelong_epochs: int | None = None
     #: which epoch of each lifelong stage is kept: last (default), or best by closed-loop validation on sampled
-    #: placements (pipeline lifelong --keep; train.lifelong.config.SelectionConfig)
+    #: placements (pipeline lifelong --keep; train.lifelong.settings.SelectionConfig)
     keep: str | None = None
     #: how lifelong batches mix new and replayed windows, pooled or fixed (pipeline lifelong --batch-mix;
     #: default: the scale's for --preset cpu: hour pooled, comparison fixed; else the preset's)
@@ -170,11 +170,11 @@ class RunConfig:
         ):
             require(value is None or value >= 1, option, ">= 1", value)
         if self.keep is not None:
-            from train.lifelong.config import CHECKPOINT_RULES
+            from train.lifelong.settings import CHECKPOINT_RULES
 
             require(self.keep in CHECKPOINT_RULES, "--keep", " or ".join(CHECKPOINT_RULES), self.keep)
         if self.batch_mix is not None:
-            from train.lifelong.config import BATCH_MIXES
+            from train.lifelong.settings import BATCH_MIXES
 
             require(self.batch_mix in BATCH_MIXES, "--batch-mix", " or ".join(BATCH_MIXES), self.batch_mix)
         if self.replay_share is not None:

@@ -57,10 +57,16 @@ def leaves(schema: type, prefix: str = "") -> Iterator[Leaf]:
             hint=hint,
             optional=optional,
             required=found.default is dataclasses.MISSING and found.default_factory is dataclasses.MISSING,
-            help=field_help(schema, found.name) or "",
+            help=field_help(_declaring(schema, found.name), found.name) or "",
             group=prefix.rstrip("."),
             group_help=_first_line(schema.__doc__),
         )
+
+
+def _declaring(schema: type, name: str) -> type:
+    """The class of ``schema``'s bases whose body declares field ``name``: where its documentation is written (a
+    dataclass built with ``make_dataclass``, the lifelong config, has no source of its own)."""
+    return next(c for c in schema.__mro__ if name in vars(c).get("__annotations__", {}))
 
 
 def field_help(owner: type, name: str) -> str | None:

@@ -13,8 +13,8 @@ from test_lifelong import _config, _make_store
 from test_lifelong import tiny_policy_ckpt as tiny_policy_ckpt  # noqa: F401 (a fixture)
 
 from featurestore.errors import InputError
-from train.lifelong.config import SelectionConfig
 from train.lifelong.rundir import LifelongRunDir
+from train.lifelong.settings import SelectionConfig
 from train.lifelong.trainer import train_lifelong
 
 

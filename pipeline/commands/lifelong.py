@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def stage_config(args: argparse.Namespace) -> LifelongStage:
     """The run's ``LifelongStage``: the preset, ``--config``, the flags, ``--set``; every value is
-    checked here (``LifelongStage``, ``LifelongConfig``, ``IFAConfig``), before anything is read or written."""
+    checked here (``LifelongStage``, ``LifelongConfig`` and each algorithm's settings), before anything is read or written."""
     from pipeline.configs import STAGE_COMMANDS
 
     return STAGE_COMMANDS["lifelong"].from_args(args)

@@ -11,15 +11,55 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from featurestore.errors import require
+
 log = logging.getLogger(__name__)
 
 Distance = Literal["angle", "cosine"]
+# Paper, supplementary "Influence of the Angular Scaling Parameter": best alpha per suite.
+DEFAULT_ALPHA = {"libero_object": 0.3, "libero_goal": 0.7, "libero_50": 0.1}
+
+
+@dataclass(frozen=True)
+class IFAConfig:
+    """Incremental Feature Adjustment settings (paper defaults)."""
+
+    alpha: float | None = None  # IFA margin scale (default: per suite, DEFAULT_ALPHA: 0.3 / 0.7 / 0.1)
+    lam: float = 0.1  # IFA loss weight (default: 0.1)
+    distance: Distance = "angle"  # IFA distance between features
+    reference: Literal["language", "mean-global"] = "language"  # IFA reference feature
+    pair_proportion: float = 0.5  # top proportion of pairs in every modality (default: 0.5)
+    modalities: tuple[str, ...] = ("agentview", "language")  # similarity modalities (agentview,language)
+
+    def __post_init__(self) -> None:
+        """The range checks, naming the `pipeline lifelong` option that sets each field."""
+        require(self.alpha is None or self.alpha >= 0, "--alpha", ">= 0", self.alpha)
+        require(self.lam >= 0, "--lam", ">= 0", self.lam)
+        require(self.distance in ("angle", "cosine"), "--distance", "angle or cosine", self.distance)
+        require(
+            self.reference in ("language", "mean-global"),
+            "--reference",
+            "language or mean-global",
+            self.reference,
+        )
+        require(0.0 < self.pair_proportion <= 1.0, "--pair-proportion", "in (0, 1]", self.pair_proportion)
+        require(
+            len(self.modalities) > 0 and all(self.modalities),
+            "--modalities",
+            "a comma list of token names",
+            self.modalities,
+        )
+
+    def resolved_alpha(self, suite: str) -> float:
+        return self.alpha if self.alpha is not None else DEFAULT_ALPHA.get(suite, 0.3)
+
 
 # arccos has an infinite derivative at +-1; clamping keeps gradients finite for (anti-)parallel vectors.
 _COS_EPS = 1e-6

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Protocol
 import torch
 
 if TYPE_CHECKING:
-    from train.lifelong.config import SelectionConfig
+    from train.lifelong.settings import SelectionConfig
     from train.lifelong.summary import StageSummary
     from train.policy import Policy
 

@@ -15,13 +15,22 @@ import pkgutil
 from train.lifelong.algorithms.registry import (
     ALGORITHMS,
     algorithm_names,
+    config_subtrees,
     get_algorithm,
     loss_label,
     register,
     table_order,
 )
 
-__all__ = ["ALGORITHMS", "algorithm_names", "get_algorithm", "loss_label", "register", "table_order"]
+__all__ = [
+    "ALGORITHMS",
+    "algorithm_names",
+    "config_subtrees",
+    "get_algorithm",
+    "loss_label",
+    "register",
+    "table_order",
+]
 
 for _module in pkgutil.iter_modules(__path__):
     importlib.import_module(f"{__name__}.{_module.name}")

@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 
     from featurestore.replay import ReplayBuffer
     from featurestore.store import FeatureStore
-    from train.lifelong.config import LifelongConfig
+    from train.lifelong.settings import LifelongSettings
     from train.lifelong.summary import StageSummary
     from train.policy import Policy
     from train.policy.gmm import GMMParams
@@ -56,7 +56,7 @@ class Stage:
     seen_tasks: list[int]  # store task ids of every earlier lifelong stage
     store: FeatureStore
     policy: Policy
-    config: LifelongConfig
+    config: LifelongSettings  # the run's LifelongConfig: these, and each algorithm's settings by its key
     buffer: ReplayBuffer
     task_names: list[str]  # store task id -> name
     pretrained_back: dict[str, torch.Tensor]
@@ -115,6 +115,21 @@ class LifelongAlgorithm:
     # The algorithm's row in the reports' tables and legends, ascending (ties, and the default, alphabetically
     # after every placed one).
     table_position: ClassVar[int] = 1_000
+    # The algorithm's settings: a frozen dataclass, the subtree ``lifelong.<config_key>`` of the lifelong config
+    # (``train.lifelong.config`` adds one per key the registered algorithms declare), read in the hooks as
+    # ``stage.config.<config_key>``. None: no settings of its own.
+    config_type: ClassVar[type | None] = None
+    # The subtree's key (None: the algorithm's ``name``); algorithms that share settings declare the same key and
+    # type (IFA's ``ifa``, ``train.lifelong.ifa.IFAConfig``).
+    config_key: ClassVar[str | None] = None
+    # Short flags of ``pipeline lifelong`` for keys of the subtree: flag -> key within it (``{"--ewc-lambda":
+    # "strength"}``).
+    config_aliases: ClassVar[dict[str, str]] = {}
+    # False: the subtree is recorded (run.json, stage checkpoints, ``pipeline run``'s progress.json, compared on
+    # resume) in the runs of the algorithms that declare it only, so a new algorithm or a new key in its settings
+    # leaves every other algorithm's run directories as they were. True: in every run (``ifa``, which every run
+    # directory recorded before the settings were per algorithm).
+    config_in_every_run: ClassVar[bool] = False
 
     def start_stage(self, stage: Stage) -> StagePlan:
         source: Source = "front" if self.trains_front else "latent"

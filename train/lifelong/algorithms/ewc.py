@@ -5,14 +5,17 @@ Each stage trains on its new tasks with ``strength * sum(F * (theta - theta*)^2)
 weights at the end of the previous stage (no penalty in the first). At the end of a stage, as LIBERO's
 ``end_task``, one pass over the new tasks' windows at the final weights estimates the diagonal Fisher from the BC
 loss alone (the penalty is not in that pass): the squared gradient of each batch's mean BC loss, averaged over the
-batches; earlier stages' Fisher decays by ``gamma``. Settings: ``LifelongConfig.ewc``.
+batches; earlier stages' Fisher decays by ``gamma``. Settings: ``EWCConfig``, the subtree ``lifelong.ewc``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
+from featurestore.errors import require
 from featurestore.windows import target_steps
 from train.lifelong.algorithms.base import Batch, LifelongAlgorithm, Stage, StagePlan
 from train.lifelong.algorithms.registry import register
@@ -21,11 +24,28 @@ from train.lifelong.algorithms.registry import register
 FISHER_ORDER_SEED = 1
 
 
+@dataclass(frozen=True)
+class EWCConfig:
+    """Online EWC (``train.lifelong.algorithms.ewc``), LIBERO's settings: the penalty
+    ``strength * sum(F * (theta - theta*)^2)``, with F LIBERO's normalisation (the squared gradient of a batch's
+    mean BC loss, averaged over the stage's batches) and the Fisher of earlier stages decayed by ``gamma``."""
+
+    strength: float = 5e4  # --algo ewc: penalty strength (LIBERO's 5e4)
+    gamma: float = 0.9  # --algo ewc: decay of earlier stages' Fisher (LIBERO's 0.9)
+
+    def __post_init__(self) -> None:
+        """The range checks, naming the `pipeline lifelong` option that sets each field."""
+        require(self.strength >= 0, "--ewc-lambda", ">= 0", self.strength)
+        require(0.0 <= self.gamma <= 1.0, "--ewc-gamma", "in [0, 1]", self.gamma)
+
+
 @register
 class EWC(LifelongAlgorithm):
     name = "ewc"
     table_position = 50
     loss_terms = {"ewc": "EWC penalty"}
+    config_type = EWCConfig
+    config_aliases = {"--ewc-lambda": "strength", "--ewc-gamma": "gamma"}
 
     def __init__(self) -> None:
         self.anchor: dict[str, torch.Tensor] = {}  # theta*: the trainable back's weights after the last stage

@@ -13,16 +13,18 @@ modality of the window). On each batch's replayed windows:
 (the terms ``distill_latent`` and ``distill_policy``, recorded apart, each with its weight) with pi at the
 window's last step and ``samples`` draws per window from a generator seeded by (run seed, stage).
 The teacher is the back as the stage starts (the previous stage's weights, restored from its checkpoint on
-resume), so no state is saved. Settings: ``LifelongConfig.m2distill``.
+resume), so no state is saved. Settings: ``M2DistillConfig``, the subtree ``lifelong.m2distill``.
 """
 
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
+from featurestore.errors import require
 from train.lifelong.algorithms.base import Batch, Stage, StagePlan
 from train.lifelong.algorithms.mlr import LatentReplay
 from train.lifelong.algorithms.registry import register
@@ -33,6 +35,22 @@ from train.policy.gmm import GMMParams
 SAMPLE_SEED_STRIDE = 1_000
 
 
+@dataclass(frozen=True)
+class M2DistillConfig:
+    """M2Distill's distillation on the replayed windows (``train.lifelong.algorithms.m2distill``): the weights of
+    the latent L2 and of the Monte Carlo KL of the GMM policies, and the draws per window. Untuned defaults."""
+
+    latent_weight: float = 1.0  # --algo m2distill: weight of the latent L2 to the last stage's (default: 1)
+    policy_weight: float = 1.0  # --algo m2distill: weight of the KL to the previous stage's GMM (default: 1)
+    samples: int = 8  # --algo m2distill: Monte Carlo draws per window of that KL (default: 8)
+
+    def __post_init__(self) -> None:
+        """The range checks, naming the key that sets each field."""
+        require(self.latent_weight >= 0, "lifelong.m2distill.latent_weight", ">= 0", self.latent_weight)
+        require(self.policy_weight >= 0, "lifelong.m2distill.policy_weight", ">= 0", self.policy_weight)
+        require(self.samples >= 1, "lifelong.m2distill.samples", ">= 1", self.samples)
+
+
 @register
 class M2Distill(LatentReplay):
     name = "m2distill"
@@ -41,6 +59,7 @@ class M2Distill(LatentReplay):
         "distill_latent": "M2Distill latent distillation",
         "distill_policy": "M2Distill policy KL",
     }
+    config_type = M2DistillConfig
 
     def start_stage(self, stage: Stage) -> StagePlan:
         self.teacher: Back = copy.deepcopy(stage.policy.back).eval().requires_grad_(False)

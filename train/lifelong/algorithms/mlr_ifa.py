@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 from train.lifelong.algorithms.base import Batch, Stage, StagePlan
 from train.lifelong.algorithms.mlr import LatentReplay
 from train.lifelong.algorithms.registry import register
+from train.lifelong.ifa import IFAConfig, IFATerm
 
 if TYPE_CHECKING:
     import torch
@@ -19,10 +20,19 @@ class LatentReplayIFA(LatentReplay):
     table_position = 40
     use_ifa = True
     loss_terms = {"ifa": "IFA hinge"}
+    config_type = IFAConfig
+    config_key = "ifa"
+    config_in_every_run = True
+    config_aliases = {
+        "--alpha": "alpha",
+        "--lam": "lam",
+        "--distance": "distance",
+        "--reference": "reference",
+        "--pair-proportion": "pair_proportion",
+        "--modalities": "modalities",
+    }
 
     def start_stage(self, stage: Stage) -> StagePlan:
-        from train.lifelong.ifa import IFATerm
-
         plan = super().start_stage(stage)
         self.term = IFATerm.for_stage(stage)
         stage.summary.ifa_pairs = [
