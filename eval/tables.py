@@ -11,8 +11,8 @@ names its run stays right when it is copied or globbed (``runs/**/eval/metrics.p
 Where they are, relative to a run (``RUN_TABLES``): ``eval/{episodes,success,metrics}.parquet``, written by
 ``pipeline eval`` (episodes also by a failed or interrupted eval, from the complete lines of
 ``episodes.jsonl``, which stays the crash-safe log) and again by ``pipeline report``;
-``tables/{losses,loss_terms,stages,similarity,ifa_pairs}.parquet``, written by ``pipeline report`` from the stage
-files. The
+``tables/{losses,loss_terms,stages}.parquet``, written by ``pipeline report`` from the stage files, beside the
+tables the run's algorithm records (its ``run_tables``: ``mlr_ifa``'s ``similarity`` and ``ifa_pairs``). The
 store's index goes to ``store_episodes.parquet`` and ``store_tasks.parquet`` (``pipeline store
 export-index``).
 """
@@ -418,9 +418,8 @@ def write_matrix_tables(eval_dir: str | os.PathLike, key: RunKey, matrix: Mappin
 
 
 def write_training_tables(run_dir: str | os.PathLike, key: RunKey) -> None:
-    """``RUN/tables/``: losses (pretraining and every finished stage), each stage's cost, the IFA pairs each stage used and, for
-    algorithms with IFA, the similarity matrices their selection ranked (recomputed from the store and the
-    replay buffers, as the trainer computed them; left out when the store is gone). The losses also as
+    """``RUN/tables/``: losses (pretraining and every finished stage), each stage's cost, and the tables of the
+    run's algorithm's own (its ``run_tables``: IFA's pairs and similarity matrices). The losses also as
     TensorBoard event files in ``RUN/tensorboard`` when ``tensorboard`` is installed (``eval.loss_events``)."""
     from eval.loss_events import EVENTS_DIR, write_loss_events
     from train.lifelong.rundir import LifelongRunDir
@@ -429,21 +428,30 @@ def write_training_tables(run_dir: str | os.PathLike, key: RunKey) -> None:
     run.check_format()
     summaries = _stage_summaries(run)
     out = run.path / "tables"
-    pairs = [
-        key.row(stage=index, old_task=old, new_task=new)
-        for index, summary in summaries
-        for old, new in summary["ifa_pairs"]
-    ]
     losses = write_table(out / "losses.parquet", "losses", _loss_rows(run, summaries, key))
     terms = write_table(out / "loss_terms.parquet", "loss_terms", _loss_term_rows(summaries, key))
     write_loss_events(read_table(losses, "losses"), read_table(terms, "loss_terms"), run.path / EVENTS_DIR)
     write_table(
         out / "stages.parquet", "stages", [_stage_row(index, summary, key) for index, summary in summaries]
     )
-    write_table(out / "ifa_pairs.parquet", "ifa_pairs", pairs)
-    similarity = _stage_similarity_rows(run, summaries, key)
-    if similarity is not None:
-        write_table(out / "similarity.parquet", "similarity", similarity)
+    for name, rows in _algorithm_tables(run, summaries).items():
+        write_table(run.path / RUN_TABLES[name], name, [key.row(**row) for row in rows])
+
+
+def _algorithm_tables(
+    run: LifelongRunDir, summaries: list[tuple[int, dict[str, Any]]]
+) -> dict[str, list[dict[str, Any]]]:
+    """What the run's algorithm tables of its own (``run_tables``); none, with a warning, for an algorithm
+    this installation does not register (a run made with a plugin it lacks)."""
+    from train.lifelong.algorithms import ALGORITHMS
+
+    if run.algo not in ALGORITHMS:
+        log.warning("%s: algorithm %r is not registered here, so none of its own tables", run.path, run.algo)
+        return {}
+    tables = ALGORITHMS[run.algo]().run_tables(run, summaries)
+    if unknown := sorted(set(tables) - set(RUN_TABLES)):
+        raise TypeError(f"{run.algo}.run_tables: {unknown} are not run tables ({sorted(RUN_TABLES)})")
+    return tables
 
 
 def _stage_summaries(run: LifelongRunDir) -> list[tuple[int, dict[str, Any]]]:
@@ -530,70 +538,6 @@ def _stage_row(index: int, summary: dict[str, Any], key: RunKey) -> dict[str, An
 def _padded(values: list[Any] | None, n: int) -> list[Any]:
     """``values`` (recorded per epoch), or n None for an artefact written before they were recorded."""
     return list(values) if values is not None and len(values) == n else [None] * n
-
-
-def _stage_similarity_rows(
-    run: LifelongRunDir, summaries: list[tuple[int, dict[str, Any]]], key: RunKey
-) -> list[dict[str, Any]] | None:
-    """Similarity rows of the stages that selected IFA pairs (stage >= 1, an old task in the buffer), or None
-    when the algorithm has no IFA, no such stage is finished, or the run's store is not there."""
-    from featurestore.replay import ReplayBuffer
-    from featurestore.similarity import select_ifa_pairs, similarity_matrix
-    from train.lifelong.algorithms import get_algorithm
-
-    buffers = {index: run.path / "stages" / f"buffer_{index - 1:02d}.npz" for index, _ in summaries if index}
-    if not get_algorithm(run.algo).use_ifa or not buffers:
-        return None
-    url = run.meta.get("store")
-    if not url or not FeatureStore.exists(url):
-        log.warning("%s: store %s not found, no similarity table", run.path, url)
-        return None
-    store = FeatureStore.open(url)
-    if store.fingerprint != run.meta.get("store_fingerprint"):
-        log.warning("%s: store %s was rewritten since the run, no similarity table", run.path, url)
-        return None
-    ifa = run.config["ifa"]
-    rows: list[dict[str, Any]] = []
-    for index, summary in summaries:
-        if index not in buffers:
-            continue
-        if not buffers[index].is_file():
-            log.warning("%s: missing, stage %d left out of the similarity table", buffers[index], index + 1)
-            continue
-        buffer = ReplayBuffer.load(buffers[index], store)
-        if not buffer.task_ids:
-            continue
-        new = [store.task_id(name) for name in summary["new_tasks"]]
-        steps = buffer.steps_by_task() | {t: store.steps_of(task_ids=[t]) for t in new}
-        ids = buffer.task_ids + [t for t in new if t not in buffer.task_ids]
-        sims = {m: similarity_matrix(store, m, ids, steps) for m in ifa["modalities"]}
-        selected = select_ifa_pairs(sims, ids, new, ifa["pair_proportion"])
-        if [[store.tasks[o].name, store.tasks[n].name] for o, n in selected] != summary["ifa_pairs"]:
-            log.warning("%s stage %d: recomputed IFA pairs differ from the stage's", run.path, index + 1)
-        rows += similarity_rows(key.row(stage=index, store=store.url), store, ids, sims)
-    return rows
-
-
-def similarity_rows(
-    prefix: Mapping[str, Any], store: FeatureStore, ids: Sequence[int], sims: Mapping[str, Any]
-) -> list[dict[str, Any]]:
-    """Long-form rows of ``sims`` (modality -> [T, T] over store task ``ids``), each starting with ``prefix``
-    (the identity, stage and store columns)."""
-    names = [store.tasks[t].name for t in ids]
-    return [
-        {
-            **prefix,
-            "modality": modality,
-            "task_a_id": a,
-            "task_a": names[i],
-            "task_b_id": b,
-            "task_b": names[j],
-            "similarity": float(sim[i][j]),
-        }
-        for modality, sim in sims.items()
-        for i, a in enumerate(ids)
-        for j, b in enumerate(ids)
-    ]
 
 
 # ---- feature store -------------------------------------------------------------------------------------------

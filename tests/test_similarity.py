@@ -8,8 +8,9 @@ import pytest
 from featurestore.episodes import EpisodeMeta
 from featurestore.errors import InputError
 from featurestore.schema import ArraySpec, TaskInfo
-from featurestore.similarity import ifa_pairs, select_ifa_pairs, similarity_matrix, top_pairs
+from featurestore.similarity import similarity_matrix
 from featurestore.store import FeatureStore
+from train.lifelong.ifa_pairs import ifa_pairs, select_ifa_pairs, top_pairs
 
 LAYOUT = ["agentview", "eye_in_hand", "state", "language"]
 

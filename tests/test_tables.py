@@ -36,9 +36,10 @@ from featurestore.episodes import EpisodeMeta
 from featurestore.errors import InputError
 from featurestore.replay import ReplayBuffer, ReplayConfig
 from featurestore.schema import ArraySpec, TaskInfo
-from featurestore.similarity import ifa_pairs, similarity_matrix
+from featurestore.similarity import similarity_matrix
 from featurestore.store import FeatureStore
 from pipeline.cli import main as cli_main
+from train.lifelong.ifa_pairs import ifa_pairs
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "tables.md"
 IDENTITY = ["run", "algo", "suite", "seed"]
@@ -461,6 +462,41 @@ def test_the_loss_plot_has_a_panel_per_term_of_each_algorithm_labelled_by_it(tmp
     assert [len(c) for c in curves] == [1, 1, 1]  # each panel: its algorithm's one run, not the other's
     np.testing.assert_allclose(curves[1][0], [np.nan, np.nan, 0.3, 0.2])
     np.testing.assert_allclose(curves[2][0], [np.nan, np.nan, 0.03, 0.02])
+
+
+def test_a_run_gets_the_tables_its_algorithm_records(tmp_path, monkeypatch):
+    """The report writes what the run's algorithm's ``run_tables`` returns, with the run's identity columns: no
+    IFA tables for an algorithm without IFA, and a table a throwaway algorithm records."""
+    from train.lifelong.algorithms import ALGORITHMS
+    from train.lifelong.algorithms.base import LifelongAlgorithm
+
+    run, _pairs, _steps = _lifelong_run(tmp_path, _store(tmp_path / "latents.zarr"))
+    meta = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**meta, "algo": "mlr"}))
+    write_run_tables(run)
+    assert not (run / RUN_TABLES["ifa_pairs"]).exists() and not (run / RUN_TABLES["similarity"]).exists()
+
+    class Recording(LifelongAlgorithm):
+        name = "recording"
+
+        def run_tables(self, run, summaries):
+            return {
+                "ifa_pairs": [
+                    {"stage": i, "old_task": "a", "new_task": s["new_tasks"][0]} for i, s in summaries
+                ]
+            }
+
+    monkeypatch.setitem(ALGORITHMS, "recording", Recording)
+    (run / "run.json").write_text(json.dumps({**meta, "algo": "recording"}))
+    matrix = json.loads((run / "eval" / "success_matrix.json").read_text())
+    (run / "eval" / "success_matrix.json").write_text(json.dumps({**matrix, "algo": "recording"}))
+    write_run_tables(run)
+    rows = read_table(run / RUN_TABLES["ifa_pairs"], "ifa_pairs").to_pylist()
+    key = {"run": str(run.resolve()), "algo": "recording", "suite": "libero_object", "seed": 3}
+    assert rows == [
+        {**key, "stage": 0, "old_task": "a", "new_task": "task1"},
+        {**key, "stage": 1, "old_task": "a", "new_task": "task2"},
+    ]
 
 
 def test_similarity_cli_writes_its_tables(tmp_path):

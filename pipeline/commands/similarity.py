@@ -39,8 +39,9 @@ def main(args: argparse.Namespace) -> int:
     import json
 
     from featurestore.errors import InputError, require
-    from featurestore.similarity import select_ifa_pairs, similarity_matrix
+    from featurestore.similarity import similarity_matrix
     from featurestore.store import FeatureStore
+    from train.lifelong.ifa_pairs import select_ifa_pairs
 
     # Before the store is read (select_ifa_pairs checks it too, for its other callers).
     require(0.0 < args.proportion <= 1.0, "--proportion", "in (0, 1]", args.proportion)
@@ -97,7 +98,8 @@ def _write_tables(
     pairs: list[tuple[int, int]],
 ) -> None:
     """The similarity table (stage and run columns null) and, with new tasks, the pair table."""
-    from eval.tables import RunKey, similarity_rows, write_table
+    from eval.tables import RunKey, write_table
+    from featurestore.similarity import similarity_rows
 
     key = RunKey(None)
     write_table(

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from featurestore.errors import require
+from train.lifelong.ifa_pairs import stage_pairs
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +135,7 @@ class IFATerm:
 
     @classmethod
     def for_stage(cls, stage: Any) -> IFATerm:
-        pairs = select_pairs(stage)
+        pairs = stage_pairs(stage)
         return cls(pairs, stage_references(stage) if pairs else torch.zeros(0, 0), stage.config)
 
     def start_epoch(self) -> None:
@@ -152,42 +153,6 @@ class IFATerm:
             else self.references
         )
         return ifa_loss(g, tasks, refs, self.pairs, alpha=self.alpha, distance=self.distance)
-
-
-def select_pairs(stage: Any) -> list[tuple[int, int]]:
-    """IFA pairs as (new task id, old task id); old tasks are those in the replay buffer."""
-    from featurestore.similarity import ifa_pairs
-
-    config, names = stage.config, stage.task_names
-    old_tasks = stage.buffer.task_ids
-    if not old_tasks:
-        log.info(
-            "stage %d: no previously learned task in the buffer, so no IFA pair: training without IFA",
-            stage.index + 1,
-        )
-        return []
-    steps_by_task = stage.buffer.steps_by_task()
-    steps_by_task.update({t: stage.store.steps_of(task_ids=[t]) for t in stage.new_tasks})
-    selected = ifa_pairs(
-        stage.store,
-        old_tasks,
-        stage.new_tasks,
-        modalities=config.ifa.modalities,
-        proportion=config.ifa.pair_proportion,
-        steps_by_task=steps_by_task,
-    )
-    if not selected:
-        log.info(
-            "stage %d: no task pair is in the top %.0f%% of %s: training without IFA",
-            stage.index + 1,
-            100 * config.ifa.pair_proportion,
-            "+".join(config.ifa.modalities),
-        )
-        return []
-    log.info(
-        "stage %d: IFA pairs %s", stage.index + 1, ", ".join(f"({names[o]}, {names[n]})" for o, n in selected)
-    )
-    return [(new, old) for old, new in selected]
 
 
 def stage_references(stage: Any) -> torch.Tensor:

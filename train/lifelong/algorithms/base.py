@@ -11,13 +11,15 @@ algorithm owns its logic through hooks, in the style of LIBERO's ``start_task`` 
 - ``observe(batch)``: after the batch's backward pass, before the optimizer step (gradients are there);
 - ``end_stage(stage)``: after the stage's training (e.g. the replay buffer takes the stage's tasks);
 - ``state_dict()`` / ``load_state_dict(tensors)``: what the algorithm keeps between stages, saved in each
-  stage checkpoint, so a resumed run continues as an uninterrupted one would.
+  stage checkpoint, so a resumed run continues as an uninterrupted one would;
+- ``run_tables(run, summaries)``: the tables of its own a finished run gets from `pipeline report` (IFA's pairs
+  and the similarity matrices they were chosen from).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 
@@ -26,6 +28,7 @@ if TYPE_CHECKING:
 
     from featurestore.replay import ReplayBuffer
     from featurestore.store import FeatureStore
+    from train.lifelong.rundir import LifelongRunDir
     from train.lifelong.settings import LifelongSettings
     from train.lifelong.summary import StageSummary
     from train.policy import Policy
@@ -107,8 +110,6 @@ class LifelongAlgorithm:
     replay_source: ClassVar[Source | None] = None
     # True: the buffer keeps raw data (frames + proprio of every window step), and its size is counted so.
     raw_buffer: ClassVar[bool] = False
-    # True: the stages select IFA task pairs (reports recompute the similarity matrices they ranked).
-    use_ifa: ClassVar[bool] = False
     # The terms ``extra_loss`` returns, by name, with the label logs and reports give each (e.g. ``{"ifa":
     # "IFA hinge"}``); the stage summary records each term's epoch means under its name. Empty: no extra loss.
     loss_terms: ClassVar[dict[str, str]] = {}
@@ -155,6 +156,14 @@ class LifelongAlgorithm:
 
     def load_state_dict(self, tensors: dict[str, torch.Tensor]) -> None:
         """Restore ``state_dict()`` from a finished stage's checkpoint (a resumed run)."""
+
+    def run_tables(
+        self, run: LifelongRunDir, summaries: list[tuple[int, dict[str, Any]]]
+    ) -> dict[str, list[dict[str, Any]]]:
+        """The algorithm's own tables of finished run ``run`` (``summaries``: stage index, its
+        ``stages/stage_KK.json``), by name of a run table of ``eval.tables``, each row without the run's
+        identity columns, which `pipeline report` adds as it writes them (default: none)."""
+        return {}
 
 
 class Replay(LifelongAlgorithm):

@@ -1,9 +1,10 @@
 """``mlr_ifa``: MLR plus Incremental Feature Adjustment, the IFA hinge on the selected (old, new) task pairs
-(``train.lifelong.ifa``: the term, its references and the pair selection)."""
+(``train.lifelong.ifa``: the settings, the term and its references; ``train.lifelong.ifa_pairs``: the pair
+selection; ``train.lifelong.ifa_tables``: the report's pair and similarity tables)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from train.lifelong.algorithms.base import Batch, Stage, StagePlan
 from train.lifelong.algorithms.mlr import LatentReplay
@@ -13,12 +14,13 @@ from train.lifelong.ifa import IFAConfig, IFATerm
 if TYPE_CHECKING:
     import torch
 
+    from train.lifelong.rundir import LifelongRunDir
+
 
 @register
 class LatentReplayIFA(LatentReplay):
     name = "mlr_ifa"
     table_position = 40
-    use_ifa = True
     loss_terms = {"ifa": "IFA hinge"}
     config_type = IFAConfig
     config_key = "ifa"
@@ -46,3 +48,10 @@ class LatentReplayIFA(LatentReplay):
     def extra_loss(self, batch: Batch) -> dict[str, tuple[torch.Tensor, float]]:
         loss = self.term.loss(batch.g, batch.tasks)
         return {} if loss is None else {"ifa": (loss, self.term.weight)}
+
+    def run_tables(
+        self, run: LifelongRunDir, summaries: list[tuple[int, dict[str, Any]]]
+    ) -> dict[str, list[dict[str, Any]]]:
+        from train.lifelong.ifa_tables import ifa_tables
+
+        return ifa_tables(run, summaries)
