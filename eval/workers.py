@@ -3,8 +3,9 @@ that skips recorded episodes, dispatches the rest and appends each record as it 
 
 A job is one episode. Workers keep per-process caches: one env per task (LRU, reused across episodes and
 stages) and one policy per source (a frozen-front run's stages share the front, so a stage switch only loads
-that stage's decoder + head; a run that trains the front also loads the stage's front). The driver is the only
-writer of the episode log.
+that stage's decoder + head; a run that trains the front also loads the stage's front). A task is acted on by
+what the run's algorithm makes of the stage's policy for it (``task_policy``; by default the stage's policy).
+The driver is the only writer of the episode log.
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ class _LoadedPolicy:
     policy: Any
     window: int
     stage: int | None  # for a run: the stage whose decoder + head are loaded
+    #: for a run whose algorithm shapes the policy per task (``task_policy``): it, holding the stage's state
+    algorithm: Any = None
 
 
 #: (slot, suite, task, env config) -> env; the capacity is per slot (``_env_for``).
@@ -115,8 +118,38 @@ def _policy_for(source: ActorSource, stage: int) -> tuple[Any, int]:
         what = "front + decoder + head" if run.trains_front else "decoder + head"
         log.info("loading %s of stage %d from %s", what, stage + 1, run.path)
         run.apply_stage(loaded.policy, stage)
+        loaded.algorithm = _stage_algorithm(run, stage)
         loaded.stage = stage
     return loaded.policy, loaded.window
+
+
+def _stage_algorithm(run: Any, stage: int) -> Any:
+    """The run's algorithm holding ``stage``'s state, where it shapes the evaluated policy per task
+    (``task_policy``); None where each task gets the stage's policy as it is."""
+    from train.lifelong.algorithms import ALGORITHMS
+    from train.lifelong.algorithms.base import LifelongAlgorithm
+
+    cls = ALGORITHMS.get(run.algo)
+    if cls is None:
+        log.warning(
+            "%s: algorithm %r is not registered here: its stages' policies are evaluated as they are",
+            run.path,
+            run.algo,
+        )
+        return None
+    if cls.task_policy is LifelongAlgorithm.task_policy:
+        return None
+    algorithm = cls()
+    algorithm.load_state_dict(run.stage_state(stage).get("algorithm", {}))
+    return algorithm
+
+
+def _task_policy(source: ActorSource, stage: int, task: str) -> tuple[Any, int]:
+    """The policy that acts on ``task`` for ``stage`` of ``source`` (the run's algorithm's ``task_policy``), and
+    its window length."""
+    policy, window = _policy_for(source, stage)
+    algorithm = _POLICIES[source].algorithm
+    return (policy if algorithm is None else algorithm.task_policy(policy, task)), window
 
 
 def _actor_for(job: EpisodeJob) -> Any:
@@ -128,7 +161,7 @@ def _actor_for(job: EpisodeJob) -> Any:
     if kind == "expert":
         module, name = job.source.path.split(":", 1)
         return getattr(importlib.import_module(module), name)(job.spec.seed)
-    policy, window = _policy_for(job.source, job.spec.stage)
+    policy, window = _task_policy(job.source, job.spec.stage, job.spec.task)
     return PolicyRunner(policy, window, mode=job.source.mode)
 
 
@@ -155,13 +188,22 @@ def iter_job_batch(jobs: Sequence[EpisodeJob], slots: int) -> Iterator[EpisodeRe
     if any((j.source, j.spec.stage) != (first.source, first.spec.stage) for j in jobs):
         raise ValueError("a lockstep batch must share its actor source and stage")
     by_key = {j.spec.key: j for j in jobs}
-    if first.source.kind in ("checkpoint", "run"):
+    if _one_policy_for_every_task(first.source, first.spec.stage):
         policy, window = _policy_for(first.source, first.spec.stage)
         actor: Any = BatchedPolicyRunner(policy, window, mode=first.source.mode, slots=slots)
     else:
         actor = SlotActors(lambda spec: _actor_for(by_key[spec.key]), slots)
     episodes = [(j.spec, j.max_steps) for j in jobs]
     yield from run_lockstep(episodes, lambda slot, spec: _env_for(by_key[spec.key], slot), actor, slots)
+
+
+def _one_policy_for_every_task(source: ActorSource, stage: int) -> bool:
+    """Whether every task of ``stage`` of ``source`` is acted on by one policy (one batched forward for all
+    slots): a checkpoint, or a run whose algorithm does not shape the policy per task."""
+    if source.kind not in ("checkpoint", "run"):
+        return False
+    _policy_for(source, stage)
+    return _POLICIES[source].algorithm is None
 
 
 def run_job_batch(jobs: Sequence[EpisodeJob], slots: int) -> list[EpisodeRecord]:
