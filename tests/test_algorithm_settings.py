@@ -149,3 +149,28 @@ def test_register_refuses_settings_it_cannot_give_a_subtree(attributes, message)
     with pytest.raises(TypeError, match=message):
         registry.register(cls)
     assert "probe" not in registry.ALGORITHMS
+
+
+@dataclass(frozen=True)
+class _Other:
+    width: int = 1
+
+
+def test_the_subtrees_aliases_name_their_keys_and_no_flag_twice(monkeypatch):
+    def probe(name, config_type, aliases):
+        return type(
+            name, (LifelongAlgorithm,), {"name": name, "config_type": config_type, "config_aliases": aliases}
+        )
+
+    monkeypatch.setattr(registry, "ALGORITHMS", {"a": probe("a", _Settings, {"--size": "sizes"})})
+    with pytest.raises(
+        TypeError, match=r"lifelong.a: config_aliases name keys not in _Settings: \['sizes'\]"
+    ):
+        registry.config_subtrees()
+    monkeypatch.setattr(
+        registry,
+        "ALGORITHMS",
+        {"a": probe("a", _Settings, {"--n": "size"}), "b": probe("b", _Other, {"--n": "width"})},
+    )
+    with pytest.raises(TypeError, match=r"lifelong.b: config_aliases \['--n'\] are another subtree's"):
+        registry.config_subtrees()

@@ -1,12 +1,12 @@
 """Typed configuration of a lifelong run; saved into run.json and every stage checkpoint.
 
-``LifelongSettings`` (``train.lifelong.settings``) holds what every algorithm shares. ``LifelongConfig`` is built from it once the algorithms
-are discovered: one more field per settings subtree they declare (``config_type``, ``lifelong.<key>``:
-``train.lifelong.algorithms.registry.config_subtrees``), so an algorithm's module brings its own keys to
-``--set``, ``--config`` files and the generated flags with no edit here. A subtree is recorded (to_dict, compared
-on resume) in the runs of the algorithms that declare it only, unless they declare it recorded in every run
-(``featurestore.persist.RECORDED_IF``). Algorithm modules read the config as ``stage.config`` and do not import
-this module: it imports them.
+``LifelongSettings`` (``train.lifelong.settings``) holds what every algorithm shares. ``LifelongConfig`` is built
+from it once the algorithms are discovered: one more field per settings subtree they declare (``config_type``,
+``lifelong.<key>``: ``train.lifelong.algorithms.registry.config_subtrees``), so an algorithm's module brings its
+own keys to ``--set``, ``--config`` files and the generated flags with no edit here. A subtree is recorded
+(``featurestore.persist.to_dict``, compared on resume) in the runs of the algorithms that declare it only, unless
+they declare it recorded in every run (``RECORDED_IF``). Algorithm modules read the config as ``stage.config`` and
+do not import this module: it imports them.
 """
 
 from __future__ import annotations

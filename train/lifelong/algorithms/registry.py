@@ -78,7 +78,7 @@ def config_subtrees() -> list[ConfigSubtree]:
     for cls in ALGORITHMS.values():
         if cls.config_type is not None:
             found.setdefault(subtree_key(cls), []).append(cls)
-    subtrees = []
+    subtrees: list[ConfigSubtree] = []
     for key in sorted(found):
         first = found[key][0]
         assert first.config_type is not None
@@ -88,6 +88,8 @@ def config_subtrees() -> list[ConfigSubtree]:
             raise TypeError(
                 f"lifelong.{key}: config_aliases name keys not in {first.config_type.__name__}: {unknown}"
             )
+        if taken := sorted(set(aliases) & set().union(*(s.aliases for s in subtrees))):
+            raise TypeError(f"lifelong.{key}: config_aliases {taken} are another subtree's")
         subtrees.append(
             ConfigSubtree(
                 key,
