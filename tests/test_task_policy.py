@@ -87,3 +87,29 @@ def test_a_per_task_algorithm_shapes_each_tasks_policy_from_the_stages_state(per
             torch.testing.assert_close(_first_bias(actor.policy), base + (stage + 1) * position)
         torch.testing.assert_close(_first_bias(stage_policy), base)  # the stage's policy is left as it was
     assert not workers._one_policy_for_every_task(_job(run, 1, lifelong[0]).source, 1)
+
+
+@pytest.mark.parametrize("per_task", [False, True])
+def test_a_lockstep_batch_shares_one_batched_policy_unless_the_algorithm_shapes_it_per_task(
+    per_task, tiny_run, tmp_path, monkeypatch
+):
+    import eval.rollout
+
+    run = tiny_run[1]
+    if per_task:
+        run = tmp_path / "run"
+        shutil.copytree(tiny_run[1], run)
+        meta = json.loads((run / RUN_FILE).read_text())
+        (run / RUN_FILE).write_text(json.dumps({**meta, "algo": "per_task"}))
+        monkeypatch.setitem(
+            ALGORITHMS, "per_task", type("Shaping", (PerTask,), {"load_state_dict": lambda s, t: None})
+        )
+    monkeypatch.setattr(workers, "_POLICIES", {})
+    actors = []
+    monkeypatch.setattr(
+        eval.rollout, "run_lockstep", lambda episodes, env_for, actor, slots: actors.append(actor) or []
+    )
+    jobs = [_job(run, 1, task) for task in tiny_run[2][:2]]
+    assert list(workers.iter_job_batch(jobs, slots=2)) == []
+    (actor,) = actors
+    assert isinstance(actor, eval.rollout.SlotActors if per_task else eval.rollout.BatchedPolicyRunner)
