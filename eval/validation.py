@@ -8,6 +8,7 @@ validated epoch, so epochs are compared on the same placements.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -45,9 +46,9 @@ class RolloutValidator:
         self.mode = mode
         self._envs: dict[str, Any] = {}
 
-    def __call__(self, policy: Any, stage: int, tasks: list[str]) -> float:
+    def __call__(self, policies: Mapping[str, Any], stage: int) -> float:
         successes = 0
-        for task in tasks:
+        for task, policy in policies.items():
             env = self._env(task)
             for k in range(self.episodes):
                 seed = validation_seed(self.seed, stage, task, k)
@@ -56,7 +57,7 @@ class RolloutValidator:
                 actor = PolicyRunner(policy, policy.config.window, mode=self.mode)
                 success, _steps = roll_out(env, actor, obs, self.max_steps[self.suites[task]])
                 successes += success
-        return successes / (self.episodes * len(tasks))
+        return successes / (self.episodes * len(policies))
 
     def _env(self, task: str) -> Any:
         from sim.envs import make_env

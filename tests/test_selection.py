@@ -47,7 +47,8 @@ class ScriptedValidator:
         self.rates = list(rates)
         self.seen: list[dict[str, torch.Tensor]] = []
 
-    def __call__(self, policy, stage, tasks):
+    def __call__(self, policies, stage):
+        (policy,) = set(policies.values())  # the algorithm (mlr) acts on every task with the stage's policy
         assert not policy.back.training, "validation must see the policy in eval mode"
         self.seen.append({k: v.clone() for k, v in policy.back.state_dict().items()})
         torch.rand(1000)  # a rollout draws from torch's generator: training's stream must not move
@@ -110,7 +111,7 @@ def test_rollout_validator_runs_the_policy_on_sampled_placements(tiny_policy_ckp
     task = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
     validator = RolloutValidator({task: "libero_object"}, EnvConfig(), 2, 0, {"libero_object": 3})
     try:
-        assert validator(policy.eval(), 0, [task]) == 0.0  # three steps never finish the task
+        assert validator({task: policy.eval()}, 0) == 0.0  # three steps never finish the task
         env = validator._envs[task]
         placements = []
         for k in (0, 1, 0):

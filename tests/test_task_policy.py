@@ -113,3 +113,21 @@ def test_a_lockstep_batch_shares_one_batched_policy_unless_the_algorithm_shapes_
     assert list(workers.iter_job_batch(jobs, slots=2)) == []
     (actor,) = actors
     assert isinstance(actor, eval.rollout.SlotActors if per_task else eval.rollout.BatchedPolicyRunner)
+
+
+def test_validation_acts_on_each_new_task_with_the_algorithms_task_policy():
+    from train.lifelong.selection import EpochSelection
+    from train.lifelong.settings import SelectionConfig
+    from train.lifelong.summary import StageSummary
+
+    seen = []
+    selection = EpochSelection(
+        SelectionConfig(rule="best", validate_every=1, validate_from=0.0),
+        2,
+        lambda policies, stage: seen.append((policies, stage)) or 0.5,
+        StageSummary(stage=1, new_tasks=["a", "b"]),
+        lambda policy, task: (policy, task),
+    )
+    policy = torch.nn.Linear(2, 2)
+    selection.after_epoch(1, policy, ["a", "b"])
+    assert seen == [({"a": (policy, "a"), "b": (policy, "b")}, 1)]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Protocol
 
 import torch
@@ -19,10 +20,10 @@ log = logging.getLogger(__name__)
 
 
 class StageValidator(Protocol):
-    """Rolls the current policy (in eval mode) out on a stage's new tasks and returns its success rate in
-    [0, 1]."""
+    """Rolls the current policy (in eval mode) out on a stage's new tasks, ``policies``: each task's, what the
+    algorithm's ``task_policy`` makes of the stage's policy for it, and returns the success rate in [0, 1]."""
 
-    def __call__(self, policy: Policy, stage: int, tasks: list[str]) -> float: ...
+    def __call__(self, policies: Mapping[str, Policy], stage: int) -> float: ...
 
 
 class EpochSelection:
@@ -38,10 +39,12 @@ class EpochSelection:
         total_epochs: int,
         validator: StageValidator | None,
         summary: StageSummary,
+        task_policy: Callable[[Policy, str], Policy],
     ) -> None:
         self.epochs = set(config.epochs(total_epochs))
         self.validator = validator
         self.summary = summary
+        self.task_policy = task_policy  # the algorithm's: the policy that acts on a task
         self._best: dict[str, torch.Tensor] | None = None
         self._best_success = -1.0
 
@@ -54,7 +57,8 @@ class EpochSelection:
         modes = {name: module.training for name, module in policy.named_modules()}
         policy.eval()
         with torch.random.fork_rng():
-            success = float(self.validator(policy, self.summary.stage, tasks))
+            policies = {task: self.task_policy(policy, task) for task in tasks}
+            success = float(self.validator(policies, self.summary.stage))
         for name, module in policy.named_modules():
             module.train(modes[name])
         self.summary.validation_seconds += time.perf_counter() - started

@@ -412,7 +412,7 @@ def _fit(
     back.train()
     if trains_front:
         ctx.policy.front.train()  # the frozen encoders keep themselves in eval mode
-    selection = EpochSelection(config.selection, config.epochs, ctx.validator, summary)
+    selection = EpochSelection(config.selection, config.epochs, ctx.validator, summary, algorithm.task_policy)
     progress = tqdm(
         total=total, desc=f"stage {summary.stage + 1} ({config.algo})", unit="step", leave=False, disable=None
     )

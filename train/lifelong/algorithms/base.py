@@ -12,8 +12,8 @@ algorithm owns its logic through hooks, in the style of LIBERO's ``start_task`` 
 - ``end_stage(stage)``: after the stage's training (e.g. the replay buffer takes the stage's tasks);
 - ``state_dict()`` / ``load_state_dict(tensors)``: what the algorithm keeps between stages, saved in each
   stage checkpoint, so a resumed run continues as an uninterrupted one would;
-- ``task_policy(policy, task)``: at evaluation, the policy that acts on a task after a stage (default: the
-  stage's policy);
+- ``task_policy(policy, task)``: at evaluation (and ``--keep best``'s validation), the policy that acts on a
+  task (default: the stage's policy);
 - ``run_tables(run, summaries)``: the tables of its own a finished run gets from `pipeline report` (IFA's pairs
   and the similarity matrices they were chosen from).
 """
@@ -160,8 +160,9 @@ class LifelongAlgorithm:
         """Restore ``state_dict()`` from a finished stage's checkpoint (a resumed run)."""
 
     def task_policy(self, policy: Policy, task: str) -> Policy:
-        """The policy evaluated on ``task`` (a LIBERO task name) after a stage: ``policy`` is the stage's, and
-        the algorithm holds that stage's state (``load_state_dict``). Default: the stage's policy as it is. A
+        """The policy evaluated on ``task`` (a LIBERO task name) after a stage, or validated on it during one:
+        ``policy`` is the stage's, and the algorithm holds that stage's state (``load_state_dict`` at
+        evaluation; its live state in validation). Default: the stage's policy as it is. A
         method that keeps a part per task (an adapter) returns a policy with the task's part, another object
         than ``policy``, which every task of the stage shares; `pipeline eval` then runs its episodes one
         policy forward per env instead of one per lockstep batch."""
