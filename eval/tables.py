@@ -441,7 +441,7 @@ def write_training_tables(run_dir: str | os.PathLike, key: RunKey) -> None:
 def _algorithm_tables(
     run: LifelongRunDir, summaries: list[tuple[int, dict[str, Any]]]
 ) -> dict[str, list[dict[str, Any]]]:
-    """What the run's algorithm tables of its own (``run_tables``); none, with a warning, for an algorithm
+    """The tables of its own the run's algorithm records (``run_tables``); none, with a warning, for an algorithm
     this installation does not register (a run made with a plugin it lacks)."""
     from train.lifelong.algorithms import ALGORITHMS
 
