@@ -11,15 +11,56 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from featurestore.errors import require
+from train.lifelong.ifa_pairs import stage_pairs
+
 log = logging.getLogger(__name__)
 
 Distance = Literal["angle", "cosine"]
+# Paper, supplementary "Influence of the Angular Scaling Parameter": best alpha per suite.
+DEFAULT_ALPHA = {"libero_object": 0.3, "libero_goal": 0.7, "libero_50": 0.1}
+
+
+@dataclass(frozen=True)
+class IFAConfig:
+    """Incremental Feature Adjustment settings (paper defaults)."""
+
+    alpha: float | None = None  # IFA margin scale (default: per suite, DEFAULT_ALPHA: 0.3 / 0.7 / 0.1)
+    lam: float = 0.1  # IFA loss weight (default: 0.1)
+    distance: Distance = "angle"  # IFA distance between features
+    reference: Literal["language", "mean-global"] = "language"  # IFA reference feature
+    pair_proportion: float = 0.5  # top proportion of pairs in every modality (default: 0.5)
+    modalities: tuple[str, ...] = ("agentview", "language")  # similarity modalities (agentview,language)
+
+    def __post_init__(self) -> None:
+        """The range checks, naming the `pipeline lifelong` option that sets each field."""
+        require(self.alpha is None or self.alpha >= 0, "--alpha", ">= 0", self.alpha)
+        require(self.lam >= 0, "--lam", ">= 0", self.lam)
+        require(self.distance in ("angle", "cosine"), "--distance", "angle or cosine", self.distance)
+        require(
+            self.reference in ("language", "mean-global"),
+            "--reference",
+            "language or mean-global",
+            self.reference,
+        )
+        require(0.0 < self.pair_proportion <= 1.0, "--pair-proportion", "in (0, 1]", self.pair_proportion)
+        require(
+            len(self.modalities) > 0 and all(self.modalities),
+            "--modalities",
+            "a comma list of token names",
+            self.modalities,
+        )
+
+    def resolved_alpha(self, suite: str) -> float:
+        return self.alpha if self.alpha is not None else DEFAULT_ALPHA.get(suite, 0.3)
+
 
 # arccos has an infinite derivative at +-1; clamping keeps gradients finite for (anti-)parallel vectors.
 _COS_EPS = 1e-6
@@ -94,7 +135,7 @@ class IFATerm:
 
     @classmethod
     def for_stage(cls, stage: Any) -> IFATerm:
-        pairs = select_pairs(stage)
+        pairs = stage_pairs(stage)
         return cls(pairs, stage_references(stage) if pairs else torch.zeros(0, 0), stage.config)
 
     def start_epoch(self) -> None:
@@ -112,42 +153,6 @@ class IFATerm:
             else self.references
         )
         return ifa_loss(g, tasks, refs, self.pairs, alpha=self.alpha, distance=self.distance)
-
-
-def select_pairs(stage: Any) -> list[tuple[int, int]]:
-    """IFA pairs as (new task id, old task id); old tasks are those in the replay buffer."""
-    from featurestore.similarity import ifa_pairs
-
-    config, names = stage.config, stage.task_names
-    old_tasks = stage.buffer.task_ids
-    if not old_tasks:
-        log.info(
-            "stage %d: no previously learned task in the buffer, so no IFA pair: training without IFA",
-            stage.index + 1,
-        )
-        return []
-    steps_by_task = stage.buffer.steps_by_task()
-    steps_by_task.update({t: stage.store.steps_of(task_ids=[t]) for t in stage.new_tasks})
-    selected = ifa_pairs(
-        stage.store,
-        old_tasks,
-        stage.new_tasks,
-        modalities=config.ifa.modalities,
-        proportion=config.ifa.pair_proportion,
-        steps_by_task=steps_by_task,
-    )
-    if not selected:
-        log.info(
-            "stage %d: no task pair is in the top %.0f%% of %s: training without IFA",
-            stage.index + 1,
-            100 * config.ifa.pair_proportion,
-            "+".join(config.ifa.modalities),
-        )
-        return []
-    log.info(
-        "stage %d: IFA pairs %s", stage.index + 1, ", ".join(f"({names[o]}, {names[n]})" for o, n in selected)
-    )
-    return [(new, old) for old, new in selected]
 
 
 def stage_references(stage: Any) -> torch.Tensor:

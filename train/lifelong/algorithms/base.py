@@ -11,13 +11,17 @@ algorithm owns its logic through hooks, in the style of LIBERO's ``start_task`` 
 - ``observe(batch)``: after the batch's backward pass, before the optimizer step (gradients are there);
 - ``end_stage(stage)``: after the stage's training (e.g. the replay buffer takes the stage's tasks);
 - ``state_dict()`` / ``load_state_dict(tensors)``: what the algorithm keeps between stages, saved in each
-  stage checkpoint, so a resumed run continues as an uninterrupted one would.
+  stage checkpoint, so a resumed run continues as an uninterrupted one would;
+- ``task_policy(policy, task)``: at evaluation (and ``--keep best``'s validation), the policy that acts on a
+  task (default: the stage's policy);
+- ``run_tables(run, summaries)``: the tables of its own a finished run gets from `pipeline report` (IFA's pairs
+  and the similarity matrices they were chosen from).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 
@@ -26,7 +30,8 @@ if TYPE_CHECKING:
 
     from featurestore.replay import ReplayBuffer
     from featurestore.store import FeatureStore
-    from train.lifelong.config import LifelongConfig
+    from train.lifelong.rundir import LifelongRunDir
+    from train.lifelong.settings import LifelongSettings
     from train.lifelong.summary import StageSummary
     from train.policy import Policy
     from train.policy.gmm import GMMParams
@@ -56,7 +61,7 @@ class Stage:
     seen_tasks: list[int]  # store task ids of every earlier lifelong stage
     store: FeatureStore
     policy: Policy
-    config: LifelongConfig
+    config: LifelongSettings  # the run's LifelongConfig: these, and each algorithm's settings by its key
     buffer: ReplayBuffer
     task_names: list[str]  # store task id -> name
     pretrained_back: dict[str, torch.Tensor]
@@ -107,14 +112,27 @@ class LifelongAlgorithm:
     replay_source: ClassVar[Source | None] = None
     # True: the buffer keeps raw data (frames + proprio of every window step), and its size is counted so.
     raw_buffer: ClassVar[bool] = False
-    # True: the stages select IFA task pairs (reports recompute the similarity matrices they ranked).
-    use_ifa: ClassVar[bool] = False
     # The terms ``extra_loss`` returns, by name, with the label logs and reports give each (e.g. ``{"ifa":
     # "IFA hinge"}``); the stage summary records each term's epoch means under its name. Empty: no extra loss.
     loss_terms: ClassVar[dict[str, str]] = {}
     # The algorithm's row in the reports' tables and legends, ascending (ties, and the default, alphabetically
     # after every placed one).
     table_position: ClassVar[int] = 1_000
+    # The algorithm's settings: a frozen dataclass, the subtree ``lifelong.<config_key>`` of the lifelong config
+    # (``train.lifelong.config`` adds one per key the registered algorithms declare), read in the hooks as
+    # ``stage.config.<config_key>``. None: no settings of its own.
+    config_type: ClassVar[type | None] = None
+    # The subtree's key (None: the algorithm's ``name``); algorithms that share settings declare the same key and
+    # type (IFA's ``ifa``, ``train.lifelong.ifa.IFAConfig``).
+    config_key: ClassVar[str | None] = None
+    # Short flags of ``pipeline lifelong`` for keys of the subtree: flag -> key within it (``{"--ewc-lambda":
+    # "strength"}``).
+    config_aliases: ClassVar[dict[str, str]] = {}
+    # False: the subtree is recorded (run.json, stage checkpoints, ``pipeline run``'s progress.json, compared on
+    # resume) in the runs of the algorithms that declare it only, so a new algorithm or a new key in its settings
+    # leaves every other algorithm's run directories as they were. True: in every run (``ifa``, which every run
+    # directory recorded before the settings were per algorithm).
+    config_in_every_run: ClassVar[bool] = False
 
     def start_stage(self, stage: Stage) -> StagePlan:
         source: Source = "front" if self.trains_front else "latent"
@@ -140,6 +158,23 @@ class LifelongAlgorithm:
 
     def load_state_dict(self, tensors: dict[str, torch.Tensor]) -> None:
         """Restore ``state_dict()`` from a finished stage's checkpoint (a resumed run)."""
+
+    def task_policy(self, policy: Policy, task: str) -> Policy:
+        """The policy evaluated on ``task`` (a LIBERO task name) after a stage, or validated on it during one:
+        ``policy`` is the stage's, and the algorithm holds that stage's state (``load_state_dict`` at
+        evaluation; its live state in validation). Default: the stage's policy as it is. A
+        method that keeps a part per task (an adapter) returns a policy with the task's part, another object
+        than ``policy``, which every task of the stage shares; `pipeline eval` then runs its episodes one
+        policy forward per env instead of one per lockstep batch."""
+        return policy
+
+    def run_tables(
+        self, run: LifelongRunDir, summaries: list[tuple[int, dict[str, Any]]]
+    ) -> dict[str, list[dict[str, Any]]]:
+        """The algorithm's own tables of finished run ``run`` (``summaries``: stage index, its
+        ``stages/stage_KK.json``), by name of a run table of ``eval.tables``, each row without the run's
+        identity columns, which `pipeline report` adds as it writes them (default: none)."""
+        return {}
 
 
 class Replay(LifelongAlgorithm):
