@@ -33,6 +33,7 @@ from sim.experts.composite import (
 from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.goal import Close, In, On, Open, Skill, TurnOff, parse_bddl, plan, scene_info, task_bddl_path
 from sim.experts.pick_place import PickPlaceExpert
+from sim.experts.side_place import SidePlaceExpert
 from train.protocols import PROTOCOLS
 
 BDDL_ROOT = Path(get_libero_path("bddl_files"))
@@ -79,21 +80,16 @@ def test_each_stage_ends_on_its_own_goal_predicate():
 
 
 @pytest.mark.parametrize("ref", LIBERO_50, ids=lambda t: f"{t.suite}_{t.index}")
-def test_every_libero_50_task_builds_or_names_its_missing_skills(ref):
-    """Every goal's stages either all have an expert, built on the plan's names, or construction says which
-    skills are missing."""
+def test_every_libero_50_task_builds_its_stages_experts(ref):
+    """Every goal's stages all have an expert, built on the plan's names."""
     path = task_bddl_path(ref.suite, ref.index)
     task = parse_bddl(path)
     st = stages(plan(task.goal, scene_info(task)))
-    missing = missing_skills(st)
-    if missing:
-        with pytest.raises(UnsupportedTaskError, match=missing[0].value):
-            GoalExpert.from_bddl(path, seed=0)
-        assert set(missing) == {Skill.PLACE_FROM_SIDE}
-        return
+    assert missing_skills(st) == ()
     expert = GoalExpert.from_bddl(path, seed=0)
     kinds = {
         Skill.PICK_PLACE: PickPlaceExpert,
+        Skill.PLACE_FROM_SIDE: SidePlaceExpert,
         Skill.PLACE_IN_DRAWER: DrawerPlaceExpert,
         Skill.OPEN_DRAWER: DrawerOpenExpert,
         Skill.CLOSE_DRAWER: DrawerCloseExpert,
@@ -110,6 +106,9 @@ def test_every_libero_50_task_builds_or_names_its_missing_skills(ref):
             region = task.regions.get(stage.step.target)
             assert params["target"]["kind"] == ("site" if region else "object")
             assert params["target"]["support"] == (region.target if region else None)
+        elif stage.step.skill == Skill.PLACE_FROM_SIDE:
+            assert (params["object"], params["region"]) == (stage.step.obj, stage.step.target)
+            assert params["fixture"] == task.regions[stage.step.target].target
         elif stage.step.skill == Skill.PLACE_IN_DRAWER:
             assert params["drawer"]["joint"] == stage.step.joint
             assert params["place"]["target"]["name"] == stage.step.target
@@ -329,3 +328,81 @@ def test_free_spot_keeps_the_wanted_point_when_clear_and_moves_beside_what_is_th
     # nothing fits: the wanted point
     crowded = [_box([0, 0], [0.2, 0.2])]
     assert np.allclose(free_spot(centre, half, held, np.zeros(2), crowded, wanted), wanted)
+
+
+def test_a_skill_without_an_expert_is_named_when_the_goal_expert_is_built():
+    task, st = _stages_of("libero_90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack")
+    pushed = (replace(st[0], step=replace(st[0].step, skill=Skill.PUSH)),)
+    assert missing_skills(pushed) == (Skill.PUSH,)
+    with pytest.raises(UnsupportedTaskError, match="push"):
+        GoalExpert(task, pushed, seed=0)
+
+
+# -- where a placement's origin must land: LIBERO's own region test -----------------------------------------
+
+
+def test_a_region_placement_carries_its_goals_predicate():
+    from sim.experts.composite import _place_target
+
+    task, st = _stages_of("libero_90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack")
+    target = _place_target(st[0], task)
+    assert (target.name, target.predicate, target.support) == ("wine_rack_1_top_region", "on", "wine_rack_1")
+    task, st = _stages_of("libero_90", "KITCHEN_SCENE9_put_the_frying_pan_on_the_cabinet_shelf")
+    assert _place_target(st[0], task).predicate == "in"
+
+
+def _spot(monkeypatch, holds, wanted):
+    """``region_spot`` on a fake scene where LIBERO's test of a point is ``holds(x, y)``."""
+    from sim.experts import pick_place
+
+    monkeypatch.setattr(pick_place, "region_test", lambda env, site, predicate: lambda p: holds(p[0], p[1]))
+    monkeypatch.setattr(pick_place, "site_box", lambda env, site: (np.zeros(3), np.full(3, 0.1)))
+    target = pick_place.PlaceTarget("site", "rack_top_region", origin=True, predicate="on")
+    return pick_place.region_spot(None, target, np.asarray(wanted, float))
+
+
+def test_region_spot_keeps_a_drop_point_where_the_test_holds_all_round(monkeypatch):
+    assert np.allclose(_spot(monkeypatch, lambda x, y: True, [0.01, 0.02]), [0.01, 0.02])
+
+
+def test_region_spot_moves_the_drop_point_to_the_nearest_with_margin(monkeypatch):
+    from sim.experts.pick_place import SPOT_MARGIN, SPOT_STEP
+
+    # like the wine rack: the test holds only behind the bar's front edge at y = -0.231
+    spot = _spot(monkeypatch, lambda x, y: y < -0.231, [0.0, -0.225])
+    assert spot[0] == pytest.approx(0.0)
+    assert -0.231 - SPOT_MARGIN - SPOT_STEP <= spot[1] < -0.231 - SPOT_MARGIN
+    # nowhere within reach: the wanted point
+    assert np.allclose(_spot(monkeypatch, lambda x, y: y < -0.5, [0.0, -0.225]), [0.0, -0.225])
+
+
+# -- the open side of a region under a board (no simulator: a fake shelf) -----------------------------------
+
+
+def _slab(lo, hi) -> np.ndarray:
+    """The 8 corners of an axis-aligned box."""
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def test_opening_is_the_face_no_board_or_wall_of_the_fixture_blocks(monkeypatch):
+    """A shelf's lower layer: walls at either x end, a back at -y, a board above; open towards +y, though the
+    robot stands at -x."""
+    from sim.experts import side_place
+
+    centre, half = np.array([0.0, -0.27, 0.934]), np.array([0.156, 0.086, 0.035])
+    walls = [
+        _slab([-0.163, -0.362, 0.92], [-0.147, -0.172, 1.13]),
+        _slab([0.147, -0.362, 0.92], [0.163, -0.172, 1.13]),
+        _slab([-0.16, -0.362, 0.92], [0.16, -0.358, 1.13]),  # back
+        _slab([-0.153, -0.358, 0.989], [0.153, -0.18, 0.991]),  # the board above
+    ]
+    monkeypatch.setattr(side_place, "_site_frame", lambda env, site: (centre, np.eye(3), half))
+    monkeypatch.setattr(side_place, "part_boxes", lambda env, name: walls)
+    env = SimpleNamespace(
+        robosuite_env=SimpleNamespace(robots=[SimpleNamespace(base_pos=[-0.66, 0.0, 0.91])])
+    )
+    o = side_place.opening(env, "shelf", "shelf_bottom_region")
+    assert np.allclose(o.out, [0, 1]) and abs(o.across @ o.out) < 1e-9
+    assert o.face == pytest.approx(-0.184) and o.back == pytest.approx(-0.356)
+    assert o.front == pytest.approx(-0.172)  # the walls stand 1.2 cm out of the region's face
+    assert (o.z_lo, o.z_hi) == (pytest.approx(0.899), pytest.approx(0.969))

@@ -179,14 +179,14 @@ def test_the_support_is_placed_before_what_is_stacked_on_it():
     ]
 
 
-def test_microwave_and_shelf_regions_are_reached_from_the_side_and_reported_unsupported():
+def test_microwave_and_shelf_regions_are_reached_from_the_side():
     _, p = _plan_of(_libero_10("KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it"))
     assert _steps(p) == [
         ("place_from_side", "white_yellow_mug_1", "microwave_1_heating_region"),
         ("close_door", "microwave_1", "microwave_1"),
     ]
     assert p.steps[1].joint == "microwave_1_microjoint"
-    assert p.unsupported == (Skill.PLACE_FROM_SIDE,) and not p.covered
+    assert p.covered and p.steps[0].expert == "SidePlaceExpert"
     _, shelf = _plan_of(_libero_90("KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf"))
     assert [s.skill for s in shelf.steps] == [Skill.PLACE_FROM_SIDE]
 

@@ -31,6 +31,7 @@ from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.goal import (
     PREDICATES,
     BddlTask,
+    In,
     Open,
     Plan,
     Predicate,
@@ -43,6 +44,7 @@ from sim.experts.goal import (
 )
 from sim.experts.pick_place import PickPlaceExpert, PlaceTarget
 from sim.experts.scene import eef_pose
+from sim.experts.side_place import SidePlaceExpert
 
 WITHDRAW = 0.06  # how far the open hand backs off along its approach axis between stages, metres
 
@@ -104,7 +106,14 @@ def _place_target(stage: Stage, task: BddlTask) -> PlaceTarget:
     if region is None:
         return PlaceTarget("object", target, release_gap=0.015, origin=True)
     return PlaceTarget(
-        "site", target, release_gap=0.015, support=region.target, origin=True, spread=True, slot=stage.slot
+        "site",
+        target,
+        release_gap=0.015,
+        support=region.target,
+        origin=True,
+        spread=True,
+        slot=stage.slot,
+        predicate="in" if isinstance(stage.step.goal, In) else "on",
     )
 
 
@@ -124,6 +133,9 @@ def _drawer_place(stage: Stage, task: BddlTask, seed: int) -> Expert:
 BUILDERS: dict[Skill, Callable[[Stage, BddlTask, int], Expert]] = {
     Skill.PICK_PLACE: lambda st, t, seed: PickPlaceExpert(st.step.obj, _place_target(st, t), seed),
     Skill.PLACE_IN_DRAWER: _drawer_place,
+    Skill.PLACE_FROM_SIDE: lambda st, t, seed: SidePlaceExpert(
+        st.step.obj, st.step.target, t.regions[st.step.target].target, seed
+    ),
     Skill.OPEN_DRAWER: lambda st, t, seed: DrawerOpenExpert(st.step.obj, _joint(st.step), seed),
     Skill.CLOSE_DRAWER: lambda st, t, seed: DrawerCloseExpert(st.step.obj, _joint(st.step), seed),
     Skill.OPEN_DOOR: lambda st, t, seed: DoorOpenExpert(st.step.obj, _joint(st.step), seed),

@@ -31,6 +31,7 @@ from sim.experts.base import Expert
 from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.pick_place import PickPlaceExpert
 from sim.experts.push import PlatePushExpert
+from sim.experts.side_place import SidePlaceExpert
 
 Sexp = str | list["Sexp"]
 
@@ -353,7 +354,7 @@ SKILL_EXPERTS: dict[Skill, type[Expert] | None] = {
     Skill.PICK_PLACE: PickPlaceExpert,
     Skill.PUSH: PlatePushExpert,
     Skill.PLACE_IN_DRAWER: DrawerPlaceExpert,
-    Skill.PLACE_FROM_SIDE: None,
+    Skill.PLACE_FROM_SIDE: SidePlaceExpert,
     Skill.OPEN_DRAWER: DrawerOpenExpert,
     Skill.CLOSE_DRAWER: DrawerCloseExpert,
     Skill.OPEN_DOOR: DoorOpenExpert,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -36,6 +37,10 @@ WRIST_REACH = 2.5  # rad of gripper yaw either way from LIBERO's reset the wrist
 OFF_ORIGIN = 0.03  # a handle grasped further than this from the object's origin: the object hangs off it, m
 HANG = 0.5  # an object held by a handle off its origin sags: carried this much higher per metre of offset
 FINGER_BELOW = 0.012  # the open fingers' tips below the grip site, with a margin, metres
+SPOT_STEP = 0.002  # grid of the drop points searched for one where LIBERO's region test holds, metres
+SPOT_MARGIN = 0.004  # ... and holds this far round it, each way
+SPOT_RADIUS = 0.03  # ... within this distance of the drop point wanted
+REST_GAP = 0.003  # an origin resting on a support is tested this far above the support's surface, metres
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,7 @@ class PlaceTarget:
     origin: bool = False  # put the held object's body origin (what LIBERO's On and In test) over the target
     spread: bool = False  # a site target: drop where the held object clears the objects already in the region
     slot: tuple[int, int] = (0, 1)  # a site target: this is object k of n going into it (``slot_offset``)
+    predicate: str = ""  # a site target: the goal's "on" or "in", whose LIBERO test the drop point must pass
 
 
 @dataclass(frozen=True)
@@ -224,7 +230,13 @@ class PickPlaceExpert(Expert):
         jitter = np.asarray(self.p.place_offset)
         if t.kind == "site" and t.origin:  # the origin must land in the region: a wine rack's slot is 2.4 cm
             jitter = np.clip(jitter, -0.4 * half[:2], 0.4 * half[:2])
-        return xy + np.asarray(t.xy_offset) + jitter, float(top)
+        xy = xy + np.asarray(t.xy_offset) + jitter
+        if t.kind == "site" and t.origin and t.predicate:
+            xy = region_spot(env, t, xy)
+            if t.support is not None:
+                surface = support_top(env, t.support, xy)
+                top = top if surface is None else surface
+        return xy, float(top)
 
     def _place_plan(self, env: Any) -> list[Waypoint]:
         pos, quat = eef_pose(env)
@@ -312,6 +324,48 @@ def top_handle(env: Any, obj: str, fp: Footprint) -> tuple[np.ndarray, float, fl
         if under and hi[1] - lo[1] > width and b[:, 2].max() < fp.z_max - TOP_PART:
             floor = max(floor, float(b[:, 2].max()))
     return xy, motion.yaw_for_axis(part.axes[1]), floor
+
+
+def region_test(env: Any, site: str, predicate: str) -> Callable[[np.ndarray], bool] | None:
+    """LIBERO's own geometric test of an object's origin at a point for ``On`` ("on": ``SiteObject.under``) or
+    ``In`` ("in": ``in_box``) of region ``site``, as its predicates make it; None where the site has none."""
+    e = env.robosuite_env
+    region = e.object_sites_dict.get(site)
+    test = getattr(region, "under" if predicate == "on" else "in_box", None)
+    if test is None:
+        return None
+    pos, mat = e.sim.data.get_site_xpos(site).copy(), e.sim.data.get_site_xmat(site).copy()
+    return lambda point: bool(test(pos, mat, point))
+
+
+def region_spot(env: Any, target: PlaceTarget, wanted: np.ndarray) -> np.ndarray:
+    """The drop point nearest ``wanted`` (within ``SPOT_RADIUS``) where LIBERO's test of the target's predicate
+    (``region_test``) holds for an origin resting on the support there, and ``SPOT_MARGIN`` round it each way;
+    ``wanted`` if it does already, or if no point does. The wine rack's region centre lies over the gap in front
+    of its 1.1 cm bar, where a bottle's origin comes to rest outside LIBERO's test."""
+    test = region_test(env, target.name, target.predicate)
+    if test is None:
+        return wanted
+    centre_z = float(site_box(env, target.name)[0][2])
+    memo: dict[tuple[int, int], bool] = {}
+
+    def holds(i: int, j: int) -> bool:
+        if (i, j) not in memo:
+            p = wanted + SPOT_STEP * np.array([i, j])
+            surface = support_top(env, target.support, p) if target.support is not None else None
+            z = (centre_z if surface is None else surface) + REST_GAP
+            memo[i, j] = test(np.array([*p, z]))
+        return memo[i, j]
+
+    m = round(SPOT_MARGIN / SPOT_STEP)
+    n = round(SPOT_RADIUS / SPOT_STEP)
+    cells = sorted(
+        ((i, j) for i in range(-n, n + 1) for j in range(-n, n + 1)), key=lambda c: c[0] ** 2 + c[1] ** 2
+    )
+    for i, j in cells:
+        if all(holds(i + a, j + b) for a in (0, -m, m) for b in (0, -m, m)):
+            return wanted + SPOT_STEP * np.array([i, j])
+    return wanted
 
 
 def slot_offset(site_half: np.ndarray, k: int, n: int) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -110,25 +111,42 @@ def support_top(env: Any, name: str, xy: np.ndarray) -> float | None:
     dropped there lands on (a stove's burner, a cabinet's top, the bar of a wine rack's slot, not its taller
     sloped back). A downward ray, past geoms of other bodies; None where it meets none of ``name``'s, or where
     ``name`` is no body of the scene (LIBERO's table)."""
-    import mujoco
-
     if name not in env.robosuite_env.obj_body_id:
         return None
-    model, data = _model_data(env)
+    model, _ = _model_data(env)
     own = set(_subtree_collision_geoms(model, body_id(env, name)))
     start = np.array([xy[0], xy[1], object_footprint(env, name).z_max + 0.05])
-    down = np.array([0.0, 0.0, -1.0])
+    hit = ray_hit(env, start, np.array([0.0, 0.0, -1.0]), lambda g: g in own)
+    return None if hit is None else float(hit[2])
+
+
+def ray_hit(
+    env: Any, start: np.ndarray, direction: np.ndarray, accept: Callable[[int], bool], passes: int = 8
+) -> np.ndarray | None:
+    """The first point along the ray from ``start`` (unit ``direction``) where it meets a collision geom that
+    ``accept`` takes (by geom id); the geoms it refuses are passed through, ``passes`` of them at most. None
+    where it meets none."""
+    import mujoco
+
+    model, data = _model_data(env)
     geom = np.zeros(1, dtype=np.int32)
     collision_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # LIBERO's collision geoms: group 0
-    for _ in range(8):  # each pass skips one geom of another body
-        dist = mujoco.mj_ray(model, data, start, down, collision_group, 1, -1, geom)
+    start = np.asarray(start, dtype=np.float64)
+    for _ in range(passes):  # each pass skips one refused geom
+        dist = mujoco.mj_ray(model, data, start, direction, collision_group, 1, -1, geom)
         if dist < 0:
             return None
-        hit = start + dist * down
-        if int(geom[0]) in own:
-            return float(hit[2])
-        start = hit + 1e-4 * down
+        hit = start + dist * direction
+        if accept(int(geom[0])):
+            return hit
+        start = hit + 1e-4 * direction
     return None
+
+
+def subtree_geoms(env: Any, name: str) -> set[int]:
+    """Ids of the collision geoms of object/fixture ``name`` and the bodies under it."""
+    model, _ = _model_data(env)
+    return set(_subtree_collision_geoms(model, body_id(env, name)))
 
 
 def body_pos(env: Any, name: str) -> np.ndarray:
@@ -149,3 +167,14 @@ def scene_objects(env: Any) -> list[str]:
     e = env.robosuite_env
     names = list(e.objects_dict) + [f for f in e.fixtures_dict if f not in ("main_table", "floor")]
     return [n for n in names if n in e.obj_body_id]
+
+
+def robot_geoms(env: Any) -> set[int]:
+    """Ids of the robot's and its gripper's collision geoms (bodies robosuite names ``robot0_``, ``gripper0_``)."""
+    model, _ = _model_data(env)
+    return {
+        g
+        for g in range(model.ngeom)
+        if (model.geom_contype[g] or model.geom_conaffinity[g])
+        and model.body(int(model.geom_bodyid[g])).name.startswith(("robot0_", "gripper0_"))
+    }
