@@ -60,6 +60,20 @@ def test_opening_that_only_lets_the_object_in_joins_the_placement():
     assert st[0].step.joint == "wooden_cabinet_1_top_level"
 
 
+def test_a_placement_into_a_drawer_knows_whether_a_later_stage_closes_it():
+    task, st = _stages_of(
+        "libero_10", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it"
+    )
+    assert [s.closed_after for s in st] == [True, False]
+    expert = GoalExpert(task, st, seed=0)
+    assert expert.experts[0].place.inside == ("white_cabinet_1", "white_cabinet_1_bottom_level")
+    task, st = _stages_of(
+        "libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it"
+    )
+    assert [s.closed_after for s in st] == [False, False]
+    assert GoalExpert(task, st, seed=0).experts[0].place.inside is None
+
+
 def test_the_goals_own_open_comes_after_the_placement_into_that_drawer():
     _, st = _stages_of(
         "libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it"

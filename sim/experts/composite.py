@@ -54,11 +54,13 @@ _PREDICATE_NAMES = {cls: name for name, cls in PREDICATES.items()}
 @dataclass(frozen=True)
 class Stage:
     """One expert's turn: the step it performs, the goal predicates whose holding ends it, and for a placement
-    into a region several placements share, which of them it is (k of n: ``pick_place.slot_offset``)."""
+    into a region several placements share, which of them it is (k of n: ``pick_place.slot_offset``), and for a
+    placement into a drawer, whether a later stage closes that drawer."""
 
     step: Step
     until: tuple[Predicate, ...]
     slot: tuple[int, int] = (0, 1)
+    closed_after: bool = False  # a placement into a drawer that a later stage closes
 
 
 def stages(p: Plan) -> tuple[Stage, ...]:
@@ -84,7 +86,19 @@ def stages(p: Plan) -> tuple[Stage, ...]:
             continue
         out.append(Stage(s, (s.goal,)))
         i += 1
-    return _with_slots(out)
+    return _with_slots(_with_closing(out))
+
+
+def _with_closing(stage_list: list[Stage]) -> list[Stage]:
+    """Mark the placements into a drawer that a later stage closes."""
+    out = []
+    for i, st in enumerate(stage_list):
+        later = stage_list[i + 1 :]
+        closed = any(x.step.skill == Skill.CLOSE_DRAWER and x.step.target == st.step.target for x in later)
+        out.append(
+            replace(st, closed_after=True) if st.step.skill == Skill.PLACE_IN_DRAWER and closed else st
+        )
+    return out
 
 
 def _with_slots(stage_list: list[Stage]) -> tuple[Stage, ...]:
@@ -126,7 +140,7 @@ def _joint(step: Step) -> str:
 def _drawer_place(stage: Stage, task: BddlTask, seed: int) -> Expert:
     step = stage.step
     fixture = task.regions[step.target].target
-    return DrawerPlaceExpert(fixture, _joint(step), step.obj, step.target, seed)
+    return DrawerPlaceExpert(fixture, _joint(step), step.obj, step.target, seed, inside=stage.closed_after)
 
 
 #: The expert for each skill, from the stage, the task file and a seed; a skill not here has no expert yet.
