@@ -95,3 +95,9 @@ def test_close_the_microwave_door():
 def test_open_the_microwave_door():
     """libero_90 35: grip the handle's bar and swing the door open past LIBERO's threshold."""
     assert _run_planned("libero_90", 35) == ["open_door"]
+
+
+def test_place_from_side_onto_a_shelf_layer_under_a_board():
+    """libero_90 40: the frying pan, held by its handle and sagging, goes into the two-layer shelf's upper layer
+    from its open side, low end first, the hand outside."""
+    assert _run_planned("libero_90", 40) == ["place_from_side"]

@@ -24,6 +24,8 @@ from sim.experts.scene import eef_pose
 
 WRIST_REACH = 2.5  # rad of gripper yaw either way from LIBERO's reset the wrist turns to, with a margin
 PAD_BACK = 0.004  # finger pads' centres behind the grip site, towards the hand, metres
+STUCK_MOVE = 0.001  # a pulled drawer that opens less than this in STUCK_STEPS steps is stuck, metres
+STUCK_STEPS = 20
 
 # -- privileged joint / geometry queries ---------------------------------------------------------------------
 
@@ -243,6 +245,10 @@ class DrawerOpenExpert(GraspThenMove):
         u = self.pull_dir(env)
         grasp = self._grasp_point(env)
         quat = _horizontal_quat(u[:2])
+        if (
+            self.retries % 2 == 1
+        ):  # the other of the two grasps the symmetric gripper makes: the arm turns over
+            quat = motion.quat_mul(np.array([*(-u), 0.0]), quat)
         pre = grasp + u * self.p.standoff
         pos, _ = eef_pose(env)
         s = self.p.speed
@@ -262,6 +268,8 @@ class DrawerOpenExpert(GraspThenMove):
     def _start_motion(self, env: Any) -> None:
         self.stage = "pull"
         self.pull_steps = 0
+        self.best_q = self.sign * joint_state(env, self.joint).qpos
+        self.still = 0
         self.offset = eef_pose(env)[0] - self._handle(env).center  # hand relative to the handle at grasp
 
     def _motion_action(self, env: Any) -> np.ndarray:
@@ -273,7 +281,10 @@ class DrawerOpenExpert(GraspThenMove):
         u = self.pull_dir(env)
         held_at = self._handle(env).center + self.offset
         slipped = np.linalg.norm(pos - held_at) > 0.03 or not _gripper_closed_on_something(env)
-        if slipped or self.pull_steps > 120:
+        q = self.sign * joint_state(env, self.joint).qpos
+        self.still = 0 if q > self.best_q + STUCK_MOVE else self.still + 1
+        self.best_q = max(self.best_q, q) if self.still == 0 else self.best_q
+        if slipped or self.pull_steps > 120 or self.still > STUCK_STEPS:
             self._retry(env)
             if self.failed:
                 return motion.servo_action(pos, quat, pos, quat, motion.GRIP_OPEN)
