@@ -135,6 +135,7 @@ _PLANNED: frozenset[tuple[str, str]] = frozenset(
         ("libero_90", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet"),
         ("libero_90", "KITCHEN_SCENE4_put_the_black_bowl_on_top_of_the_cabinet"),
         ("libero_90", "KITCHEN_SCENE4_put_the_wine_bottle_in_the_bottom_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack"),
         ("libero_90", "KITCHEN_SCENE5_close_the_top_drawer_of_the_cabinet"),
         ("libero_90", "KITCHEN_SCENE5_put_the_black_bowl_in_the_top_drawer_of_the_cabinet"),
         ("libero_90", "KITCHEN_SCENE5_put_the_black_bowl_on_the_plate"),
@@ -146,11 +147,17 @@ _PLANNED: frozenset[tuple[str, str]] = frozenset(
         ("libero_90", "KITCHEN_SCENE7_put_the_white_bowl_to_the_right_of_the_plate"),
         ("libero_90", "KITCHEN_SCENE8_put_the_right_moka_pot_on_the_stove"),
         ("libero_90", "KITCHEN_SCENE8_turn_off_the_stove"),
+        ("libero_90", "KITCHEN_SCENE9_put_the_frying_pan_on_the_cabinet_shelf"),
         ("libero_90", "KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf"),
         ("libero_90", "KITCHEN_SCENE9_put_the_white_bowl_on_top_of_the_cabinet"),
         ("libero_90", "KITCHEN_SCENE9_turn_on_the_stove"),
         ("libero_90", "KITCHEN_SCENE9_turn_on_the_stove_and_put_the_frying_pan_on_it"),
         ("libero_10", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"),
+        (
+            "libero_10",
+            "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it",
+        ),
         ("libero_10", "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove"),
     ]
 )
