@@ -26,6 +26,9 @@ WRIST_REACH = 2.5  # rad of gripper yaw either way from LIBERO's reset the wrist
 PAD_BACK = 0.004  # finger pads' centres behind the grip site, towards the hand, metres
 STUCK_MOVE = 0.001  # a pulled drawer that opens less than this in STUCK_STEPS steps is stuck, metres
 STUCK_STEPS = 20
+# steps the hand has to settle in front of a drawer's handle: after a push from above it can stop 1.5 cm low of
+# it (libero_90 23) and then goes on to the handle from there
+PRE_GRASP_STEPS = 50
 
 # -- privileged joint / geometry queries ---------------------------------------------------------------------
 
@@ -245,9 +248,9 @@ class DrawerOpenExpert(GraspThenMove):
         u = self.pull_dir(env)
         grasp = self._grasp_point(env)
         quat = _horizontal_quat(u[:2])
-        if (
-            self.retries % 2 == 1
-        ):  # the other of the two grasps the symmetric gripper makes: the arm turns over
+        if self.retries % 2 == 1:
+            # the symmetric gripper's other grasp of the bar, the hand half turned over about the way it points:
+            # the arm bends the other way (after a push from above, the first may not reach the handle)
             quat = motion.quat_mul(np.array([*(-u), 0.0]), quat)
         pre = grasp + u * self.p.standoff
         pos, _ = eef_pose(env)
@@ -256,7 +259,9 @@ class DrawerOpenExpert(GraspThenMove):
         if self.retries > 0:  # back off from the fixture before turning again
             plan.append(Waypoint("back_off", pos + u * 0.06, quat, motion.GRIP_OPEN, s, tol=0.02, timeout=30))
         plan += [
-            Waypoint("pre_grasp", pre, quat, motion.GRIP_OPEN, s, tol=0.015, rot_tol=0.1, timeout=90),
+            Waypoint(
+                "pre_grasp", pre, quat, motion.GRIP_OPEN, s, tol=0.015, rot_tol=0.1, timeout=PRE_GRASP_STEPS
+            ),
             # the horizontal hand sags a few mm under the OSC's steady-state error: the fingers span 8 cm
             Waypoint("reach", grasp, quat, motion.GRIP_OPEN, 0.6 * s, tol=0.012, rot_tol=0.1, timeout=45),
             Waypoint("settle", grasp, quat, motion.GRIP_OPEN, 0.3, tol=0.01, rot_tol=0.1, hold=4, timeout=12),
