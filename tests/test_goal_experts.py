@@ -63,6 +63,11 @@ def test_close_a_drawer_then_put_a_bowl_on_the_cabinet():
     assert _run_planned("libero_90", 1) == ["close_drawer", "pick_place"]
 
 
+def test_close_a_drawer_then_open_another():
+    """libero_90 23: push the bottom drawer shut, then pull the top one open past LIBERO's threshold."""
+    assert _run_planned("libero_90", 23, attempt=1) == ["close_drawer", "open_drawer"]
+
+
 def test_place_in_a_drawer_then_close_it():
     """libero_90 4: the front butter into the open top drawer, then push it shut."""
     assert _run_planned("libero_90", 4) == ["place_in_drawer", "close_drawer"]

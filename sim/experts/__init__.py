@@ -132,6 +132,7 @@ _PLANNED: frozenset[tuple[str, str]] = frozenset(
         ("libero_90", "KITCHEN_SCENE3_turn_on_the_stove"),
         ("libero_90", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_frying_pan_on_it"),
         ("libero_90", "KITCHEN_SCENE4_close_the_bottom_drawer_of_the_cabinet"),
+        ("libero_90", "KITCHEN_SCENE4_close_the_bottom_drawer_of_the_cabinet_and_open_the_top_drawer"),
         ("libero_90", "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet"),
         ("libero_90", "KITCHEN_SCENE4_put_the_black_bowl_on_top_of_the_cabinet"),
         ("libero_90", "KITCHEN_SCENE4_put_the_wine_bottle_in_the_bottom_drawer_of_the_cabinet"),
