@@ -146,7 +146,7 @@ class SidePlaceExpert(PickPlaceExpert):
     lower it onto the floor and push it in until its origin, which LIBERO's ``In`` tests, is in the region."""
 
     def __init__(self, obj: str, region: str, fixture: str, seed: int) -> None:
-        super().__init__(obj, PlaceTarget("site", region, support=fixture, origin=True), seed)
+        super().__init__(obj, PlaceTarget("site", region), seed)
         self.fixture = fixture
         self.side = SidePlaceParams.sample(self.rng)
 
@@ -271,7 +271,7 @@ class SidePlaceExpert(PickPlaceExpert):
 
     def _push_plan(self, env: Any) -> list[Waypoint]:
         """Slide the object, level on the floor now, until its origin is at the drop point."""
-        pos, quat = eef_pose(env)
+        pos, _ = eef_pose(env)
         origin = body_pos(env, self.obj)[:2]
         target = pos[:2] + (self.goal - origin)
         z = self.floor + RELEASE_GAP + self.below
@@ -288,6 +288,7 @@ class SidePlaceExpert(PickPlaceExpert):
         ]
 
     def _release_plan(self, env: Any) -> list[Waypoint]:
+        """Let go, back out of the fixture along its open side, then rise."""
         pos, quat = eef_pose(env)
         back = pos + np.array([*(self.o.out * HAND_CLEAR), 0.0])
         up = back + np.array([0.0, 0.0, self.p.hover])
