@@ -63,6 +63,11 @@ def test_close_a_drawer_then_put_a_bowl_on_the_cabinet():
     assert _run_planned("libero_90", 1) == ["close_drawer", "pick_place"]
 
 
+def test_close_a_drawer_then_open_another():
+    """libero_90 23: push the bottom drawer shut, then pull the top one open past LIBERO's threshold."""
+    assert _run_planned("libero_90", 23, attempt=1) == ["close_drawer", "open_drawer"]
+
+
 def test_place_in_a_drawer_then_close_it():
     """libero_90 4: the front butter into the open top drawer, then push it shut."""
     assert _run_planned("libero_90", 4) == ["place_in_drawer", "close_drawer"]
@@ -95,3 +100,9 @@ def test_close_the_microwave_door():
 def test_open_the_microwave_door():
     """libero_90 35: grip the handle's bar and swing the door open past LIBERO's threshold."""
     assert _run_planned("libero_90", 35) == ["open_door"]
+
+
+def test_place_from_side_onto_a_shelf_layer_under_a_board():
+    """libero_90 40: the frying pan, held by its handle and sagging, goes into the two-layer shelf's upper layer
+    from its open side, low end first, the hand outside."""
+    assert _run_planned("libero_90", 40) == ["place_from_side"]

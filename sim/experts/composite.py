@@ -31,6 +31,7 @@ from sim.experts.drawer_place import DrawerPlaceExpert
 from sim.experts.goal import (
     PREDICATES,
     BddlTask,
+    In,
     Open,
     Plan,
     Predicate,
@@ -43,6 +44,7 @@ from sim.experts.goal import (
 )
 from sim.experts.pick_place import PickPlaceExpert, PlaceTarget
 from sim.experts.scene import eef_pose
+from sim.experts.side_place import SidePlaceExpert
 
 WITHDRAW = 0.06  # how far the open hand backs off along its approach axis between stages, metres
 
@@ -52,11 +54,13 @@ _PREDICATE_NAMES = {cls: name for name, cls in PREDICATES.items()}
 @dataclass(frozen=True)
 class Stage:
     """One expert's turn: the step it performs, the goal predicates whose holding ends it, and for a placement
-    into a region several placements share, which of them it is (k of n: ``pick_place.slot_offset``)."""
+    into a region several placements share, which of them it is (k of n: ``pick_place.slot_offset``), and for a
+    placement into a drawer, whether a later stage closes that drawer."""
 
     step: Step
     until: tuple[Predicate, ...]
     slot: tuple[int, int] = (0, 1)
+    closed_after: bool = False  # a placement into a drawer that a later stage closes
 
 
 def stages(p: Plan) -> tuple[Stage, ...]:
@@ -82,7 +86,19 @@ def stages(p: Plan) -> tuple[Stage, ...]:
             continue
         out.append(Stage(s, (s.goal,)))
         i += 1
-    return _with_slots(out)
+    return _with_slots(_with_closing(out))
+
+
+def _with_closing(stage_list: list[Stage]) -> list[Stage]:
+    """Mark the placements into a drawer that a later stage closes."""
+    out = []
+    for i, st in enumerate(stage_list):
+        later = stage_list[i + 1 :]
+        closed = any(x.step.skill == Skill.CLOSE_DRAWER and x.step.target == st.step.target for x in later)
+        out.append(
+            replace(st, closed_after=True) if st.step.skill == Skill.PLACE_IN_DRAWER and closed else st
+        )
+    return out
 
 
 def _with_slots(stage_list: list[Stage]) -> tuple[Stage, ...]:
@@ -104,7 +120,14 @@ def _place_target(stage: Stage, task: BddlTask) -> PlaceTarget:
     if region is None:
         return PlaceTarget("object", target, release_gap=0.015, origin=True)
     return PlaceTarget(
-        "site", target, release_gap=0.015, support=region.target, origin=True, spread=True, slot=stage.slot
+        "site",
+        target,
+        release_gap=0.015,
+        support=region.target,
+        origin=True,
+        spread=True,
+        slot=stage.slot,
+        predicate="in" if isinstance(stage.step.goal, In) else "on",
     )
 
 
@@ -117,13 +140,16 @@ def _joint(step: Step) -> str:
 def _drawer_place(stage: Stage, task: BddlTask, seed: int) -> Expert:
     step = stage.step
     fixture = task.regions[step.target].target
-    return DrawerPlaceExpert(fixture, _joint(step), step.obj, step.target, seed)
+    return DrawerPlaceExpert(fixture, _joint(step), step.obj, step.target, seed, inside=stage.closed_after)
 
 
 #: The expert for each skill, from the stage, the task file and a seed; a skill not here has no expert yet.
 BUILDERS: dict[Skill, Callable[[Stage, BddlTask, int], Expert]] = {
     Skill.PICK_PLACE: lambda st, t, seed: PickPlaceExpert(st.step.obj, _place_target(st, t), seed),
     Skill.PLACE_IN_DRAWER: _drawer_place,
+    Skill.PLACE_FROM_SIDE: lambda st, t, seed: SidePlaceExpert(
+        st.step.obj, st.step.target, t.regions[st.step.target].target, seed
+    ),
     Skill.OPEN_DRAWER: lambda st, t, seed: DrawerOpenExpert(st.step.obj, _joint(st.step), seed),
     Skill.CLOSE_DRAWER: lambda st, t, seed: DrawerCloseExpert(st.step.obj, _joint(st.step), seed),
     Skill.OPEN_DOOR: lambda st, t, seed: DoorOpenExpert(st.step.obj, _joint(st.step), seed),
