@@ -165,7 +165,9 @@ def test_a_worker_killed_mid_eval_records_every_episode_once(tmp_path, tiny_chec
     faulted, fault_free = episode_lines(out), episode_lines(reference)
     # each planned episode once: none lost, none counted twice
     assert sorted(r["episode"] for r in faulted) == list(range(EVAL_EPISODES))
-    assert sorted(faulted, key=lambda r: r["episode"]) == fault_free
+    # the same records; the reference's order is its workers' finishing order (`pipeline eval` runs one worker per
+    # idle core), so both are compared in episode order
+    assert sorted(faulted, key=lambda r: r["episode"]) == sorted(fault_free, key=lambda r: r["episode"])
 
 
 def _mark_worker() -> None:

@@ -9,8 +9,9 @@ import pytest
 pytestmark = pytest.mark.sim
 
 
-def _run_planned(suite: str, task: int, attempt: int = 0) -> list[str]:
-    """Run the registered expert of the task; returns the skills of its stages."""
+def _attempt(suite: str, task: int, attempt: int) -> tuple[bool, list[str], str]:
+    """Run the registered expert of the task on one attempt: whether it succeeded, the skills of its stages, and
+    where it stopped."""
     from pipeline.demos.generate import _attempt_seed
     from sim.envs import EnvConfig, make_env
     from sim.experts import make_expert
@@ -24,8 +25,20 @@ def _run_planned(suite: str, task: int, attempt: int = 0) -> list[str]:
         success = False
         while not success and env.steps < env.max_steps and not expert.failed:
             _, success = env.step(expert.act(env))
-        assert success, f"{env.task.name}: failed after {env.steps} steps in stage {expert.index}"
-        return [st.step.skill.value for st in expert.stages]
+        where = f"{env.task.name}: failed after {env.steps} steps in stage {expert.index}"
+        return success, [st.step.skill.value for st in expert.stages], where
+
+
+def _run_planned(suite: str, task: int, attempt: int = 0, tries: int = 1) -> list[str]:
+    """Run the registered expert of the task from ``attempt`` on, until one of ``tries`` attempts succeeds;
+    returns the skills of its stages."""
+    failures = []
+    for a in range(attempt, attempt + tries):
+        success, skills, where = _attempt(suite, task, a)
+        if success:
+            return skills
+        failures.append(where)
+    raise AssertionError("; ".join(failures))
 
 
 def test_pick_place_onto_an_object():
@@ -64,8 +77,9 @@ def test_close_a_drawer_then_put_a_bowl_on_the_cabinet():
 
 
 def test_close_a_drawer_then_open_another():
-    """libero_90 23: push the bottom drawer shut, then pull the top one open past LIBERO's threshold."""
-    assert _run_planned("libero_90", 23, attempt=1) == ["close_drawer", "open_drawer"]
+    """libero_90 23: push the bottom drawer shut, then pull the top one open past LIBERO's threshold. Its expert
+    succeeds in 16-19 of 20 attempts and episodes are not bit-exact from run to run, so one of three must."""
+    assert _run_planned("libero_90", 23, attempt=1, tries=3) == ["close_drawer", "open_drawer"]
 
 
 def test_place_in_a_drawer_then_close_it():
