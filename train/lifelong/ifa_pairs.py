@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from featurestore.errors import InputError
+from featurestore.replay import ReplayBuffer
 from featurestore.similarity import DEFAULT_MODALITIES, similarity_matrix
 from featurestore.store import FeatureStore
 
@@ -81,6 +82,17 @@ def ifa_pairs(
     return select_ifa_pairs(sims, task_ids, new_tasks, proportion)
 
 
+def buffer_similarities(
+    store: FeatureStore, buffer: ReplayBuffer, new_tasks: Sequence[int], modalities: Sequence[str]
+) -> tuple[list[int], dict[str, np.ndarray]]:
+    """The tasks a stage ranks (the buffer's, then its new ones) and their similarity matrix per modality: an
+    old task's from its buffered steps, a new task's from all its steps (the paper's choice). The trainer
+    selects from them, and `pipeline report` recomputes them."""
+    steps = buffer.steps_by_task() | {t: store.steps_of(task_ids=[t]) for t in new_tasks}
+    ids = list(buffer.task_ids) + [t for t in new_tasks if t not in buffer.task_ids]
+    return ids, {m: similarity_matrix(store, m, ids, steps) for m in modalities}
+
+
 def stage_pairs(stage: Any) -> list[tuple[int, int]]:
     """A lifelong stage's IFA pairs as (new task id, old task id); old tasks are those in the replay buffer."""
     settings, names = stage.config.ifa, stage.task_names
@@ -91,16 +103,8 @@ def stage_pairs(stage: Any) -> list[tuple[int, int]]:
             stage.index + 1,
         )
         return []
-    steps_by_task = stage.buffer.steps_by_task()
-    steps_by_task.update({t: stage.store.steps_of(task_ids=[t]) for t in stage.new_tasks})
-    selected = ifa_pairs(
-        stage.store,
-        old_tasks,
-        stage.new_tasks,
-        modalities=settings.modalities,
-        proportion=settings.pair_proportion,
-        steps_by_task=steps_by_task,
-    )
+    ids, sims = buffer_similarities(stage.store, stage.buffer, stage.new_tasks, settings.modalities)
+    selected = select_ifa_pairs(sims, ids, stage.new_tasks, settings.pair_proportion)
     if not selected:
         log.info(
             "stage %d: no task pair is in the top %.0f%% of %s: training without IFA",

@@ -9,9 +9,9 @@ import logging
 from typing import Any
 
 from featurestore.replay import ReplayBuffer
-from featurestore.similarity import similarity_matrix, similarity_rows
+from featurestore.similarity import similarity_rows
 from featurestore.store import FeatureStore
-from train.lifelong.ifa_pairs import select_ifa_pairs
+from train.lifelong.ifa_pairs import buffer_similarities, select_ifa_pairs
 from train.lifelong.rundir import LifelongRunDir
 
 log = logging.getLogger(__name__)
@@ -62,9 +62,7 @@ def _similarity_rows(
         if not buffer.task_ids:
             continue
         new = [store.task_id(name) for name in summary["new_tasks"]]
-        steps = buffer.steps_by_task() | {t: store.steps_of(task_ids=[t]) for t in new}
-        ids = buffer.task_ids + [t for t in new if t not in buffer.task_ids]
-        sims = {m: similarity_matrix(store, m, ids, steps) for m in settings["modalities"]}
+        ids, sims = buffer_similarities(store, buffer, new, settings["modalities"])
         selected = select_ifa_pairs(sims, ids, new, settings["pair_proportion"])
         if [[store.tasks[o].name, store.tasks[n].name] for o, n in selected] != summary["ifa_pairs"]:
             log.warning("%s stage %d: recomputed IFA pairs differ from the stage's", run.path, index + 1)
